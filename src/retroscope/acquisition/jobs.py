@@ -1,0 +1,490 @@
+"""The job runner: every workflow is a job with typed parameters, progress events, cancellation and a typed result.
+
+One worker thread drives the hardware; submitted jobs queue in order behind it. The CLI, the server and the
+UI all start jobs through a `JobRunner`; none of them runs a workflow itself.
+
+A job is a `Job` subclass with `kind`, `Params` and `Result` pydantic models and a `run(ctx, params)` that
+returns a `Result`. It reports through `ctx.progress(...)` and must notice cancellation: `ctx.sleep` and
+`ctx.wait_stage` raise `JobCancelled`, and long loops call `ctx.check_cancelled()`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import uuid
+from collections import OrderedDict, deque
+from enum import Enum
+from typing import Any, Callable, ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from retroscope.devices.protocols import StageTimeout
+
+log = logging.getLogger(__name__)
+
+WAIT_SLICE_S = 0.1  # how often a blocking wait looks at the cancel flag
+
+
+class JobState(str, Enum):
+    pending = "pending"
+    running = "running"
+    completed = "completed"
+    cancelled = "cancelled"
+    failed = "failed"
+
+    @property
+    def finished(self) -> bool:
+        return self in (JobState.completed, JobState.cancelled, JobState.failed)
+
+
+class JobEvent(BaseModel):
+    """A state change (`event="state"`) or a progress report (`event="progress"`) of one job.
+
+    The final state event of a completed job carries the result in `data`; a failed one the error in `message`.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    job_id: str
+    kind: str  # the job's kind, e.g. "snapshot"
+    event: Literal["state", "progress"]
+    state: JobState
+    progress: float
+    message: str = ""
+    data: dict | None = None
+    time_s: float  # wall clock (time.time())
+
+
+class JobInfo(BaseModel):
+    id: str
+    kind: str
+    state: JobState
+    progress: float
+    message: str
+    result: dict | None  # the Result model as JSON
+    error: str | None  # "ExceptionType: message" when failed
+    params: dict  # the validated Params as JSON
+    created_s: float
+    started_s: float | None = None
+    finished_s: float | None = None
+
+
+class JobCancelled(Exception):
+    """Raised inside a running job once it has been cancelled."""
+
+
+class JobError(Exception):
+    """Base of the runner's own errors."""
+
+
+class UnknownJobKind(JobError, ValueError):
+    def __init__(self, kind: str, known: list[str]) -> None:
+        super().__init__(f"unknown job kind {kind!r}; known kinds: {', '.join(known) or '(none)'}")
+        self.kind = kind
+
+
+class JobNotFound(JobError, LookupError):
+    def __init__(self, job_id: str) -> None:
+        super().__init__(f"no job with id {job_id!r}")
+        self.job_id = job_id
+
+
+class JobParamsError(JobError, ValueError):
+    """Parameters refused at submit time. `errors` lists `{"field", "message"}` for each bad field."""
+
+    def __init__(self, kind: str, err: ValidationError) -> None:
+        self.kind = kind
+        self.errors: list[dict[str, str]] = []
+        parts = []
+        for e in err.errors():
+            field = ".".join(str(p) for p in e["loc"]) or "params"
+            msg = e["msg"].removeprefix("Value error, ")
+            if e["type"] != "missing":
+                msg += f" (got {e['input']!r})"
+            self.errors.append({"field": field, "message": msg})
+            parts.append(f"{field}: {msg}")
+        super().__init__(f"{kind} parameters: " + "; ".join(parts))
+
+
+class JobParams(BaseModel):
+    """Base for job parameters: unknown fields are refused rather than silently ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class Job:
+    """Base class of all jobs. Subclasses set `kind`, `Params`, `Result` and implement `run`."""
+
+    kind: ClassVar[str]
+    Params: ClassVar[type[BaseModel]] = JobParams
+    Result: ClassVar[type[BaseModel]]
+
+    def run(self, ctx: "JobContext", params: Any) -> BaseModel:
+        raise NotImplementedError
+
+
+_registry: dict[str, type[Job]] = {}
+_registry_lock = threading.Lock()
+
+
+def register_job(cls: type[Job]) -> type[Job]:
+    """Make a job startable by kind. Usable as a class decorator."""
+    kind = getattr(cls, "kind", None)
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"{cls.__name__}: kind must be a non-empty string")
+    for attr in ("Params", "Result"):
+        model = getattr(cls, attr, None)
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+            raise ValueError(f"{cls.__name__}: {attr} must be a pydantic model class")
+    with _registry_lock:
+        old = _registry.get(kind)
+        # the same class seen again (a module reload) replaces itself; a different one is a clash
+        if old is not None and (old.__module__, old.__qualname__) != (cls.__module__, cls.__qualname__):
+            raise ValueError(f"job kind {kind!r} is already registered by {old.__module__}.{old.__qualname__}")
+        _registry[kind] = cls
+    return cls
+
+
+def job_kinds() -> list[str]:
+    with _registry_lock:
+        return sorted(_registry)
+
+
+def job_class(kind: str) -> type[Job]:
+    with _registry_lock:
+        cls = _registry.get(kind)
+        if cls is None:
+            raise UnknownJobKind(kind, sorted(_registry))
+        return cls
+
+
+class JobContext:
+    """What a running job gets: the instrument, progress reporting and cancellation."""
+
+    def __init__(self, runner: "JobRunner", job_id: str, kind: str, instrument: Any, clock: Any,
+                 cancel_event: threading.Event) -> None:
+        self._runner = runner
+        self._cancel = cancel_event
+        self._clock = clock
+        self.job_id = job_id
+        self.kind = kind
+        self.instrument = instrument
+        self.owner = f"job:{job_id}"  # camera lock owner; the runner unlocks it when the job ends
+
+    def progress(self, fraction: float, message: str = "", data: dict | None = None) -> None:
+        try:
+            f = float(fraction)
+        except (TypeError, ValueError):
+            raise ValueError(f"progress fraction must be a number in [0, 1] (got {fraction!r})") from None
+        if not (0.0 <= f <= 1.0):  # also refuses NaN
+            raise ValueError(f"progress fraction must be in [0, 1] (got {fraction!r})")
+        self._runner._report(self.job_id, f, message, data)
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    def check_cancelled(self) -> None:
+        if self._cancel.is_set():
+            raise JobCancelled(f"job {self.job_id} cancelled")
+
+    def sleep(self, dt_s: float) -> None:
+        """Wait `dt_s` s (on the runner's clock, if it was given one); raises `JobCancelled` early on cancel."""
+        if self._clock is not None:
+            self._clock.wait(self._cancel, dt_s)
+        else:
+            self._cancel.wait(max(dt_s, 0.0))
+        self.check_cancelled()
+
+    def wait_stage(self, timeout_s: float = 60.0) -> None:
+        """Wait for the stage to stop, in slices so a cancel is noticed; `StageTimeout` after `timeout_s`.
+
+        Raises `JobCancelled` if cancelled, also when the stage went idle because the cancel stopped it.
+        """
+        stage = self.instrument.stage
+        waited = 0.0
+        while True:
+            self.check_cancelled()
+            dt = min(WAIT_SLICE_S, timeout_s - waited)
+            if dt <= 0:
+                raise StageTimeout(f"stage still moving after {timeout_s} s")
+            try:
+                stage.wait_until_idle(dt)
+                break
+            except StageTimeout:
+                waited += dt  # counted in the stage's own time, which a virtual clock may compress
+        self.check_cancelled()
+
+    def lock_camera(self) -> None:
+        """Freeze camera settings for this job; released by the runner however the job ends."""
+        self.instrument.camera.lock(self.owner)
+
+
+class _Record:
+    def __init__(self, job_id: str, cls: type[Job], params: BaseModel) -> None:
+        self.id = job_id
+        self.cls = cls
+        self.params = params
+        self.state = JobState.pending
+        self.progress = 0.0
+        self.message = ""
+        self.result: BaseModel | None = None
+        self.result_json: dict | None = None
+        self.error: str | None = None
+        self.created_s = time.time()
+        self.started_s: float | None = None
+        self.finished_s: float | None = None
+        self.cancel_event = threading.Event()
+        self.settled = False  # finished and its final event delivered: what wait() waits for
+
+    def info(self) -> JobInfo:
+        return JobInfo(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
+                       message=self.message,
+                       result=self.result_json,
+                       error=self.error, params=self.params.model_dump(mode="json"),
+                       created_s=self.created_s, started_s=self.started_s, finished_s=self.finished_s)
+
+    def event(self, kind: Literal["state", "progress"], data: dict | None = None) -> JobEvent:
+        return JobEvent(job_id=self.id, kind=self.cls.kind, event=kind, state=self.state,
+                        progress=self.progress, message=self.message, data=data, time_s=time.time())
+
+
+class JobRunner:
+    """Runs jobs one at a time, in submission order, on one worker thread.
+
+    Subscriber callbacks are called from the worker thread, except the `cancelled` event of a job cancelled
+    while still pending, which comes from the thread that cancelled it. `clock` (optional, with
+    `wait(event, dt_s)`) is what `ctx.sleep` waits on; without it, the wall clock.
+    """
+
+    def __init__(self, instrument: Any, *, clock: Any = None, max_history: int = 1000) -> None:
+        self.instrument = instrument
+        self._clock = clock
+        self._max_history = max_history
+        self._cond = threading.Condition()
+        self._jobs: OrderedDict[str, _Record] = OrderedDict()
+        self._queue: deque[str] = deque()
+        self._running: _Record | None = None
+        self._subscribers: list[Callable[[JobEvent], None]] = []
+        self._closed = False
+        self._thread = threading.Thread(target=self._worker, name="retroscope-jobs", daemon=True)
+        self._thread.start()
+
+    # -- public API ---------------------------------------------------------------------------------
+
+    def submit(self, kind_or_cls: str | type[Job], params: dict | BaseModel | None = None) -> str:
+        """Validate `params` and queue the job; returns its id. Bad params raise `JobParamsError`."""
+        cls = job_class(kind_or_cls) if isinstance(kind_or_cls, str) else kind_or_cls
+        if isinstance(params, BaseModel):
+            params = params.model_dump()  # revalidated: a model may have been mutated, and the queue keeps a copy
+        try:
+            p = cls.Params.model_validate({} if params is None else params)
+        except ValidationError as e:
+            raise JobParamsError(cls.kind, e) from None
+        rec = _Record(uuid.uuid4().hex[:12], cls, p)
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("job runner is shut down")
+            self._jobs[rec.id] = rec
+            self._queue.append(rec.id)
+            self._prune()
+            self._cond.notify_all()
+        return rec.id
+
+    def info(self, job_id: str) -> JobInfo:
+        with self._cond:
+            return self._get(job_id).info()
+
+    def result(self, job_id: str) -> BaseModel | None:
+        """The typed Result of a completed job (None otherwise)."""
+        with self._cond:
+            return self._get(job_id).result
+
+    def list(self) -> list[JobInfo]:
+        with self._cond:
+            return [r.info() for r in self._jobs.values()]
+
+    def cancel(self, job_id: str) -> JobInfo:
+        """Pending: cancelled at once. Running: flag set and the stage stopped now. Finished: unchanged."""
+        with self._cond:
+            rec = self._get(job_id)
+            was = rec.state
+            if was is JobState.pending:
+                self._cancel_pending(rec)
+            elif was is JobState.running:
+                rec.cancel_event.set()
+                self._stop_stage()  # under the lock, so the next job cannot have started yet
+        if was is JobState.pending:
+            self._finish_event(rec, rec.event("state"))
+        return self.info(job_id)
+
+    def cancel_all(self) -> None:
+        """Cancel the running job (stopping the stage) and every queued one. For the emergency stop."""
+        with self._cond:
+            running = self._running
+            if running is not None:
+                running.cancel_event.set()
+            dropped = [self._jobs[i] for i in self._queue]
+            for rec in dropped:
+                self._cancel_pending(rec)
+            self._stop_stage()  # always: the stage may be moving without a job, too
+        for rec in dropped:
+            self._finish_event(rec, rec.event("state"))
+
+    def wait(self, job_id: str, timeout_s: float | None = None) -> JobInfo:
+        """Block until the job has finished; `TimeoutError` after `timeout_s` (None: no limit)."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self._cond:
+            rec = self._get(job_id)
+            while not rec.settled:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    raise TimeoutError(f"job {job_id} ({rec.cls.kind}) still {rec.state.value} after {timeout_s} s")
+                self._cond.wait(left)
+            return rec.info()
+
+    def subscribe(self, callback: Callable[[JobEvent], None]) -> None:
+        with self._cond:
+            self._subscribers.append(callback)
+
+    def unsubscribe(self, callback: Callable[[JobEvent], None]) -> None:
+        with self._cond:
+            if callback in self._subscribers:
+                self._subscribers.remove(callback)
+
+    def shutdown(self, timeout_s: float = 10.0) -> None:
+        """Cancel everything, then stop the worker thread."""
+        with self._cond:
+            self._closed = True
+        self.cancel_all()
+        with self._cond:
+            self._cond.notify_all()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout_s)
+
+    def __enter__(self) -> "JobRunner":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+    # -- internals ----------------------------------------------------------------------------------
+
+    def _get(self, job_id: str) -> _Record:
+        rec = self._jobs.get(job_id)
+        if rec is None:
+            raise JobNotFound(job_id)
+        return rec
+
+    def _cancel_pending(self, rec: _Record) -> None:  # caller holds the lock
+        self._queue.remove(rec.id)
+        rec.state = JobState.cancelled
+        rec.message = "cancelled before it started"
+        rec.finished_s = time.time()
+
+    def _finish_event(self, rec: _Record, event: JobEvent) -> None:
+        self._emit(event)
+        with self._cond:
+            rec.settled = True
+            self._cond.notify_all()
+
+    def _prune(self) -> None:  # caller holds the lock; forget the oldest finished jobs
+        excess = len(self._jobs) - self._max_history
+        if excess <= 0:
+            return
+        for job_id in [i for i, r in self._jobs.items() if r.state.finished][:excess]:
+            del self._jobs[job_id]
+
+    def _stop_stage(self) -> None:
+        try:
+            self.instrument.stage.stop()
+        except Exception:
+            log.exception("stage.stop() failed")
+
+    def _emit(self, event: JobEvent) -> None:
+        with self._cond:
+            subscribers = list(self._subscribers)
+        for cb in subscribers:
+            try:
+                cb(event)
+            except Exception:  # a broken subscriber must not kill the runner or the job
+                log.exception("job event subscriber %r failed", cb)
+
+    def _report(self, job_id: str, fraction: float, message: str, data: dict | None) -> None:
+        with self._cond:
+            rec = self._jobs[job_id]
+            rec.progress = fraction
+            rec.message = message
+            event = rec.event("progress", data)
+        self._emit(event)
+
+    def _worker(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._closed:
+                    self._cond.wait()
+                if not self._queue:
+                    return  # closed and drained
+                rec = self._jobs[self._queue.popleft()]
+                rec.state = JobState.running
+                rec.started_s = time.time()
+                self._running = rec
+                self._cond.notify_all()
+                event = rec.event("state")
+            self._emit(event)
+            self._run(rec)
+
+    def _run(self, rec: _Record) -> None:
+        ctx = JobContext(self, rec.id, rec.cls.kind, self.instrument, self._clock, rec.cancel_event)
+        result: BaseModel | None = None
+        result_json: dict | None = None
+        error: str | None = None
+        try:
+            ctx.check_cancelled()
+            out = rec.cls().run(ctx, rec.params)
+            result = out if isinstance(out, rec.cls.Result) else rec.cls.Result.model_validate(out)
+            result_json = result.model_dump(mode="json")
+        except JobCancelled:
+            pass
+        except Exception as e:
+            error = f"{type(e).__name__}: {e}"
+            if not rec.cancel_event.is_set():
+                log.exception("job %s (%s) failed", rec.id, rec.cls.kind)
+        # a cancel stopped the stage under the job, so whatever it returned afterwards is not trusted
+        if rec.cancel_event.is_set():
+            state, result, result_json, error = JobState.cancelled, None, None, None
+        elif error is not None:
+            state = JobState.failed
+        else:
+            state = JobState.completed
+        if state is not JobState.completed:
+            self._stop_stage()
+        self._release_camera(ctx.owner)
+        with self._cond:
+            rec.state = state
+            rec.result = result
+            rec.result_json = result_json
+            rec.error = error
+            rec.finished_s = time.time()
+            if state is JobState.completed:
+                rec.progress = 1.0
+            elif state is JobState.cancelled:
+                rec.message = "cancelled"
+            else:
+                rec.message = error or ""
+            self._running = None
+            self._prune()
+            self._cond.notify_all()
+            event = rec.event("state", result_json)
+        self._finish_event(rec, event)
+
+    def _release_camera(self, owner: str) -> None:
+        camera = getattr(self.instrument, "camera", None)
+        try:
+            if camera is not None and camera.locked_by == owner:
+                camera.unlock(owner)
+        except Exception:
+            log.exception("camera unlock failed")
