@@ -15,7 +15,9 @@ from retroscope.acquisition.jobs import (
     JobParamsError,
     JobRunner,
     JobState,
+    RunnerClosed,
     UnknownJobKind,
+    describe_error,
     job_class,
     job_kinds,
     register_job,
@@ -24,6 +26,7 @@ from retroscope.acquisition.snapshot import SnapshotJob, SnapshotParams, Snapsho
 
 __all__ = [
     "Job", "JobCancelled", "JobContext", "JobError", "JobEvent", "JobInfo", "JobNotFound", "JobParams",
-    "JobParamsError", "JobRunner", "JobState", "UnknownJobKind", "job_class", "job_kinds", "register_job",
+    "JobParamsError", "JobRunner", "JobState", "RunnerClosed", "UnknownJobKind", "describe_error", "job_class",
+    "job_kinds", "register_job",
     "SnapshotJob", "SnapshotParams", "SnapshotResult", "write_png_atomic",
 ]

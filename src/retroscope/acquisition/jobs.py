@@ -1,17 +1,36 @@
 """The job runner: every workflow is a job with typed parameters, progress events, cancellation and a typed result.
 
-One worker thread drives the hardware; submitted jobs queue in order behind it. The CLI, the server and the
-UI all start jobs through a `JobRunner`; none of them runs a workflow itself.
+One worker thread drives the hardware; submitted jobs queue in order behind it (FIFO, never two at a time). The
+CLI, the server and the UI all start jobs through a `JobRunner`; none of them runs a workflow itself.
 
 A job is a `Job` subclass with `kind`, `Params` and `Result` pydantic models and a `run(ctx, params)` that
-returns a `Result`. It reports through `ctx.progress(...)` and must notice cancellation: `ctx.sleep` and
-`ctx.wait_stage` raise `JobCancelled`, and long loops call `ctx.check_cancelled()`.
+returns a `Result` (or something `Result.model_validate` accepts). It reports through `ctx.progress(...)` and
+must notice cancellation: `ctx.sleep`, `ctx.wait_stage` and `ctx.progress` raise `JobCancelled` once the job is
+cancelled, and long loops call `ctx.check_cancelled()`.
+
+Rules the runner enforces (and the tests check):
+
+- States: `pending` → `running` → one of `completed`, `cancelled`, `failed`; or `pending` → `cancelled`.
+  A job cancelled while pending never runs.
+- `cancel()` of a running job sets its cancel flag and stops the stage at once (the emergency-stop path does
+  not wait for the job to notice). A job seen `running` by `cancel()` always ends `cancelled`, even if its
+  `run` was just returning: a cancel stopped the stage under it, so its result is not trusted. Whenever a job
+  ends other than `completed` the stage is stopped again, in case the job started a move after the cancel.
+- A job that raises ends `failed` with `error = "ExceptionType: message"`; the runner carries on with the
+  next job. An exception raised after the job was cancelled (e.g. a device error caused by the stop) counts
+  as the cancellation, not as a failure.
+- Progress: `fraction` must be a finite number in [0, 1] and never smaller than the fraction reported before.
+  Anything else is a bug in the job, so `ctx.progress` raises `ValueError` (the job then fails with that
+  message) instead of clamping silently. A job with phases maps each phase onto its own sub-range.
+- Events: per job, subscribers see `running`, then the progress events in the order reported, then the final
+  state event (carrying the result JSON in `data` when completed, the error in `message` when failed). A
+  raising subscriber is logged and skipped; it never affects the job or the other subscribers. `wait()`
+  returns only after the final event has been delivered to every subscriber.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 import uuid
@@ -67,6 +86,7 @@ class JobInfo(BaseModel):
     result: dict | None  # the Result model as JSON
     error: str | None  # "ExceptionType: message" when failed
     params: dict  # the validated Params as JSON
+    cancel_requested: bool = False  # cancel() was called; a running job may still be winding down
     created_s: float
     started_s: float | None = None
     finished_s: float | None = None
@@ -84,12 +104,17 @@ class UnknownJobKind(JobError, ValueError):
     def __init__(self, kind: str, known: list[str]) -> None:
         super().__init__(f"unknown job kind {kind!r}; known kinds: {', '.join(known) or '(none)'}")
         self.kind = kind
+        self.known = list(known)
 
 
 class JobNotFound(JobError, LookupError):
     def __init__(self, job_id: str) -> None:
         super().__init__(f"no job with id {job_id!r}")
         self.job_id = job_id
+
+
+class RunnerClosed(JobError, RuntimeError):
+    """`submit` after `shutdown`."""
 
 
 class JobParamsError(JobError, ValueError):
@@ -130,8 +155,9 @@ _registry: dict[str, type[Job]] = {}
 _registry_lock = threading.Lock()
 
 
-def register_job(cls: type[Job]) -> type[Job]:
-    """Make a job startable by kind. Usable as a class decorator."""
+def _check_job_class(cls: Any) -> None:
+    if not (isinstance(cls, type) and issubclass(cls, Job)):
+        raise TypeError(f"a job must be a Job subclass or a registered kind (got {cls!r})")
     kind = getattr(cls, "kind", None)
     if not isinstance(kind, str) or not kind:
         raise ValueError(f"{cls.__name__}: kind must be a non-empty string")
@@ -139,6 +165,12 @@ def register_job(cls: type[Job]) -> type[Job]:
         model = getattr(cls, attr, None)
         if not (isinstance(model, type) and issubclass(model, BaseModel)):
             raise ValueError(f"{cls.__name__}: {attr} must be a pydantic model class")
+
+
+def register_job(cls: type[Job]) -> type[Job]:
+    """Make a job startable by kind. Usable as a class decorator."""
+    _check_job_class(cls)
+    kind = cls.kind
     with _registry_lock:
         old = _registry.get(kind)
         # the same class seen again (a module reload) replaces itself; a different one is a clash
@@ -161,27 +193,43 @@ def job_class(kind: str) -> type[Job]:
         return cls
 
 
+def describe_error(e: BaseException) -> str:
+    """`"ExceptionType: message"` (just the type when the message is empty)."""
+    text = str(e)
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
 class JobContext:
     """What a running job gets: the instrument, progress reporting and cancellation."""
 
-    def __init__(self, runner: "JobRunner", job_id: str, kind: str, instrument: Any, clock: Any,
-                 cancel_event: threading.Event) -> None:
+    def __init__(self, runner: "JobRunner", rec: "_Record", instrument: Any, clock: Any) -> None:
         self._runner = runner
-        self._cancel = cancel_event
+        self._rec = rec
+        self._cancel = rec.cancel_event
         self._clock = clock
-        self.job_id = job_id
-        self.kind = kind
+        self.job_id = rec.id
+        self.kind = rec.cls.kind
         self.instrument = instrument
-        self.owner = f"job:{job_id}"  # camera lock owner; the runner unlocks it when the job ends
+        self.owner = f"job:{rec.id}"  # camera lock owner; the runner unlocks it when the job ends
 
-    def progress(self, fraction: float, message: str = "", data: dict | None = None) -> None:
+    def progress(self, fraction: float, message: str = "", data: dict | BaseModel | None = None) -> None:
+        """Report progress: `fraction` in [0, 1], not below the last one; `data` a JSON-able dict or a model.
+
+        Raises `ValueError` for a bad fraction (see the module doc) and `JobCancelled` once cancelled.
+        """
+        if isinstance(fraction, bool):
+            raise ValueError(f"progress fraction must be a number in [0, 1] (got {fraction!r})")
         try:
             f = float(fraction)
         except (TypeError, ValueError):
             raise ValueError(f"progress fraction must be a number in [0, 1] (got {fraction!r})") from None
         if not (0.0 <= f <= 1.0):  # also refuses NaN
             raise ValueError(f"progress fraction must be in [0, 1] (got {fraction!r})")
-        self._runner._report(self.job_id, f, message, data)
+        if isinstance(data, BaseModel):
+            data = data.model_dump(mode="json")
+        elif data is not None and not isinstance(data, dict):
+            raise TypeError(f"progress data must be a dict or a pydantic model (got {type(data).__name__})")
+        self._runner._report(self._rec, f, str(message), data)
 
     @property
     def cancelled(self) -> bool:
@@ -193,6 +241,7 @@ class JobContext:
 
     def sleep(self, dt_s: float) -> None:
         """Wait `dt_s` s (on the runner's clock, if it was given one); raises `JobCancelled` early on cancel."""
+        self.check_cancelled()
         if self._clock is not None:
             self._clock.wait(self._cancel, dt_s)
         else:
@@ -203,6 +252,7 @@ class JobContext:
         """Wait for the stage to stop, in slices so a cancel is noticed; `StageTimeout` after `timeout_s`.
 
         Raises `JobCancelled` if cancelled, also when the stage went idle because the cancel stopped it.
+        The timeout is counted in the stage's own time (a virtual clock may compress it).
         """
         stage = self.instrument.stage
         waited = 0.0
@@ -215,7 +265,7 @@ class JobContext:
                 stage.wait_until_idle(dt)
                 break
             except StageTimeout:
-                waited += dt  # counted in the stage's own time, which a virtual clock may compress
+                waited += dt
         self.check_cancelled()
 
     def lock_camera(self) -> None:
@@ -242,9 +292,8 @@ class _Record:
 
     def info(self) -> JobInfo:
         return JobInfo(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
-                       message=self.message,
-                       result=self.result_json,
-                       error=self.error, params=self.params.model_dump(mode="json"),
+                       message=self.message, result=self.result_json, error=self.error,
+                       params=self.params.model_dump(mode="json"), cancel_requested=self.cancel_event.is_set(),
                        created_s=self.created_s, started_s=self.started_s, finished_s=self.finished_s)
 
     def event(self, kind: Literal["state", "progress"], data: dict | None = None) -> JobEvent:
@@ -255,9 +304,12 @@ class _Record:
 class JobRunner:
     """Runs jobs one at a time, in submission order, on one worker thread.
 
-    Subscriber callbacks are called from the worker thread, except the `cancelled` event of a job cancelled
-    while still pending, which comes from the thread that cancelled it. `clock` (optional, with
-    `wait(event, dt_s)`) is what `ctx.sleep` waits on; without it, the wall clock.
+    Subscriber callbacks are called synchronously from the worker thread (keep them quick: hand the event to
+    a queue), except the `cancelled` event of a job cancelled while still pending, which comes from the
+    thread that cancelled it; a subscriber may therefore be called from two threads at once. Callbacks may
+    call the runner (submit, cancel, info); `wait()` from a callback on the worker thread for an unfinished
+    job raises `RuntimeError` rather than deadlock. `clock` (optional, with `wait(event, dt_s)`) is what
+    `ctx.sleep` waits on; without it, the wall clock.
     """
 
     def __init__(self, instrument: Any, *, clock: Any = None, max_history: int = 1000) -> None:
@@ -276,8 +328,15 @@ class JobRunner:
     # -- public API ---------------------------------------------------------------------------------
 
     def submit(self, kind_or_cls: str | type[Job], params: dict | BaseModel | None = None) -> str:
-        """Validate `params` and queue the job; returns its id. Bad params raise `JobParamsError`."""
-        cls = job_class(kind_or_cls) if isinstance(kind_or_cls, str) else kind_or_cls
+        """Validate `params` and queue the job; returns its id.
+
+        An unknown kind raises `UnknownJobKind`, bad params `JobParamsError`, a shut-down runner `RunnerClosed`.
+        """
+        if isinstance(kind_or_cls, str):
+            cls = job_class(kind_or_cls)
+        else:
+            _check_job_class(kind_or_cls)
+            cls = kind_or_cls
         if isinstance(params, BaseModel):
             params = params.model_dump()  # revalidated: a model may have been mutated, and the queue keeps a copy
         try:
@@ -287,7 +346,7 @@ class JobRunner:
         rec = _Record(uuid.uuid4().hex[:12], cls, p)
         with self._cond:
             if self._closed:
-                raise RuntimeError("job runner is shut down")
+                raise RunnerClosed("job runner is shut down")
             self._jobs[rec.id] = rec
             self._queue.append(rec.id)
             self._prune()
@@ -308,7 +367,8 @@ class JobRunner:
             return [r.info() for r in self._jobs.values()]
 
     def cancel(self, job_id: str) -> JobInfo:
-        """Pending: cancelled at once. Running: flag set and the stage stopped now. Finished: unchanged."""
+        """Pending: cancelled at once, never runs. Running: flag set and the stage stopped now; the job ends
+        `cancelled` once it notices. Finished: unchanged. Returns the job's info after the call."""
         with self._cond:
             rec = self._get(job_id)
             was = rec.state
@@ -317,9 +377,10 @@ class JobRunner:
             elif was is JobState.running:
                 rec.cancel_event.set()
                 self._stop_stage()  # under the lock, so the next job cannot have started yet
+            info = rec.info()
         if was is JobState.pending:
             self._finish_event(rec, rec.event("state"))
-        return self.info(job_id)
+        return info
 
     def cancel_all(self) -> None:
         """Cancel the running job (stopping the stage) and every queued one. For the emergency stop."""
@@ -327,18 +388,23 @@ class JobRunner:
             running = self._running
             if running is not None:
                 running.cancel_event.set()
+            self._stop_stage()  # always, and first: the stage may be moving without a job, too
             dropped = [self._jobs[i] for i in self._queue]
             for rec in dropped:
                 self._cancel_pending(rec)
-            self._stop_stage()  # always: the stage may be moving without a job, too
         for rec in dropped:
             self._finish_event(rec, rec.event("state"))
 
     def wait(self, job_id: str, timeout_s: float | None = None) -> JobInfo:
-        """Block until the job has finished; `TimeoutError` after `timeout_s` (None: no limit)."""
+        """Block until the job has finished and its final event is delivered; `TimeoutError` after `timeout_s`
+        (None: no limit). The job keeps going after a timeout."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         with self._cond:
             rec = self._get(job_id)
+            if not rec.settled and threading.current_thread() is self._thread:
+                if rec.state.finished:
+                    return rec.info()  # called from a subscriber of this job's own final event
+                raise RuntimeError(f"wait() for job {job_id} from the job runner's own thread would deadlock")
             while not rec.settled:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
@@ -355,15 +421,27 @@ class JobRunner:
             if callback in self._subscribers:
                 self._subscribers.remove(callback)
 
-    def shutdown(self, timeout_s: float = 10.0) -> None:
-        """Cancel everything, then stop the worker thread."""
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def shutdown(self, timeout_s: float = 10.0) -> bool:
+        """Refuse new jobs, cancel the queued ones and the running one, then stop the worker thread.
+
+        Returns False if the running job did not end within `timeout_s` (it is then left to notice the cancel).
+        """
         with self._cond:
             self._closed = True
         self.cancel_all()
         with self._cond:
             self._cond.notify_all()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(timeout_s)
+        if threading.current_thread() is self._thread:
+            return True  # called from a subscriber: the worker exits once this job's events are out
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("job runner: the running job did not stop within %s s of shutdown", timeout_s)
+            return False
+        return True
 
     def __enter__(self) -> "JobRunner":
         return self
@@ -381,15 +459,18 @@ class JobRunner:
 
     def _cancel_pending(self, rec: _Record) -> None:  # caller holds the lock
         self._queue.remove(rec.id)
+        rec.cancel_event.set()
         rec.state = JobState.cancelled
         rec.message = "cancelled before it started"
         rec.finished_s = time.time()
 
     def _finish_event(self, rec: _Record, event: JobEvent) -> None:
-        self._emit(event)
-        with self._cond:
-            rec.settled = True
-            self._cond.notify_all()
+        try:
+            self._emit(event)
+        finally:
+            with self._cond:
+                rec.settled = True
+                self._cond.notify_all()
 
     def _prune(self) -> None:  # caller holds the lock; forget the oldest finished jobs
         excess = len(self._jobs) - self._max_history
@@ -399,8 +480,11 @@ class JobRunner:
             del self._jobs[job_id]
 
     def _stop_stage(self) -> None:
+        stage = getattr(self.instrument, "stage", None)
+        if stage is None:
+            return
         try:
-            self.instrument.stage.stop()
+            stage.stop()
         except Exception:
             log.exception("stage.stop() failed")
 
@@ -413,12 +497,19 @@ class JobRunner:
             except Exception:  # a broken subscriber must not kill the runner or the job
                 log.exception("job event subscriber %r failed", cb)
 
-    def _report(self, job_id: str, fraction: float, message: str, data: dict | None) -> None:
+    def _report(self, rec: _Record, fraction: float, message: str, data: dict | None) -> None:
         with self._cond:
-            rec = self._jobs[job_id]
+            if rec.cancel_event.is_set():
+                raise JobCancelled(f"job {rec.id} cancelled")
+            if rec.state is not JobState.running:
+                raise RuntimeError(f"job {rec.id} is {rec.state.value}; it can no longer report progress")
+            if fraction < rec.progress:
+                raise ValueError(f"progress fraction must not go back (got {fraction!r} after {rec.progress!r})")
             rec.progress = fraction
             rec.message = message
             event = rec.event("progress", data)
+        # delivered outside the lock (a subscriber may call the runner, or wait on a thread that does). The
+        # order still holds: this job's final state event comes later from this same thread.
         self._emit(event)
 
     def _worker(self) -> None:
@@ -434,36 +525,50 @@ class JobRunner:
                 self._running = rec
                 self._cond.notify_all()
                 event = rec.event("state")
-            self._emit(event)
-            self._run(rec)
+            try:
+                self._emit(event)
+                self._run(rec)
+            except BaseException:  # the runner's own bug: never leave a job running or a waiter hanging
+                log.exception("job runner: internal error around job %s", rec.id)
+                with self._cond:
+                    if not rec.state.finished:
+                        rec.state = JobState.failed
+                        rec.error = rec.message = "internal error in the job runner (see the log)"
+                        rec.finished_s = time.time()
+                    self._running = None
+                    rec.settled = True
+                    self._cond.notify_all()
 
     def _run(self, rec: _Record) -> None:
-        ctx = JobContext(self, rec.id, rec.cls.kind, self.instrument, self._clock, rec.cancel_event)
+        ctx = JobContext(self, rec, self.instrument, self._clock)
         result: BaseModel | None = None
         result_json: dict | None = None
         error: str | None = None
+        failure: BaseException | None = None
+        cancelled = False
         try:
             ctx.check_cancelled()
             out = rec.cls().run(ctx, rec.params)
             result = out if isinstance(out, rec.cls.Result) else rec.cls.Result.model_validate(out)
             result_json = result.model_dump(mode="json")
         except JobCancelled:
-            pass
-        except Exception as e:
-            error = f"{type(e).__name__}: {e}"
-            if not rec.cancel_event.is_set():
-                log.exception("job %s (%s) failed", rec.id, rec.cls.kind)
-        # a cancel stopped the stage under the job, so whatever it returned afterwards is not trusted
-        if rec.cancel_event.is_set():
-            state, result, result_json, error = JobState.cancelled, None, None, None
-        elif error is not None:
-            state = JobState.failed
-        else:
-            state = JobState.completed
-        if state is not JobState.completed:
-            self._stop_stage()
-        self._release_camera(ctx.owner)
+            cancelled = True
+        except BaseException as e:  # anything a job raises ends that job, never the runner
+            failure = e
+            error = describe_error(e)
         with self._cond:
+            # decided under the lock: a cancel() that saw this job running wins over a late result
+            if cancelled or rec.cancel_event.is_set():
+                if failure is not None:
+                    log.debug("job %s raised after its cancel: %s", rec.id, error)
+                state, result, result_json, error = JobState.cancelled, None, None, None
+            elif failure is not None:
+                state = JobState.failed
+            else:
+                state = JobState.completed
+            if state is not JobState.completed:
+                self._stop_stage()  # again: the job may have started a move after a cancel
+            self._release_camera(ctx.owner)
             rec.state = state
             rec.result = result
             rec.result_json = result_json
@@ -471,6 +576,7 @@ class JobRunner:
             rec.finished_s = time.time()
             if state is JobState.completed:
                 rec.progress = 1.0
+                rec.message = rec.message or "completed"
             elif state is JobState.cancelled:
                 rec.message = "cancelled"
             else:
@@ -479,6 +585,8 @@ class JobRunner:
             self._prune()
             self._cond.notify_all()
             event = rec.event("state", result_json)
+        if state is JobState.failed:
+            log.error("job %s (%s) failed: %s", rec.id, rec.cls.kind, error, exc_info=failure)
         self._finish_event(rec, event)
 
     def _release_camera(self, owner: str) -> None:
