@@ -445,7 +445,10 @@ class SangaboardStage:
             return
         try:
             if self._ready.is_set():
-                self._persist()
+                with self._cmd_lock:
+                    self._maybe_moving()  # a finished move clears its target
+                    self._last_pos = self._query("p?")
+                    self._persist()
         except Exception as exc:  # closing must not fail on a dying link
             log.debug("close: %s", exc)
         self._closed = True
@@ -543,6 +546,7 @@ class SangaboardStage:
         pos = self._query("p?", during_handshake=True)
         self._last_pos = pos
         self._move_deadline = None
+        self._move_target = None  # whatever was in flight is over (the file still says what it was)
         self._verify_against_state(pos)
 
     def _verify_against_state(self, pos: tuple[int, int, int]) -> None:
@@ -553,7 +557,9 @@ class SangaboardStage:
         else:
             known = [tuple(state["position_steps"])]
             if isinstance(state.get("target_steps"), list) and len(state["target_steps"]) == 3:
-                known.append(tuple(state["target_steps"]))
+                # A move was in flight: only its end is a known position (a board that reports where the
+                # move started has lost the steps it made: it reset).
+                known = [tuple(state["target_steps"])]
             if not state.get("verified", False):
                 self.position_verified = False
                 self.unverified_reason = state.get("reason") or "the position was already unverified"
@@ -570,6 +576,7 @@ class SangaboardStage:
 
     def _persist(self, pos: tuple[int, int, int] | None = None, target: tuple[int, int, int] | None = None) -> None:
         pos = pos if pos is not None else self._last_pos
+        target = target if target is not None else self._move_target
         if pos is None:
             return
         write_json_atomic(self.state_path, {

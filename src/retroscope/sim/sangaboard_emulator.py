@@ -155,7 +155,7 @@ class SangaboardEmulator:
         self._led_cc = 0.0
         self._led_pwm = [0.0, 0.0]
         self.connected = threading.Event()
-        self.stop_applied_wall_s: float | None = None  # when the last `stop` reached the motors (benchmarks)
+        self.stops_applied_wall_s: list[float] = []  # when each `stop` reached the motors (time.monotonic)
         self.commands_seen: list[str] = []
 
     # --- lifecycle ----------------------------------------------------------------------------------
@@ -256,6 +256,11 @@ class SangaboardEmulator:
     def board_position(self) -> tuple[int, int, int]:
         with self._lock:
             return self._board_pos()
+
+    def first_stop_after(self, t_wall_s: float) -> float | None:
+        """When the first `stop` after `t_wall_s` (time.monotonic) reached the motors."""
+        with self._lock:
+            return next((t for t in self.stops_applied_wall_s if t >= t_wall_s), None)
 
     def board_moving(self) -> bool:
         with self._lock:
@@ -627,7 +632,7 @@ class SangaboardEmulator:
 
     def _stop(self, c: str, a: str) -> None:
         self.stage.stop()
-        self.stop_applied_wall_s = time.monotonic()
+        self.stops_applied_wall_s.append(time.monotonic())
         self._moving_flag = False
         self._homing = None
         self._blocking_reply = None
