@@ -98,6 +98,8 @@ class OpticsConfig(_Strict):
     flip_x: bool
     flip_y: bool
     vignetting_corner: float = Field(ge=0, lt=1)
+    # The simulator's own: colour of the lamp (a halogen bulb is warm), relative R, G, B.
+    lamp_rgb: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.0, 0.95, 0.85)
     objectives: dict[str, ObjectiveConfig] = Field(min_length=1)
 
 
@@ -110,6 +112,9 @@ class CameraConfig(_Strict):
     full_well_e: PositiveFloat
     read_noise_e: NonNegFloat
     jpeg_quality: int = Field(ge=0, le=100)
+    # The simulator's own switches, for tests that need an ideal sensor; the reference keeps both on.
+    noise: bool = True
+    motion_blur: bool = True
 
 
 class SimConfig(_Strict):
@@ -130,7 +135,11 @@ class SimConfig(_Strict):
 
 
 # Defaults of the simulator's own keys (beyond the reference); none changes a reference figure.
-SIM_OWN_DEFAULTS: dict = {"stage": {"z": {"endstop_um": -950.0}}}
+SIM_OWN_DEFAULTS: dict = {
+    "stage": {"z": {"endstop_um": -950.0}},
+    "optics": {"lamp_rgb": [1.0, 0.95, 0.85]},
+    "camera": {"noise": True, "motion_blur": True},
+}
 
 
 def reference_dict() -> dict:

@@ -247,6 +247,25 @@ class SimStage:
                 ax.drive = ax.stage + ax.gap
                 ax.last_dir = 0
 
+    def place_um(self, x_um: float, y_um: float, z_um: float) -> None:
+        """Put the stage at a true position (µm) with the slack taken up positively and the counters there.
+
+        For snapshots and benchmarks that need a given field, not for anything that models a user."""
+        with self._lock:
+            self.stop()
+            for a, v in zip(AXES, (x_um, y_um, z_um)):
+                ax = self.axes[a]
+                lo, hi = ax.cfg.travel_um
+                if not lo <= v <= hi:
+                    raise StepLimitError(f"{a}_um: {v} is outside the travel [{lo}, {hi}] µm")
+                ax.stage = v / ax.cfg.um_per_step
+                ax.half_band = ax.cfg.backlash_steps / 2
+                ax.gap = ax.half_band
+                ax.drive = ax.stage + ax.gap
+                ax.counter = int(round(ax.stage))
+                ax.last_dir = 1
+            self.z_drift_um = 0.0
+
     def reset_counters(self) -> None:
         """A board reset: the motors stop and the counters restart at zero; the stage stays where it is."""
         self.zero()

@@ -26,6 +26,7 @@ OD_HEMATOXYLIN = np.array([0.650, 0.704, 0.286], np.float32)
 OD_EOSIN = np.array([0.072, 0.990, 0.105], np.float32)
 OD_GREY = np.array([1.0, 1.0, 1.0], np.float32)
 GLASS_OD = 0.02
+RIDGE_MEAN = 0.19  # mean of (1 - |2v - 1|)^6 for value noise v (measured over a large area)
 
 
 def _od_to_transmittance(od: np.ndarray) -> np.ndarray:
@@ -67,7 +68,7 @@ class Specimen:
     def _add_dust(self, od, x0, y0, upp) -> None:
         """Sparse grey specks on the glass, everywhere (dust does not care about the section)."""
         cell = 150.0
-        canvas = np.zeros((TILE, TILE), np.uint8)
+        cover = np.zeros((TILE, TILE), np.float32)
         for cx, cy, u in _cells(x0, y0, upp, cell, margin_um=12.0, seed=self.seed + 101, n_hash=5):
             keep = u[0] < 0.12
             if not keep.any():
@@ -76,8 +77,8 @@ class Specimen:
             py = (cy + u[2] * cell)[keep]
             r = (1.0 + 9.0 * u[3] ** 3)[keep]
             dark = (60 + 160 * u[4])[keep]
-            _draw_ellipses(canvas, px, py, r, r * 0.8, np.zeros_like(r), dark, x0, y0, upp)
-        od += canvas[..., None].astype(np.float32) * (1.2 / 255.0) * OD_GREY
+            cover += _draw_ellipses(px, py, r, r * 0.8, np.zeros_like(r), dark, x0, y0, upp)
+        od += _cover_od(cover, 1.2 * OD_GREY)
 
 
 def _cells(x0, y0, upp, cell_um, margin_um, seed, n_hash):
@@ -94,16 +95,40 @@ def _cells(x0, y0, upp, cell_um, margin_um, seed, n_hash):
 _SHIFT = 4  # cv2 drawing with 1/16 px precision
 
 
-def _draw_ellipses(canvas, x_um, y_um, a_um, b_um, angle_deg, value, x0, y0, upp) -> None:
-    """Filled anti-aliased ellipses (centre and semi-axes in µm) on a uint8 tile canvas."""
+def _draw_ellipses(x_um, y_um, a_um, b_um, angle_deg, value, x0, y0, upp) -> np.ndarray:
+    """Coverage (0-1, times value/255) of filled ellipses on a tile, area-true at every level.
+
+    Ellipses of a pixel or more are drawn anti-aliased; smaller ones are splatted with their area onto the
+    nearest pixels (bilinear), so a coarse level sees the same mean as a fine one."""
     f = 1 << _SHIFT
-    cx = np.round(((x_um - x0) / upp - 0.5) * f).astype(np.int64)
-    cy = np.round(((y_um - y0) / upp - 0.5) * f).astype(np.int64)
-    ax = np.maximum(np.round(a_um / upp * f), 1).astype(np.int64)
-    bx = np.maximum(np.round(b_um / upp * f), 1).astype(np.int64)
-    for i in range(cx.size):
+    canvas = np.zeros((TILE, TILE), np.uint8)
+    px, py = (x_um - x0) / upp - 0.5, (y_um - y0) / upp - 0.5
+    big = np.minimum(a_um, b_um) / upp >= 1.0
+    cx, cy = np.round(px * f).astype(np.int64), np.round(py * f).astype(np.int64)
+    ax, bx = np.round(a_um / upp * f).astype(np.int64), np.round(b_um / upp * f).astype(np.int64)
+    for i in np.flatnonzero(big):
         cv2.ellipse(canvas, (int(cx[i]), int(cy[i])), (int(ax[i]), int(bx[i])), float(angle_deg[i]),
                     0, 360, int(value[i]), -1, cv2.LINE_AA, _SHIFT)
+    cover = canvas.astype(np.float32) * (1.0 / 255.0)
+    small = ~big
+    if small.any():
+        area = (math.pi * a_um[small] * b_um[small] / (upp * upp)) * (value[small] / 255.0)
+        sx, sy = px[small], py[small]
+        ix, iy = np.floor(sx).astype(np.int64), np.floor(sy).astype(np.int64)
+        fx, fy = sx - ix, sy - iy
+        for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy),
+                            (1, 1, fx * fy)):
+            jx, jy = ix + dx, iy + dy
+            ok = (jx >= 0) & (jx < TILE) & (jy >= 0) & (jy < TILE)
+            np.add.at(cover, (jy[ok], jx[ok]), (area * wgt)[ok].astype(np.float32))
+    return np.minimum(cover, 1.0)
+
+
+def _cover_od(cover: np.ndarray, od_full: np.ndarray) -> np.ndarray:
+    """Optical density of a pixel that a share `cover` of an absorber with density `od_full` covers.
+
+    Transmittance mixes linearly with the covered area, so levels agree in brightness."""
+    return -np.log1p(-np.clip(cover, 0.0, 1.0)[..., None] * (1.0 - np.exp(-od_full)))
 
 
 class TissueSpecimen(Specimen):
@@ -163,14 +188,16 @@ class TissueSpecimen(Specimen):
         # Stroma: eosin, patchy, with fibres (ridges of value noise). Split between the layers.
         patch = pn.fbm_grid(x0, y0, upp, shape, 80.0, 4, lseed + 3)
         ridge = np.zeros(shape, np.float32)
-        for cell, w in pn.octave_cells(36.0, 2, upp):
+        kept = pn.octave_cells(36.0, 2, upp)
+        for cell, w in kept:
             v = pn.value_noise_grid(x0, y0, upp, shape, cell, lseed + 4 + int(cell))
             ridge += w * (1.0 - np.abs(2.0 * v - 1.0)) ** 6
+        ridge += RIDGE_MEAN * (1.5 - sum(w for _, w in kept))  # unresolved fibres: their mean density
         eosin = tissue * (0.30 + 0.45 * patch + 0.55 * ridge) / n
         od += eosin[..., None] * OD_EOSIN
         od += (tissue * (0.06 / n))[..., None] * OD_HEMATOXYLIN
         # Nuclei: one candidate per 10 µm cell, kept where the tissue is and the local density allows.
-        canvas = np.zeros(shape, np.uint8)
+        nuclei = np.zeros(shape, np.float32)
         cell = 10.0
         for cx, cy, u in _cells(x0, y0, upp, cell, margin_um=8.0, seed=lseed + 5, n_hash=7):
             px, py = cx + u[1] * cell, cy + u[2] * cell
@@ -181,12 +208,11 @@ class TissueSpecimen(Specimen):
             a = (2.4 + 2.2 * u[3] ** 2)[keep]
             b = a * (0.55 + 0.4 * u[4][keep])
             dark = (120 + 120 * u[6])[keep]
-            _draw_ellipses(canvas, px[keep], py[keep], a, b, 180.0 * u[5][keep], dark, x0, y0, upp)
-        nuclei = canvas.astype(np.float32) * (1.0 / 255.0)
-        if 1.2 >= 2 * upp:  # chromatin texture, only where the level resolves it
+            nuclei += _draw_ellipses(px[keep], py[keep], a, b, 180.0 * u[5][keep], dark, x0, y0, upp)
+        if 1.2 >= 2 * upp:  # chromatin texture, only where the level resolves it (mean factor 1)
             chrom = pn.fbm_grid(x0, y0, upp, shape, 1.6, 2, lseed + 8)
             nuclei *= 0.55 + 0.9 * chrom
-        od += (nuclei * 1.5)[..., None] * OD_HEMATOXYLIN
+        od += _cover_od(nuclei, 1.5 * OD_HEMATOXYLIN)
 
 
 class MicrometerSpecimen(Specimen):
@@ -220,7 +246,7 @@ class MicrometerSpecimen(Specimen):
             pc = _coverage(across, 0.0, self.line_um)
             cover += (pc[:, None] * pa[None, :]) if horizontal else (pa[:, None] * pc[None, :])
         self._numbers(cover, x0, y0, upp)
-        od += np.clip(cover, 0, 1)[..., None] * (2.0 * OD_GREY)
+        od += _cover_od(cover, 2.0 * OD_GREY)
 
     def _numbers(self, cover, x0, y0, upp) -> None:
         """Numbers under the x ruler's and beside the y ruler's 100 µm marks, drawn at this level's scale."""
@@ -245,7 +271,7 @@ class MicrometerSpecimen(Specimen):
                     tx, ty = self.line_um + 10.0, pos + height_um / 2
                 org = (int(round((tx - x0) / upp)), int(round((ty - y0) / upp)))
                 if scale is None:
-                    cv2.circle(canvas, org, 1, 255, -1)
+                    cv2.circle(canvas, org, 1, 60, -1)  # about the ink share of the glyphs
                 else:
                     cv2.putText(canvas, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, 255,
                                 max(1, int(round(3.0 / upp))), cv2.LINE_AA)
@@ -265,7 +291,7 @@ class GridSpecimen(Specimen):
         py = _periodic_coverage(ys, self.pitch_um, self.line_um) * _coverage(ys, -hy, hy)
         inside = _coverage(ys, -hy, hy)[:, None] * _coverage(xs, -hx, hx)[None, :]
         cover = np.maximum(px[None, :] * inside, py[:, None] * inside)
-        od += cover[..., None] * (1.6 * OD_GREY)
+        od += _cover_od(cover, 1.6 * OD_GREY)
 
 
 class ImageSpecimen(Specimen):

@@ -1,0 +1,241 @@
+"""The virtual microscope: specimen, stage mechanics, optics and sensor on one clock, behind the protocols.
+
+`VirtualMicroscope.stage`, `.camera`, `.endstop` and `.illumination` implement the device protocols. The
+`truth_*` methods are ground truth for tests and benchmarks only; nothing in the instrument may call them.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+
+from retroscope.devices.protocols import CameraLockedError, CameraMode, CameraSettings, Frame
+from retroscope.sim.clock import Clock, RealClock
+from retroscope.sim.config import SimConfig
+from retroscope.sim.mechanics import SimEndstop, SimStage
+from retroscope.sim.optics import Optics
+from retroscope.sim.renderer import Renderer, motion_blur
+from retroscope.sim.sensor import Sensor
+from retroscope.sim.specimen import TileCache, make_specimen
+
+EXPOSURE_MS_RANGE = (0.01, 2000.0)
+GAIN_RANGE = (0.1, 64.0)
+WHITE_BALANCE_RANGE = (0.05, 8.0)
+
+
+class SimIllumination:
+    def __init__(self) -> None:
+        self._level = 1.0
+
+    @property
+    def level(self) -> float:
+        return self._level
+
+    def set_level(self, level: float) -> None:
+        if not 0.0 <= level <= 1.0:
+            raise ValueError(f"illumination level must be in [0, 1] (got {level})")
+        self._level = float(level)
+
+
+class SimCamera:
+    """Frames are rendered on demand for the moment they were exposed; the clock decides which frame is due.
+
+    Frame n ends its exposure at n × period (period = max(1/fps, exposure)); `timestamp_s` is that moment.
+    """
+
+    def __init__(self, vm: "VirtualMicroscope") -> None:
+        self._vm = vm
+        cam = vm.cfg.camera
+        self._modes = [CameraMode("full", cam.width, cam.height, cam.fps),
+                       CameraMode("half", cam.width // 2, cam.height // 2, cam.fps)]
+        self._mode = self._modes[0]
+        self._settings = CameraSettings(exposure_ms=cam.exposure_ms, gain=cam.gain)
+        self._owner: str | None = None
+        self._lock = threading.RLock()
+        self._last: Frame | None = None
+        self._last_key: tuple | None = None
+        self.jpeg_quality = cam.jpeg_quality  # 0: no JPEG round trip
+
+    # --- protocol -----------------------------------------------------------------------------------
+    @property
+    def modes(self) -> list[CameraMode]:
+        return list(self._modes)
+
+    @property
+    def mode(self) -> CameraMode:
+        return self._mode
+
+    def set_mode(self, name: str) -> None:
+        for m in self._modes:
+            if m.name == name:
+                with self._lock:
+                    self._mode = m
+                return
+        raise ValueError(f"camera mode {name!r} is not one of {[m.name for m in self._modes]}")
+
+    @property
+    def binning(self) -> int:
+        return 1 if self._mode.name == "full" else 2
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        return self._mode.width, self._mode.height
+
+    @property
+    def settings(self) -> CameraSettings:
+        s = self._settings
+        return CameraSettings(s.exposure_ms, s.gain, tuple(s.white_balance))
+
+    def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
+                     white_balance: tuple[float, float, float] | None = None) -> None:
+        with self._lock:
+            if self._owner is not None:
+                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
+            if exposure_ms is not None and not EXPOSURE_MS_RANGE[0] <= exposure_ms <= EXPOSURE_MS_RANGE[1]:
+                raise ValueError(f"exposure_ms must be in [{EXPOSURE_MS_RANGE[0]}, {EXPOSURE_MS_RANGE[1]}] "
+                                 f"(got {exposure_ms})")
+            if gain is not None and not GAIN_RANGE[0] <= gain <= GAIN_RANGE[1]:
+                raise ValueError(f"gain must be in [{GAIN_RANGE[0]}, {GAIN_RANGE[1]}] (got {gain})")
+            if white_balance is not None:
+                wb = tuple(float(v) for v in white_balance)
+                if len(wb) != 3 or not all(WHITE_BALANCE_RANGE[0] <= v <= WHITE_BALANCE_RANGE[1] for v in wb):
+                    raise ValueError(f"white_balance must be three multipliers in [{WHITE_BALANCE_RANGE[0]}, "
+                                     f"{WHITE_BALANCE_RANGE[1]}] (got {white_balance})")
+                self._settings.white_balance = wb
+            if exposure_ms is not None:
+                self._settings.exposure_ms = float(exposure_ms)
+            if gain is not None:
+                self._settings.gain = float(gain)
+
+    def lock(self, owner: str) -> None:
+        with self._lock:
+            if self._owner is not None and self._owner != owner:
+                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
+            self._owner = owner
+
+    def unlock(self, owner: str) -> None:
+        with self._lock:
+            if self._owner == owner:
+                self._owner = None
+
+    @property
+    def locked_by(self) -> str | None:
+        return self._owner
+
+    def latest_frame(self) -> Frame:
+        with self._lock:
+            n = int(np.floor(self._vm.clock.now() / self._period() + 1e-9))
+            return self._frame(n)
+
+    def snap(self) -> Frame:
+        clock = self._vm.clock
+        with self._lock:
+            period = self._period()
+            exp_s = self._settings.exposure_ms / 1000.0
+            n = int(np.ceil((clock.now() + exp_s) / period + 1e-9))  # first frame exposed wholly after now
+            if self._last is not None and n <= self._last.index:
+                n = self._last.index + 1
+        wait = n * period - clock.now()
+        if wait > 0:
+            clock.sleep(wait)
+        with self._lock:
+            return self._frame(n)
+
+    # --- internals ----------------------------------------------------------------------------------
+    def _period(self) -> float:
+        return max(1.0 / self._mode.fps, self._settings.exposure_ms / 1000.0)
+
+    def _frame(self, n: int) -> Frame:
+        s = self._settings
+        key = (n, self._mode.name, self._vm.objective, s.exposure_ms, s.gain, tuple(s.white_balance),
+               self._vm.illumination.level, self.jpeg_quality, self._vm.state_version)
+        if self._last is not None and self._last_key == key:
+            return self._last
+        if self._last is not None and n < self._last.index:
+            n = self._last.index  # frames never go back, even when a setting changed mid-period
+        t_end = n * self._period()
+        image = self._vm.expose_frame(t_end - s.exposure_ms / 1000.0, t_end, self.binning, self.resolution,
+                                      s, n, self.jpeg_quality)
+        frame = Frame(image=image, timestamp_s=t_end, index=n,
+                      meta={"exposure_ms": s.exposure_ms, "gain": s.gain, "mode": self._mode.name})
+        self._last, self._last_key = frame, key
+        return frame
+
+
+class VirtualMicroscope:
+    def __init__(self, cfg: SimConfig, clock: Clock | None = None, objective: str | None = None) -> None:
+        self.cfg = cfg
+        self.clock = clock if clock is not None else RealClock()
+        objectives = list(cfg.optics.objectives)
+        if objective is not None and objective not in objectives:
+            raise ValueError(f"objective {objective!r} is not one of {objectives}")
+        self.objective = objective or objectives[0]
+        self.state_version = 0  # bumped by changes a cached frame would not see (objective, hand moves)
+        self.stage = SimStage(cfg.stage, self.clock, np.random.default_rng([cfg.seed, 1]))
+        self.endstop = SimEndstop(self.stage)
+        self.illumination = SimIllumination()
+        self.specimen = make_specimen(cfg.specimen, cfg.seed)
+        self.tiles = TileCache(self.specimen)
+        self.optics = Optics(cfg)
+        self.renderer = Renderer(self.optics, self.tiles)
+        self.sensor = Sensor(cfg, cfg.seed)
+        self.camera = SimCamera(self)
+
+    def set_objective(self, name: str) -> None:
+        if name not in self.cfg.optics.objectives:
+            raise ValueError(f"objective {name!r} is not one of {list(self.cfg.optics.objectives)}")
+        self.objective = name
+        self.state_version += 1
+
+    def expose_frame(self, t0: float, t1: float, binning: int, size: tuple[int, int],
+                     settings: CameraSettings, index: int, jpeg_quality: int) -> np.ndarray:
+        """The frame exposed over simulated time [t0, t1]: optics at mid-exposure, smear, sensor, JPEG."""
+        p0 = np.array(self.stage.true_position_um(t0))
+        p1 = np.array(self.stage.true_position_um(t1))
+        mid = tuple((p0 + p1) / 2)
+        image = self.renderer.render(mid, self.objective, binning, size)
+        if self.cfg.camera.motion_blur:
+            image = motion_blur(image, self.optics.matrix(self.objective, binning) @ (p1[:2] - p0[:2]))
+        image = self.sensor.expose(image, index, settings.exposure_ms, settings.gain, settings.white_balance,
+                                   self.illumination.level)
+        if jpeg_quality > 0:
+            image = jpeg_round_trip(image, jpeg_quality)
+        return image
+
+    # --- ground truth (tests and benchmarks only) -------------------------------------------------------
+    def truth_stage_um(self) -> tuple[float, float, float]:
+        return self.stage.true_position_um()
+
+    def truth_slack_steps(self) -> tuple[float, float, float]:
+        return self.stage.true_slack_steps()
+
+    def truth_matrix(self, objective: str | None = None, mode: str = "full") -> np.ndarray:
+        """True A (px per µm) for an objective and camera mode."""
+        return self.optics.matrix(objective or self.objective, 1 if mode == "full" else 2)
+
+    def truth_focus_z_um(self, x_um: float, y_um: float, objective: str | None = None) -> float:
+        """Stage z that focuses the section mid-plane at the field centre with the stage at (x, y)."""
+        return self.optics.focus_z_um(x_um, y_um, objective or self.objective)
+
+    def truth_render(self, x_um: float, y_um: float, objective: str | None = None, mode: str = "full",
+                     z_um: float | None = None) -> np.ndarray:
+        """Noise-free render of the field with the stage at (x, y): all in focus, or at stage z `z_um`.
+
+        Transmittance only (no vignetting, lamp colour or sensor), RGB uint8.
+        """
+        obj = objective or self.objective
+        binning = 1 if mode == "full" else 2
+        size = self.camera.resolution if mode == self.camera.mode.name else \
+            next((m.width, m.height) for m in self.camera.modes if m.name == mode)
+        z = 0.0 if z_um is None else z_um
+        return self.renderer.render((x_um, y_um, z), obj, binning, size, in_focus=z_um is None)
+
+
+def jpeg_round_trip(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """What an HDMI capture device or MJPEG stream does to a frame."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)

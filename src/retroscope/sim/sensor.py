@@ -1,0 +1,93 @@
+"""The virtual camera sensor: light to electrons to 8-bit numbers, with shot and read noise.
+
+Electrons per pixel = transmittance · vignetting · lamp colour · illumination · exposure/10 ms · 0.85 ·
+full well, so clear glass at the reference settings sits near 217 DN in the centre. Noise is Gaussian with
+the shot-plus-read variance, drawn from a pre-generated bank at a fresh random offset per frame (seeded by
+the frame index, so runs repeat; never the same pattern twice in a row).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from retroscope.sim.config import SimConfig
+
+REFERENCE_EXPOSURE_MS = 10.0
+GLASS_FILL = 0.85  # share of the full well that clear glass fills at the reference exposure
+
+
+class Sensor:
+    def __init__(self, cfg: SimConfig, seed: int) -> None:
+        self.cfg = cfg
+        self.seed = seed
+        self._bank: np.ndarray | None = None
+        self._bank_rng = np.random.default_rng([seed, 7])
+        self._last_offset = -1
+        self._gain_maps: dict[tuple, np.ndarray] = {}
+
+    def _vignetting(self, w: int, h: int) -> np.ndarray:
+        x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2)
+        y = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / ((h - 1) / 2)
+        rho2 = (x[None, :] ** 2 + y[:, None] ** 2) / 2.0  # 1 in the corners
+        return 1.0 - self.cfg.optics.vignetting_corner * rho2
+
+    def electrons_per_dn_of_transmittance(self, w: int, h: int, exposure_ms: float, illumination: float) \
+            -> np.ndarray:
+        """(h, w, 3) float32: electrons collected per unit of uint8 transmittance."""
+        key = (w, h, round(exposure_ms, 6), round(illumination, 6))
+        g = self._gain_maps.get(key)
+        if g is None:
+            lamp = np.asarray(self.cfg.optics.lamp_rgb, np.float32)
+            scale = (illumination * exposure_ms / REFERENCE_EXPOSURE_MS * GLASS_FILL
+                     * self.cfg.camera.full_well_e / 255.0)
+            g = (self._vignetting(w, h)[..., None] * lamp * np.float32(scale)).astype(np.float32)
+            if len(self._gain_maps) > 16:
+                self._gain_maps.clear()
+            self._gain_maps[key] = g
+        return g
+
+    def expose(self, transmittance: np.ndarray, frame_index: int, exposure_ms: float, gain: float,
+               white_balance: tuple[float, float, float], illumination: float) -> np.ndarray:
+        """RGB uint8 frame from a uint8 transmittance image."""
+        h, w = transmittance.shape[:2]
+        dn_per_e = np.asarray(white_balance, np.float64) * gain * 255.0 / self.cfg.camera.full_well_e
+        dn_map = self._dn_map(w, h, exposure_ms, illumination, tuple(dn_per_e))
+        if not self.cfg.camera.noise:
+            return cv2.multiply(transmittance, dn_map, dtype=cv2.CV_8U)
+        # Noise-free DN rounded to 8 bits, then shot + read noise with sd looked up per DN value:
+        # var_DN = k·DN + (k·read)² for k DN per electron. The rounding is far below the noise.
+        dn0 = cv2.multiply(transmittance, dn_map, dtype=cv2.CV_8U)
+        sd = cv2.LUT(dn0, self._sd_lut(tuple(dn_per_e)))
+        noise = cv2.multiply(sd, self._noise(h * w * 3, frame_index).reshape(h, w, 3))
+        return cv2.add(dn0, noise, dtype=cv2.CV_8U)
+
+    def _dn_map(self, w, h, exposure_ms, illumination, dn_per_e) -> np.ndarray:
+        key = ("dn", w, h, round(exposure_ms, 6), round(illumination, 6), dn_per_e)
+        g = self._gain_maps.get(key)
+        if g is None:
+            g = (self.electrons_per_dn_of_transmittance(w, h, exposure_ms, illumination)
+                 * np.asarray(dn_per_e, np.float32)).astype(np.float32)
+            self._gain_maps[key] = g
+        return g
+
+    def _sd_lut(self, dn_per_e) -> np.ndarray:
+        key = ("lut", dn_per_e)
+        lut = self._gain_maps.get(key)
+        if lut is None:
+            k = np.asarray(dn_per_e, np.float32)[None, :]
+            dn = np.arange(256, dtype=np.float32)[:, None]
+            read = np.float32(self.cfg.camera.read_noise_e)
+            lut = np.sqrt(k * dn + (k * read) ** 2).astype(np.float32).reshape(1, 256, 3)
+            self._gain_maps[key] = lut
+        return lut
+
+    def _noise(self, n: int, frame_index: int) -> np.ndarray:
+        spare = 1 << 16
+        if self._bank is None or self._bank.size < n + spare:
+            self._bank = self._bank_rng.standard_normal(n + spare, dtype=np.float32)
+        offset = int(np.random.default_rng([self.seed, 11, frame_index]).integers(0, self._bank.size - n))
+        if offset == self._last_offset:
+            offset = (offset + 1) % (self._bank.size - n)
+        self._last_offset = offset
+        return self._bank[offset:offset + n]
