@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Optional
+
 import typer
 
 app = typer.Typer(help="RetroScope: a motorized, digitized, calibrated vintage microscope.",
@@ -16,6 +20,112 @@ def fail(message: str) -> None:
     """Stop with a clear message and exit status 2 (bad input), never a traceback."""
     typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
     raise typer.Exit(2)
+
+
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                    transient=True)
+
+
+def _sim_config(path: Optional[Path]):
+    from retroscope.sim.config import SimConfigError, load_sim_config
+
+    try:
+        return load_sim_config(path)
+    except SimConfigError as exc:
+        fail(str(exc))
+
+
+SimConfigOpt = typer.Option(None, "--sim-config", help="TOML file overriding keys of the reference microscope.")
+
+
+def _snapshot_sim(cfg, out: Path, x_um: float, y_um: float, z_um: Optional[float], objective: str) -> dict:
+    """Place the virtual stage, take one frame through the snapshot job, return its result."""
+    from retroscope.acquisition import JobRunner, JobState
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.sim.clock import VirtualClock
+
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=objective)
+    vm = inst.sim
+    z = vm.truth_focus_z_um(x_um, y_um, objective) if z_um is None else z_um
+    try:
+        vm.stage.place_um(x_um, y_um, z)
+    except ValueError as exc:
+        fail(str(exc))
+    with JobRunner(inst) as runner:
+        info = runner.wait(runner.submit("snapshot", {"out": str(out)}))
+    if info.state != JobState.completed:
+        fail(f"snapshot {info.state.value}: {info.error}")
+    return {**info.result, "x_um": x_um, "y_um": y_um, "z_um": z, "objective": objective}
+
+
+@sim_app.command("snapshot")
+def sim_snapshot(
+    out: Path = typer.Option(..., "--out", help="PNG file to write."),
+    x_um: float = typer.Option(0.0, "--x-um", help="Stage x (µm)."),
+    y_um: float = typer.Option(0.0, "--y-um", help="Stage y (µm)."),
+    z_um: Optional[float] = typer.Option(None, "--z-um", help="Stage z (µm); default: in focus there."),
+    objective: str = typer.Option("4x", "--objective", help="Objective name from the sim config."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Render one frame of the virtual microscope at a stage position and save it as PNG."""
+    if out.suffix.lower() != ".png":
+        fail(f"--out: {str(out)!r} must end in .png")
+    if not out.parent.is_dir():
+        fail(f"--out: folder {str(out.parent)!r} does not exist")
+    result = _snapshot_sim(_sim_config(sim_config), out, x_um, y_um, z_um, objective)
+    typer.echo(f"wrote {result['path']} ({result['width']}x{result['height']}, {objective}, "
+               f"x={x_um:g} y={y_um:g} z={result['z_um']:.2f} µm)")
+
+
+@app.command("demo")
+def demo(
+    out_dir: Path = typer.Option(Path("demo-frames"), "--out-dir", help="Folder for the frames."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Render a few virtual-microscope frames (each objective, in and out of focus) and say where they are."""
+    cfg = _sim_config(sim_config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shots = [(obj, dz) for obj in cfg.optics.objectives for dz in (0.0, 2.0)]
+    paths = []
+    with _progress() as bar:
+        task = bar.add_task("rendering", total=len(shots))
+        for obj, dz in shots:
+            name = f"{obj}_{'focus' if dz == 0 else f'defocus{dz:g}dof'}.png"
+            x, y = 1200.0, -800.0
+            from retroscope.sim.optics import Optics
+
+            z = Optics(cfg).focus_z_um(x, y, obj) + dz * cfg.dof_um(obj)
+            paths.append(_snapshot_sim(cfg, out_dir / name, x, y, z, obj)["path"])
+            bar.advance(task)
+    typer.echo(f"virtual microscope frames in {out_dir.resolve()}:")
+    for p in paths:
+        typer.echo(f"  {p}")
+
+
+@bench_app.command("sim")
+def bench_sim_cmd(
+    frames: int = typer.Option(100, "--frames", min=1, help="Fields to render (each: cold, warm, JPEG)."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the random fields."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Frame render time of the virtual microscope at random positions, objectives and defocus."""
+    from retroscope.bench.sim import bench_sim
+
+    cfg = _sim_config(sim_config)
+    with _progress() as bar:
+        task = bar.add_task("rendering", total=frames)
+        result = bench_sim(frames, cfg, seed, progress=lambda i, n: bar.update(task, completed=i))
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        for k in ("render_ms", "render_cold_ms", "render_jpeg_ms"):
+            typer.echo(f"{k:16s} median {result[k]['median']:8.2f}  p95 {result[k]['p95']:8.2f}")
 
 
 if __name__ == "__main__":
