@@ -128,5 +128,79 @@ def bench_sim_cmd(
             typer.echo(f"{k:16s} median {result[k]['median']:8.2f}  p95 {result[k]['p95']:8.2f}")
 
 
+# --- Sangaboard: firmware emulator and serial benchmark (issue 3) ---------------------------------------
+
+
+@sim_app.command("sangaboard")
+def sim_sangaboard_cmd(
+    link: str = typer.Option("", "--link", help="Stable symlink to publish the port under "
+                             "(default: <user runtime dir>/retroscope/sangaboard)."),
+    personality: str = typer.Option("v1.0.4", "--personality", help="Firmware to emulate: v1.0.4 or v0.5."),
+    speed: float = typer.Option(1.0, "--speed", help="Clock speed factor of the virtual stage (1 = real time)."),
+    endstops: bool = typer.Option(False, "--endstops/--no-endstops", help="Compile in the min-endstops module."),
+    illumination: bool = typer.Option(False, "--illumination/--no-illumination", help="Compile in the LED module."),
+    sim_config: str = typer.Option("", "--sim-config", help="TOML file overriding keys of the reference microscope."),
+) -> None:
+    """Run the Sangaboard firmware emulator on a pty: prints the /dev/pts/N path, then the symlink; Ctrl-C ends."""
+    import signal
+    import threading
+
+    from pydantic import ValidationError
+
+    from retroscope.sim.config import SimConfigError
+    from retroscope.sim.sangaboard_emulator import EmulatorConfig, default_link_path, make_emulator
+
+    if not speed > 0:
+        fail(f"sim sangaboard --speed: must be > 0 (got {speed})")
+    try:
+        cfg = EmulatorConfig(personality=personality, endstops=endstops, illumination=illumination)
+    except ValidationError:
+        fail(f"sim sangaboard --personality: {personality!r} is not one of 'v1.0.4', 'v0.5'")
+    try:
+        em = make_emulator(speed=speed, link_path=link or default_link_path(), config=cfg,
+                           sim_config_path=sim_config or None)
+    except SimConfigError as exc:
+        fail(str(exc))
+    try:
+        em.start()
+    except OSError as exc:
+        fail(f"sim sangaboard: cannot create the pty or the link {em.link_path}: {exc}")
+    typer.echo(em.pty_path)
+    typer.echo(em.path)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        while not done.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        em.close()
+
+
+@bench_app.command("serial")
+def bench_serial_cmd(
+    estop_trials: int = typer.Option(10, "--estop-trials", min=1, help="Emergency stops during 5000-step moves."),
+    reconnect_trials: int = typer.Option(5, "--reconnect-trials", min=1, help="Port drop-and-return cycles."),
+    roundtrips: int = typer.Option(300, "--roundtrips", min=1, help="`p?` queries timed."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Sangaboard driver over the emulator's pty: e-stop latency, reconnect time, command round trip."""
+    import json as _json
+
+    from retroscope.bench.serial import bench_serial
+
+    result = bench_serial(estop_trials, reconnect_trials, roundtrips)
+    if as_json:
+        typer.echo(_json.dumps(result))
+    else:
+        typer.echo(f"estop_ms      median {result['estop_ms']['median']:8.2f}  max {result['estop_ms']['max']:8.2f}"
+                   "   (target <= 100 ms)")
+        typer.echo(f"reconnect_s   median {result['reconnect_s']['median']:8.3f}"
+                   "                 (target <= 2 s)")
+        typer.echo(f"roundtrip_ms  median {result['roundtrip_ms']['median']:8.3f}  p95 "
+                   f"{result['roundtrip_ms']['p95']:8.3f}   (target <= 5 ms)")
+
+
 if __name__ == "__main__":
     app()
