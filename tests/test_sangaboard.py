@@ -465,3 +465,28 @@ def test_v05_move_guard_and_errors(bench):  # noqa: F811
         drv.query("moving?")
     with pytest.raises(DeviceError):
         drv.query("stop")
+
+
+def test_emulator_refuses_a_virtual_clock():
+    import numpy as np
+
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+    from retroscope.sim.mechanics import SimStage
+    from retroscope.sim.sangaboard_emulator import SangaboardEmulator
+
+    stage = SimStage(load_sim_config().stage, VirtualClock(), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="RealClock"):
+        SangaboardEmulator(stage)
+
+
+def test_commands_sent_while_the_board_boots_are_lost_and_recovered(bench):  # noqa: F811
+    em = bench.emulator(boot_time_wall_s=0.1)
+    drv = bench.driver(em, reply_timeout_s=0.3)
+    drv.zero()
+    em.reset_board()
+    # the driver sees the banner only after the boot; a command sent before is lost by the board
+    with pytest.raises((ReplyTimeout, BoardResetError)):
+        drv.query("p?")
+    drv.wait_connected(2.0)
+    assert drv.position_steps() == (0, 0, 0)

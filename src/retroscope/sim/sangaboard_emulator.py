@@ -115,6 +115,11 @@ class SangaboardEmulator:
     def __init__(self, stage: SimStage, config: EmulatorConfig | None = None, *,
                  link_path: str | Path | None = None, endstop: SimEndstop | None = None,
                  seed: int = 0) -> None:
+        from retroscope.sim.clock import VirtualClock
+
+        if isinstance(stage.clock, VirtualClock):
+            raise ValueError("the Sangaboard emulator runs in wall time (its client polls a real port): give its "
+                             "SimStage a RealClock(speed), not a VirtualClock")
         self.stage = stage
         self.config = config or EmulatorConfig()
         self.personality = PERSONALITIES[self.config.personality]
@@ -343,6 +348,8 @@ class SangaboardEmulator:
         now = time.monotonic()
         while b"\n" in self._inbuf:
             raw, self._inbuf = self._inbuf.split(b"\n", 1)
+            if now < self._deaf_until:
+                continue  # the bootloader does not keep what arrives while the board boots
             line = raw.decode("latin-1").rstrip("\r")
             self._queued_lines.append(line)
         self._stage_loop()
