@@ -134,7 +134,7 @@ class SimCamera:
         with self._lock:
             period = self._period()
             exp_s = self._settings.exposure_ms / 1000.0
-            n = int(np.ceil((clock.now() + exp_s) / period + 1e-9))  # first frame exposed wholly after now
+            n = int(np.ceil((clock.now() + exp_s) / period - 1e-9))  # first frame exposed wholly after now
             if self._last is not None and n <= self._last.index:
                 n = self._last.index + 1
         wait = n * period - clock.now()

@@ -26,6 +26,10 @@ OD_HEMATOXYLIN = np.array([0.650, 0.704, 0.286], np.float32)
 OD_EOSIN = np.array([0.072, 0.990, 0.105], np.float32)
 OD_GREY = np.array([1.0, 1.0, 1.0], np.float32)
 GLASS_OD = 0.02
+# Nuclei: semi-axis a = 2.4 + 2.2 u² µm, b = a (0.55 + 0.4 u), darkness (120 + 120 u) / 255, u uniform:
+# E[π a b · darkness] = π · E[a²] · 0.75 · 0.706 with E[a²] = 2.4² + 2·2.4·2.2/3 + 2.2²/5.
+NUCLEUS_MEAN_COVER_UM2 = math.pi * (2.4 ** 2 + 2 * 2.4 * 2.2 / 3 + 2.2 ** 2 / 5) * 0.75 * (180.0 / 255.0)
+NUCLEI_MEAN_FIELD_UPP = 8.0  # µm/px from which nuclei are drawn as their expected coverage
 RIDGE_MEAN = 0.19  # mean of (1 - |2v - 1|)^6 for value noise v (measured over a large area)
 
 
@@ -197,8 +201,16 @@ class TissueSpecimen(Specimen):
         od += eosin[..., None] * OD_EOSIN
         od += (tissue * (0.06 / n))[..., None] * OD_HEMATOXYLIN
         # Nuclei: one candidate per 10 µm cell, kept where the tissue is and the local density allows.
-        nuclei = np.zeros(shape, np.float32)
         cell = 10.0
+        if upp >= NUCLEI_MEAN_FIELD_UPP:
+            # Too coarse to see single nuclei (a pixel spans many cells): their expected coverage. This keeps
+            # levels used for strong defocus cheap and agrees with the fine levels in mean.
+            density = 0.15 + 0.75 * pn.fbm_grid(x0, y0, upp, shape, 300.0, 2, lseed + 6) ** 2
+            keep = np.minimum(density * (1.4 / math.sqrt(n)), 1.0)
+            nuclei = (keep * NUCLEUS_MEAN_COVER_UM2 / cell ** 2 * tissue).astype(np.float32)
+            od += _cover_od(nuclei, 1.5 * OD_HEMATOXYLIN)
+            return
+        nuclei = np.zeros(shape, np.float32)
         for cx, cy, u in _cells(x0, y0, upp, cell, margin_um=8.0, seed=lseed + 5, n_hash=7):
             px, py = cx + u[1] * cell, cy + u[2] * cell
             density = 0.15 + 0.75 * pn.fbm_points(px, py, 300.0, 2, lseed + 6) ** 2
@@ -262,7 +274,7 @@ class MicrometerSpecimen(Specimen):
             half_len = hx if horizontal else hy
             for k in range(math.floor((lo - 200) / 100), math.ceil((hi + 200) / 100) + 1):
                 pos = k * 100.0
-                if abs(pos) > half_len:
+                if abs(pos) > half_len or (k == 0 and not horizontal):  # one "0", on the x ruler
                     continue
                 text = str(abs(k))
                 if horizontal:
