@@ -6,7 +6,7 @@ Nothing else in RetroScope asks whether it is simulated. Ground truth is reached
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -49,21 +49,46 @@ class Instrument:
     endstop: Endstop | None = None
     illumination: Illumination | None = None
     sim: "VirtualMicroscope | None" = None
+    closers: list = field(default_factory=list)  # called in order by close(): drivers, then emulators
 
     def close(self) -> None:
-        closer = getattr(self.stage, "close", None)
-        if closer is not None:
+        for closer in self.closers:
             closer()
+        self.closers = []
 
 
 def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
-                         clock: "Clock | None" = None, objective: str | None = None) -> Instrument:
-    """The virtual microscope behind the device protocols (stage driven in-process)."""
+                         clock: "Clock | None" = None, objective: str | None = None, *,
+                         serial: bool = False, link_path: str | Path | None = None,
+                         state_path: str | Path | None = None) -> Instrument:
+    """The virtual microscope behind the device protocols.
+
+    `serial=False`: the stage is driven in-process. `serial=True`: the way it runs on a Pi — the Sangaboard
+    firmware emulator on a pty, driven by the virtual stage, and the real serial driver talking to it (the
+    clock must then be a real-time `RealClock(speed)`, since the driver polls a real port)."""
     from retroscope.sim.config import SimConfig, load_sim_config
     from retroscope.sim.microscope import VirtualMicroscope
 
     cfg = config if isinstance(config, SimConfig) else load_sim_config(config)
+    if serial and clock is None:
+        from retroscope.sim.clock import RealClock
+
+        clock = RealClock()
     vm = VirtualMicroscope(cfg, clock=clock, objective=objective)
     nosepiece = Nosepiece(list(cfg.optics.objectives), vm.objective, on_change=vm.set_objective)
-    return Instrument(mode="sim", stage=vm.stage, camera=vm.camera, nosepiece=nosepiece,
+    inst = Instrument(mode="sim", stage=vm.stage, camera=vm.camera, nosepiece=nosepiece,
                       endstop=vm.endstop, illumination=vm.illumination, sim=vm)
+    if serial:
+        from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
+        from retroscope.sim.sangaboard_emulator import SangaboardEmulator
+
+        emulator = SangaboardEmulator(vm.stage, link_path=link_path, endstop=vm.endstop).start()
+        try:
+            driver = SangaboardStage(SangaboardConfig(port=emulator.path,
+                                                      state_path=Path(state_path) if state_path else None))
+        except BaseException:
+            emulator.close()
+            raise
+        inst.stage = driver
+        inst.closers = [driver.close, emulator.close]
+    return inst

@@ -1,0 +1,43 @@
+"""The composition root: the virtual microscope in-process, and through the emulator and the real driver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from retroscope.devices.sangaboard import SangaboardStage
+from retroscope.instrument import build_sim_instrument
+from retroscope.sim.clock import RealClock, VirtualClock
+
+
+def test_in_process_instrument_uses_the_virtual_stage():
+    inst = build_sim_instrument(None, clock=VirtualClock())
+    assert inst.stage is inst.sim.stage
+    inst.close()
+
+
+def test_serial_instrument_drives_the_virtual_stage_through_a_real_pty(tmp_path):
+    inst = build_sim_instrument(None, clock=RealClock(speed=20), serial=True,
+                                link_path=tmp_path / "ttySANGA", state_path=tmp_path / "state.json")
+    try:
+        assert isinstance(inst.stage, SangaboardStage)
+        inst.camera.set_mode("half")
+        inst.stage.zero()
+        x0 = inst.sim.truth_stage_um()[0]
+        before = inst.camera.snap().image
+        inst.stage.move_steps(300, 0, 0)
+        inst.stage.wait_until_idle(timeout_s=10)
+        assert inst.stage.position_steps() == (300, 0, 0)
+        assert inst.sim.stage.position_steps()[0] == 300
+        moved = inst.sim.truth_stage_um()[0] - x0
+        assert moved > 0  # some of it went into the backlash, the rest moved the stage
+        after = inst.camera.snap().image
+        assert not np.array_equal(before, after)
+    finally:
+        inst.close()
+    assert not (tmp_path / "ttySANGA").exists()  # the emulator took its port away
+
+
+def test_serial_instrument_refuses_a_virtual_clock(tmp_path):
+    with pytest.raises(ValueError, match="RealClock"):
+        build_sim_instrument(None, clock=VirtualClock(), serial=True, link_path=tmp_path / "p")
