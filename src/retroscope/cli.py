@@ -202,5 +202,254 @@ def bench_serial_cmd(
                    f"{result['roundtrip_ms']['p95']:8.3f}   (target <= 5 ms)")
 
 
+# --- Captures: snapshot into the capture library, captures list|export|reference (issue 5, storage) --------
+
+captures_app = typer.Typer(help="The capture library: list, export to QuPath, blank-field references.",
+                           no_args_is_help=True)
+app.add_typer(captures_app, name="captures")
+
+DataDirOpt = typer.Option(None, "--data-dir", envvar="RETROSCOPE_DATA_DIR",
+                          help="Data folder holding the capture library (default: the user data dir).")
+
+
+def _library(data_dir: Optional[Path], reconcile: bool = True):
+    """Open the capture library under `data_dir` (or the default), reporting what a reconcile fixed."""
+    from retroscope.storage import CaptureLibrary, CatalogError, default_library_root
+
+    root = data_dir.expanduser().absolute() / "library" if data_dir is not None else default_library_root()
+    try:
+        lib = CaptureLibrary(root, reconcile=reconcile)
+    except (OSError, CatalogError) as exc:
+        fail(f"capture library {root}: {exc}")
+    rep = lib.last_reconcile
+    if rep is not None and not rep.clean:
+        typer.secho(f"catalog reconciled: {rep.summary()}", err=True, fg=typer.colors.YELLOW)
+        for cid in rep.missing:
+            typer.secho(f"  missing files: capture {cid}", err=True, fg=typer.colors.YELLOW)
+    return lib
+
+
+def _sim_at(cfg, objective: str, x_um: float, y_um: float, z_um: Optional[float]):
+    """A virtual microscope with its stage placed at (x, y, z) µm (z default: in focus there)."""
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.sim.clock import VirtualClock
+
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=objective)
+    z = inst.sim.truth_focus_z_um(x_um, y_um, objective) if z_um is None else z_um
+    try:
+        inst.sim.stage.place_um(x_um, y_um, z)
+    except ValueError as exc:
+        fail(str(exc))
+    return inst, z
+
+
+def _run_job_with_bar(inst, kind: str, params: dict, label: str):
+    from retroscope.acquisition import JobParamsError, JobRunner, JobState
+
+    with JobRunner(inst) as runner, _progress() as bar:
+        task = bar.add_task(label, total=100)
+
+        def on_event(ev):
+            if ev.event == "progress":
+                bar.update(task, completed=round(ev.progress * 100), description=ev.message or label)
+
+        runner.subscribe(on_event)
+        try:
+            job = runner.submit(kind, params)
+        except JobParamsError as exc:
+            fail(str(exc))
+        info = runner.wait(job)
+    if info.state != JobState.completed:
+        fail(f"{kind} {info.state.value}: {info.error}")
+    return info.result
+
+
+@app.command("snapshot")
+def snapshot_cmd(
+    x_um: float = typer.Option(0.0, "--x-um", help="Stage x (µm)."),
+    y_um: float = typer.Option(0.0, "--y-um", help="Stage y (µm)."),
+    z_um: Optional[float] = typer.Option(None, "--z-um", help="Stage z (µm); default: in focus there."),
+    objective: str = typer.Option("4x", "--objective", help="Objective name from the sim config."),
+    name: Optional[str] = typer.Option(None, "--name", help="Capture name (default: type and time)."),
+    tags: list[str] = typer.Option([], "--tag", help="Tag (repeatable)."),
+    slide_id: Optional[str] = typer.Option(None, "--slide-id", help="Slide id."),
+    stain: Optional[str] = typer.Option(None, "--stain", help="Stain, e.g. H&E."),
+    operator: Optional[str] = typer.Option(None, "--operator", help="Who took it."),
+    notes: Optional[str] = typer.Option(None, "--notes", help="Free text kept with the capture."),
+    keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the uncorrected frame."),
+    correct: bool = typer.Option(True, "--correct/--no-correct",
+                                 help="Apply the objective's dark/flat references when they exist."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write a PNG here."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    data_dir: Optional[Path] = DataDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Take one frame on the virtual microscope and store it: OME-TIFF in the capture library + catalog row."""
+    if out is not None and out.suffix.lower() != ".png":
+        fail(f"--out: {str(out)!r} must end in .png")
+    cfg = _sim_config(sim_config)
+    inst, z = _sim_at(cfg, objective, x_um, y_um, z_um)
+    lib = _library(data_dir)
+    root = lib.root
+    lib.close()
+    ocfg = cfg.optics.objectives[objective]
+    # µm/px: the simulator's nominal scale until a calibrated objective profile (retroscope.motion) exists
+    store = {"library": str(root), "um_per_px": ocfg.um_per_px, "objective_na": ocfg.na,
+             "position_um": {"x_um": x_um, "y_um": y_um, "z_um": z}, "tags": tags, "name": name,
+             "slide": {"slide_id": slide_id, "stain": stain, "operator": operator, "notes": notes},
+             "keep_raw": keep_raw, "correct": correct}
+    result = _run_job_with_bar(inst, "snapshot", {"out": str(out) if out else None, "store": store}, "snapshot")
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    corr = ", ".join(result["corrections"]) or "none"
+    typer.echo(f"stored {result['capture_id']}: {result['ome_path']} ({result['width']}x{result['height']}, "
+               f"{objective}, x={x_um:g} y={y_um:g} z={z:.2f} µm, corrections: {corr})")
+    if result.get("raw_path"):
+        typer.echo(f"raw frame: {result['raw_path']}")
+    if out is not None:
+        typer.echo(f"wrote {result['path']}")
+
+
+def _capture_filters(type_: list[str], tags: list[str], slide_id: Optional[str], since: Optional[str],
+                     until: Optional[str], ids: list[str]) -> dict:
+    f: dict = {"tags": tags}
+    if type_:
+        f["type"] = type_
+    if slide_id:
+        f["slide_id"] = slide_id
+    if since:
+        f["since"] = since
+    if until:
+        f["until"] = until
+    if ids:
+        f["ids"] = ids
+    return f
+
+
+TypeOpt = typer.Option([], "--type", help="snapshot, stack, scan, timelapse or video (repeatable).")
+TagOpt = typer.Option([], "--tag", help="Only captures with this tag (repeatable: all must match).")
+SlideOpt = typer.Option(None, "--slide-id", help="Only this slide.")
+SinceOpt = typer.Option(None, "--since", help="Created at or after (ISO 8601 date or time).")
+UntilOpt = typer.Option(None, "--until", help="Created before (ISO 8601 date or time).")
+
+
+@captures_app.command("list")
+def captures_list_cmd(
+    type_: list[str] = TypeOpt, tags: list[str] = TagOpt, slide_id: Optional[str] = SlideOpt,
+    since: Optional[str] = SinceOpt, until: Optional[str] = UntilOpt,
+    sort: str = typer.Option("-created", "--sort", help="created, name, type, size, slide or objective; "
+                             "prefix - for descending."),
+    page: int = typer.Option(1, "--page", help="Page number (from 1)."),
+    page_size: int = typer.Option(50, "--page-size", help="Captures per page (1-1000)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    data_dir: Optional[Path] = DataDirOpt,
+) -> None:
+    """List stored captures (newest first), filtered, sorted and paginated like the gallery."""
+    lib = _library(data_dir)
+    try:
+        result = lib.query(**_capture_filters(type_, tags, slide_id, since, until, []), sort=sort, page=page,
+                           page_size=page_size)
+    except ValueError as exc:
+        fail(str(exc))
+    finally:
+        lib.close()
+    if as_json:
+        typer.echo(json.dumps({"total": result.total, "page": result.page, "page_size": result.page_size,
+                               "items": [r.model_dump(mode="json") for r in result.items]}))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{result.total} captures in {lib.root} (page {result.page}/{result.pages})")
+    for col in ("id", "type", "created", "name", "objective", "size", "slide", "tags", "status"):
+        table.add_column(col)
+    for r in result.items:
+        table.add_row(r.id[:12], r.type, f"{r.created.astimezone():%Y-%m-%d %H:%M:%S}", r.name,
+                      r.objective or "", f"{r.width}x{r.height}x{r.planes}", r.slide.slide_id or "",
+                      ", ".join(r.tags), r.status)
+    Console().print(table)
+
+
+@captures_app.command("export")
+def captures_export_cmd(
+    qupath: Path = typer.Option(..., "--qupath", help="New (or empty) folder for the QuPath project."),
+    ids: list[str] = typer.Option([], "--id", help="Capture id (repeatable; a unique prefix will do)."),
+    type_: list[str] = TypeOpt, tags: list[str] = TagOpt, slide_id: Optional[str] = SlideOpt,
+    since: Optional[str] = SinceOpt, until: Optional[str] = UntilOpt,
+    copy: bool = typer.Option(False, "--copy/--link", help="Copy the images into the project (default: "
+                              "reference them where they are)."),
+    include_raw: bool = typer.Option(False, "--include-raw", help="Also export the raw frames."),
+    data_dir: Optional[Path] = DataDirOpt,
+) -> None:
+    """Export a selection of captures as a QuPath project (project.qpproj), names and metadata kept."""
+    from retroscope.storage import ExportError
+
+    lib = _library(data_dir)
+    try:
+        full_ids = []
+        all_ids = lib.catalog.ids()
+        for i in ids:
+            hits = [c for c in all_ids if c.startswith(i)]
+            if len(hits) != 1:
+                fail(f"--id: {i!r} matches {len(hits)} captures (need exactly one)")
+            full_ids.append(hits[0])
+        filters = _capture_filters(type_, tags, slide_id, since, until, full_ids)
+        try:
+            first = lib.query(**filters, sort="created", page_size=1000)
+            records = list(first.items)
+            for p in range(2, first.pages + 1):
+                records += lib.query(**filters, sort="created", page=p, page_size=1000).items
+        except ValueError as exc:
+            fail(str(exc))
+        if not records:
+            fail("selection: no captures match")
+        with _progress() as bar:
+            task = bar.add_task("exporting", total=len(records) + 1)
+            try:
+                project = lib.export_qupath(qupath, [r.id for r in records], copy=copy, include_raw=include_raw,
+                                            progress=lambda i, n: bar.update(task, completed=i, total=n))
+            except ExportError as exc:
+                fail(str(exc))
+    finally:
+        lib.close()
+    typer.echo(f"wrote {project} ({len(records)} captures)")
+
+
+@captures_app.command("reference")
+def captures_reference_cmd(
+    kind: str = typer.Option("flat", "--kind", help="flat (blank field) or dark (lamp off)."),
+    objective: str = typer.Option("4x", "--objective", help="Objective name from the sim config."),
+    frames: int = typer.Option(8, "--frames", help="Frames to average (1-256)."),
+    x_um: Optional[float] = typer.Option(None, "--x-um", help="Stage x of an empty field (µm); default: "
+                                         "2 mm beyond the specimen's edge."),
+    y_um: float = typer.Option(0.0, "--y-um", help="Stage y (µm)."),
+    data_dir: Optional[Path] = DataDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Take a blank-field (flat) or dark reference for an objective on the virtual microscope."""
+    from retroscope.acquisition.capture import CapturePipeline, ReferenceError, ReferenceStore
+
+    if kind not in ("flat", "dark"):
+        fail(f"--kind: {kind!r} is not one of flat, dark")
+    cfg = _sim_config(sim_config)
+    x = -(cfg.specimen.extent_mm[0] * 500.0 + 2000.0) if x_um is None else x_um
+    inst, _ = _sim_at(cfg, objective, x, y_um, None)
+    lib = _library(data_dir)
+    try:
+        pipe = CapturePipeline(inst.camera, objective=objective, references=ReferenceStore(lib.references_dir),
+                               illumination=inst.illumination)
+        try:
+            ref = pipe.acquire_flat(frames) if kind == "flat" else pipe.acquire_dark(frames)
+        except ValueError as exc:
+            fail(str(exc))
+        path = pipe.references.path(kind, objective, ref.mode)
+    finally:
+        lib.close()
+    typer.echo(f"wrote {path} ({kind}, {objective}, {ref.mode}, {frames} frames, mean {ref.image.mean():.1f} DN)")
+
+
 if __name__ == "__main__":
     app()
