@@ -19,7 +19,8 @@ from retroscope.sim.optics import Optics
 from retroscope.sim.specimen import TileCache
 
 SIGMA_NONE_PX = 0.3  # below this a blur is not worth doing
-SIGMA_SPREAD_PX = 0.15  # defocus variation across the field above which blur levels are blended
+SIGMA_SPREAD_PX = 0.15  # defocus variation across the field above which blur levels are blended ...
+SIGMA_SPREAD_FRAC = 0.1  # ... and above this share of the blur
 SIGMA_DIRECT_MAX_PX = 2.0  # above this, blur from a coarser specimen level
 MAX_BLUR_LEVELS = 3
 GRID = (9, 5)  # where the defocus is evaluated across the field (cols, rows)
@@ -70,7 +71,9 @@ class Renderer:
     # ------------------------------------------------------------------------------------------------
     def _render_layer(self, stage_xyz, objective, binning, size, layer, sig_grid) -> np.ndarray:
         s_lo, s_hi = float(sig_grid.min()), float(sig_grid.max())
-        if s_hi - s_lo <= SIGMA_SPREAD_PX:
+        # Blend levels only where the spread matters: above 0.15 px, and above 10% of the blur itself
+        # (far from focus a few % of σ change nothing a focus measure or an eye can tell).
+        if s_hi - s_lo <= max(SIGMA_SPREAD_PX, SIGMA_SPREAD_FRAC * float(np.median(sig_grid))):
             sigmas = [float(np.median(sig_grid))]
         else:
             k = min(MAX_BLUR_LEVELS, max(2, math.ceil((s_hi - s_lo) / 1.5) + 1))
