@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: run test install clean
+.PHONY: run test install clean java
 
 $(PY):
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -22,8 +22,13 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/retroscope demo
 
-test: $(STAMP)
+test: $(STAMP) java
 	$(PY) -m pytest -q
+
+# The OME-TIFF tests open files with Bio-Formats (../shared/tools/bioformats-info), which needs java.
+java:
+	@command -v java >/dev/null || { echo "installing java for the Bio-Formats tests (needs root)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq default-jre-headless; }
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
