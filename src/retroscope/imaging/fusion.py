@@ -1,0 +1,127 @@
+"""Extended depth of field: align the planes of a focus stack and fuse them into one sharp image.
+
+Fusion is Laplacian-pyramid fusion (Burt & Adelson; as in RetroScope's predecessor and most EDF tools):
+every plane is split into band-pass levels; at each level and pixel the plane whose detail is strongest
+in a small neighbourhood (local energy of the luma band, not the single largest coefficient, which would
+pick noise) gives the coefficient for all three colours; the coarsest level is averaged. The choice map
+is smoothed per level so the seams between planes do not show. Pure functions: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from retroscope.imaging.registration import phase_correlation
+
+LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+POWER = 4.0  # sharpness_power: how strongly the sharpest plane wins (measured on the two-layer bench)
+ENERGY_SIGMA = 2.0  # px at each level: the neighbourhood over which detail energy is compared
+
+
+@dataclass(frozen=True)
+class Fused:
+    image: np.ndarray  # RGB uint8
+    choice: np.ndarray  # (h, w) index of the plane chosen at full resolution (a coarse depth map)
+
+
+def _check_planes(planes: Sequence[np.ndarray]) -> None:
+    if len(planes) < 1:
+        raise ValueError("planes: a stack needs at least one plane")
+    shape = planes[0].shape
+    if len(shape) != 3 or shape[2] != 3 or planes[0].dtype != np.uint8:
+        raise ValueError(f"planes: RGB uint8 images expected (got shape {shape}, dtype {planes[0].dtype})")
+    for i, p in enumerate(planes):
+        if p.shape != shape or p.dtype != np.uint8:
+            raise ValueError(f"planes[{i}]: shape {p.shape} {p.dtype} differs from plane 0 ({shape} uint8)")
+
+
+@dataclass(frozen=True)
+class Alignment:
+    planes: list[np.ndarray]
+    shifts_px: list[tuple[float, float]]  # per plane: how its content was moved onto the reference
+    unregistered: list[int]  # planes whose link to their neighbour gave no trustworthy shift (kept in place)
+
+
+def align_planes(planes: Sequence[np.ndarray], reference: int | None = None,
+                 max_step_px: float = 20.0, min_quality: float = 0.03) -> Alignment:
+    """Translate every plane onto the reference plane (default: the middle one), subpixel.
+
+    Neighbouring planes are registered to each other (they look most alike) and the shifts chained, so the
+    most defocused planes are not compared with the sharpest. In a z stack the xy stage only drifts by a
+    fraction of a pixel per plane; a link whose shift exceeds `max_step_px` or whose correlation peak is
+    weaker than `min_quality` (neighbours focused on different layers share little) is not trusted: that
+    plane keeps its neighbour's offset and is listed in `unregistered`."""
+    _check_planes(planes)
+    n = len(planes)
+    ref = n // 2 if reference is None else reference
+    if not 0 <= ref < n:
+        raise ValueError(f"reference: {ref} is not a plane index in [0, {n - 1}]")
+    offsets = [np.zeros(2) for _ in range(n)]  # content position of plane i relative to the reference
+    unregistered = []
+    order = [(i, i - 1) for i in range(ref + 1, n)] + [(i, i + 1) for i in range(ref - 1, -1, -1)]
+    for i, nb in order:
+        s = phase_correlation(planes[nb], planes[i])
+        step = np.array([s.dx_px, s.dy_px])
+        if np.hypot(*step) > max_step_px or s.quality < min_quality:
+            step = np.zeros(2)
+            unregistered.append(i)
+        offsets[i] = offsets[nb] + step
+    out, moved = [], []
+    h, w = planes[0].shape[:2]
+    for p, off in zip(planes, offsets):
+        if np.hypot(*off) < 1e-3:
+            out.append(p)
+        else:
+            m = np.float64([[1, 0, -off[0]], [0, 1, -off[1]]])
+            out.append(cv2.warpAffine(p, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+        moved.append((float(-off[0]), float(-off[1])))
+    return Alignment(out, moved, sorted(unregistered))
+
+
+def _levels_for(h: int, w: int) -> int:
+    return int(max(1, min(6, np.floor(np.log2(min(h, w))) - 4)))
+
+
+def fuse_stack(planes: Sequence[np.ndarray], levels: int | None = None, sharpness_power: float = POWER,
+               energy_sigma: float = ENERGY_SIGMA) -> Fused:
+    """Laplacian-pyramid fusion of aligned RGB planes.
+
+    Per level, each plane's band gets the weight (local energy)^p, normalised over the planes: where one
+    plane is clearly sharpest it dominates; where all are alike (flat regions, pure noise) they are averaged,
+    so the noise of the fused image falls instead of adding up the way a hard per-pixel maximum would."""
+    _check_planes(planes)
+    if len(planes) == 1:
+        return Fused(planes[0].copy(), np.zeros(planes[0].shape[:2], np.int16))
+    h, w = planes[0].shape[:2]
+    n_levels = _levels_for(h, w) if levels is None else int(levels)
+    if not 1 <= n_levels <= 10:
+        raise ValueError(f"levels: {n_levels} is outside [1, 10]")
+    if not 0 < sharpness_power <= 16:
+        raise ValueError(f"sharpness_power: {sharpness_power} is outside (0, 16]")
+    luma_m = LUMA[None, :].astype(np.float32)
+    fused_bands: list[np.ndarray] = []
+    choice_full = None
+    gauss = [p.astype(np.float32) for p in planes]
+    for level in range(n_levels):
+        smaller = [cv2.pyrDown(g) for g in gauss]
+        bands = [cv2.subtract(g, cv2.pyrUp(s, dstsize=(g.shape[1], g.shape[0]))) for g, s in zip(gauss, smaller)]
+        energy = np.stack([cv2.GaussianBlur(cv2.transform(b, luma_m) ** 2, (0, 0), energy_sigma) for b in bands])
+        if level == 0:
+            choice_full = np.argmax(energy, axis=0).astype(np.int16)
+        # weights (E / E_max)^(p/2) (energy is squared amplitude); scaled by the max first so no overflow
+        energy /= np.maximum(energy.max(axis=0, keepdims=True), 1e-12)
+        weights = energy ** np.float32(sharpness_power / 2)
+        weights /= weights.sum(axis=0, keepdims=True)
+        acc = np.zeros_like(bands[0])
+        for b, wgt in zip(bands, weights):
+            acc += b * wgt[..., None]
+        fused_bands.append(acc)
+        gauss = smaller
+    out = np.mean(np.stack(gauss), axis=0)
+    for band in reversed(fused_bands):
+        out = cv2.pyrUp(out, dstsize=(band.shape[1], band.shape[0])) + band
+    return Fused(np.clip(out + 0.5, 0, 255).astype(np.uint8), choice_full)
