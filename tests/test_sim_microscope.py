@@ -471,3 +471,19 @@ def test_move_speed_comes_from_the_step_delay():
     t0 = vm.clock.now()
     _move(vm, dx=1500, dy=300)
     assert vm.clock.now() - t0 == pytest.approx(1500 * 1e-3, rel=0.01)
+
+
+def test_frames_show_the_stage_where_it_was_when_they_were_exposed():
+    """A frame asked for after the move ended still shows the stage at its exposure time."""
+    vm = vm_with(IDEAL)
+    x, y = tissue_spot(vm)
+    place_in_focus(vm, x, y)
+    vm.camera.set_mode("half")
+    t0 = vm.clock.now()
+    vm.stage.move_steps(600, 0, 0)  # 0.6 s
+    vm.clock.sleep(0.2)
+    mid_true = vm.stage.true_position_um(vm.clock.now())
+    vm.stage.wait_until_idle(10)
+    assert vm.stage.true_position_um(t0 + 0.2) == pytest.approx(mid_true)
+    assert vm.stage.true_position_um(t0 - 1.0)[0] == pytest.approx(x)
+    assert vm.stage.true_position_um()[0] == pytest.approx(x + 600 * vm.cfg.stage.x.um_per_step)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,6 +138,8 @@ class SimStage:
         self.axes = {a: AxisMechanics(a, getattr(cfg, a), rng) for a in AXES}
         self.z_drift_um = 0.0
         self._move: _Move | None = None
+        # Finished moves (move, fraction done, z drift before it), for positions at past times.
+        self._history: deque[tuple[_Move, float, float]] = deque(maxlen=256)
         self._lock = threading.RLock()
         self._idle = threading.Event()
         self._idle.set()
@@ -217,18 +220,32 @@ class SimStage:
 
     # --- simulator-only: ground truth and faults ----------------------------------------------------
     def true_position_um(self, t: float | None = None) -> tuple[float, float, float]:
-        """Where the stage really is (µm) at simulated time `t` (default: now)."""
+        """Where the stage really is (µm) at simulated time `t` (default: now).
+
+        A past `t` is answered from the recent moves (the camera renders a frame for the moment it was
+        exposed, which may be before the last move ended)."""
         with self._lock:
             self._settle()
+            now = self.clock.now()
+            t = now if t is None else t
             move = self._move
-            pos = {a: self.axes[a].position_um for a in AXES}
-            z_drift = self.z_drift_um
+            if move is not None and t >= move.t_start:
+                return self._position_in(move, self._fraction(t), self.z_drift_um)
+            for past, fraction, drift_before in reversed(self._history):
+                if past.t_start <= t:
+                    f = min(fraction, (t - past.t_start) / past.duration if past.duration > 0 else 1.0)
+                    return self._position_in(past, f, drift_before)
+            if self._history and move is None:  # before every remembered move: where the oldest began
+                past, _, drift_before = self._history[0]
+                return self._position_in(past, 0.0, drift_before)
             if move is not None:
-                f = self._fraction(self.clock.now() if t is None else t)
-                for a in AXES:
-                    pos[a] = self.axes[a].state_at(move.plans[a], f)[3] * self.axes[a].cfg.um_per_step
-                z_drift += move.z_drift_um * f
-            return pos["x"], pos["y"], pos["z"] + z_drift
+                return self._position_in(move, 0.0, self.z_drift_um)
+            pos = {a: self.axes[a].position_um for a in AXES}
+            return pos["x"], pos["y"], pos["z"] + self.z_drift_um
+
+    def _position_in(self, move: "_Move", fraction: float, drift_before: float) -> tuple[float, float, float]:
+        pos = [self.axes[a].state_at(move.plans[a], fraction)[3] * self.axes[a].cfg.um_per_step for a in AXES]
+        return pos[0], pos[1], pos[2] + drift_before + move.z_drift_um * fraction
 
     def true_slack_steps(self) -> tuple[float, float, float]:
         with self._lock:
@@ -239,6 +256,7 @@ class SimStage:
         """Someone turns the knobs: the stage moves, the counters do not; the slack is left undefined."""
         with self._lock:
             self.stop()
+            self._history.clear()  # what the motors did before no longer says where the stage is
             for a, d in zip(AXES, (dx_um, dy_um, dz_um)):
                 ax = self.axes[a]
                 lo, hi = (t / ax.cfg.um_per_step for t in ax.cfg.travel_um)
@@ -253,6 +271,7 @@ class SimStage:
         For snapshots and benchmarks that need a given field, not for anything that models a user."""
         with self._lock:
             self.stop()
+            self._history.clear()
             for a, v in zip(AXES, (x_um, y_um, z_um)):
                 ax = self.axes[a]
                 lo, hi = ax.cfg.travel_um
@@ -292,6 +311,7 @@ class SimStage:
         assert move is not None
         for a in AXES:
             self.axes[a].commit(move.plans[a], fraction)
+        self._history.append((move, fraction, self.z_drift_um))
         self.z_drift_um += move.z_drift_um * fraction
         self._move = None
         self._idle.set()
