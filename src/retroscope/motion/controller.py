@@ -1,0 +1,519 @@
+"""Calibrated motion: steps become µm, backlash is compensated, and moves can be closed through the camera.
+
+`Motion` drives any `Stage` (the Sangaboard driver, the virtual stage). It keeps, per axis, a position
+estimate `q` (steps) and the paper's slack estimate `s ∈ [−b/2, +b/2]` (+b/2: fully taken up for positive
+moves). Every command `m` updates them the same way, whatever the mode:
+
+    s' = clip(s + m, −b/2, +b/2)      q' = q + m − (s' − s)
+
+so raw moves update the slack estimate too. The compensation modes choose the commands for a requested
+displacement `d` (steps):
+
+- `raw`: `m = d`;
+- `sign`: `m = d + sign(d)·b` on a direction change (the full width), else `d`;
+- `overshoot`: every target is approached from +: `d` if the slack is already taken up positively and
+  `d > 0`, else `d + p − O` then `+O` with `O > b` and `p = b/2 − s` (OpenFlexure's way);
+- `slack_state`: the paper's model, one command `m = d + p`, `p = sign(d)·b/2 − s`, then `s = sign(d)·b/2`.
+
+`closed_loop` (xy only, on top of the mode): the view before the move is kept; the move aims a margin short
+of the target (3 SD of the expected error: backlash jitter and scale noise, from the calibrations) so the
+target is then approached from the direction already taken up; the displacement is measured by
+registration against the view before (in hops of at most `hop_fraction` of the field when the move is
+longer), and the residual corrected — forward, so corrections do not meet the backlash again; an
+overshoot is backed off past the target and re-approached — until the residual is within `tolerance_um`,
+the next correction would be zero steps (the half-step floor), or `max_iterations` corrections were made.
+
+Soft limits (µm) are checked before anything moves — every leg, detours included — and are also given to
+the driver as its step guard. A move that would cross one is refused (`SoftLimitError`), never clipped.
+
+What resets the slack state: `release()` (coils off: the gears may relax), a counter mismatch at start-up
+or between moves (a reconnect, a board reset, or someone else driving the stage: the difference is taken
+as a raw move), and `manual_motion()` (someone turned the knobs; the software cannot see that). The state
+is saved with the stage state (`ProfileStore.state_path`) after every move when a store is given.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from retroscope.devices.protocols import AXES, DeviceError, Stage
+from retroscope.motion.profiles import COMPENSATIONS, ObjectiveProfile, ProfileStore, StageProfile
+
+log = logging.getLogger(__name__)
+
+XY = ("x", "y")
+
+
+class MotionError(RuntimeError):
+    """A move could not be made as asked; the message says why."""
+
+
+class SoftLimitError(MotionError, ValueError):
+    """A move would cross a soft limit; nothing was moved."""
+
+
+class ClosedLoopError(MotionError):
+    """A closed-loop move could not measure its displacement (no texture, no calibration)."""
+
+
+@dataclass
+class MoveReport:
+    requested_um: tuple[float, float, float]
+    mode: str
+    closed_loop: bool
+    commands: list[tuple[int, int, int]] = field(default_factory=list)  # every command sent (steps)
+    iterations: int = 0  # closed loop: correction rounds after the first approach
+    measured_um: tuple[float, float] | None = None  # closed loop: displacement measured by the camera
+    residual_um: tuple[float, float] | None = None  # closed loop: requested − measured
+    converged: bool | None = None
+    registrations: int = 0
+    rejected_measurements: int = 0
+
+
+def _sign(v: float) -> int:
+    return 1 if v > 0 else -1 if v < 0 else 0
+
+
+def matrix_for_mode(objective: ObjectiveProfile, mode: str, modes: dict[str, tuple[int, int]] | None = None
+                    ) -> np.ndarray | None:
+    """A (px per µm) of an objective in a camera mode: stored, or scaled from another mode's by µm/px or by
+    the modes' widths (same field of view). None if nothing is known."""
+    if mode in objective.matrix:
+        return np.array(objective.matrix[mode], float)
+    for other, m in objective.matrix.items():
+        upp_o, upp_m = objective.um_per_px.get(other), objective.um_per_px.get(mode)
+        if upp_o and upp_m:
+            return np.array(m, float) * (upp_o / upp_m)
+        if modes and other in modes and mode in modes:
+            return np.array(m, float) * (modes[mode][0] / modes[other][0])
+    return None
+
+
+class Motion:
+    def __init__(self, stage: Stage, profile: StageProfile, *, camera=None,
+                 objective: ObjectiveProfile | None = None, wait: Callable[[], None] | None = None,
+                 store: ProfileStore | None = None, timeout_s: float = 300.0,
+                 check_cancelled: Callable[[], None] | None = None) -> None:
+        self.stage = stage
+        self.camera = camera
+        self.objective = objective
+        self.store = store
+        self.timeout_s = timeout_s
+        self._wait = wait
+        self._check_cancelled = check_cancelled or (lambda: None)
+        self.profile = profile
+        counters = stage.position_steps()
+        self._counter = dict(zip(AXES, counters))
+        self._q = {a: float(c) for a, c in self._counter.items()}  # position estimate, steps
+        self._s = {a: 0.0 for a in AXES}  # slack estimate, steps
+        self._last_dir = {a: 0 for a in AXES}
+        self.slack_known = {a: False for a in AXES}
+        if store is not None:
+            self._restore(store.load_state())
+        self.set_profile(profile)
+
+    # --- profile, limits, state ---------------------------------------------------------------------
+    def set_profile(self, profile: StageProfile) -> None:
+        """Use a (new) stage profile: slack estimates are clipped into the new widths, the guard updated."""
+        self.profile = profile
+        for a in AXES:
+            hb = self._half(a)
+            self._s[a] = min(max(self._s[a], -hb), hb)
+        self._apply_step_guard()
+
+    def _half(self, a: str) -> float:
+        return self.profile.axis(a).backlash_steps / 2.0
+
+    def _ups(self, a: str) -> float:
+        return self.profile.axis(a).um_per_step
+
+    def _apply_step_guard(self) -> None:
+        """Translate the µm soft limits into the driver's step guard (a backstop a little wider than the
+        limits: the counters run ahead of the stage by the slack, and detours take up to 2b more)."""
+        lim = self.profile.limits
+        setter = getattr(self.stage, "set_step_range", None)
+        if setter is None:
+            return
+        for a, rng in (("x", lim.x_um), ("y", lim.y_um), ("z", (lim.z_min_um, None))):
+            ups, b = self._ups(a), self.profile.axis(a).backlash_steps
+            off = self._counter[a] - self._q[a]  # counter − position estimate
+            lo = None if rng[0] is None else int(math.floor(rng[0] / ups + off - 2 * b - 10))
+            hi = None if rng[1] is None else int(math.ceil(rng[1] / ups + off + 2 * b + 10))
+            setter(a, lo, hi)
+
+    def _restore(self, state: dict | None) -> None:
+        if not state:
+            return
+        try:
+            counters = state["counters"]
+            if [int(counters[a]) for a in AXES] != [self._counter[a] for a in AXES]:
+                log.info("stage counters differ from the saved state: slack and position not restored")
+                return
+            for a in AXES:
+                self._q[a] = float(state["position_steps"][a])
+                self._s[a] = float(state["slack_steps"][a])
+                self._last_dir[a] = int(state["last_dir"][a])
+                self.slack_known[a] = bool(state["slack_known"][a])
+        except (KeyError, TypeError, ValueError):
+            log.warning("stage state file unreadable; slack and position not restored")
+
+    def state(self) -> dict:
+        return {"counters": dict(self._counter), "position_steps": dict(self._q), "slack_steps": dict(self._s),
+                "last_dir": dict(self._last_dir), "slack_known": dict(self.slack_known),
+                "position_um": {a: self._q[a] * self._ups(a) for a in AXES}}
+
+    def save_state(self) -> None:
+        if self.store is not None:
+            try:
+                self.store.save_state(self.state())
+            except OSError as exc:
+                log.warning("could not save the stage state: %s", exc)
+
+    def forget_slack(self, axes=AXES) -> None:
+        for a in axes:
+            self._s[a] = 0.0
+            self._last_dir[a] = 0
+            self.slack_known[a] = False
+
+    def manual_motion(self) -> None:
+        """Someone moved the stage by hand: the slack is unknown (and so is the position)."""
+        self.forget_slack()
+        self.save_state()
+
+    def release(self) -> None:
+        """De-energise the motors; the slack is no longer known."""
+        self.stage.release()
+        self.forget_slack()
+        self.save_state()
+
+    # --- readings -----------------------------------------------------------------------------------
+    def position_um(self) -> tuple[float, float, float]:
+        self._sync()
+        return tuple(self._q[a] * self._ups(a) for a in AXES)  # type: ignore[return-value]
+
+    def slack_steps(self) -> dict[str, float]:
+        return dict(self._s)
+
+    def _sync(self) -> None:
+        """Counters that changed behind our back are taken as a raw move."""
+        now = dict(zip(AXES, self.stage.position_steps()))
+        for a in AXES:
+            delta = now[a] - self._counter[a]
+            if delta:
+                self._account(a, delta)
+                self._counter[a] = now[a]
+
+    def _account(self, a: str, m: int) -> None:
+        hb = self._half(a)
+        s_new = min(max(self._s[a] + m, -hb), hb)
+        self._q[a] += m - (s_new - self._s[a])
+        if abs(m) >= 2 * hb:
+            self.slack_known[a] = True
+        self._s[a] = s_new
+        self._last_dir[a] = _sign(m)
+
+    def _predict(self, m: dict[str, int]) -> dict[str, float]:
+        """Expected stage displacement (steps) of a command, by the slack model."""
+        out = {}
+        for a in AXES:
+            hb = self._half(a)
+            s_new = min(max(self._s[a] + m.get(a, 0), -hb), hb)
+            out[a] = m.get(a, 0) - (s_new - self._s[a])
+        return out
+
+    # --- commands -----------------------------------------------------------------------------------
+    def _check_limits(self, legs: list[dict[str, int]]) -> None:
+        lim = self.profile.limits
+        q = dict(self._q)
+        s = dict(self._s)
+        for leg in legs:
+            for a in AXES:
+                m = leg.get(a, 0)
+                hb = self._half(a)
+                s_new = min(max(s[a] + m, -hb), hb)
+                q[a] += m - (s_new - s[a])
+                s[a] = s_new
+            for a, rng in (("x", lim.x_um), ("y", lim.y_um)):
+                pos = q[a] * self._ups(a)
+                if not rng[0] - 1e-6 <= pos <= rng[1] + 1e-6:
+                    raise SoftLimitError(f"move refused: {a} would reach {pos:.1f} µm, outside the soft limit "
+                                         f"{a}_um = [{rng[0]:g}, {rng[1]:g}] µm; nothing was moved")
+            if lim.z_min_um is not None:
+                pos = q["z"] * self._ups("z")
+                if pos < lim.z_min_um - 1e-6:
+                    raise SoftLimitError(f"move refused: z would reach {pos:.1f} µm, below the soft limit "
+                                         f"z_min_um = {lim.z_min_um:g} µm (collision side); nothing was moved")
+
+    def _command(self, m: dict[str, int], report: MoveReport | None, wait: bool = True) -> None:
+        steps = {a: int(m.get(a, 0)) for a in AXES}
+        if not any(steps.values()):
+            return
+        self._check_cancelled()
+        self._sync()
+        try:
+            self.stage.move_steps(steps["x"], steps["y"], steps["z"])
+        except DeviceError as exc:
+            raise MotionError(f"stage refused the move {steps}: {exc}") from exc
+        for a in AXES:
+            if steps[a]:
+                self._account(a, steps[a])
+                self._counter[a] += steps[a]
+        if report is not None:
+            report.commands.append((steps["x"], steps["y"], steps["z"]))
+        if wait:
+            self.wait_idle()
+
+    def wait_idle(self) -> None:
+        if self._wait is not None:
+            self._wait()
+        else:
+            self.stage.wait_until_idle(self.timeout_s)
+        self._check_cancelled()
+
+    def _legs(self, d: dict[str, int], mode: str, state: tuple[dict, dict] | None = None
+              ) -> list[dict[str, int]]:
+        """Commands (steps) for a requested displacement per axis, in a compensation mode, from the current
+        slack state or from `state` = (slack, last_dir)."""
+        if mode not in COMPENSATIONS:
+            raise ValueError(f"mode must be one of {', '.join(COMPENSATIONS)} (got {mode!r})")
+        slack, last_dir = state if state is not None else (self._s, self._last_dir)
+        legs: list[dict[str, int]] = [{}, {}]
+        for a in AXES:
+            n = int(d.get(a, 0))
+            if n == 0:
+                continue
+            b, hb, s = self.profile.axis(a).backlash_steps, self._half(a), slack[a]
+            if mode == "raw":
+                legs[0][a] = n
+            elif mode == "sign":
+                rev = last_dir[a] != 0 and _sign(n) != last_dir[a]
+                legs[0][a] = n + (_sign(n) * int(round(b)) if rev else 0)
+            elif mode == "slack_state":
+                legs[0][a] = int(round(n + _sign(n) * hb - s))
+            else:  # overshoot: finish every move with a positive approach longer than the backlash
+                if n > 0 and s >= hb - 0.5:
+                    legs[0][a] = n
+                else:
+                    # counter change that leaves the stage n further with the slack at +b/2: n + (b/2 − s)
+                    o = int(math.ceil(b + max(10.0, 0.25 * b)))
+                    total = int(round(n + hb - s))
+                    legs[0][a], legs[1][a] = total - o, o
+        return [leg for leg in legs if any(leg.values())]
+
+    def _plan(self, parts: list[dict[str, int]], mode: str) -> list[dict[str, int]]:
+        """Commands for several displacements in a row, each planned from the slack state the previous
+        ones will leave."""
+        slack, last_dir = dict(self._s), dict(self._last_dir)
+        out = []
+        for part in parts:
+            for leg in self._legs(part, mode, (slack, last_dir)):
+                out.append(leg)
+                for a, m in leg.items():
+                    if m:
+                        hb = self._half(a)
+                        slack[a] = min(max(slack[a] + m, -hb), hb)
+                        last_dir[a] = _sign(m)
+        return out
+
+    def _check_target(self, d: dict[str, int]) -> None:
+        """The end point of a requested displacement must lie within the soft limits."""
+        q = {a: self._q[a] + d.get(a, 0) for a in AXES}
+        lim = self.profile.limits
+        for a, rng in (("x", lim.x_um), ("y", lim.y_um)):
+            pos = q[a] * self._ups(a)
+            if not rng[0] - 1e-6 <= pos <= rng[1] + 1e-6:
+                raise SoftLimitError(f"move refused: {a} would reach {pos:.1f} µm, outside the soft limit "
+                                     f"{a}_um = [{rng[0]:g}, {rng[1]:g}] µm; nothing was moved")
+        if lim.z_min_um is not None and q["z"] * self._ups("z") < lim.z_min_um - 1e-6:
+            raise SoftLimitError(f"move refused: z would reach {q['z'] * self._ups('z'):.1f} µm, below the soft "
+                                 f"limit z_min_um = {lim.z_min_um:g} µm (collision side); nothing was moved")
+
+    # --- public moves -------------------------------------------------------------------------------
+    def move_raw_steps(self, dx: int = 0, dy: int = 0, dz: int = 0, wait: bool = True) -> MoveReport:
+        """Exactly these counter steps, no compensation (the slack estimate is still updated)."""
+        d = {"x": int(dx), "y": int(dy), "z": int(dz)}
+        report = MoveReport(tuple(d[a] * self._ups(a) for a in AXES), "raw", False)  # type: ignore[arg-type]
+        self._check_limits([d])
+        self._command(d, report, wait)
+        self.save_state()
+        return report
+
+    def move_by_steps(self, dx: int = 0, dy: int = 0, dz: int = 0, *, mode: str | None = None,
+                      closed_loop: bool | None = None, wait: bool = True) -> MoveReport:
+        """Move the stage by this many steps' worth of travel per axis, compensated by `mode`."""
+        mode = mode or self.profile.motion.compensation
+        closed = self.profile.motion.closed_loop if closed_loop is None else closed_loop
+        d = {"x": int(dx), "y": int(dy), "z": int(dz)}
+        report = MoveReport(tuple(d[a] * self._ups(a) for a in AXES), mode, closed)  # type: ignore[arg-type]
+        self._check_target(d)
+        if closed and (d["x"] or d["y"]):
+            self._closed_loop(d, mode, report)
+        else:
+            legs = self._legs(d, mode)
+            self._check_limits(legs)
+            for i, leg in enumerate(legs):
+                self._command(leg, report, wait or i < len(legs) - 1)
+        self.save_state()
+        return report
+
+    def move_by_um(self, dx_um: float = 0.0, dy_um: float = 0.0, dz_um: float = 0.0, **kw) -> MoveReport:
+        for name, v in (("dx_um", dx_um), ("dy_um", dy_um), ("dz_um", dz_um)):
+            if not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number (got {v})")
+        steps = [int(round(v / self._ups(a))) for a, v in zip(AXES, (dx_um, dy_um, dz_um))]
+        return self.move_by_steps(*steps, **kw)
+
+    def move_to_um(self, x_um: float | None = None, y_um: float | None = None, z_um: float | None = None,
+                   **kw) -> MoveReport:
+        """Absolute move to the position estimate given (None: leave that axis)."""
+        self._sync()
+        steps = []
+        for a, v in zip(AXES, (x_um, y_um, z_um)):
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"{a}_um must be a finite number (got {v})")
+            steps.append(0 if v is None else int(round(v / self._ups(a) - self._q[a])))
+        return self.move_by_steps(*steps, **kw)
+
+    def matrix(self) -> np.ndarray:
+        """A (px per µm) for the current objective and camera mode."""
+        if self.objective is None:
+            raise ClosedLoopError("no objective profile: pixel moves and closed loop need one")
+        mode = self.camera.mode.name if self.camera is not None else "full"
+        modes = {m.name: (m.width, m.height) for m in self.camera.modes} if self.camera is not None else None
+        a = matrix_for_mode(self.objective, mode, modes)
+        if a is None:
+            raise ClosedLoopError(f"objective {self.objective.name!r} has no camera↔stage matrix (run "
+                                  f"'retroscope calibrate camera-stage --objective {self.objective.name}')")
+        return a
+
+    def move_by_px(self, dx_px: float, dy_px: float, **kw) -> MoveReport:
+        """Move so the image content moves by (dx_px, dy_px)."""
+        d_um = np.linalg.solve(self.matrix(), np.array([dx_px, dy_px], float))
+        return self.move_by_um(float(d_um[0]), float(d_um[1]), 0.0, **kw)
+
+    def tap_to_move(self, x_px: float, y_px: float, **kw) -> MoveReport:
+        """Bring the tapped pixel to the image centre."""
+        if self.camera is None:
+            raise MotionError("tap-to-move needs a camera")
+        w, h = self.camera.resolution
+        if not (0 <= x_px < w and 0 <= y_px < h):
+            raise ValueError(f"tap ({x_px}, {y_px}) is outside the {w}×{h} image")
+        return self.move_by_px((w - 1) / 2 - x_px, (h - 1) / 2 - y_px, **kw)
+
+    # --- closed loop --------------------------------------------------------------------------------
+    def _margin(self, a: str, n: int) -> int:
+        ax = self.profile.axis(a)
+        sd_b = ax.backlash_sd_steps if ax.backlash_sd_steps > 0 else 0.1 * ax.backlash_steps
+        frac = ax.um_per_step_sd / ax.um_per_step if ax.um_per_step_sd > 0 else 0.03
+        unknown = 0.0 if self.slack_known[a] else ax.backlash_steps / 2  # the slack could be anywhere
+        return int(math.ceil(3.0 * math.hypot(sd_b, frac * abs(n)) + 2 + unknown))
+
+    def _snap(self) -> np.ndarray:
+        if self.camera is None:
+            raise ClosedLoopError("closed loop needs a camera")
+        self._check_cancelled()
+        return self.camera.snap().image
+
+    def _closed_loop(self, d: dict[str, int], mode: str, report: MoveReport) -> None:
+        from retroscope.imaging.registration import RegistrationError, register
+
+        A = self.matrix()
+        A_inv = np.linalg.inv(A)
+        tol = self.profile.motion.tolerance_um
+        w, h = self.camera.resolution
+        hop_px = self.profile.motion.hop_fraction * min(w, h)
+        target = np.array([d["x"] * self._ups("x"), d["y"] * self._ups("y")])
+        dirs, margins = {}, {}
+        for a in XY:
+            dirs[a] = _sign(d[a]) or _sign(self._s[a]) or 1
+            margins[a] = self._margin(a, d[a])
+        # Approach plan: stop a margin short of the target, coming from the target's direction.
+        plan: list[dict[str, int]] = [{}, {}]
+        for a in XY:
+            n, m, k = d[a], margins[a], dirs[a]
+            if n == 0:
+                continue
+            if abs(n) > m:
+                plan[0][a] = n - k * m
+            else:  # too short to aim short from here: go past the start the other way, then approach
+                plan[0][a], plan[1][a] = n - k * 2 * m, k * m
+        plan[0]["z"] = d["z"]
+        plan = [p for p in plan if any(p.values())]
+        # The legs of the plan in the chosen mode, split into hops the camera can follow.
+        legs: list[dict[str, int]] = []
+        for leg in self._plan(plan, mode):
+            legs.extend(self._hops(leg, A, hop_px))
+        self._check_limits(legs)
+        ref = self._snap()
+        measured = np.zeros(2)
+
+        def measure_after(leg: dict[str, int], ref_img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            pred = self._predict(leg)
+            prior = A @ np.array([pred["x"] * self._ups("x"), pred["y"] * self._ups("y")])
+            self._command(leg, report)
+            img = self._snap()
+            try:
+                r = register(ref_img, img, prior=(float(prior[0]), float(prior[1])))
+            except RegistrationError as exc:
+                raise ClosedLoopError(f"closed loop: cannot register the view ({exc})") from exc
+            report.registrations += 1
+            if not r.ok():
+                report.rejected_measurements += 1
+                raise ClosedLoopError(
+                    f"closed loop: the view cannot be registered (quality {r.quality:.3f}, phase correlation and "
+                    f"template matching differ by {r.disagreement_px:.1f} px): no texture in the field?")
+            return A_inv @ r.vector, img
+
+        for leg in legs:
+            dm, ref = measure_after(leg, ref)
+            measured += dm
+        residual = target - measured
+        for _ in range(self.profile.motion.max_iterations):
+            corr = {a: int(round(residual[i] / self._ups(a))) for i, a in enumerate(XY)}
+            if math.hypot(*residual) <= tol or not any(corr.values()):
+                break
+            fix: list[dict[str, int]] = [{}, {}]
+            if all(abs(c) <= 1 and _sign(c) != dirs[a] for a, c in corr.items() if c):
+                break  # within a step past the target: backing off would cost more than it gains
+            for a in XY:
+                c, k = corr[a], dirs[a]
+                if c == 0 or (abs(c) <= 1 and _sign(c) != k):
+                    continue
+                if _sign(c) == k:
+                    fix[0][a] = c
+                else:  # overshot: back off two margins before the target, re-approach to one margin short
+                    m = margins[a]
+                    fix[0][a], fix[1][a] = c - 2 * k * m, k * m
+            fix = self._plan([f for f in fix if any(f.values())], "slack_state")
+            self._check_limits(fix)
+            for f in fix:
+                dm, ref = measure_after(f, ref)
+                measured += dm
+            residual = target - measured
+            report.iterations += 1
+        report.measured_um = (float(measured[0]), float(measured[1]))
+        report.residual_um = (float(residual[0]), float(residual[1]))
+        corr_left = any(abs(int(round(residual[i] / self._ups(a)))) > (0 if _sign(residual[i]) == dirs[a] else 1)
+                        for i, a in enumerate(XY))
+        report.converged = bool(math.hypot(*residual) <= tol or not corr_left)
+
+    def _hops(self, leg: dict[str, int], A: np.ndarray, hop_px: float) -> list[dict[str, int]]:
+        """Split a command so no part moves the image by more than `hop_px` (by the slack model)."""
+        pred = self._predict(leg)
+        px = float(np.hypot(*(A @ np.array([pred["x"] * self._ups("x"), pred["y"] * self._ups("y")]))))
+        n = max(1, int(math.ceil(px / hop_px)))
+        if n == 1:
+            return [leg]
+        out = []
+        done = {a: 0 for a in AXES}
+        for i in range(1, n + 1):
+            part = {a: int(round(leg.get(a, 0) * i / n)) - done[a] for a in AXES}
+            for a in AXES:
+                done[a] += part[a]
+            out.append(part)
+        return out
