@@ -21,6 +21,9 @@ _TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp$")
 class StorageFullError(OSError):
     """The file system has no room (ENOSPC / EDQUOT): nothing was stored."""
 
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()
+
 
 def temp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}{TEMP_SUFFIX}")
