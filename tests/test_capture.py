@@ -260,6 +260,7 @@ def test_cli_snapshot_list_export(tmp_path: Path, monkeypatch):
     from retroscope.cli import app
 
     monkeypatch.setenv("RETROSCOPE_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RETROSCOPE_CONFIG_DIR", str(tmp_path / "config"))
     run = CliRunner().invoke
     r = run(app, ["captures", "reference", "--objective", "4x", "--frames", "4"])
     assert r.exit_code == 0, r.output
@@ -270,6 +271,7 @@ def test_cli_snapshot_list_export(tmp_path: Path, monkeypatch):
     res = json.loads(r.output.strip().splitlines()[-1])
     assert res["corrections"] == ["flat"] and Path(res["ome_path"]).is_file() and Path(res["raw_path"]).is_file()
     assert str(tmp_path / "data" / "library") in res["ome_path"]
+    assert res["um_per_px"] == 2.0 and res["um_per_px_from"].startswith("nominal")
     r = run(app, ["captures", "list", "--json", "--tag", "liver"])
     assert r.exit_code == 0, r.output
     listed = json.loads(r.output)
@@ -281,6 +283,21 @@ def test_cli_snapshot_list_export(tmp_path: Path, monkeypatch):
     assert r.exit_code == 0, r.output
     project = json.loads((tmp_path / "qp" / "project.qpproj").read_text())
     assert [i["metadata"]["capture_id"] for i in project["images"]] == [res["capture_id"]]
+
+
+def test_cli_snapshot_takes_the_pixel_size_from_the_calibrated_profile(tmp_path: Path, monkeypatch):
+    from retroscope.cli import app
+    from retroscope.motion.profiles import ObjectiveProfile, ProfileStore
+
+    monkeypatch.setenv("RETROSCOPE_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RETROSCOPE_CONFIG_DIR", str(tmp_path / "config"))
+    ProfileStore().save_objective(ObjectiveProfile(name="4x", magnification=4.0, na=0.1, um_per_px={"full": 1.987}))
+    r = CliRunner().invoke(app, ["snapshot", "--json", "--no-correct"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["um_per_px"] == 1.987 and res["um_per_px_from"].startswith("profile")
+    _, info = read_ome_tiff(Path(res["ome_path"]), pixels=False)
+    assert info.ome.images[0].pixels.physical_size_x == 1.987
 
 
 @pytest.mark.parametrize("args, message", [
@@ -299,6 +316,7 @@ def test_cli_bad_input(tmp_path: Path, monkeypatch, args, message):
     from retroscope.cli import app
 
     monkeypatch.setenv("RETROSCOPE_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RETROSCOPE_CONFIG_DIR", str(tmp_path / "config"))
     monkeypatch.chdir(tmp_path)
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 2, r.output

@@ -295,18 +295,31 @@ def snapshot_cmd(
     root = lib.root
     lib.close()
     ocfg = cfg.optics.objectives[objective]
-    # µm/px: the simulator's nominal scale until a calibrated objective profile (retroscope.motion) exists
-    store = {"library": str(root), "um_per_px": ocfg.um_per_px, "objective_na": ocfg.na,
+    # µm/px and NA: the calibrated objective profile when there is one, else the simulator's nominal values
+    um_per_px, na, scale_from = ocfg.um_per_px, ocfg.na, "nominal (no calibrated profile)"
+    from retroscope.motion.profiles import ProfileError, ProfileStore
+
+    try:
+        profiles = ProfileStore()
+        if profiles.has_objective(objective):
+            prof = profiles.load_objective(objective)
+            if prof.um_per_px.get(inst.camera.mode.name):
+                um_per_px, na = prof.um_per_px[inst.camera.mode.name], prof.na
+                scale_from = f"profile {profiles.objective_path(objective)}"
+    except (ProfileError, ValueError) as exc:
+        typer.secho(f"warning: {exc}; using the nominal µm/px", err=True, fg=typer.colors.YELLOW)
+    store = {"library": str(root), "um_per_px": um_per_px, "objective_na": na,
              "position_um": {"x_um": x_um, "y_um": y_um, "z_um": z}, "tags": tags, "name": name,
              "slide": {"slide_id": slide_id, "stain": stain, "operator": operator, "notes": notes},
              "keep_raw": keep_raw, "correct": correct}
     result = _run_job_with_bar(inst, "snapshot", {"out": str(out) if out else None, "store": store}, "snapshot")
     if as_json:
-        typer.echo(json.dumps(result))
+        typer.echo(json.dumps({**result, "um_per_px": um_per_px, "um_per_px_from": scale_from}))
         return
     corr = ", ".join(result["corrections"]) or "none"
     typer.echo(f"stored {result['capture_id']}: {result['ome_path']} ({result['width']}x{result['height']}, "
                f"{objective}, x={x_um:g} y={y_um:g} z={z:.2f} µm, corrections: {corr})")
+    typer.echo(f"pixel size {um_per_px:g} µm/px: {scale_from}")
     if result.get("raw_path"):
         typer.echo(f"raw frame: {result['raw_path']}")
     if out is not None:
