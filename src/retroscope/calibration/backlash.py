@@ -1,0 +1,325 @@
+"""Backlash width per axis, without an operator.
+
+x and y (at a low-power objective, on any textured specimen): pre-move one way, then reverse in small
+increments, imaging after each; the displacement (registration against a reference image, re-based when
+it has moved a quarter field) stays flat while the backlash is taken up, then grows. The samples of each
+reversal are fitted with a hysteresis branch with compliance — dead band to a knee `k`, then a smooth
+(exponential) take-up over `c` steps towards the line `s·(u − b)` — and `b = k + c` is the lost motion.
+Several reversals in both directions give the width (mean) and its jitter (SD).
+
+z (at 20x or 40x): on the flank of the focus curve the focus score is a monotonic function of z. A
+reference sweep with the slack taken up maps score → z; then the reversals are swept like x and y and
+their scores turned into z displacements.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, Field
+from scipy.optimize import least_squares
+
+from retroscope.acquisition.jobs import Job, JobContext, register_job
+from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
+from retroscope.imaging.focus import focus_score
+from retroscope.motion.profiles import Calibrated
+
+
+def branch_model(u: np.ndarray, k: float, c: float, s: float) -> np.ndarray:
+    """Stage displacement after u steps of drive since a reversal: dead band to k, take-up over c."""
+    t = np.maximum(np.asarray(u, float) - k, 0.0)
+    c = max(c, 1e-6)
+    return s * (t - c * (1.0 - np.exp(-t / c)))
+
+
+def fit_branch(u: np.ndarray, disp: np.ndarray) -> dict:
+    """Fit one reversal branch (u ≥ 0 steps since the reversal, displacement in the move's direction)."""
+    u, disp = np.asarray(u, float), np.asarray(disp, float)
+    moving = disp > 0.25 * disp.max()
+    if disp.max() <= 0 or moving.sum() < 3:
+        raise CalibrationError("backlash: the stage did not move after the reversal")
+    tail = u >= np.percentile(u, 70)
+    s0 = max(np.polyfit(u[tail], disp[tail], 1)[0], 1e-9)
+    b0 = float(u[tail].mean() - disp[tail].mean() / s0)
+    best = None
+    for c0 in (1.0, 5.0, 15.0):
+        x0 = [max(b0 - c0, 0.0), c0, s0]
+        r = least_squares(lambda p: branch_model(u, *p) - disp, x0, bounds=([0, 0, 0], [u.max(), u.max(), np.inf]))
+        if best is None or r.cost < best.cost:
+            best = r
+    k, c, s = best.x
+    resid = branch_model(u, k, c, s) - disp
+    return {"b_steps": float(k + c), "knee_steps": float(k), "compliance_steps": float(c), "slope": float(s),
+            "rms": float(np.sqrt(np.mean(resid ** 2)))}
+
+
+class BacklashParams(CalibrationParams):
+    axes: list[str] = Field(["x", "y", "z"], description="axes to calibrate")
+    increment_steps: int | None = Field(None, ge=1, description="sweep increment (default: x, y 4; z 3)")
+    reversals: int = Field(4, ge=1, le=20, description="reversals measured per axis (alternating direction)")
+    max_sweep_steps: int = Field(800, ge=20, description="give up when no motion within this many steps")
+    z_objective: str = Field("20x", description="objective for z (high NA: a steep focus curve)")
+
+
+class AxisBacklash(BaseModel):
+    axis: str
+    steps: float
+    sd_steps: float
+    branches: list[dict]
+    objective: str
+
+
+class BacklashResult(BaseModel):
+    axes: list[AxisBacklash]
+    report: str
+
+
+class _XYSensor:
+    """Displacement along an axis (in steps of nominal scale... in µm) from images."""
+
+    def __init__(self, ses: Session, axis: str) -> None:
+        self.ses = ses
+        A = ses.matrix()
+        if A is None:
+            raise CalibrationError(f"backlash: objective {ses.objective_name!r} has no camera↔stage matrix: run "
+                                   "'retroscope calibrate camera-stage' first")
+        self.A, self.A_inv = A, np.linalg.inv(A)
+        self.i = "xy".index(axis)
+        w, h = ses.camera.resolution
+        self.rebase_px = 0.25 * min(w, h)
+
+    def start(self) -> None:
+        self.ref = self.ses.snap()
+        self.base = 0.0
+        self.last = 0.0
+
+    def read(self) -> float | None:
+        img = self.ses.snap()
+        r = measure(self.ref, img)
+        if r is None:
+            return None
+        d = float((self.A_inv @ r.vector)[self.i])
+        self.last = self.base + d
+        if np.hypot(*r.vector) > self.rebase_px:
+            self.ref, self.base = img, self.last
+        return self.last
+
+
+class _ZSensor:
+    """z displacement from the focus score on the flank of the focus curve, via a reference sweep."""
+
+    def __init__(self, ses: Session, curve_u: np.ndarray, curve_score: np.ndarray, ups: float) -> None:
+        self.ses = ses
+        order = np.argsort(curve_score)
+        self.score_sorted = curve_score[order]
+        self.u_sorted = curve_u[order]
+        self.ups = ups
+
+    def start(self) -> None:
+        self.u0 = self._z()
+
+    def _z(self) -> float:
+        s = np.mean([focus_score(self.ses.snap()) for _ in range(2)])
+        return float(np.interp(s, self.score_sorted, self.u_sorted))
+
+    def read(self) -> float:
+        return (self._z() - self.u0) * self.ups
+
+
+def _sweep(ses: Session, axis: str, sensor, direction: int, inc: int, max_sweep: int, ups: float,
+           onset_um: float) -> tuple[np.ndarray, np.ndarray]:
+    """One reversal: increments in `direction` until moving well past the take-up; returns (u, displacement)."""
+    m = ses.motion
+    sensor.start()
+    us, ds = [0], [0.0]
+    u, onset = 0, None
+    post = None
+    while u < max_sweep:
+        m.move_raw_steps(**{"d" + axis: direction * inc})
+        u += inc
+        d = sensor.read()
+        if d is None:
+            continue
+        d *= direction
+        us.append(u)
+        ds.append(d)
+        if onset is None and d > onset_um:
+            onset = u
+            post = max(80, int(0.8 * u))
+        if onset is not None and u >= onset + post:
+            break
+    if onset is None:
+        raise CalibrationError(f"backlash: {axis} did not move within {max_sweep} steps after the reversal "
+                               "(stage not moving, blank field, or a larger backlash: raise max_sweep_steps)")
+    return np.array(us, float), np.array(ds) / ups
+
+
+@register_job
+class BacklashJob(Job):
+    kind = "calibrate.backlash"
+    Params = BacklashParams
+    Result = BacklashResult
+
+    def run(self, ctx: JobContext, params: BacklashParams) -> BacklashResult:
+        for a in params.axes:
+            if a not in ("x", "y", "z"):
+                raise CalibrationError(f"backlash: axis {a!r} must be x, y or z")
+        ses = Session(ctx, params)
+        results: list[AxisBacklash] = []
+        raw: dict[str, list] = {}
+        n_axes = len(params.axes)
+        for ai, axis in enumerate(params.axes):
+            ax = ses.stage_profile.axis(axis)
+            ups = ax.um_per_step
+            if axis == "z":
+                sensor, ses_z = self._z_setup(ctx, ses, params)
+                inc = params.increment_steps or 3
+                onset_um = 0.08 * ses_z.objective.dof_um
+                objective = ses_z.objective_name
+                use = ses_z
+            else:
+                use = ses
+                sensor = _XYSensor(ses, axis)
+                inc = params.increment_steps or 4
+                upp = 1.0 / math.sqrt(abs(np.linalg.det(sensor.A)))
+                onset_um = max(3.0 * upp, 3.0)
+                objective = ses.objective_name
+                take = int(min(params.max_sweep_steps, max(300, 3 * ax.backlash_steps)))
+                ses.motion.move_raw_steps(**{"d" + axis: -take})
+            branches, samples = [], []
+            direction = -1 if axis == "z" else 1  # z ends its reference sweep going up
+            for k in range(params.reversals):
+                ctx.progress((ai + k / params.reversals) / n_axes * 0.95, f"{axis}: reversal {k + 1}")
+                u, d = _sweep(use, axis, sensor, direction, inc, params.max_sweep_steps, ups, onset_um)
+                fit = fit_branch(u, d)
+                fit["direction"] = direction
+                branches.append(fit)
+                samples.append({"u": u.tolist(), "d_steps": d.tolist(), "direction": direction})
+                direction = -direction
+            bs = np.array([b["b_steps"] for b in branches])
+            mean = float(bs.mean())
+            sd = float(bs.std(ddof=1)) if len(bs) > 1 else 0.0
+            if not 0 <= mean < params.max_sweep_steps:
+                raise CalibrationError(f"backlash: {axis} width {mean:.1f} steps is implausible")
+            results.append(AxisBacklash(axis=axis, steps=mean, sd_steps=sd, branches=branches, objective=objective))
+            raw[axis] = samples
+            if axis == "z" and ses_z is not ses:
+                ctx.instrument.nosepiece.set_active(ses.objective_name)
+
+        def plot_loop(axp):
+            for r in results:
+                pos, cmd = 0.0, 0.0
+                xs, ys = [], []
+                for s in raw[r.axis]:
+                    u, d, di = np.array(s["u"]), np.array(s["d_steps"]), s["direction"]
+                    xs.extend(cmd + di * u)
+                    ys.extend(pos + di * d)
+                    cmd, pos = xs[-1], ys[-1]
+                axp.plot(xs, ys, ".-", ms=3, label=f"{r.axis}: b = {r.steps:.1f} ± {r.sd_steps:.1f} steps")
+            axp.set_xlabel("commanded (steps)")
+            axp.set_ylabel("measured stage position (steps)")
+            axp.set_title("hysteresis loops")
+            axp.legend()
+
+        def plot_fit(axp):
+            for r in results:
+                for s, b in zip(raw[r.axis], r.branches):
+                    u, d = np.array(s["u"]), np.array(s["d_steps"])
+                    line = axp.plot(u, d, ".", ms=3)[0]
+                    uu = np.linspace(0, u.max(), 200)
+                    axp.plot(uu, branch_model(uu, b["knee_steps"], b["compliance_steps"], b["slope"]),
+                             color=line.get_color(), lw=1)
+            axp.set_xlabel("steps since reversal")
+            axp.set_ylabel("displacement (steps)")
+            axp.set_title("reversal branches and fits")
+
+        def plot_resid(axp):
+            for r in results:
+                for s, b in zip(raw[r.axis], r.branches):
+                    u, d = np.array(s["u"]), np.array(s["d_steps"])
+                    axp.plot(u, d - branch_model(u, b["knee_steps"], b["compliance_steps"], b["slope"]), ".", ms=3,
+                             label=r.axis)
+            axp.set_xlabel("steps since reversal")
+            axp.set_ylabel("residual (steps)")
+            axp.set_title("fit residuals")
+
+        report = write_report(ses.store, "backlash", ses.objective_name,
+                              {"axes": [r.model_dump() for r in results], "samples": raw},
+                              {"hysteresis": plot_loop, "fits": plot_fit, "residuals": plot_resid})
+
+        def update(p):
+            for r in results:
+                a = p.axis(r.axis)
+                a.backlash_steps = r.steps
+                a.backlash_sd_steps = r.sd_steps
+                a.calibration["backlash"] = Calibrated(
+                    value_kind="backlash", when=now_iso(),
+                    confidence=float(max(0.0, 1 - (r.sd_steps / max(r.steps, 1)))), report=str(report),
+                    detail={"reversals": len(r.branches), "objective": r.objective})
+
+        ses.reload_and_save_stage(update)
+        ctx.progress(1.0, "done")
+        return BacklashResult(axes=results, report=str(report))
+
+    def _z_setup(self, ctx: JobContext, ses: Session, params: BacklashParams):
+        """Switch to the z objective, find focus, go to the flank, record score(z) with the slack taken up."""
+        inst = ctx.instrument
+        if params.z_objective not in inst.nosepiece.names:
+            raise CalibrationError(f"backlash: z_objective {params.z_objective!r} is not one of {inst.nosepiece.names}")
+        zp = CalibrationParams(objective=params.z_objective, config_dir=params.config_dir, write_profile=False)
+        ses_z = Session(ctx, zp)
+        ses_z.motion = ses.motion  # one motion model for the stage
+        ax = ses.stage_profile.z
+        ups = ax.um_per_step
+        dof = ses_z.objective.dof_um
+        m = ses.motion
+        step = max(1, int(round(0.5 * dof / ups)))
+        span = int(round(4 * dof / ups))
+        take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 60))
+        m.move_raw_steps(dz=-(span + take))
+        m.move_raw_steps(dz=take)
+        zs, scores = [], []
+        for k in range(2 * span // step + 1):
+            ctx.check_cancelled()
+            scores.append(focus_score(ses_z.snap()))
+            zs.append(k * step)
+            m.move_raw_steps(dz=step)
+        scores = np.array(scores)
+        if scores.max() <= 0 or scores.max() < 1.5 * np.median(scores):
+            raise CalibrationError("backlash: no focus peak found for z within ±4 DOF (blank field or far from focus)")
+        ipk = int(np.argmax(scores))
+        # now at zs[-1] + step; the flank centre 1.5 DOF above the peak
+        here = zs[-1] + step
+        flank = zs[ipk] + int(round(1.5 * dof / ups))
+        length = int(max(1.6 * ax.backlash_steps + 80, 0.8 * dof / ups))
+        start = flank - length // 2
+        m.move_raw_steps(dz=start - here - take)
+        m.move_raw_steps(dz=take)
+        inc = params.increment_steps or 3
+        us, ss = [], []
+        for k in range(length // inc + 1):
+            us.append(k * inc)
+            ss.append(np.mean([focus_score(ses_z.snap()) for _ in range(2)]))
+            m.move_raw_steps(dz=inc)
+        us, ss = np.array(us, float), np.array(ss)
+        coef = np.polyfit(us, ss, 3)
+        fine = np.linspace(0, us.max(), 400)
+        smooth = np.polyval(coef, fine)
+        if not np.all(np.diff(smooth) < 0):
+            raise CalibrationError("backlash: the focus score is not monotonic on the flank used for z "
+                                   "(too little texture, or the focus curve too flat)")
+        sensor = _ZSensor(ses_z, fine, smooth, 1.0)  # displacement in steps
+        # the sensor returns steps; _sweep divides by ups: give it ups=1 through a wrapper
+        return _StepsToUm(sensor, ups), ses_z
+
+
+class _StepsToUm:
+    def __init__(self, sensor: _ZSensor, ups: float) -> None:
+        self.sensor, self.ups = sensor, ups
+
+    def start(self) -> None:
+        self.sensor.start()
+
+    def read(self) -> float:
+        return self.sensor.read() * self.ups

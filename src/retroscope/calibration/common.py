@@ -1,0 +1,146 @@
+"""Shared pieces of the calibration jobs: setup from the profile store, measuring shifts, reports."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from retroscope.acquisition.jobs import JobContext, JobParams
+from retroscope.imaging.registration import Registration, RegistrationError, register
+from retroscope.motion.controller import Motion, matrix_for_mode
+from retroscope.motion.profiles import ObjectiveProfile, ProfileStore, StageProfile, write_text_atomic
+
+
+class CalibrationError(RuntimeError):
+    """A calibration cannot succeed; the message says why. Nothing was written to the profiles."""
+
+
+class CalibrationParams(JobParams):
+    objective: str | None = Field(None, description="objective profile name (default: the one in use)")
+    config_dir: Path | None = Field(None, description="profile folder (default: the user config dir)")
+    camera_mode: str | None = Field(None, description="camera mode to calibrate in (default: the current one)")
+    write_profile: bool = Field(True, description="store the result in the profile (False: report only)")
+
+    @field_validator("config_dir")
+    @classmethod
+    def _expand(cls, v):
+        return None if v is None else v.expanduser().absolute()
+
+
+class Session:
+    """What a calibration job works with: the store, the profiles, the camera mode and a Motion."""
+
+    def __init__(self, ctx: JobContext, params: CalibrationParams) -> None:
+        inst = ctx.instrument
+        self.ctx = ctx
+        self.params = params
+        self.store = ProfileStore(params.config_dir)
+        self.stage_profile: StageProfile = self.store.load_stage()  # ProfileError for corrupt/newer: job fails
+        name = params.objective or inst.nosepiece.active
+        if name not in inst.nosepiece.names:
+            raise CalibrationError(f"objective: {name!r} is not one of {inst.nosepiece.names}")
+        if inst.nosepiece.active != name:
+            inst.nosepiece.set_active(name)  # on hardware the user has turned the nosepiece (the CLI asks)
+        self.objective_name = name
+        self.objective: ObjectiveProfile = self.store.load_objective(name)
+        cam = inst.camera
+        if params.camera_mode is not None:
+            cam.set_mode(params.camera_mode)
+        self.mode = cam.mode.name
+        self.camera = cam
+        self.motion = Motion(inst.stage, self.stage_profile, camera=cam, objective=self.objective,
+                             wait=lambda: ctx.wait_stage(600.0), check_cancelled=ctx.check_cancelled)
+
+    @property
+    def modes(self) -> dict[str, tuple[int, int]]:
+        return {m.name: (m.width, m.height) for m in self.camera.modes}
+
+    def matrix(self) -> np.ndarray | None:
+        return matrix_for_mode(self.objective, self.mode, self.modes)
+
+    def snap(self) -> np.ndarray:
+        self.ctx.check_cancelled()
+        return self.camera.snap().image
+
+    def reload_and_save_stage(self, update: Callable[[StageProfile], None]) -> StageProfile:
+        """Apply `update` to the stage profile as stored now (another job may have changed it) and save."""
+        prof = self.store.load_stage()
+        update(prof)
+        if self.params.write_profile:
+            self.store.save_stage(prof)
+        return prof
+
+    def reload_and_save_objective(self, update: Callable[[ObjectiveProfile], None]) -> ObjectiveProfile:
+        prof = self.store.load_objective(self.objective_name)
+        update(prof)
+        if self.params.write_profile:
+            self.store.save_objective(prof)
+        return prof
+
+
+def measure(a: np.ndarray, b: np.ndarray, prior=None) -> Registration | None:
+    """Registration A→B, or None when it fails or its two measurements disagree (a rejected trial)."""
+    try:
+        r = register(a, b, prior=prior)
+    except RegistrationError:
+        return None
+    return r if r.ok() else None
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).replace(microsecond=0).isoformat()
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+def write_report(store: ProfileStore, kind: str, objective: str, data: dict,
+                 plots: dict[str, Callable] | None = None) -> Path:
+    """Write `reports/<kind>-<objective>-<time>/report.json` and a PNG per plot; returns the JSON path.
+
+    Each plot is a function drawing on a matplotlib Axes."""
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+    folder = store.reports_dir / f"{kind}-{objective}-{stamp}"
+    folder.mkdir(parents=True, exist_ok=True)
+    files = []
+    if plots:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        from matplotlib.figure import Figure
+
+        for name, draw in plots.items():
+            fig = Figure(figsize=(6.4, 4.2), dpi=100)
+            ax = fig.add_subplot(1, 1, 1)
+            draw(ax)
+            ax.grid(True, alpha=0.3)
+            fig.tight_layout()
+            path = folder / f"{name}.png"
+            tmp = folder / f".{name}.png.tmp"
+            fig.savefig(tmp, format="png")
+            tmp.replace(path)
+            files.append(path.name)
+    out = folder / "report.json"
+    write_text_atomic(out, json.dumps(_jsonable({"kind": kind, "objective": objective, "when": now_iso(),
+                                                 "plots": files, **data}), indent=2))
+    return out
