@@ -1,0 +1,147 @@
+"""Blending tiles into a mosaic, a region (strip) at a time, so memory does not grow with the mosaic.
+
+- **Feathering**: every tile is weighted by a ramp that falls from 1 in its interior to ~0 at its edges (the
+  product of 1-D ramps, `ramp_px` wide); the mosaic is Σ w·tile / Σ w. Tiles are placed at subpixel positions
+  (bilinear shift of only the rows a region needs). Multiband blending was not implemented: with
+  subpixel-registered, flat-field corrected tiles the feathered seams are already below the noise (see the
+  seam contrast of `retroscope bench stitch`).
+- `seam_contrast`: the mean relative intensity step across tile borders of a blended mosaic — how visible
+  the seams are (vignetting makes them dark lines; flat-field correction should remove them).
+
+Positions are tile origins in mosaic pixels (see `retroscope.imaging.stitch`). Pure functions.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
+
+
+def _get(tiles: TileSource, i: int) -> np.ndarray:
+    return tiles(i) if callable(tiles) else tiles[i]
+
+
+def feather_ramp(n: int, ramp_px: float) -> np.ndarray:
+    """1-D weights: (k + 0.5)/ramp rising from each end, 1 in the middle (never exactly 0)."""
+    k = np.arange(n, dtype=np.float32)
+    d = np.minimum(k + 0.5, n - 0.5 - k)
+    return np.clip(d / max(ramp_px, 1.0), 1e-3, 1.0).astype(np.float32)
+
+
+def mosaic_bounds(positions: np.ndarray, tile_shape: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
+    """The origin shift that puts the top-left tile at (0, 0), and the mosaic size (width, height)."""
+    p = np.asarray(positions, float)
+    h, w = tile_shape[:2]
+    origin = np.floor(p.min(axis=0))
+    ext = p.max(axis=0) - origin
+    return origin, (int(math.ceil(ext[0])) + w, int(math.ceil(ext[1])) + h)
+
+
+def render_region(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[int, int],
+                  region: tuple[int, int, int, int], *, gain: np.ndarray | None = None,
+                  ramp_px: float | None = None, background: int = 255,
+                  skip: Sequence[bool] | None = None) -> np.ndarray:
+    """The blended mosaic over `region` = (x0, y0, width, height) in mosaic pixels, RGB uint8.
+
+    `positions` are in the same mosaic frame (subtract `mosaic_bounds` origin first); `gain` a flat-field
+    gain (h, w, 3) applied to every tile; `skip[i]` leaves tile i out (e.g. empty glass not acquired)."""
+    x0, y0, rw, rh = region
+    h, w = tile_shape[:2]
+    if ramp_px is None:
+        ramp_px = 0.5 * min(h, w)
+    wy_full, wx_full = feather_ramp(h, ramp_px), feather_ramp(w, ramp_px)
+    acc = np.zeros((rh, rw, 3), np.float32)
+    wsum = np.zeros((rh, rw), np.float32)
+    p = np.asarray(positions, float)
+    for i in range(len(p)):
+        if skip is not None and skip[i]:
+            continue
+        px, py = p[i]
+        # rows/cols of the region this tile covers
+        ix0, iy0 = int(math.floor(px)), int(math.floor(py))
+        fx, fy = px - ix0, py - iy0
+        rx0, rx1 = max(x0, ix0), min(x0 + rw, ix0 + w + 1)
+        ry0, ry1 = max(y0, iy0), min(y0 + rh, iy0 + h + 1)
+        if rx0 >= rx1 or ry0 >= ry1:
+            continue
+        tile = _get(tiles, i)
+        # source rows needed (with one extra for the bilinear shift)
+        sy0, sy1 = max(0, ry0 - iy0 - 1), min(h, ry1 - iy0 + 1)
+        sx0, sx1 = max(0, rx0 - ix0 - 1), min(w, rx1 - ix0 + 1)
+        src = tile[sy0:sy1, sx0:sx1].astype(np.float32)
+        if gain is not None:
+            src = cv2.multiply(src, gain[sy0:sy1, sx0:sx1].astype(np.float32))
+        wt = np.outer(wy_full[sy0:sy1], wx_full[sx0:sx1]).astype(np.float32)
+        # place: output pixel (X, Y) of the region samples the tile at (X - px, Y - py)
+        ow, oh = rx1 - rx0, ry1 - ry0
+        m = np.float32([[1, 0, (sx0 + ix0 + fx) - rx0], [0, 1, (sy0 + iy0 + fy) - ry0]])
+        shifted = cv2.warpAffine(src, m, (ow, oh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                 borderValue=(0, 0, 0))
+        wsh = cv2.warpAffine(wt, m, (ow, oh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0)
+        acc[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += shifted * wsh[..., None]
+        wsum[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += wsh
+    out = np.full((rh, rw, 3), float(background), np.float32)
+    ok = wsum > 1e-6
+    out[ok] = acc[ok] / wsum[ok][:, None]
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def render_mosaic(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[int, int], **kw
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The whole blended mosaic in memory (small scans, tests) and the positions in its frame."""
+    origin, (mw, mh) = mosaic_bounds(positions, tile_shape)
+    p = np.asarray(positions, float) - origin
+    return render_region(tiles, p, tile_shape, (0, 0, mw, mh), **kw), p
+
+
+def seam_contrast(mosaic: np.ndarray, positions: np.ndarray, tile_shape: tuple[int, int],
+                  pairs: Sequence[tuple[int, int]], band_px: int = 16) -> float:
+    """Mean relative intensity step across tile borders: for each pair of side-by-side tiles, the mean
+    luma of a band along the middle of their overlap against that of bands of the same width a quarter
+    tile away on either side (inside each tile), both averaged along the shared length of the seam:
+    `1 − band / flanks` (> 0: the seam is darker), averaged over all seams, absolute value. The specimen
+    makes single seams brighter or darker at random; averaged over the seams of a scan that cancels, while
+    shading (vignetting makes every seam darker) does not. 0: no systematic seam."""
+    grey = cv2.cvtColor(mosaic, cv2.COLOR_RGB2GRAY).astype(np.float32) if mosaic.ndim == 3 else \
+        mosaic.astype(np.float32)
+    H, W = grey.shape
+    h, w = tile_shape[:2]
+    p = np.asarray(positions, float)
+    steps = []
+    for i, j in pairs:
+        d = p[j] - p[i]
+        if abs(d[0]) > abs(d[1]) * (w / h):  # side by side in x
+            a, b = (i, j) if d[0] > 0 else (j, i)
+            seam_x = 0.5 * (p[b, 0] + p[a, 0] + w)  # middle of the overlap
+            y0 = int(max(p[a, 1], p[b, 1])) + 8
+            y1 = int(min(p[a, 1], p[b, 1]) + h) - 8
+            off = w / 4
+            xs = [seam_x - off, seam_x, seam_x + off]
+            vals = []
+            for x in xs:
+                c0, c1 = int(round(x - band_px / 2)), int(round(x + band_px / 2))
+                if c0 < 0 or c1 > W or y1 - y0 < 16:
+                    break
+                vals.append(float(grey[y0:y1, c0:c1].mean()))
+        else:
+            a, b = (i, j) if d[1] > 0 else (j, i)
+            seam_y = 0.5 * (p[b, 1] + p[a, 1] + h)
+            x0 = int(max(p[a, 0], p[b, 0])) + 8
+            x1 = int(min(p[a, 0], p[b, 0]) + w) - 8
+            off = h / 4
+            ys = [seam_y - off, seam_y, seam_y + off]
+            vals = []
+            for y in ys:
+                r0, r1 = int(round(y - band_px / 2)), int(round(y + band_px / 2))
+                if r0 < 0 or r1 > H or x1 - x0 < 16:
+                    break
+                vals.append(float(grey[r0:r1, x0:x1].mean()))
+        if len(vals) == 3 and vals[0] + vals[2] > 0:
+            steps.append(1.0 - vals[1] / (0.5 * (vals[0] + vals[2])))
+    return abs(float(np.mean(steps))) if steps else 0.0

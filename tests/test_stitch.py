@@ -1,0 +1,159 @@
+"""Stitching core on synthetic tiles cut from a known texture at known subpixel positions."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from retroscope.imaging.blend import render_mosaic, seam_contrast
+from retroscope.imaging.flatfield import FlatFieldError, estimate_flat, gain_from_tiles
+from retroscope.imaging.stitch import (PairShift, candidate_pairs, overlap_windows, position_errors, register_pair,
+                                       solve_positions, stitch_positions)
+
+H, W = 360, 640
+
+
+def texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = rng.random((h // 8 + 1, w // 8 + 1)).astype(np.float32)
+    base = cv2.GaussianBlur(cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC), (0, 0), 3)
+    fine = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 1.2)
+    img = 70 + 110 * (base - base.min()) / np.ptp(base) + 250 * (fine - fine.mean())
+    return img
+
+
+def vignetting(h: int, w: int, corner: float = 0.25) -> np.ndarray:
+    x = (np.arange(w) - (w - 1) / 2) / ((w - 1) / 2)
+    y = (np.arange(h) - (h - 1) / 2) / ((h - 1) / 2)
+    return (1 - corner * (x[None, :] ** 2 + y[:, None] ** 2) / 2).astype(np.float32)
+
+
+def make_scan(rows=4, cols=4, overlap=0.3, stage_sd=15.0, seed=1, vignette=0.0, blank=None):
+    """Tiles (RGB uint8), true positions and stage-predicted positions (with errors)."""
+    rng = np.random.default_rng(seed)
+    step = np.array([W * (1 - overlap), H * (1 - overlap)])
+    big = texture(int(H + step[1] * (rows - 1) + 300), int(W + step[0] * (cols - 1) + 300), seed)
+    if blank is not None:  # a flat region (empty glass) over some tiles
+        for (r, c) in blank:
+            y, x = int(150 + r * step[1]), int(150 + c * step[0])
+            big[y - 40:y + H + 40, x - 40:x + W + 40] = 230.0
+    vig = vignetting(H, W, vignette)
+    tiles, truth, pred = [], [], []
+    for r in range(rows):
+        for c in range(cols):
+            nominal = np.array([150 + c * step[0], 150 + r * step[1]])
+            p = nominal + rng.normal(0, stage_sd, 2)
+            m = np.float32([[1, 0, -p[0]], [0, 1, -p[1]]])
+            t = cv2.warpAffine(big, m, (W, H), flags=cv2.INTER_LINEAR) * vig
+            t = np.clip(t + rng.normal(0, 2.5, t.shape), 0, 255).astype(np.uint8)
+            tiles.append(np.dstack([t, t, t]))
+            truth.append(p)
+            pred.append(nominal)
+    return tiles, np.array(truth), np.array(pred)
+
+
+def test_overlap_windows_prior_matches_content():
+    img = texture(400, 900)
+    a = img[0:H, 0:W]
+    b = img[5:5 + H, 500:500 + W]  # tile j at (500, 5) from tile i
+    sa, sb, prior = overlap_windows((500.0, 5.0), (H, W), 32)
+    ca, cb = a[sa], b[sb]
+    # with the exact offset, the content shift between the crops is the prior
+    px, py = int(prior[0]), int(prior[1])
+    ys, xs = np.mgrid[40:100, 40:80]
+    assert np.allclose(ca[ys, xs], cb[ys + py, xs + px], atol=1e-4)
+
+
+def test_pair_offset_subpixel():
+    tiles, truth, pred = make_scan(1, 2, stage_sd=0.0)
+    true_off = truth[1] - truth[0]
+    ps = register_pair(tiles[0], tiles[1], tuple(pred[1] - pred[0] + [12.0, -9.0]))
+    assert ps.accepted, ps.reason
+    assert np.hypot(*(np.array(ps.offset) - true_off)) < 0.2
+    assert ps.quality > 0.8
+
+
+def test_global_solve_meets_accuracy_and_reports_everything():
+    tiles, truth, pred = make_scan(4, 4, stage_sd=8.0)
+    t0 = time.perf_counter()
+    al = stitch_positions(tiles, pred, (H, W))
+    assert time.perf_counter() - t0 < 10
+    err = position_errors(al.positions, truth)
+    assert err.mean() < 0.15 and err.max() < 0.5, err
+    assert len(al.pairs) == 24 and al.unregistered == []
+    assert al.summary()["pairs_used"] == 24
+
+
+def test_outlier_pair_is_rejected_by_the_global_solve():
+    tiles, truth, pred = make_scan(3, 3, stage_sd=5.0)
+    al = stitch_positions(tiles, pred, (H, W))
+    pairs = list(al.pairs)
+    k = next(n for n, p in enumerate(pairs) if (p.i, p.j) == (4, 5))
+    bad = pairs[k]
+    pairs[k] = PairShift(bad.i, bad.j, bad.predicted, (bad.offset[0] + 9.0, bad.offset[1] - 7.0), 0.95,
+                         True, 0.0, True)
+    al2 = solve_positions(pred, pairs)
+    assert k in al2.outliers
+    err = position_errors(al2.positions, truth)
+    assert err.max() < 0.5
+
+
+def test_tile_without_good_neighbour_is_anchored_to_the_stage():
+    # the whole middle of the scan is empty glass: its pairs are rejected, its tiles stay at the stage position
+    tiles, truth, pred = make_scan(3, 3, stage_sd=5.0, blank=[(1, 1)])
+    al = stitch_positions(tiles, pred, (H, W))
+    assert 4 in al.unregistered
+    assert np.allclose(al.positions[4] - al.positions.mean(axis=0), pred[4] - pred.mean(axis=0), atol=3.0)
+    reasons = [p.reason for p in al.pairs if 4 in (p.i, p.j)]
+    assert reasons and all(r for r in reasons)
+    others = [i for i in range(9) if i != 4]
+    err = position_errors(al.positions[others], truth[others])
+    assert err.max() < 0.5
+
+
+def test_implausible_shift_is_rejected():
+    tiles, truth, pred = make_scan(1, 2, stage_sd=0.0)
+    ps = register_pair(tiles[0], tiles[1], tuple(pred[1] - pred[0] + [30.0, 0.0]), max_stage_error_px=10)
+    assert not ps.accepted and "disagrees with the stage" in ps.reason
+
+
+def test_candidate_pairs_sides_only():
+    _, _, pred = make_scan(3, 3, stage_sd=0.0)
+    pairs = candidate_pairs(pred, (H, W))
+    assert len(pairs) == 12
+    assert len(candidate_pairs(pred, (H, W), diagonals=True)) == 20
+
+
+def test_flat_field_from_tiles_removes_seams():
+    tiles, truth, pred = make_scan(4, 4, stage_sd=0.0, vignette=0.25, seed=3)
+    flat = estimate_flat(tiles)
+    vig = vignetting(H, W, 0.25)
+    rel = flat[..., 0] / flat[..., 0].max()
+    assert np.abs(rel - vig / vig.max()).max() < 0.04
+    gain = gain_from_tiles(tiles)
+    pairs = candidate_pairs(truth, (H, W))
+    m0, p0 = render_mosaic(tiles, truth, (H, W))
+    m1, p1 = render_mosaic(tiles, truth, (H, W), gain=gain)
+    before = seam_contrast(m0, p0, (H, W), pairs)
+    after = seam_contrast(m1, p1, (H, W), pairs)
+    assert before > 0.03
+    assert after < 0.2 * before, (before, after)
+
+
+def test_flat_field_needs_enough_tiles():
+    tiles, _, _ = make_scan(1, 2)
+    with pytest.raises(FlatFieldError, match="at least"):
+        estimate_flat(tiles)
+
+
+def test_blend_reproduces_the_scene():
+    tiles, truth, pred = make_scan(2, 2, stage_sd=3.0, seed=5)
+    m, p = render_mosaic(tiles, truth, (H, W))
+    # a point seen by tile 0: the mosaic equals the tile there (within noise)
+    x, y = int(p[0, 0]) + 100, int(p[0, 1]) + 100
+    fx, fy = x - p[0, 0], y - p[0, 1]
+    assert abs(float(m[y, x, 0]) - float(cv2.getRectSubPix(tiles[0][..., 0].astype(np.float32), (1, 1),
+                                                           (fx, fy))[0, 0])) < 12
