@@ -1,0 +1,160 @@
+"""Parfocal and parcentric offsets between objectives (the user confirms each nosepiece change).
+
+At the reference objective: focus (a z sweep approached from below, refined around the peak) and keep the
+view. At the other objective: focus again; the reference view is resampled into this objective's pixels
+through the two camera↔stage matrices and registered against the new view. The parfocal offset is the
+difference of the two focus positions (µm); the parcentric offset is the stage move (µm) that brings the
+reference's field centre back to the centre. Switching objective then keeps the same spot in view and in
+focus. An objective without its own pixel scale or matrix gets them scaled from the reference by the
+magnification ratio and is marked `derived_from` the reference until calibrated.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from retroscope.acquisition.jobs import Job, JobContext, register_job
+from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
+from retroscope.imaging.focus import focus_score
+from retroscope.motion.controller import matrix_for_mode
+from retroscope.motion.profiles import Calibrated
+
+
+def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: float,
+                samples: list | None = None) -> float:
+    """Best-focus z (µm, position estimate) by a sweep approached from below, then a parabola on the peak."""
+    m = ses.motion
+    ups = ses.stage_profile.z.um_per_step
+    take = int(max(2 * ses.stage_profile.z.backlash_steps, 60))
+    z_now = m.position_um()[2]
+    lo = centre_um - half_range_um
+    m.move_by_steps(dz=int(round((lo - z_now) / ups)) - take, mode="raw")
+    m.move_by_steps(dz=take, mode="raw")
+    n = int(np.ceil(2 * half_range_um / step_um)) + 1
+    step = max(1, int(round(step_um / ups)))
+    zs, ss = [], []
+    for _ in range(n):
+        ses.ctx.check_cancelled()
+        zs.append(m.position_um()[2])
+        ss.append(focus_score(ses.snap()))
+        m.move_by_steps(dz=step, mode="raw")
+    zs, ss = np.array(zs), np.array(ss)
+    if samples is not None:
+        samples.append({"z_um": zs.tolist(), "score": ss.tolist()})
+    i = int(np.argmax(ss))
+    if ss.max() <= 0 or ss.max() < 1.1 * np.median(ss) or i in (0, n - 1):
+        raise CalibrationError(f"offsets: no focus peak within ±{half_range_um:.0f} µm of {centre_um:.1f} µm "
+                               f"(objective {ses.objective_name}; blank field or far from focus)")
+    y0, y1, y2 = np.log(ss[i - 1:i + 2])
+    den = y0 - 2 * y1 + y2
+    frac = 0.5 * (y0 - y2) / den if den < 0 else 0.0
+    return float(zs[i] + np.clip(frac, -1, 1) * (zs[1] - zs[0]))
+
+
+def best_focus(ses: Session, centre_um: float, half_range_um: float, dof_um: float, samples=None) -> float:
+    half_range_um = max(half_range_um, 2 * dof_um)
+    coarse = min(max(dof_um / 2, half_range_um / 10), half_range_um / 4)
+    z = focus_sweep(ses, centre_um, half_range_um, coarse, samples)
+    return focus_sweep(ses, z, 2 * coarse, max(min(dof_um / 4, coarse / 3), ses.stage_profile.z.um_per_step), samples)
+
+
+class OffsetsParams(CalibrationParams):
+    reference: str = Field("4x", description="the objective the offsets are relative to")
+    z_range_um: float = Field(40.0, gt=0, description="parfocal search range (± µm)")
+
+
+class OffsetsResult(BaseModel):
+    objective: str
+    reference: str
+    parfocal_um: float
+    parcentric_um: tuple[float, float]
+    derived: bool
+    report: str
+
+
+@register_job
+class OffsetsJob(Job):
+    kind = "calibrate.offsets"
+    Params = OffsetsParams
+    Result = OffsetsResult
+
+    def run(self, ctx: JobContext, params: OffsetsParams) -> OffsetsResult:
+        nose = ctx.instrument.nosepiece
+        target = params.objective or nose.active
+        if params.reference == target:
+            raise CalibrationError(f"offsets: the objective and the reference are both {target!r}")
+        if params.reference not in nose.names:
+            raise CalibrationError(f"offsets: reference {params.reference!r} is not one of {nose.names}")
+        ref = Session(ctx, params.model_copy(update={"objective": params.reference}))
+        A_ref = ref.matrix()
+        if A_ref is None:
+            raise CalibrationError(f"offsets: the reference {params.reference!r} has no camera↔stage matrix: "
+                                   "calibrate it first (pixel-scale, camera-stage)")
+        samples: list = []
+        ctx.progress(0.05, f"focusing {params.reference}")
+        z0 = ref.motion.position_um()[2]
+        z_ref = best_focus(ref, z0, params.z_range_um, ref.objective.dof_um, samples)
+        img_ref = ref.snap()
+        ctx.progress(0.45, f"switching to {target}")
+        ses = Session(ctx, params.model_copy(update={"objective": target}))  # sets the nosepiece
+        ses.motion = ref.motion
+        derived = False
+        A_t = ses.matrix()
+        upp_t = ses.objective.um_per_px.get(ses.mode)
+        if A_t is None:
+            ratio = ses.objective.magnification / ref.objective.magnification
+            A_t = A_ref * ratio
+            derived = True
+        ctx.progress(0.5, f"focusing {target}")
+        z_t = best_focus(ses, z_ref, params.z_range_um, ses.objective.dof_um, samples)
+        img_t = ses.snap()
+        # the reference view in this objective's pixels: p_ref − c = A_ref · A_t⁻¹ · (p_t − c)
+        h, w = img_t.shape[:2]
+        M = A_ref @ np.linalg.inv(A_t)
+        c = np.array([(w - 1) / 2, (h - 1) / 2])
+        hr, wr = img_ref.shape[:2]
+        cr = np.array([(wr - 1) / 2, (hr - 1) / 2])
+        aff = np.hstack([M, (cr - M @ c)[:, None]])
+        predicted = cv2.warpAffine(img_ref, aff, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_REFLECT)
+        r = measure(predicted, img_t)
+        if r is None:
+            raise CalibrationError("offsets: the two objectives' views cannot be registered (too little overlap or "
+                                   "texture: centre a textured spot, or calibrate the matrices)")
+        parcentric = -(np.linalg.inv(A_t) @ r.vector)  # stage move bringing the reference centre back
+        parfocal = z_t - z_ref
+
+        def plot(ax):
+            for s in samples:
+                ax.plot(s["z_um"], np.array(s["score"]) / max(s["score"]), ".-")
+            ax.axvline(z_ref, color="grey", ls="--")
+            ax.axvline(z_t, color="k", ls="--")
+            ax.set_xlabel("z (µm)")
+            ax.set_ylabel("focus score (normalised)")
+            ax.set_title(f"{target} vs {params.reference}: parfocal {parfocal:+.2f} µm")
+
+        report = write_report(ses.store, "offsets", target,
+                              {"reference": params.reference, "parfocal_um": parfocal,
+                               "parcentric_um": parcentric, "z_ref_um": z_ref, "z_um": z_t, "derived": derived,
+                               "registration_quality": r.quality, "sweeps": samples}, {"focus": plot})
+
+        def update(p):
+            p.parfocal_um = float(parfocal)
+            p.parcentric_um = (float(parcentric[0]), float(parcentric[1]))
+            p.offsets_reference = params.reference
+            if derived:
+                p.matrix[ses.mode] = A_t.tolist()
+                if upp_t is None and ref.objective.um_per_px.get(ses.mode):
+                    p.um_per_px[ses.mode] = ref.objective.um_per_px[ses.mode] / (
+                        ses.objective.magnification / ref.objective.magnification)
+                p.derived_from = params.reference
+            p.calibration["offsets"] = Calibrated(value_kind="offsets", when=now_iso(), confidence=float(
+                min(1.0, r.quality * 3)), report=str(report), detail={"reference": params.reference})
+
+        ses.reload_and_save_objective(update)
+        ctx.progress(1.0, f"parfocal {parfocal:+.2f} µm, parcentric ({parcentric[0]:+.1f}, {parcentric[1]:+.1f}) µm")
+        return OffsetsResult(objective=target, reference=params.reference, parfocal_um=float(parfocal),
+                             parcentric_um=(float(parcentric[0]), float(parcentric[1])), derived=derived,
+                             report=str(report))
