@@ -1,0 +1,184 @@
+"""Calibration jobs against the simulator's truth, on the reference and on other mechanics and optics."""
+
+import json
+
+import numpy as np
+import pytest
+
+import retroscope.calibration  # noqa: F401
+from retroscope.acquisition import JobRunner, JobState
+from retroscope.calibration.backlash import branch_model, fit_branch
+from retroscope.calibration.camera_stage import decompose
+from retroscope.calibration.common import CalibrationError
+from retroscope.calibration.pixel_scale import ruler_periods
+from retroscope.instrument import build_sim_instrument
+from retroscope.motion import ProfileStore, default_objective
+from retroscope.sim.clock import VirtualClock
+from retroscope.sim.config import load_sim_config
+
+
+def _inst(overrides=None, objective="4x", mode="half", at=(0.0, 0.0)):
+    inst = build_sim_instrument(load_sim_config(None, overrides or {}), clock=VirtualClock(), objective=objective)
+    inst.camera.set_mode(mode)
+    vm = inst.sim
+    vm.stage.place_um(at[0], at[1], vm.truth_focus_z_um(*at))
+    return inst
+
+
+def _run(inst, kind, params):
+    with JobRunner(inst) as r:
+        return r.wait(r.submit(kind, params))
+
+
+def _seed_profiles(store, inst, mode="half", objective="4x"):
+    """Matrix from truth, for jobs that test something downstream of it."""
+    o = default_objective(objective)
+    o.matrix[mode] = inst.sim.truth_matrix(objective, mode).tolist()
+    o.um_per_px[mode] = inst.sim.cfg.optics.objectives[objective].um_per_px * (2 if mode == "half" else 1)
+    store.save_objective(o)
+
+
+@pytest.mark.parametrize("rot,objective,mode", [(0.7, "4x", "full"), (-12.0, "10x", "half")])
+def test_pixel_scale_from_micrometer_within_0p2_percent(rot, objective, mode):
+    inst = _inst({"specimen": {"kind": "micrometer"}, "optics": {"camera_rotation_deg": rot}}, objective, mode)
+    r = ruler_periods(inst.camera.snap().image)
+    truth = inst.sim.cfg.optics.objectives[objective].um_per_px * (1 if mode == "full" else 2)
+    assert r["um_per_px"] == pytest.approx(truth, rel=0.002)
+
+
+def test_pixel_scale_job_writes_profile_and_report(tmp_path):
+    inst = _inst({"specimen": {"kind": "micrometer"}})
+    info = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.completed, info.error
+    prof = ProfileStore(tmp_path).load_objective("4x")
+    assert prof.um_per_px["half"] == pytest.approx(4.0, rel=0.002)
+    rep = json.loads(open(info.result["report"]).read())
+    assert rep["kind"] == "pixel_scale" and "image.png" in rep["plots"]
+
+
+def test_pixel_scale_blank_field_fails_and_leaves_profile(tmp_path):
+    store = ProfileStore(tmp_path)
+    o = default_objective("4x")
+    o.um_per_px["half"] = 3.9
+    store.save_objective(o)
+    before = store.objective_path("4x").read_text()
+    inst = _inst({"specimen": {"kind": "micrometer"}}, at=(9000.0, 7000.0))  # glass, far from the rulers
+    info = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.failed and "CalibrationError" in info.error
+    assert store.objective_path("4x").read_text() == before
+
+
+def test_manual_two_point_fallback(tmp_path):
+    inst = _inst()
+    info = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path), "points_px": [[10, 10], [310, 410]],
+                                                "distance_um": 2000.0})
+    assert info.state == JobState.completed
+    assert info.result["um_per_px"] == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("rot,flip_x,flip_y", [(-35.0, True, False), (120.0, False, True), (10.0, True, True)])
+def test_camera_stage_rotation_and_flips(tmp_path, rot, flip_x, flip_y):
+    inst = _inst({"optics": {"camera_rotation_deg": rot, "flip_x": flip_x, "flip_y": flip_y}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.camera_stage", {"config_dir": str(tmp_path), "moves": 3})
+    assert info.state == JobState.completed, info.error
+    A = np.array(ProfileStore(tmp_path).load_objective("4x").matrix["half"])
+    truth = inst.sim.truth_matrix("4x", "half")
+    assert np.allclose(A, truth, atol=0.005 * np.abs(truth).max())
+    dec_t = decompose(truth)
+    r = info.result
+    assert abs(r["rotation_deg"] - dec_t["rotation_deg"]) <= 0.2
+    assert (r["flip_x"], r["flip_y"]) == (dec_t["flip_x"], dec_t["flip_y"])
+
+
+def test_decompose_reports_both_flips_as_a_half_turn():
+    A = -np.eye(2)
+    d = decompose(A)
+    assert not d["flip_x"] and not d["flip_y"] and abs(abs(d["rotation_deg"]) - 180) < 1e-9
+
+
+def test_camera_stage_without_pixel_scale_says_what_to_do(tmp_path):
+    info = _run(_inst(), "calibrate.camera_stage", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.failed and "pixel-scale" in info.error
+
+
+@pytest.mark.parametrize("ups_x,ups_y", [(1.5, 4.0)])
+def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y):
+    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "n": 10, "steps": 120})
+    assert info.state == JobState.completed, info.error
+    prof = ProfileStore(tmp_path).load_stage()
+    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.015)
+    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.015)
+    assert prof.x.um_per_step_sd > 0 and prof.x.calibration["stage_scale"].detail["n"] == 10
+
+
+def test_branch_fit_recovers_width_and_compliance():
+    u = np.arange(0, 260, 4.0)
+    d = branch_model(u, 70.0, 20.0, 1.0) + np.random.default_rng(0).normal(0, 0.3, u.size)
+    f = fit_branch(u, d)
+    assert f["b_steps"] == pytest.approx(90.0, abs=2.0) and f["compliance_steps"] == pytest.approx(20.0, abs=5)
+
+
+@pytest.mark.parametrize("bx,by,cx", [(40, 200, 30)])
+def test_backlash_xy_on_other_mechanics(tmp_path, bx, by, cx):
+    inst = _inst({"stage": {"x": {"backlash_steps": bx, "compliance_steps": cx}, "y": {"backlash_steps": by}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["x", "y"], "reversals": 2})
+    assert info.state == JobState.completed, info.error
+    prof = ProfileStore(tmp_path).load_stage()
+    assert prof.x.backlash_steps == pytest.approx(bx, rel=0.12)
+    assert prof.y.backlash_steps == pytest.approx(by, rel=0.12)
+    rep = json.loads(open(info.result["report"]).read())
+    assert set(rep["plots"]) == {"hysteresis.png", "fits.png", "residuals.png"}
+
+
+def test_backlash_z_on_the_focus_flank(tmp_path):
+    inst = _inst()
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["z"], "reversals": 2})
+    assert info.state == JobState.completed, info.error
+    assert ProfileStore(tmp_path).load_stage().z.backlash_steps == pytest.approx(40, rel=0.2)
+    assert inst.nosepiece.active == "4x"  # put back
+
+
+def test_backlash_stage_not_moving_fails_and_keeps_profile(tmp_path):
+    inst = _inst({"stage": {"x": {"um_per_step": 0.0001}}})  # a slipping coupling: the motor turns, nothing moves
+    store = ProfileStore(tmp_path)
+    _seed_profiles(store, inst)
+    store.save_stage(store.load_stage())
+    before = store.stage_path.read_text()
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["x"], "reversals": 1,
+                                             "max_sweep_steps": 200})
+    assert info.state == JobState.failed and "did not move" in info.error
+    assert store.stage_path.read_text() == before
+
+
+def test_corrupt_profile_fails_the_job_and_is_kept(tmp_path):
+    store = ProfileStore(tmp_path)
+    store.root.mkdir(parents=True, exist_ok=True)
+    store.stage_path.write_text("[x\nbroken")
+    info = _run(_inst(), "calibrate.stage_scale", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.failed and "corrupt" in info.error
+    assert store.stage_path.read_text() == "[x\nbroken"
+
+
+def test_offsets_10x(tmp_path):
+    inst = _inst(at=(200.0, 100.0))
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.offsets", {"config_dir": str(tmp_path), "objective": "10x", "reference": "4x"})
+    assert info.state == JobState.completed, info.error
+    p = ProfileStore(tmp_path).load_objective("10x")
+    assert np.allclose(p.parcentric_um, (12.0, -8.0), atol=2.0)
+    assert abs(p.parfocal_um - 6.0) < 8.8  # within a 10x DOF (the 4x focus itself is only known to ~0.1 DOF4x)
+    assert p.derived_from == "4x" and info.result["derived"]
+
+
+def test_bad_params_are_refused_with_the_field_named():
+    from retroscope.acquisition import JobParamsError
+    with JobRunner(_inst()) as r:
+        with pytest.raises(JobParamsError, match="distance_um"):
+            r.submit("calibrate.pixel_scale", {"points_px": [[0, 0], [1, 1]]})
+        with pytest.raises(JobParamsError, match="n"):
+            r.submit("calibrate.stage_scale", {"n": 1})
