@@ -464,5 +464,287 @@ def captures_reference_cmd(
     typer.echo(f"wrote {path} ({kind}, {objective}, {ref.mode}, {frames} frames, mean {ref.image.mean():.1f} DN)")
 
 
+# --- Calibration and motion benchmark (issue 4: calibrated motion) ----------------------------------------
+
+calibrate_app = typer.Typer(help="Automatic calibrations; each writes its result and a report (JSON + PNG) "
+                            "into the profiles.", no_args_is_help=True)
+app.add_typer(calibrate_app, name="calibrate")
+
+ConfigDirOpt = typer.Option(None, "--config-dir", envvar="RETROSCOPE_CONFIG_DIR",
+                            help="Profile folder (default: the user config dir).")
+CalObjectiveOpt = typer.Option("4x", "--objective", help="Objective profile to calibrate.")
+CameraModeOpt = typer.Option(None, "--camera-mode", help="Camera mode (default: the current one).")
+
+
+def _calibrate(kind: str, params: dict, sim_config: Optional[Path], objective: str, specimen: str | None = None,
+               label: str = "calibrating") -> dict:
+    """Run a calibration job on the virtual microscope with a progress bar; print where the report is."""
+    import logging
+
+    import retroscope.calibration  # noqa: F401  (registers the jobs)
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.sim.clock import VirtualClock
+
+    logging.getLogger("retroscope.acquisition.jobs").setLevel(logging.CRITICAL)  # failures: one clear line
+    cfg = _sim_config(sim_config)
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    if specimen is not None and cfg.specimen.kind != specimen:
+        typer.echo(f"virtual microscope: a {specimen} slide is put on the stage for this calibration")
+        cfg = cfg.with_overrides({"specimen": {"kind": specimen}})
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=objective)
+    result = _run_job_with_bar(inst, kind, {k: v for k, v in params.items() if v is not None}, label)
+    typer.echo(f"report: {result['report']}")
+    return result
+
+
+@calibrate_app.command("pixel-scale")
+def calibrate_pixel_scale_cmd(
+    objective: str = CalObjectiveOpt,
+    camera_mode: Optional[str] = CameraModeOpt,
+    points: Optional[str] = typer.Option(None, "--points", help="Manual: 'x1,y1,x2,y2' image points (px)."),
+    distance_um: Optional[float] = typer.Option(None, "--distance-um", help="Manual: distance between them (µm)."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """µm/px of an objective from a stage-micrometer image (or two points and a known distance)."""
+    pts = None
+    if points is not None:
+        try:
+            v = [float(p) for p in points.split(",")]
+            if len(v) != 4:
+                raise ValueError
+        except ValueError:
+            fail(f"--points: expected 'x1,y1,x2,y2' (got {points!r})")
+        pts = [(v[0], v[1]), (v[2], v[3])]
+    if (pts is None) != (distance_um is None):
+        fail("--points and --distance-um go together (the manual fallback)")
+    r = _calibrate("calibrate.pixel_scale", {"objective": objective, "camera_mode": camera_mode,
+                                             "config_dir": config_dir and str(config_dir), "points_px": pts,
+                                             "distance_um": distance_um},
+                   sim_config, objective, specimen=None if pts else "micrometer", label="pixel scale")
+    typer.echo(f"{r['objective']} {r['camera_mode']}: {r['um_per_px']:.5f} µm/px ({r['method']}, "
+               f"confidence {r['confidence']:.2f})")
+
+
+@calibrate_app.command("camera-stage")
+def calibrate_camera_stage_cmd(
+    objective: str = CalObjectiveOpt,
+    camera_mode: Optional[str] = CameraModeOpt,
+    moves: int = typer.Option(4, "--moves", min=1, help="Measured moves per axis."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Camera↔stage matrix A (rotation, flips) of an objective from moves along x and y."""
+    r = _calibrate("calibrate.camera_stage", {"objective": objective, "camera_mode": camera_mode, "moves": moves,
+                                              "config_dir": config_dir and str(config_dir)},
+                   sim_config, objective, label="camera-stage")
+    typer.echo(f"rotation {r['rotation_deg']:.3f}°, flip_x {r['flip_x']}, flip_y {r['flip_y']}, "
+               f"rejected {sum(r['rejected'].values())}")
+
+
+@calibrate_app.command("stage-scale")
+def calibrate_stage_scale_cmd(
+    objective: str = CalObjectiveOpt,
+    steps: int = typer.Option(200, "--steps", min=1, help="Steps per trial move."),
+    n: int = typer.Option(30, "--n", min=2, help="Trials per axis."),
+    axes: str = typer.Option("x,y", "--axes", help="Axes, comma separated (x, y)."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """µm/step per axis from n repeated moves with the backlash taken up."""
+    r = _calibrate("calibrate.stage_scale", {"objective": objective, "steps": steps, "n": n,
+                                             "axes": [a.strip() for a in axes.split(",") if a.strip()],
+                                             "config_dir": config_dir and str(config_dir)},
+                   sim_config, objective, label="stage scale")
+    for a in r["axes"]:
+        typer.echo(f"{a['axis']}: {a['mean_um_per_step']:.4f} ± {a['sd_um_per_step']:.4f} µm/step "
+                   f"(n={a['n']}, rejected {a['rejected']})")
+
+
+@calibrate_app.command("backlash")
+def calibrate_backlash_cmd(
+    objective: str = CalObjectiveOpt,
+    axes: str = typer.Option("x,y,z", "--axes", help="Axes, comma separated."),
+    z_objective: str = typer.Option("20x", "--z-objective", help="Objective used for z (high NA)."),
+    reversals: int = typer.Option(4, "--reversals", min=1, help="Reversals per axis."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Backlash width per axis from reversals (x, y by image shift; z on the flank of the focus curve)."""
+    r = _calibrate("calibrate.backlash", {"objective": objective, "z_objective": z_objective,
+                                          "reversals": reversals,
+                                          "axes": [a.strip() for a in axes.split(",") if a.strip()],
+                                          "config_dir": config_dir and str(config_dir)},
+                   sim_config, objective, label="backlash")
+    for a in r["axes"]:
+        typer.echo(f"{a['axis']}: {a['steps']:.1f} ± {a['sd_steps']:.1f} steps ({len(a['branches'])} reversals, "
+                   f"{a['objective']})")
+
+
+@calibrate_app.command("offsets")
+def calibrate_offsets_cmd(
+    objective: str = typer.Option("10x", "--objective", help="Objective whose offsets are measured."),
+    reference: str = typer.Option("4x", "--reference", help="Objective the offsets are relative to."),
+    yes: bool = typer.Option(False, "--yes", help="Do not ask to confirm the nosepiece change."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Parfocal and parcentric offsets of an objective relative to a reference objective."""
+    if objective == reference:
+        fail(f"--objective and --reference are both {objective!r}")
+    if not yes:
+        typer.echo(f"the job focuses {reference}, then switches to {objective} "
+                   "(on a real microscope: turn the nosepiece when asked; here the simulator does it)")
+    r = _calibrate("calibrate.offsets", {"objective": objective, "reference": reference,
+                                         "config_dir": config_dir and str(config_dir)},
+                   sim_config, reference, label="offsets")
+    typer.echo(f"{r['objective']} vs {r['reference']}: parfocal {r['parfocal_um']:+.2f} µm, parcentric "
+               f"({r['parcentric_um'][0]:+.1f}, {r['parcentric_um'][1]:+.1f}) µm"
+               + (" (matrix derived from the reference)" if r["derived"] else ""))
+
+
+@bench_app.command("motion")
+def bench_motion_cmd(
+    trials: int = typer.Option(10, "--trials", min=1, help="Trials per axis × steps × mode."),
+    scale_n: int = typer.Option(30, "--scale-n", min=2, help="Trials per stage-scale calibration."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """The paper's motion evaluation (Table 3) and ours on the reference virtual microscope: calibrations,
+    then raw / sign / slack_state / closed_loop moves, measured from images and from the simulator's truth."""
+    from retroscope.bench.motion import bench_motion, targets
+
+    cfg = _sim_config(sim_config)
+    with _progress() as bar:
+        task = bar.add_task("calibrating", total=100)
+        result = bench_motion(trials, cfg, scale_n=scale_n,
+                              progress=lambda msg, f: bar.update(task, completed=round(f * 100), description=msg))
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(f"pixel scale 4x: {result['pixel_scale'][0]['um_per_px']:.5f} µm/px "
+               f"(truth {result['pixel_scale'][0]['truth_um_per_px']})")
+    c = result["camera_stage"]
+    typer.echo(f"camera rotation {c['rotation_deg']:.3f}° (truth {c['truth_rotation_deg']}), flips "
+               f"{c['flip_x']}/{c['flip_y']}")
+    for r in result["backlash"]:
+        typer.echo(f"backlash {r['axis']}: {r['steps']:.1f} steps (truth {r['truth_steps']:g})")
+    for r in result["stage_scale"]:
+        typer.echo(f"stage scale {r['axis']} {r['steps']:3d} steps: {r['mean_um_per_step']:.4f} ± "
+                   f"{r['sd_um_per_step']:.4f} µm/step (n={r['n']}, truth {r['truth_um_per_step']})")
+    typer.echo("")
+    typer.echo(f"{'axis':4s} {'steps':>5s} {'mode':12s} {'forward error (µm)':>20s} {'truth':>18s} "
+               f"{'reversal (µm)':>16s} {'truth':>16s} {'it':>3s}")
+
+    def ms(s):
+        return "—" if s["mean"] is None else f"{s['mean']:8.1f} ± {s['sd']:5.1f}"
+
+    for r in result["motion"]:
+        typer.echo(f"{r['axis']:4s} {r['steps']:5d} {r['mode']:12s} {ms(r['forward_error_um']):>20s} "
+                   f"{ms(r['forward_error_truth_um']):>18s} {ms(r['reversal_residual_um']):>16s} "
+                   f"{ms(r['reversal_residual_truth_um']):>16s} {r['iterations']['median']:3g}")
+    typer.echo("")
+    for name, ok, fig in targets(result, cfg):
+        typer.secho(f"{'met    ' if ok else 'NOT MET'} {name}: {fig}", fg=typer.colors.GREEN if ok else typer.colors.RED)
+
+
+@bench_app.command("focus")
+def bench_focus_cmd(
+    frames: int = typer.Option(200, "--frames", min=1, help="Timed focus evaluations."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Focus-measure time per 1280×720 frame (default region and full frame), median."""
+    from retroscope.bench.motion import bench_focus
+
+    result = bench_focus(frames)
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        typer.echo(f"centre region  median {result['centre_ms']['median']:.3f} ms  (target <= 3 ms)")
+        typer.echo(f"full frame     median {result['full_frame_ms']['median']:.3f} ms")
+
+
+# --- tile scanning and stitching (issue 6) ----------------------------------------------------------------
+
+@app.command("scan")
+def scan_cmd(
+    out: Path = typer.Argument(..., help="Scan folder (tiles, tiles.jsonl, scan.json); an existing one resumes."),
+    rows: int = typer.Option(3, "--rows", min=1, max=500),
+    cols: int = typer.Option(3, "--cols", min=1, max=500),
+    overlap: float = typer.Option(15.0, "--overlap", help="Overlap between neighbours, % (1-90)."),
+    order: str = typer.Option("snake", "--order", help="snake or raster."),
+    objective: str = typer.Option("10x", "--objective"),
+    x_um: float = typer.Option(0.0, "--x-um", help="Virtual microscope: stage x of the scan centre (µm)."),
+    y_um: float = typer.Option(0.0, "--y-um", help="Virtual microscope: stage y of the scan centre (µm)."),
+    focus: str = typer.Option("auto", "--focus", help="auto, none, every or map."),
+    skip_empty: bool = typer.Option(False, "--skip-empty", help="Do not keep empty-glass tiles."),
+    config_dir: Optional[Path] = typer.Option(None, "--config-dir", help="Profiles folder (calibration)."),
+    sim_truth_profile: bool = typer.Option(False, "--sim-truth-profile",
+                                           help="Virtual microscope only: use the simulator's true A and µm/step "
+                                                "when no calibration exists."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Tile scan on the virtual microscope through the scan job (progress bar; resumes an interrupted scan)."""
+    from retroscope.acquisition.scan import scan_params_for_cli
+
+    cfg = _sim_config(sim_config)
+    inst, _ = _sim_at(cfg, objective, x_um, y_um, None)
+    try:
+        params = scan_params_for_cli(inst, out=out, rows=rows, cols=cols, overlap=overlap, order=order,
+                                     objective=objective, centre=(x_um, y_um), focus=focus, skip_empty=skip_empty,
+                                     config_dir=config_dir, sim_truth=sim_truth_profile)
+    except ValueError as exc:
+        fail(str(exc))
+    result = _run_job_with_bar(inst, "scan", params, f"scan {rows}×{cols}")
+    typer.echo(json.dumps(result, default=str))
+
+
+@app.command("stitch")
+def stitch_cmd(
+    folder: Path = typer.Argument(..., help="A scan folder written by 'retroscope scan'."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Mosaic OME-TIFF (default FOLDER/mosaic.ome.tif)."),
+    compression: str = typer.Option("zlib", "--compression", help="zlib (lossless), jpeg or none."),
+    grid: bool = typer.Option(False, "--grid", help="Grid mosaic from the stage positions, no registration."),
+    flat: bool = typer.Option(True, "--flat/--no-flat", help="Flat-field correction estimated from the tiles."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Stitch a scan folder: register, align globally, blend, write a pyramidal OME-TIFF and tile configs."""
+    from retroscope.acquisition.scan import ScanError, stitch_scan_folder
+
+    with _progress() as bar:
+        task = bar.add_task("stitching", total=100)
+        try:
+            result = stitch_scan_folder(folder, out=out, compression=compression, grid=grid, flat=flat,
+                                        progress=lambda f, m: bar.update(task, completed=round(f * 100),
+                                                                         description=m))
+        except (ScanError, ValueError, OSError) as exc:
+            fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(result, default=str))
+    else:
+        typer.echo(f"mosaic {result['mosaic']} ({result['width']}×{result['height']} px), "
+                   f"{result['tiles']} tiles, unregistered {result['unregistered']}")
+
+
+@bench_app.command("stitch")
+def bench_stitch_cmd(
+    rows: int = typer.Option(8, "--rows", min=2, max=50),
+    cols: int = typer.Option(8, "--cols", min=2, max=50),
+    overlap: float = typer.Option(15.0, "--overlap", min=1, max=90),
+    peers: bool = typer.Option(True, "--peers/--no-peers", help="Run openflexure-stitching and m2stitch too."),
+    work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scans (default: a temp folder)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Scan, stitch and compare with the truth on the reference virtual microscope at 10x (3 variants)."""
+    from retroscope.bench.stitch import run_bench
+
+    with _progress() as bar:
+        task = bar.add_task("bench stitch", total=100)
+        result = run_bench(rows, cols, overlap, work=work, peers=peers,
+                           progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+    typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
+
+
 if __name__ == "__main__":
     app()
