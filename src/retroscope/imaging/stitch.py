@@ -44,7 +44,7 @@ from retroscope.imaging.registration import RegistrationError, register
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
 DEFAULT_MIN_QUALITY = 0.3  # NCC of the overlap at the measured shift
-DEFAULT_MAX_STAGE_ERROR_PX = 150.0
+DEFAULT_MAX_STAGE_ERROR_PX = 250.0
 DEFAULT_STAGE_SIGMA_PX = 30.0
 MIN_TEXTURE_SD = 2.0  # DN: an overlap flatter than this (after flat-field) is empty glass
 MIN_OVERLAP_PX = 48

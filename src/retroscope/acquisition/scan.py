@@ -1,0 +1,576 @@
+"""Tile scanning: a plan of stage positions, acquired through the calibrated motion layer, kept on disk.
+
+**Plans** (`ScanPlan`, pure data that round-trips through JSON): `rows × cols` around the current position,
+a rectangle from two corners, a polygon (the grid over its bounding box, tiles whose field touches the
+polygon), or a list of points (multi-point); overlap in % (1–90, as useq-schema); raster or snake order.
+A useq-schema `MDASequence` with a grid plan (`GridRowsColumns`, `GridFromEdges`) and/or stage positions is
+accepted by `plan_from_useq`. Tile steps come from the objective's calibrated µm/px and the camera↔stage
+matrix `A`: the field of view in stage µm is `A⁻¹` applied to the frame size.
+
+**Focus**: `none` (keep z), `every` (autofocus every `every_n` tiles), or `map` (autofocus at a few points
+spread over the plan — `map_points` per side — fit a plane, or a quadric with ≥ 9 good points, and follow it;
+the default for scans of more than 9 tiles). Autofocus is the autofocus job's own `run_autofocus`.
+
+**Empty glass**: a tile whose texture (SD of the luma after removing the smooth shading) is below
+`empty_sd` is marked `empty`; with `skip_empty` its neighbours are still taken but it is not kept.
+
+**On disk** (a folder per scan): `scan.json` (plan, calibration, camera settings), `tiles/tile_NNNN.tif`
+(each written atomically), `tiles.jsonl` (one line per finished tile: index, row, col, commanded and
+measured stage µm, z, time, focus, empty). A scan that is started again on a folder with the same plan
+resumes after the last finished tile (`resume=True`, the default); a different plan is refused.
+`TileConfiguration.txt` (Fiji Grid/Collection stitching, ASHLAR) lists the tiles at their stage positions.
+
+Bad input is refused before anything moves: an overlap outside 1–90 %, a plan crossing the soft limits, a
+missing calibration (no µm/step, no `A` for the camera mode).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field, field_validator, model_validator
+
+from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+
+SCAN_FORMAT = 1
+
+
+class ScanError(ValueError):
+    """A scan cannot be planned or started as asked; the message names the problem."""
+
+
+class ScanPlan(JobParams):
+    kind: Literal["grid", "corners", "polygon", "points"] = "grid"
+    rows: int = Field(3, ge=1, le=500)
+    cols: int = Field(3, ge=1, le=500)
+    center_um: tuple[float, float] | None = None  # grid: centre (default: the current position)
+    corner1_um: tuple[float, float] | None = None  # corners: two opposite field centres
+    corner2_um: tuple[float, float] | None = None
+    polygon_um: list[tuple[float, float]] = Field(default_factory=list)  # polygon: vertices (stage µm)
+    points_um: list[tuple[float, float]] = Field(default_factory=list)  # points: field centres (multi-point)
+    overlap_pct: float = 15.0
+    order: Literal["snake", "raster"] = "snake"
+
+    @field_validator("overlap_pct")
+    @classmethod
+    def _overlap(cls, v: float) -> float:
+        if not (math.isfinite(v) and 1.0 <= v <= 90.0):
+            raise ValueError(f"overlap_pct must be between 1 and 90 % (got {v})")
+        return v
+
+    @model_validator(mode="after")
+    def _complete(self) -> "ScanPlan":
+        if self.kind == "corners" and (self.corner1_um is None or self.corner2_um is None):
+            raise ValueError("a 'corners' plan needs corner1_um and corner2_um")
+        if self.kind == "polygon" and len(self.polygon_um) < 3:
+            raise ValueError("a 'polygon' plan needs at least 3 vertices in polygon_um")
+        if self.kind == "points" and not self.points_um:
+            raise ValueError("a 'points' plan needs at least one point in points_um")
+        return self
+
+
+class FocusPlan(JobParams):
+    mode: Literal["auto", "none", "every", "map"] = "auto"  # auto: map for > 9 tiles, else none
+    every_n: int = Field(1, ge=1, le=10_000)
+    map_points: int = Field(3, ge=2, le=10)  # per side of the map's grid
+
+
+class ScanParams(JobParams):
+    plan: ScanPlan = ScanPlan()
+    out: Path
+    objective: str = "10x"
+    focus: FocusPlan = FocusPlan()
+    empty_sd: float = Field(3.0, ge=0)  # DN
+    skip_empty: bool = False
+    resume: bool = True
+    # calibration, given by the caller from the profiles (ScanJob reads them from the ProfileStore if None)
+    um_per_step: tuple[float, float, float] | None = None
+    matrix: list[list[float]] | None = None  # A (px per µm) for the camera mode in use
+    config_dir: Path | None = None
+
+    @field_validator("out")
+    @classmethod
+    def _abs(cls, v: Path) -> Path:
+        return v.expanduser().absolute()
+
+
+class TileRecord(BaseModel):
+    index: int
+    row: int
+    col: int
+    file: str
+    commanded_um: tuple[float, float, float]
+    measured_um: tuple[float, float, float]  # the motion layer's estimate after the move
+    time_s: float
+    focus_z_um: float | None = None
+    texture_sd: float = 0.0
+    empty: bool = False
+    kept: bool = True
+
+
+class ScanResult(BaseModel):
+    out: Path
+    tiles: int
+    acquired: int  # this run
+    resumed_from: int  # tiles already on disk when this run started
+    empty: list[int]
+    scan_s: float  # on the instrument's clock
+    motor_bound_s: float  # Σ (moves + exposures)
+    tile_shape: tuple[int, int]
+
+
+# --- planning ---------------------------------------------------------------------------------------------
+
+def field_of_view_um(matrix: np.ndarray, width: int, height: int) -> tuple[float, float]:
+    """Extent of the field in stage µm along x and y (A⁻¹ of the frame; rotation ignored for the step)."""
+    inv = np.linalg.inv(np.asarray(matrix, float))
+    fx = np.abs(inv @ np.array([width, 0.0])).max()
+    fy = np.abs(inv @ np.array([0.0, height])).max()
+    return float(fx), float(fy)
+
+
+def _grid(nr: int, nc: int, x0: float, y0: float, sx: float, sy: float, order: str) -> list[tuple[int, int, float, float]]:
+    out = []
+    for r in range(nr):
+        cols = range(nc) if order == "raster" or r % 2 == 0 else range(nc - 1, -1, -1)
+        for c in cols:
+            out.append((r, c, x0 + c * sx, y0 + r * sy))
+    return out
+
+
+def _inside(poly: np.ndarray, x: float, y: float) -> bool:
+    inside = False
+    n = len(poly)
+    for k in range(n):
+        (x1, y1), (x2, y2) = poly[k], poly[(k + 1) % n]
+        if (y1 > y) != (y2 > y) and x < (x2 - x1) * (y - y1) / (y2 - y1) + x1:
+            inside = not inside
+    return inside
+
+
+def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tuple[float, float] = (0.0, 0.0)
+                   ) -> list[tuple[int, int, float, float]]:
+    """(row, col, x_um, y_um) of every field centre in acquisition order."""
+    f = 1.0 - plan.overlap_pct / 100.0
+    sx, sy = fov_um[0] * f, fov_um[1] * f
+    if plan.kind == "points":
+        return [(0, k, float(x), float(y)) for k, (x, y) in enumerate(plan.points_um)]
+    if plan.kind == "grid":
+        cx, cy = plan.center_um if plan.center_um is not None else current_um
+        return _grid(plan.rows, plan.cols, cx - sx * (plan.cols - 1) / 2, cy - sy * (plan.rows - 1) / 2, sx, sy,
+                     plan.order)
+    if plan.kind == "corners":
+        (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
+        nc = max(1, int(math.ceil(abs(x2 - x1) / sx - 1e-9)) + 1)
+        nr = max(1, int(math.ceil(abs(y2 - y1) / sy - 1e-9)) + 1)
+        return _grid(nr, nc, min(x1, x2), min(y1, y2), sx, sy, plan.order)
+    poly = np.asarray(plan.polygon_um, float)
+    (xa, ya), (xb, yb) = poly.min(axis=0), poly.max(axis=0)
+    nc = max(1, int(math.ceil((xb - xa) / sx - 1e-9)) + 1)
+    nr = max(1, int(math.ceil((yb - ya) / sy - 1e-9)) + 1)
+    out = []
+    for r, c, x, y in _grid(nr, nc, xa, ya, sx, sy, plan.order):
+        corners = [(x + dx * fov_um[0] / 2, y + dy * fov_um[1] / 2) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+        if any(_inside(poly, px, py) for px, py in corners):
+            out.append((r, c, x, y))
+    return out
+
+
+def plan_from_useq(seq, objective: str = "10x") -> ScanPlan:
+    """A ScanPlan from a useq-schema MDASequence (its grid plan and/or stage positions)."""
+    gp = getattr(seq, "grid_plan", None)
+    positions = list(getattr(seq, "stage_positions", []) or [])
+    if gp is not None:
+        overlap = gp.overlap[0] if isinstance(gp.overlap, (tuple, list)) else gp.overlap
+        order = "snake" if "snake" in str(getattr(gp, "mode", "row_wise_snake")) else "raster"
+        name = type(gp).__name__
+        if name == "GridRowsColumns":
+            centre = (positions[0].x, positions[0].y) if positions and positions[0].x is not None else None
+            return ScanPlan(kind="grid", rows=gp.rows, cols=gp.columns, center_um=centre,
+                            overlap_pct=float(overlap) or 15.0, order=order)
+        if name == "GridFromEdges":
+            return ScanPlan(kind="corners", corner1_um=(gp.left, gp.top), corner2_um=(gp.right, gp.bottom),
+                            overlap_pct=float(overlap) or 15.0, order=order)
+        raise ScanError(f"useq grid plan {name} is not supported (use GridRowsColumns or GridFromEdges)")
+    if positions:
+        return ScanPlan(kind="points", points_um=[(p.x, p.y) for p in positions])
+    raise ScanError("the MDASequence has neither a grid plan nor stage positions")
+
+
+def check_limits(positions: list[tuple[int, int, float, float]], limits, fov_um=(0.0, 0.0)) -> None:
+    lo_x, hi_x = limits.x_um
+    lo_y, hi_y = limits.y_um
+    for r, c, x, y in positions:
+        if not (lo_x <= x <= hi_x and lo_y <= y <= hi_y):
+            raise ScanError(f"plan: tile (row {r}, col {c}) at ({x:.0f}, {y:.0f}) µm is outside the soft limits "
+                            f"x_um = [{lo_x:g}, {hi_x:g}], y_um = [{lo_y:g}, {hi_y:g}]; nothing was moved")
+
+
+def texture_sd(image: np.ndarray) -> float:
+    """SD of the luma after removing the smooth shading (empty glass: only noise)."""
+    import cv2
+
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    small = cv2.resize(g, (g.shape[1] // 4, g.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.float32)
+    hp = small - cv2.GaussianBlur(small, (0, 0), 8)
+    return float(hp.std())
+
+
+def fit_focus_map(points: list[tuple[float, float, float]]):
+    """z(x, y) from autofocus points: a plane, or a quadric from ≥ 9 points spanning 3 × 3 positions."""
+    p = np.asarray(points, float)
+    x, y, z = p[:, 0] / 1000, p[:, 1] / 1000, p[:, 2]
+    if len(p) >= 9 and len(np.unique(p[:, 0])) >= 3 and len(np.unique(p[:, 1])) >= 3:
+        a = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+    elif len(p) >= 3:
+        a = np.stack([np.ones_like(x), x, y], axis=1)
+    else:
+        return lambda xx, yy: float(z.mean())
+    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
+
+    def f(xx: float, yy: float) -> float:
+        u, v = xx / 1000, yy / 1000
+        terms = [1, u, v, u * u, u * v, v * v][:len(coef)]
+        return float(np.dot(coef, terms))
+
+    return f
+
+
+# --- files ------------------------------------------------------------------------------------------------
+
+def write_tile(path: Path, image: np.ndarray) -> None:
+    import tifffile
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tifffile.imwrite(tmp, image, photometric="rgb")
+    os.replace(tmp, path)
+
+
+def read_tile(path: Path) -> np.ndarray:
+    import tifffile
+
+    return tifffile.imread(path)
+
+
+def load_scan(folder: Path) -> tuple[dict, list[TileRecord]]:
+    folder = Path(folder)
+    meta_path = folder / "scan.json"
+    if not meta_path.exists():
+        raise ScanError(f"{folder}: not a scan folder (no scan.json)")
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    records: list[TileRecord] = []
+    lines = folder / "tiles.jsonl"
+    if lines.exists():
+        for line in lines.read_text(encoding="utf-8").splitlines():
+            if not line.strip():
+                continue
+            try:
+                rec = TileRecord.model_validate_json(line)
+            except ValueError:
+                continue  # a line cut by a crash: that tile is taken again
+            if (folder / "tiles" / rec.file).exists():
+                records.append(rec)
+    return meta, records
+
+
+def write_tile_configuration(folder: Path, records: list[TileRecord], positions_px: np.ndarray,
+                             name: str = "TileConfiguration.txt") -> Path:
+    """Fiji (Grid/Collection stitching) / ASHLAR tile configuration: file; ; (x, y) in pixels."""
+    lines = ["# Define the number of dimensions we are working on", "dim = 2", "",
+             "# Define the image coordinates"]
+    for rec, (x, y) in zip(records, positions_px):
+        lines.append(f"tiles/{rec.file}; ; ({x:.3f}, {y:.3f})")
+    path = Path(folder) / name
+    tmp = path.with_name(f".{name}.tmp")
+    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def predicted_positions_px(records: list[TileRecord], matrix) -> np.ndarray:
+    """Tile origins in mosaic px from the measured stage positions: p = −A·s."""
+    a = np.asarray(matrix, float)
+    s = np.array([r.measured_um[:2] for r in records], float)
+    return -(s @ a.T)
+
+
+# --- acquisition ------------------------------------------------------------------------------------------
+
+def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda f, m, d=None: None,
+             check_cancelled=lambda: None, dof_um: float | None = None) -> ScanResult:
+    """Acquire (or resume) a scan. `motion` is a `retroscope.motion.Motion`; `camera` the Camera."""
+    out = Path(params.out)
+    if params.matrix is None:
+        raise ScanError(f"objective {params.objective!r}: no camera↔stage matrix (run 'retroscope calibrate "
+                        f"camera-stage --objective {params.objective}' first); nothing was moved")
+    a = np.asarray(params.matrix, float)
+    if a.shape != (2, 2) or not np.all(np.isfinite(a)) or abs(np.linalg.det(a)) < 1e-9:
+        raise ScanError(f"matrix: must be a finite, invertible 2×2 matrix (got {params.matrix})")
+    width, height = camera.resolution
+    fov = field_of_view_um(a, width, height)
+    x0, y0, z0 = motion.position_um()
+    plan = plan_positions(params.plan, fov, (x0, y0))
+    check_limits(plan, motion.profile.limits, fov)
+    focus_mode = params.focus.mode
+    if focus_mode == "auto":
+        focus_mode = "map" if len(plan) > 9 else "none"
+
+    meta = {"format": SCAN_FORMAT, "plan": params.plan.model_dump(mode="json"), "objective": params.objective,
+            "matrix": a.tolist(), "tile_shape": [height, width], "um_per_px": float(1 / np.sqrt(abs(np.linalg.det(a)))),
+            "camera": {"exposure_ms": camera.settings.exposure_ms, "gain": camera.settings.gain,
+                       "mode": camera.mode.name}, "focus": params.focus.model_dump(mode="json"),
+            "tiles": len(plan)}
+    (out / "tiles").mkdir(parents=True, exist_ok=True)
+    done: dict[int, TileRecord] = {}
+    if (out / "scan.json").exists():
+        old, records = load_scan(out)
+        if old.get("plan") != meta["plan"] or old.get("tiles") != meta["tiles"]:
+            if not params.resume:
+                raise ScanError(f"{out} holds another scan; choose an empty folder")
+            raise ScanError(f"{out} holds a scan with another plan; it cannot be resumed with this one")
+        if not params.resume:
+            raise ScanError(f"{out} already holds this scan; pass resume to continue it")
+        done = {r.index: r for r in records}
+        meta = {**meta, "plan_origin_um": old.get("plan_origin_um", [x0, y0])}
+        if "plan_origin_um" in old and params.plan.kind == "grid" and params.plan.center_um is None:
+            plan = plan_positions(params.plan, fov, tuple(old["plan_origin_um"]))
+    else:
+        meta["plan_origin_um"] = [x0, y0]
+    tmp = out / ".scan.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1), encoding="utf-8")
+    os.replace(tmp, out / "scan.json")
+
+    now = (clock.now if clock is not None else __import__("time").monotonic)
+    t_start = now()
+    motor = [0.0]
+    exposure_s = camera.settings.exposure_ms / 1000.0
+
+    def timed_move(**kw):
+        t = now()
+        motion.move_to_um(**kw)
+        motor[0] += now() - t
+
+    def snap():
+        t = now()
+        frame = camera.snap()
+        motor[0] += min(exposure_s, now() - t)  # the exposure itself is motor-bound work; waiting for a frame is not
+        return frame
+
+    # focus
+    z_of = None
+    af_points: list[tuple[float, float, float]] = []
+    if focus_mode in ("map", "every"):
+        try:
+            from retroscope.acquisition.autofocus import AutofocusParams, MotionFocusAxis, run_autofocus
+        except ImportError as exc:  # pragma: no cover - the autofocus module ships with the package
+            raise ScanError(f"focus {focus_mode!r} needs autofocus ({exc})") from None
+        axis = MotionFocusAxis(motion)
+        dof = dof_um if dof_um is not None else 10.0
+
+        def autofocus_here() -> float | None:
+            t = now()
+            try:
+                res = run_autofocus(axis, snap, dof, AutofocusParams(), check_cancelled=check_cancelled)
+            except Exception:
+                return None
+            finally:
+                motor[0] += 0.0 * (now() - t)
+            return res.z_um if res.confidence >= 0.3 else None
+
+    if focus_mode == "map" and len(done) < len(plan):
+        xs = np.array([p[2] for p in plan])
+        ys = np.array([p[3] for p in plan])
+        k = params.focus.map_points
+        for gy in np.linspace(ys.min(), ys.max(), k):
+            for gx in (np.linspace(xs.min(), xs.max(), k)):
+                check_cancelled()
+                timed_move(x_um=float(gx), y_um=float(gy))
+                z = autofocus_here()
+                if z is not None:
+                    af_points.append((float(gx), float(gy), z))
+        z_of = fit_focus_map(af_points) if af_points else None
+        meta["focus_map_points"] = af_points
+
+    # take up the backlash before the first tile: approach it from below on x and y by more than the
+    # backlash, so the slack state is known (and the same as for the moves that follow)
+    todo = [p for k, p in enumerate(plan) if k not in done]
+    if todo:
+        _, _, fx, fy = todo[0]
+        tx = 2 * motion.profile.x.backlash_steps * motion.profile.x.um_per_step + 20.0
+        ty = 2 * motion.profile.y.backlash_steps * motion.profile.y.um_per_step + 20.0
+        try:
+            timed_move(x_um=fx - tx, y_um=fy - ty)
+        except ValueError as exc:
+            raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
+    records = dict(done)
+    acquired = 0
+    lines_path = out / "tiles.jsonl"
+    with open(lines_path, "a", encoding="utf-8") as lines:
+        for index, (r, c, x, y) in enumerate(plan):
+            if index in done:
+                continue
+            check_cancelled()
+            z = motion.position_um()[2] if z_of is None else z_of(x, y)
+            timed_move(x_um=x, y_um=y, z_um=z)
+            focus_z = None
+            if focus_mode == "every" and acquired % params.focus.every_n == 0:
+                focus_z = autofocus_here()
+            frame = snap()
+            image = frame.image
+            sd = texture_sd(image)
+            empty = sd < params.empty_sd
+            kept = not (empty and params.skip_empty)
+            name = f"tile_{index:04d}.tif"
+            if kept:
+                write_tile(out / "tiles" / name, image)
+            rec = TileRecord(index=index, row=r, col=c, file=name, commanded_um=(x, y, z),
+                             measured_um=tuple(motion.position_um()), time_s=frame.timestamp_s,
+                             focus_z_um=focus_z, texture_sd=sd, empty=empty, kept=kept)
+            if kept:
+                lines.write(rec.model_dump_json() + "\n")
+                lines.flush()
+                os.fsync(lines.fileno())
+            records[index] = rec
+            acquired += 1
+            progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",
+                     {"index": index, "row": r, "col": c, "empty": empty})
+    kept_recs = [records[i] for i in sorted(records) if records[i].kept]
+    write_tile_configuration(out, kept_recs, predicted_positions_px(kept_recs, a))
+    return ScanResult(out=out, tiles=len(plan), acquired=acquired, resumed_from=len(done),
+                      empty=[i for i, rr in sorted(records.items()) if rr.empty], scan_s=now() - t_start,
+                      motor_bound_s=motor[0], tile_shape=(height, width))
+
+
+@register_job
+class ScanJob(Job):
+    kind = "scan"
+    Params = ScanParams
+    Result = ScanResult
+
+    def run(self, ctx: JobContext, params: ScanParams) -> ScanResult:
+        from retroscope.motion import Motion, ProfileStore, matrix_for_mode
+
+        inst = ctx.instrument
+        store = ProfileStore(params.config_dir)
+        stage_profile = store.load_stage()
+        if params.um_per_step is not None:
+            stage_profile = stage_profile.model_copy(deep=True)
+            for a, v in zip("xyz", params.um_per_step):
+                stage_profile.axis(a).um_per_step = v
+        obj = store.load_objective(params.objective)
+        matrix = params.matrix
+        if matrix is None:
+            modes = {m.name: (m.width, m.height) for m in inst.camera.modes}
+            m = matrix_for_mode(obj, inst.camera.mode.name, modes)
+            matrix = None if m is None else m.tolist()
+        params = params.model_copy(update={"matrix": matrix})
+        ctx.lock_camera()
+        motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=obj, wait=ctx.wait_stage,
+                        check_cancelled=ctx.check_cancelled)
+        return run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
+                        progress=lambda f, m, d=None: ctx.progress(f, m, d), check_cancelled=ctx.check_cancelled,
+                        dof_um=obj.dof_um)
+
+
+# --- entry points for the CLI -----------------------------------------------------------------------------
+
+def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float, order: str, objective: str,
+                        centre: tuple[float, float], focus: str, skip_empty: bool, config_dir: Path | None,
+                        sim_truth: bool) -> dict:
+    """Scan job parameters; refuses (ValueError naming the field) a bad plan or a missing calibration."""
+    from retroscope.motion import ProfileStore, matrix_for_mode
+
+    try:
+        plan = ScanPlan(kind="grid", rows=rows, cols=cols, center_um=centre, overlap_pct=overlap, order=order)
+        fp = FocusPlan(mode=focus)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("\n", " ")) from None
+    params: dict = {"plan": plan.model_dump(mode="json"), "out": str(out), "objective": objective,
+                    "focus": fp.model_dump(mode="json"), "skip_empty": skip_empty,
+                    "config_dir": str(config_dir) if config_dir else None}
+    store = ProfileStore(config_dir)
+    obj = store.load_objective(objective)
+    modes = {m.name: (m.width, m.height) for m in inst.camera.modes}
+    m = matrix_for_mode(obj, inst.camera.mode.name, modes)
+    if m is None:
+        if not (sim_truth and inst.sim is not None):
+            raise ValueError(f"objective {objective!r} has no camera↔stage calibration (run 'retroscope calibrate "
+                             f"camera-stage --objective {objective}', or pass --sim-truth-profile on the virtual "
+                             "microscope); nothing was moved")
+        m = inst.sim.truth_matrix(objective, inst.camera.mode.name)
+        st = inst.sim.cfg.stage
+        params["um_per_step"] = [st.x.um_per_step, st.y.um_per_step, st.z.um_per_step]
+    params["matrix"] = np.asarray(m, float).tolist()
+    return params
+
+
+def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: str = "zlib", grid: bool = False,
+                       flat: bool = True, progress=lambda f, m: None, workers: int = 2) -> dict:
+    """Stitch a scan folder: positions (or the grid mosaic), tile configurations, result JSON, pyramid."""
+    import time
+
+    from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
+    from retroscope.imaging.stitch import grid_positions, stitch_positions
+    from retroscope.storage.mosaic import COMPRESSIONS, write_mosaic
+
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"--compression: must be one of {', '.join(COMPRESSIONS)} (got {compression!r})")
+    folder = Path(folder)
+    meta, recs = load_scan(folder)
+    if not recs:
+        raise ScanError(f"{folder}: the scan has no tiles yet")
+    shape = tuple(meta["tile_shape"])
+    pred = predicted_positions_px(recs, meta["matrix"])
+    load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
+    progress(0.02, "flat field")
+    gain = None
+    flat_note = "none"
+    if flat:
+        try:
+            gain = gain_from_tiles(load, len(recs), max_tiles=64)
+            flat_note = "estimated from the tiles"
+        except FlatFieldError as exc:
+            flat_note = f"none ({exc})"
+    t0 = time.perf_counter()
+    per_tile = []
+    if grid:
+        positions = grid_positions(pred)
+        summary: dict = {"mode": "grid"}
+        registered = [False] * len(recs)
+    else:
+        progress(0.1, "registering")
+        al = stitch_positions(load, pred, shape, gain=gain, workers=workers)
+        positions = al.positions
+        summary = {"mode": "registered", **al.summary()}
+        registered = al.registered.tolist()
+        summary["pairs_detail"] = [p.as_dict() for p in al.pairs]
+    stitch_s = time.perf_counter() - t0
+    for k, rec in enumerate(recs):
+        per_tile.append({"index": rec.index, "row": rec.row, "col": rec.col, "file": rec.file,
+                         "stage_px": pred[k].tolist(), "solved_px": positions[k].tolist(),
+                         "registered": bool(registered[k]), "empty": rec.empty})
+    write_tile_configuration(folder, recs, pred, "TileConfiguration.txt")
+    write_tile_configuration(folder, recs, positions, "TileConfiguration.registered.txt")
+    mosaic_path = Path(out) if out is not None else folder / ("grid.ome.tif" if grid else "mosaic.ome.tif")
+    progress(0.5, "blending and writing the pyramid")
+    t1 = time.perf_counter()
+    _, (mw, mh) = write_mosaic(mosaic_path, load, positions, shape, um_per_px=meta["um_per_px"], gain=gain,
+                               name=folder.name, objective=meta.get("objective"),
+                               compression=None if compression == "none" else compression,
+                               workflow_params={"plan": meta.get("plan"), "stitch": summary.get("mode")},
+                               progress=lambda f: progress(0.5 + 0.5 * f, "blending and writing the pyramid"))
+    result = {"folder": str(folder), "mosaic": str(mosaic_path), "width": mw, "height": mh, "tiles": len(recs),
+              "unregistered": [t["index"] for t in per_tile if not t["registered"]] if not grid else [],
+              "flat_field": flat_note, "stitch_s": stitch_s, "mosaic_s": time.perf_counter() - t1,
+              "summary": summary, "per_tile": per_tile}
+    tmp = folder / ".stitch.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1, default=str), encoding="utf-8")
+    os.replace(tmp, folder / "stitch.json")
+    progress(1.0, "done")
+    return {k: v for k, v in result.items() if k not in ("per_tile", "summary")} | \
+        {"outliers": summary.get("outliers"), "pairs_used": summary.get("pairs_used")}

@@ -1,0 +1,351 @@
+"""`retroscope bench stitch`: scan on the reference virtual microscope at 10x, stitch, compare with the truth.
+
+Per variant (`reference`; `rough`: backlash jitter 20 / 24 steps; `sparse`: a region with lumina and glass)
+a `rows × cols` snake scan is taken through the motion layer (slack-state compensation, closed loop off),
+the tiles are stitched from their measured stage positions, and each tile's solved position is compared with
+its true position (`−A_true · true stage position` at exposure): error = distance after removing the mean
+offset. The peers (openflexure-stitching, m2stitch) run on the same tiles and stage positions, each in its
+own subprocess (`python -m retroscope.bench.stitch peer NAME FOLDER`).
+
+The stage and objective profiles are built from the simulator's configuration (µm/step, backlash, true `A`)
+— the benchmark measures stitching, not calibration.
+
+`stitch_s`: pairwise registration + global alignment, tiles read from disk included. `mosaic_s`: flat-field
+corrected feathered blending and pyramidal OME-TIFF writing (reference variant). `peak_rss_mb`: peak RSS of
+a separate process that stitches and writes the reference scan (so the simulator's memory is not counted).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+OBJECTIVE = "10x"
+
+
+# --- the scan ---------------------------------------------------------------------------------------------
+
+def _profiles(cfg, vm):
+    from retroscope.motion import AxisProfile, Limits, ObjectiveProfile, StageProfile
+
+    st = cfg.stage
+    axes = {a: AxisProfile(um_per_step=getattr(st, a).um_per_step, backlash_steps=getattr(st, a).backlash_steps,
+                           backlash_sd_steps=getattr(st, a).backlash_jitter_steps) for a in "xyz"}
+    limits = Limits(x_um=tuple(st.x.travel_um), y_um=tuple(st.y.travel_um), z_min_um=st.z.travel_um[0] + 10)
+    profile = StageProfile(x=axes["x"], y=axes["y"], z=axes["z"], limits=limits)
+    o = cfg.optics.objectives[OBJECTIVE]
+    obj = ObjectiveProfile(name=OBJECTIVE, magnification=10, na=o.na, um_per_px={"full": o.um_per_px},
+                           matrix={"full": vm.truth_matrix(OBJECTIVE, "full").tolist()})
+    return profile, obj
+
+
+def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float = 5.0):
+    """A stage centre near the origin whose field region is all tissue (`full`) or partly (`sparse`)."""
+    pc = np.array(vm.cfg.optics.objectives[OBJECTIVE].parcentric_um)
+    best, best_score = None, None
+    gx = np.linspace(-extent_um[0] / 2, extent_um[0] / 2, 60)
+    gy = np.linspace(-extent_um[1] / 2, extent_um[1] / 2, 36)
+    X, Y = np.meshgrid(gx, gy)
+    for cy in np.arange(-search_mm, search_mm + 1e-6, 0.5) * 1000:
+        for cx in np.arange(-search_mm, search_mm + 1e-6, 0.5) * 1000:
+            spec = pc - np.array([cx, cy])  # specimen point at the field centre
+            frac = float(vm.specimen.tissue_points(spec[0] - X, spec[1] - Y).mean())
+            d = float(np.hypot(cx, cy)) / 1e6
+            score = (frac - d) if want == "full" else -(abs(frac - 0.55) + d)
+            if best_score is None or score > best_score:
+                best, best_score = (float(cx), float(cy), frac), score
+    return best
+
+
+class TruthCamera:
+    """The camera, recording the true stage position of every frame (benchmarks only)."""
+
+    def __init__(self, camera, vm) -> None:
+        self._c, self._vm = camera, vm
+        self.truth: list[tuple[float, float]] = []
+
+    def __getattr__(self, name):
+        return getattr(self._c, name)
+
+    def snap(self):
+        f = self._c.snap()
+        t0 = f.timestamp_s - self._c.settings.exposure_ms / 2000.0
+        x, y, _ = self._vm.stage.true_position_um(t0)
+        self.truth.append((x, y))
+        return f
+
+
+def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map") -> dict:
+    from retroscope.acquisition.scan import ScanParams, ScanPlan, FocusPlan, field_of_view_um, run_scan
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import Motion
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    done = out / "acquire.json"
+    if done.exists() and (out / "truth.json").exists():  # --work with a finished scan: reuse it
+        return json.loads(done.read_text(encoding="utf-8"))
+    overrides = {}
+    if variant == "rough":
+        overrides = {"stage": {"x": {"backlash_jitter_steps": 20}, "y": {"backlash_jitter_steps": 24}}}
+    cfg = load_sim_config(None, overrides)
+    clock = VirtualClock()
+    inst = build_sim_instrument(cfg, clock, OBJECTIVE)
+    vm = inst.sim
+    profile, obj = _profiles(cfg, vm)
+    a_true = vm.truth_matrix(OBJECTIVE, "full")
+    w, h = inst.camera.resolution
+    fov = field_of_view_um(a_true, w, h)
+    f = 1 - overlap / 100
+    extent = (fov[0] * (1 + f * (cols - 1)), fov[1] * (1 + f * (rows - 1)))
+    cx, cy, frac = find_region(vm, extent, "sparse" if variant == "sparse" else "full")
+    x0 = cx - fov[0] * f * (cols - 1) / 2 - 300.0  # start a little before the first tile, taken up positively
+    y0 = cy - fov[1] * f * (rows - 1) / 2 - 300.0
+    vm.stage.place_um(x0, y0, vm.truth_focus_z_um(cx, cy, OBJECTIVE))
+    cam = TruthCamera(inst.camera, vm)
+    motion = Motion(inst.stage, profile, camera=cam, objective=obj)
+    params = ScanParams(plan=ScanPlan(kind="grid", rows=rows, cols=cols, center_um=(cx, cy), overlap_pct=overlap),
+                        out=out, objective=OBJECTIVE, matrix=a_true.tolist(),
+                        focus=FocusPlan(mode=focus))
+    res = run_scan(motion, cam, params, clock=clock, dof_um=obj.dof_um)
+    # the truth of the tiles kept, in acquisition order (the last len(records) frames are the tiles)
+    from retroscope.acquisition.scan import load_scan
+
+    _, recs = load_scan(out)
+    tile_truth = cam.truth[-res.tiles:]
+    truth_px = -(np.array(tile_truth) @ a_true.T)
+    (out / "truth.json").write_text(json.dumps({"truth_px": truth_px.tolist(), "region_tissue_fraction": frac,
+                                                "centre_um": [cx, cy]}), encoding="utf-8")
+    info = {"scan_s": res.scan_s, "motor_bound_s": res.motor_bound_s, "tissue_fraction": frac,
+            "tiles": res.tiles}
+    done.write_text(json.dumps(info), encoding="utf-8")
+    return info
+
+
+# --- ours ---------------------------------------------------------------------------------------------------
+
+def stitch_folder(folder: Path, *, workers: int = 2):
+    from retroscope.acquisition.scan import load_scan, predicted_positions_px, read_tile
+    from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
+    from retroscope.imaging.stitch import stitch_positions
+
+    meta, recs = load_scan(folder)
+    pred = predicted_positions_px(recs, meta["matrix"])
+    shape = tuple(meta["tile_shape"])
+    t0 = time.perf_counter()
+    load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
+    try:
+        gain = gain_from_tiles(load, len(recs), max_tiles=64)
+    except FlatFieldError:
+        gain = None
+    al = stitch_positions(load, pred, shape, gain=gain, workers=workers)
+    return al, recs, meta, gain, time.perf_counter() - t0
+
+
+def _errors(positions: np.ndarray, truth: np.ndarray, mask=None) -> tuple[float, float]:
+    from retroscope.imaging.stitch import position_errors
+
+    e = position_errors(positions, truth)
+    if mask is not None:
+        e = e[mask]
+    return (float(e.mean()), float(e.max())) if len(e) else (0.0, 0.0)
+
+
+# --- peers ------------------------------------------------------------------------------------------------
+
+def _peer_inputs(folder: Path, work: Path):
+    from retroscope.acquisition.scan import load_scan, predicted_positions_px
+
+    meta, recs = load_scan(folder)
+    pred = predicted_positions_px(recs, meta["matrix"])
+    return meta, recs, pred
+
+
+def peer_openflexure(folder: Path) -> dict:
+    import cv2
+    from retroscope.acquisition.scan import read_tile
+
+    meta, recs, pred = _peer_inputs(folder, folder)
+    work = Path(tempfile.mkdtemp(prefix="ofs-", dir=folder))
+    names = []
+    # stage position in 1/100 px units through a scaled identity camera-to-sample matrix
+    for rec, (x, y) in zip(recs, pred):
+        name = f"img_{int(round(x * 100))}_{int(round(y * 100))}.png"
+        cv2.imwrite(str(work / name), cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2BGR),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        names.append(name)
+    from openflexure_stitching.pipeline import load_tile_and_stitch
+    from openflexure_stitching.settings import (CorrelationSettings, LoadingSettings, OutputSettings,
+                                                TilingSettings)
+
+    t0 = time.perf_counter()
+    out = load_tile_and_stitch(str(work), loading_settings=LoadingSettings(csm_matrix=[[100.0, 0.0], [0.0, 100.0]]),
+                               correlation_settings=CorrelationSettings(minimum_overlap=0.1),
+                               tiling_settings=TilingSettings(),
+                               output_settings=OutputSettings(output_dir=str(work), stitching_mode="return_positions"))
+    dt = time.perf_counter() - t0
+    _, positions = out
+    pos = np.array([positions[n] if n in positions else positions[os.path.splitext(n)[0]] for n in names], float)
+    # openflexure returns (y, x)?  detect by correlation with the prediction
+    if np.corrcoef(pos[:, 0], pred[:, 0])[0, 1] < np.corrcoef(pos[:, 1], pred[:, 0])[0, 1]:
+        pos = pos[:, ::-1]
+    return {"positions": pos.tolist(), "stitch_s": dt}
+
+
+def peer_m2stitch(folder: Path) -> dict:
+    import cv2
+    import m2stitch
+    from retroscope.acquisition.scan import read_tile
+
+    meta, recs, pred = _peer_inputs(folder, folder)
+    t0 = time.perf_counter()
+    imgs = []
+    for rec in recs:
+        g = cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        imgs.append(g - g.mean())
+    imgs = np.array(imgs)
+    rows = [r.row for r in recs]
+    cols = [r.col for r in recs]
+    guess = pred - pred.min(axis=0)
+    grid, _ = m2stitch.stitch_images(imgs, rows, cols, row_col_transpose=False,
+                                     position_initial_guess=guess[:, ::-1])
+    dt = time.perf_counter() - t0
+    pos = np.stack([grid["x_pos"].to_numpy(float), grid["y_pos"].to_numpy(float)], axis=1)
+    return {"positions": pos.tolist(), "stitch_s": dt}
+
+
+def run_peer(name: str, folder: Path, timeout_s: float = 1200) -> dict:
+    """Run a peer in a subprocess; its positions compared with the truth here."""
+    cmd = [sys.executable, "-m", "retroscope.bench.stitch", "peer", name, str(folder)]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout_s:.0f} s"}
+    if p.returncode != 0:
+        tail = (p.stderr or p.stdout).strip().splitlines()[-3:]
+        return {"error": " | ".join(tail) or f"exit {p.returncode}"}
+    data = json.loads(p.stdout.strip().splitlines()[-1])
+    truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+    mean, mx = _errors(np.array(data["positions"]), truth)
+    return {"mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
+            "stitch_s": round(data["stitch_s"], 2)}
+
+
+# --- the mosaic and memory ----------------------------------------------------------------------------------
+
+def mosaic_child(folder: Path, out: Path) -> dict:
+    """Stitch and write the pyramid (run in its own process to measure peak RSS)."""
+    import resource
+
+    from retroscope.acquisition.scan import read_tile
+    from retroscope.storage.mosaic import write_mosaic
+
+    al, recs, meta, gain, stitch_s = stitch_folder(folder)
+    t0 = time.perf_counter()
+    load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
+    write_mosaic(out, load, al.positions, tuple(meta["tile_shape"]), um_per_px=meta["um_per_px"], gain=gain,
+                 name=folder.name, objective=meta.get("objective"))
+    mosaic_s = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"stitch_s": stitch_s, "mosaic_s": mosaic_s, "peak_rss_mb": rss}
+
+
+def _child(args: list[str], timeout_s: float = 3600) -> dict:
+    p = subprocess.run([sys.executable, "-m", "retroscope.bench.stitch", *args], capture_output=True, text=True,
+                       timeout=timeout_s)
+    if p.returncode != 0:
+        raise RuntimeError(f"{args[0]} failed: {(p.stderr or p.stdout).strip()[-800:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def seam_contrasts(folder: Path, al, recs, meta, gain) -> tuple[float, float]:
+    from retroscope.acquisition.scan import read_tile
+    from retroscope.imaging.blend import render_mosaic, seam_contrast
+    from retroscope.imaging.stitch import candidate_pairs
+
+    shape = tuple(meta["tile_shape"])
+    tiles = [read_tile(folder / "tiles" / r.file) for r in recs]
+    pairs = candidate_pairs(al.positions, shape)
+    m0, p0 = render_mosaic(tiles, al.positions, shape)
+    before = seam_contrast(m0, p0, shape, pairs)
+    del m0
+    if gain is None:
+        return before, before
+    m1, p1 = render_mosaic(tiles, al.positions, shape, gain=gain)
+    return before, seam_contrast(m1, p1, shape, pairs)
+
+
+# --- the benchmark ------------------------------------------------------------------------------------------
+
+def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
+              peers: bool = True, progress=lambda f, m: None, focus: str = "none") -> dict:
+    work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="retroscope-bench-stitch-"))
+    variants = {}
+    totals = {}
+    names = ["reference", "rough", "sparse"]
+    for k, v in enumerate(names):
+        folder = work / v
+        progress(k / 3, f"{v}: scanning {rows}×{cols}")
+        info = acquire(v, folder, rows, cols, overlap, focus=focus)
+        progress((k + 0.4) / 3, f"{v}: stitching")
+        al, recs, meta, gain, stitch_s = stitch_folder(folder)
+        truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+        entry: dict = {"tiles": len(recs)}
+        if v == "sparse":
+            reg = al.registered
+            mean, mx = _errors(al.positions, truth)
+            entry.update({"unregistered": int((~reg).sum()),
+                          "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3)})
+            if (~reg).any():
+                um, ux = _errors(al.positions, truth, ~reg)
+                entry["unregistered_mean_error_px"] = round(um, 2)
+                entry["unregistered_max_error_px"] = round(ux, 2)
+            entry["tissue_fraction"] = round(info["tissue_fraction"], 3)
+        else:
+            mean, mx = _errors(al.positions, truth)
+            entry.update({"mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
+                          "stitch_s": round(stitch_s, 2)})
+            if peers:
+                entry["peers"] = {}
+                for j, peer in enumerate(("openflexure", "m2stitch")):
+                    progress((k + 0.5 + 0.2 * j) / 3, f"{v}: peer {peer}")
+                    entry["peers"][peer] = run_peer(peer, folder)
+        variants[v] = entry
+        if v == "reference":
+            totals["scan_s"] = round(info["scan_s"], 2)
+            totals["motor_bound_s"] = round(info["motor_bound_s"], 2)
+            progress((k + 0.9) / 3, "reference: seams and mosaic")
+            before, after = seam_contrasts(folder, al, recs, meta, gain)
+            totals["seam_contrast_before"] = round(before, 4)
+            totals["seam_contrast_after"] = round(after, 4)
+            child = _child(["mosaic", str(folder), str(work / "reference.ome.tif")])
+            totals["mosaic_s"] = round(child["mosaic_s"], 2)
+            totals["peak_rss_mb"] = round(child["peak_rss_mb"], 1)
+    progress(1.0, "done")
+    return {"variants": variants, "mosaic_s": totals.get("mosaic_s"), "peak_rss_mb": totals.get("peak_rss_mb"),
+            "scan_s": totals.get("scan_s"), "motor_bound_s": totals.get("motor_bound_s"),
+            "seam_contrast_before": totals.get("seam_contrast_before"),
+            "seam_contrast_after": totals.get("seam_contrast_after")}
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) >= 3 and argv[0] == "peer":
+        fn = {"openflexure": peer_openflexure, "m2stitch": peer_m2stitch}[argv[1]]
+        print(json.dumps(fn(Path(argv[2]))))
+        return 0
+    if len(argv) >= 3 and argv[0] == "mosaic":
+        print(json.dumps(mosaic_child(Path(argv[1]), Path(argv[2]))))
+        return 0
+    print("usage: python -m retroscope.bench.stitch peer NAME FOLDER | mosaic FOLDER OUT", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

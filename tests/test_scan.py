@@ -1,0 +1,151 @@
+"""Scan planning, bad input, acquisition on the virtual microscope, resume, stitching a scan folder."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import tifffile
+
+from retroscope.acquisition.scan import (FocusPlan, ScanError, ScanParams, ScanPlan, check_limits,
+                                         field_of_view_um, fit_focus_map, load_scan, plan_from_useq,
+                                         plan_positions, run_scan, stitch_scan_folder)
+from retroscope.motion import Limits
+
+A10 = np.array([[1.2499, -0.0153], [0.0153, 1.2499]])
+
+
+def test_grid_plan_snake_and_steps():
+    fov = field_of_view_um(A10, 1280, 720)
+    assert fov[0] == pytest.approx(1280 / 1.25, rel=0.02)
+    pos = plan_positions(ScanPlan(rows=2, cols=3, overlap_pct=10, center_um=(100.0, 50.0)), fov)
+    assert [(r, c) for r, c, _, _ in pos] == [(0, 0), (0, 1), (0, 2), (1, 2), (1, 1), (1, 0)]
+    xs = sorted({round(x, 6) for _, _, x, _ in pos})
+    assert xs[1] - xs[0] == pytest.approx(0.9 * fov[0])
+    assert np.mean(xs) == pytest.approx(100.0)
+    raster = plan_positions(ScanPlan(rows=2, cols=2, order="raster"), fov)
+    assert [(r, c) for r, c, _, _ in raster] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+
+
+def test_corners_polygon_points_plans():
+    fov = (1000.0, 600.0)
+    pos = plan_positions(ScanPlan(kind="corners", corner1_um=(0, 0), corner2_um=(1700, 1000), overlap_pct=15), fov)
+    assert len(pos) == 3 * 3
+    tri = plan_positions(ScanPlan(kind="polygon", polygon_um=[(0, 0), (4000, 0), (0, 4000)], overlap_pct=10), fov)
+    full = plan_positions(ScanPlan(kind="corners", corner1_um=(0, 0), corner2_um=(4000, 4000), overlap_pct=10), fov)
+    assert 0 < len(tri) < len(full)
+    pts = plan_positions(ScanPlan(kind="points", points_um=[(1, 2), (3, 4)]), fov)
+    assert [(x, y) for _, _, x, y in pts] == [(1, 2), (3, 4)]
+
+
+def test_useq_sequence_is_accepted():
+    useq = pytest.importorskip("useq")
+    seq = useq.MDASequence(grid_plan=useq.GridRowsColumns(rows=2, columns=4, overlap=20),
+                           stage_positions=[(100.0, 200.0, 0.0)])
+    plan = plan_from_useq(seq)
+    assert (plan.rows, plan.cols, plan.overlap_pct, plan.center_um) == (2, 4, 20.0, (100.0, 200.0))
+    seq2 = useq.MDASequence(stage_positions=[(1.0, 2.0, 0.0), (3.0, 4.0, 0.0)])
+    assert plan_from_useq(seq2).kind == "points"
+
+
+@pytest.mark.parametrize("bad", [0.5, 95.0, float("nan")])
+def test_overlap_outside_range_is_refused(bad):
+    with pytest.raises(ValueError, match="overlap_pct must be between 1 and 90"):
+        ScanPlan(overlap_pct=bad)
+
+
+def test_plan_outside_soft_limits_is_refused():
+    pos = plan_positions(ScanPlan(rows=1, cols=3, center_um=(11800.0, 0.0)), (1000.0, 600.0))
+    with pytest.raises(ScanError, match="outside the soft limits"):
+        check_limits(pos, Limits())
+
+
+def test_focus_map_fit():
+    pts = [(x, y, 2 + 0.003 * x - 0.002 * y) for x in (-1000, 0, 1000) for y in (-500, 500)]
+    f = fit_focus_map(pts)
+    assert f(300, 200) == pytest.approx(2 + 0.9 - 0.4, abs=1e-6)
+
+
+# --- on the virtual microscope (2×2 tiles at half resolution keeps it quick) --------------------------------
+
+@pytest.fixture()
+def sim_scan_setup():
+    from retroscope.bench.stitch import _profiles
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import Motion
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    cfg = load_sim_config()
+    clock = VirtualClock()
+    inst = build_sim_instrument(cfg, clock, "10x")
+    inst.camera.set_mode("half")
+    vm = inst.sim
+    x0, y0 = -2600.0, 700.0  # tissue there (see the bench's region search)
+    vm.stage.place_um(x0 - 300, y0 - 300, vm.truth_focus_z_um(x0, y0, "10x"))
+    profile, obj = _profiles(cfg, vm)
+    motion = Motion(inst.stage, profile, camera=inst.camera, objective=obj)
+    a = vm.truth_matrix("10x", "half")
+    return inst, motion, clock, a, (x0, y0)
+
+
+def test_scan_acquires_resumes_and_refuses_another_plan(sim_scan_setup, tmp_path):
+    inst, motion, clock, a, (x0, y0) = sim_scan_setup
+    out = tmp_path / "scan"
+    params = ScanParams(plan=ScanPlan(rows=2, cols=2, center_um=(x0, y0), overlap_pct=20), out=out,
+                        matrix=a.tolist(), focus=FocusPlan(mode="none"))
+    calls = []
+
+    def cancel_after_two():
+        if len(list((out / "tiles").glob("tile_*.tif"))) >= 2:
+            raise KeyboardInterrupt  # stands for a cancel / crash mid-scan
+
+    with pytest.raises(KeyboardInterrupt):
+        run_scan(motion, inst.camera, params, clock=clock, check_cancelled=cancel_after_two)
+    _, recs = load_scan(out)
+    assert len(recs) == 2
+    res = run_scan(motion, inst.camera, params, clock=clock, progress=lambda f, m, d=None: calls.append(f))
+    assert (res.tiles, res.acquired, res.resumed_from) == (4, 2, 2)
+    assert calls[-1] == 1.0
+    _, recs = load_scan(out)
+    assert sorted(r.index for r in recs) == [0, 1, 2, 3]
+    rec = recs[0]
+    assert len(rec.commanded_um) == 3 and len(rec.measured_um) == 3
+    assert res.scan_s <= 1.3 * res.motor_bound_s + 0.5
+    text = (out / "TileConfiguration.txt").read_text()
+    assert "dim = 2" in text and "tiles/tile_0000.tif" in text
+    other = params.model_copy(update={"plan": ScanPlan(rows=3, cols=2, center_um=(x0, y0))})
+    with pytest.raises(ScanError, match="another plan"):
+        run_scan(motion, inst.camera, other, clock=clock)
+
+    result = stitch_scan_folder(out, flat=False)
+    assert result["tiles"] == 4 and result["unregistered"] == []
+    with tifffile.TiffFile(result["mosaic"]) as tf:
+        s = tf.series[0]
+        assert s.shape[:2] == (result["height"], result["width"])
+    data = json.loads((out / "stitch.json").read_text())
+    assert len(data["per_tile"]) == 4 and all(t["registered"] for t in data["per_tile"])
+    assert (out / "TileConfiguration.registered.txt").exists()
+    grid = stitch_scan_folder(out, grid=True, flat=False, compression="jpeg")
+    assert grid["mosaic"].endswith("grid.ome.tif")
+
+
+def test_scan_without_calibration_is_refused_before_moving(sim_scan_setup, tmp_path):
+    inst, motion, clock, a, _ = sim_scan_setup
+    before = inst.sim.truth_stage_um()
+    with pytest.raises(ScanError, match="no camera↔stage matrix"):
+        run_scan(motion, inst.camera, ScanParams(out=tmp_path / "s", matrix=None), clock=clock)
+    assert inst.sim.truth_stage_um() == before
+
+
+def test_scan_crossing_soft_limits_moves_nothing(sim_scan_setup, tmp_path):
+    inst, motion, clock, a, _ = sim_scan_setup
+    before = inst.sim.truth_stage_um()
+    params = ScanParams(plan=ScanPlan(rows=1, cols=4, center_um=(14000.0, 0.0)), out=tmp_path / "s",
+                        matrix=a.tolist(), focus=FocusPlan(mode="none"))
+    with pytest.raises(ScanError, match="soft limits"):
+        run_scan(motion, inst.camera, params, clock=clock)
+    assert inst.sim.truth_stage_um() == before
+    assert math.isfinite(before[0])
