@@ -1,0 +1,63 @@
+"""The streaming pyramidal OME-TIFF writer for mosaics."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+
+from retroscope.storage.metadata import ImageMeta
+from retroscope.storage.mosaic import write_pyramid_strips
+
+TOOL = Path(__file__).resolve().parents[2] / "shared" / "tools" / "bioformats-info"
+
+
+def _image(h, w):
+    y, x = np.mgrid[0:h, 0:w]
+    return np.dstack([(x % 256), (y % 256), ((x + y) // 3 % 256)]).astype(np.uint8)
+
+
+@pytest.mark.parametrize("compression", ["zlib", "none"])
+def test_strips_give_the_image_and_its_levels(tmp_path, compression):
+    img = _image(1000, 1300)
+    calls = []
+
+    def render(y0, n):
+        calls.append((y0, n))
+        return img[y0:y0 + n]
+
+    p = write_pyramid_strips(tmp_path / "m.ome.tif", 1300, 1000, render, ImageMeta(name="m", um_per_px=0.8),
+                             tile=256, compression=compression)
+    assert max(n for _, n in calls) == 256  # never more than a strip at a time
+    with tifffile.TiffFile(p) as tf:
+        s = tf.series[0]
+        assert [lv.shape for lv in s.levels] == [(1000, 1300, 3), (500, 650, 3), (250, 325, 3), (125, 163, 3)]
+        assert np.array_equal(s.levels[0].asarray(), img)
+        assert "<OME" in tf.pages[0].description
+
+
+def test_jpeg_compression_and_bad_input(tmp_path):
+    img = _image(300, 400)
+    p = write_pyramid_strips(tmp_path / "j.ome.tif", 400, 300, lambda y0, n: img[y0:y0 + n],
+                             ImageMeta(name="j", um_per_px=0.8), tile=128, compression="jpeg")
+    with tifffile.TiffFile(p) as tf:
+        assert tf.pages[0].compression == 7  # JPEG
+    with pytest.raises(ValueError, match="compression"):
+        write_pyramid_strips(tmp_path / "x.ome.tif", 10, 10, lambda y0, n: img[:n, :10],
+                             ImageMeta(name="x", um_per_px=1), compression="lzma9")
+    assert not (tmp_path / "x.ome.tif").exists()
+
+
+@pytest.mark.skipif(not TOOL.exists() or shutil.which("java") is None, reason="bioformats-info or java missing")
+def test_bioformats_reads_the_pyramid(tmp_path):
+    img = _image(1100, 1500)
+    p = write_pyramid_strips(tmp_path / "b.ome.tif", 1500, 1100, lambda y0, n: img[y0:y0 + n],
+                             ImageMeta(name="b", um_per_px=0.8), tile=256)
+    r = subprocess.run([str(TOOL), str(p), "-noflat"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:]
+    assert "Series count = 1" in r.stdout and "Resolutions = 4" in r.stdout
+    assert 'PhysicalSizeX="0.8"' in r.stdout
