@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from retroscope.devices.protocols import Camera, Endstop, Illumination, Stage
 
@@ -21,12 +21,20 @@ if TYPE_CHECKING:
 class Nosepiece:
     """The objective in use. On a vintage microscope it is turned by hand; the software is told."""
 
-    def __init__(self, names: list[str], active: str, on_change=None) -> None:
+    def __init__(self, names: list[str], active: str, on_change=None, na: dict[str, float] | None = None) -> None:
         if active not in names:
             raise ValueError(f"objective {active!r} is not one of {names}")
         self.names = list(names)
         self._active = active
         self._on_change = on_change
+        self.na = dict(na or {})  # numerical aperture per objective, where known
+
+    def dof_um(self, name: str | None = None) -> float:
+        """Depth of field of an objective (default: the active one): 0.55 µm / NA²."""
+        name = name or self._active
+        if name not in self.na:
+            raise ValueError(f"objective {name!r}: NA unknown (known for {sorted(self.na)})")
+        return 0.55 / self.na[name] ** 2
 
     @property
     def active(self) -> str:
@@ -49,6 +57,8 @@ class Instrument:
     endstop: Endstop | None = None
     illumination: Illumination | None = None
     sim: "VirtualMicroscope | None" = None
+    clock: Any = None  # what frame timestamps and stage times are on (`now()`); the virtual clock in sim
+    motion: Any = None  # retroscope.motion.Motion over `stage`, when a stage profile is configured
     closers: list = field(default_factory=list)  # called in order by close(): drivers, then emulators
 
     def close(self) -> None:
@@ -75,9 +85,10 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
 
         clock = RealClock()
     vm = VirtualMicroscope(cfg, clock=clock, objective=objective)
-    nosepiece = Nosepiece(list(cfg.optics.objectives), vm.objective, on_change=vm.set_objective)
+    nosepiece = Nosepiece(list(cfg.optics.objectives), vm.objective, on_change=vm.set_objective,
+                          na={k: o.na for k, o in cfg.optics.objectives.items()})
     inst = Instrument(mode="sim", stage=vm.stage, camera=vm.camera, nosepiece=nosepiece,
-                      endstop=vm.endstop, illumination=vm.illumination, sim=vm)
+                      endstop=vm.endstop, illumination=vm.illumination, sim=vm, clock=vm.clock)
     if serial:
         from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
         from retroscope.sim.sangaboard_emulator import SangaboardEmulator

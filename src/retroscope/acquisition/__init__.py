@@ -1,6 +1,6 @@
 """Workflows as jobs: typed parameters, progress events, cancellation and a typed result.
 
-Importing this package registers the built-in jobs (`snapshot`).
+Importing this package registers the built-in jobs (`snapshot`, `autofocus`, `stack`).
 """
 
 from retroscope.acquisition.jobs import (
@@ -23,10 +23,12 @@ from retroscope.acquisition.jobs import (
     register_job,
 )
 from retroscope.acquisition.snapshot import SnapshotJob, SnapshotParams, SnapshotResult, write_png_atomic
+from retroscope.acquisition.autofocus import AutofocusJob  # noqa: E402  (registers "autofocus")
+from retroscope.acquisition.stack import StackJob  # noqa: E402  (registers "stack")
 
 __all__ = [
     "Job", "JobCancelled", "JobContext", "JobError", "JobEvent", "JobInfo", "JobNotFound", "JobParams",
     "JobParamsError", "JobRunner", "JobState", "RunnerClosed", "UnknownJobKind", "describe_error", "job_class",
     "job_kinds", "register_job",
-    "SnapshotJob", "SnapshotParams", "SnapshotResult", "write_png_atomic",
+    "SnapshotJob", "SnapshotParams", "SnapshotResult", "write_png_atomic", "AutofocusJob", "StackJob",
 ]

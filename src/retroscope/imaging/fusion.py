@@ -18,6 +18,7 @@ import numpy as np
 from retroscope.imaging.registration import phase_correlation
 
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+MIN_DRIFT_PX = 0.3  # total drift over the stack below which the planes are not resampled
 POWER = 4.0  # sharpness_power: how strongly the sharpest plane wins (measured on the two-layer bench)
 ENERGY_SIGMA = 2.0  # px at each level: the neighbourhood over which detail energy is compared
 
@@ -50,26 +51,31 @@ def align_planes(planes: Sequence[np.ndarray], reference: int | None = None,
                  max_step_px: float = 20.0, min_quality: float = 0.03) -> Alignment:
     """Translate every plane onto the reference plane (default: the middle one), subpixel.
 
-    Neighbouring planes are registered to each other (they look most alike) and the shifts chained, so the
-    most defocused planes are not compared with the sharpest. In a z stack the xy stage only drifts by a
-    fraction of a pixel per plane; a link whose shift exceeds `max_step_px` or whose correlation peak is
-    weaker than `min_quality` (neighbours focused on different layers share little) is not trusted: that
-    plane keeps its neighbour's offset and is listed in `unregistered`."""
+    Neighbouring planes are registered to each other (they look most alike), so the most defocused planes
+    are not compared with the sharpest. A link whose shift exceeds `max_step_px` or whose correlation peak
+    is weaker than `min_quality` (neighbours focused on different layers share little) is not trusted and
+    listed in `unregistered` (by the index of its upper plane)."""
     _check_planes(planes)
     n = len(planes)
     ref = n // 2 if reference is None else reference
     if not 0 <= ref < n:
         raise ValueError(f"reference: {ref} is not a plane index in [0, {n - 1}]")
-    offsets = [np.zeros(2) for _ in range(n)]  # content position of plane i relative to the reference
-    unregistered = []
-    order = [(i, i - 1) for i in range(ref + 1, n)] + [(i, i + 1) for i in range(ref - 1, -1, -1)]
-    for i, nb in order:
-        s = phase_correlation(planes[nb], planes[i])
+    # Each neighbour pair gives one step of drift; a z stack drifts steadily (parasitic xy motion of the
+    # focus drive), so the drift per plane is the median of the trusted steps. Subpixel noise of single
+    # pairs (planes focused on different layers look different) then does not add up along the chain,
+    # and a drift too small to matter is not resampled at all (resampling blurs).
+    steps, unregistered = [], []
+    for i in range(1, n):
+        s = phase_correlation(planes[i - 1], planes[i])
         step = np.array([s.dx_px, s.dy_px])
         if np.hypot(*step) > max_step_px or s.quality < min_quality:
-            step = np.zeros(2)
             unregistered.append(i)
-        offsets[i] = offsets[nb] + step
+        else:
+            steps.append(step)
+    drift = np.median(np.array(steps), axis=0) if steps else np.zeros(2)
+    if np.hypot(*drift) * (n - 1) < MIN_DRIFT_PX:
+        drift = np.zeros(2)
+    offsets = [drift * (i - ref) for i in range(n)]  # content position of plane i relative to the reference
     out, moved = [], []
     h, w = planes[0].shape[:2]
     for p, off in zip(planes, offsets):
@@ -77,7 +83,7 @@ def align_planes(planes: Sequence[np.ndarray], reference: int | None = None,
             out.append(p)
         else:
             m = np.float64([[1, 0, -off[0]], [0, 1, -off[1]]])
-            out.append(cv2.warpAffine(p, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+            out.append(cv2.warpAffine(p, m, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT))
         moved.append((float(-off[0]), float(-off[1])))
     return Alignment(out, moved, sorted(unregistered))
 
