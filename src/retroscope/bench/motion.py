@@ -64,14 +64,11 @@ def bench_motion(trials: int = 10, cfg: SimConfig | None = None, scale_n: int = 
         tmp = tempfile.TemporaryDirectory(prefix="retroscope-bench-")
         config_dir = tmp.name
     say = progress or (lambda msg, f: None)
-    t0 = time.perf_counter()
     try:
-        out = _run(trials, cfg, scale_n, str(config_dir), say)
+        return _run(trials, cfg, scale_n, str(config_dir), say)
     finally:
         if tmp is not None:
             tmp.cleanup()
-    out["elapsed_s"] = round(time.perf_counter() - t0, 1)
-    return out
 
 
 def _run(trials, cfg, scale_n, config_dir, say) -> dict:
