@@ -246,7 +246,11 @@ def _sim_at(cfg, objective: str, x_um: float, y_um: float, z_um: Optional[float]
 
 
 def _run_job_with_bar(inst, kind: str, params: dict, label: str):
+    import logging
+
     from retroscope.acquisition import JobParamsError, JobRunner, JobState
+
+    logging.getLogger("retroscope.acquisition.jobs").setLevel(logging.CRITICAL)  # a failure: one clear line
 
     with JobRunner(inst) as runner, _progress() as bar:
         task = bar.add_task(label, total=100)
@@ -744,6 +748,147 @@ def bench_stitch_cmd(
         result = run_bench(rows, cols, overlap, work=work, peers=peers,
                            progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
+
+
+# --- autofocus and focus stacking ---------------------------------------------------------------------------
+
+def _sim_with_motion(cfg, objective: str, x_um: float, y_um: float, z_um: Optional[float], dz_um: float,
+                     config_dir: Optional[Path]):
+    """A virtual microscope at (x, y, z + dz) with the motion layer on the stored stage profile."""
+    from retroscope.motion.controller import Motion
+    from retroscope.motion.profiles import ProfileError, ProfileStore
+
+    inst, z = _sim_at(cfg, objective, x_um, y_um, z_um)
+    if z_um is None and dz_um:
+        z += dz_um
+        try:
+            inst.sim.stage.place_um(x_um, y_um, z)
+        except ValueError as exc:
+            fail(str(exc))
+    try:
+        profile = ProfileStore(config_dir).load_stage()
+    except ProfileError as exc:
+        fail(str(exc))
+    inst.motion = Motion(inst.stage, profile, camera=inst.camera)
+    return inst, z
+
+
+@app.command("autofocus")
+def autofocus_cmd(
+    mode: str = typer.Option("stepped", "--mode", help="stepped (coarse + fine) or sweep (continuous z)."),
+    objective: str = typer.Option("4x", "--objective", help="Objective name from the sim config."),
+    x_um: float = typer.Option(0.0, "--x-um", help="Stage x (µm)."),
+    y_um: float = typer.Option(0.0, "--y-um", help="Stage y (µm)."),
+    z_um: Optional[float] = typer.Option(None, "--z-um", help="Start z (µm); default: focus + --defocus-dof."),
+    defocus_dof: float = typer.Option(1.5, "--defocus-dof", help="Start this many DOF from focus (sim)."),
+    range_dof: Optional[float] = typer.Option(None, "--range-dof", help="Search window in DOF (default 10)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Find focus on the virtual microscope with the autofocus job; prints where it ended."""
+    cfg = _sim_config(sim_config)
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    inst, z0 = _sim_with_motion(cfg, objective, x_um, y_um, z_um, defocus_dof * cfg.dof_um(objective), config_dir)
+    params = {"mode": mode}
+    if range_dof is not None:
+        params["range_dof"] = range_dof
+    result = _run_job_with_bar(inst, "autofocus", params, f"autofocus ({mode})")
+    truth = inst.sim.truth_focus_z_um(*inst.sim.truth_stage_um()[:2])
+    error = inst.sim.truth_stage_um()[2] - truth
+    if as_json:
+        typer.echo(json.dumps({**{k: v for k, v in result.items() if k != "samples"}, "truth_error_um": error}))
+        return
+    typer.echo(f"focus at z = {result['z_um']:.2f} µm (started at {result['start_z_um']:.2f}), "
+               f"confidence {result['confidence']:.2f}, {result['frames']} frames; "
+               f"virtual microscope truth: {error:+.3f} µm from focus (DOF {result['dof_um']:.3g} µm)")
+
+
+@app.command("stack")
+def stack_cmd(
+    planes: int = typer.Option(10, "--planes", help="Number of z planes."),
+    step_um: Optional[float] = typer.Option(None, "--step-um", help="z step (µm); default: DOF / 2."),
+    objective: str = typer.Option("40x", "--objective", help="Objective name from the sim config."),
+    x_um: float = typer.Option(300.0, "--x-um", help="Stage x (µm)."),
+    y_um: float = typer.Option(-200.0, "--y-um", help="Stage y (µm)."),
+    z_um: Optional[float] = typer.Option(None, "--z-um", help="Centre z (µm); default: in focus there."),
+    name: Optional[str] = typer.Option(None, "--name", help="Capture name."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    data_dir: Optional[Path] = DataDirOpt,
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Take a focus stack on the virtual microscope, fuse it, store fused image and planes (OME-TIFF)."""
+    cfg = _sim_config(sim_config)
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    inst, z = _sim_with_motion(cfg, objective, x_um, y_um, z_um, 0.0, config_dir)
+    lib = _library(data_dir)
+    root = lib.root
+    lib.close()
+    ocfg = cfg.optics.objectives[objective]
+    params = {"planes": planes, "store": {"library": str(root), "um_per_px": ocfg.um_per_px, "objective_na": ocfg.na,
+                                          "name": name}}
+    if step_um is not None:
+        params["step_um"] = step_um
+    result = _run_job_with_bar(inst, "stack", params, "focus stack")
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(f"stored {result['capture_id']}: {result['ome_path']} ({result['planes']} planes, step "
+               f"{result['step_um']:.3g} µm, fused in {result['fuse_s']:.2f} s)")
+
+
+@bench_app.command("autofocus")
+def bench_autofocus_cmd(
+    objectives: list[str] = typer.Option(["4x", "40x"], "--objective", help="Objective (repeatable)."),
+    trials: int = typer.Option(50, "--trials", min=1, help="Trials per objective and mode."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the random fields and starts."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Autofocus (stepped and sweep, default parameters) against the simulator's true focus."""
+    import logging
+
+    from retroscope.bench.autofocus import bench_autofocus
+
+    logging.getLogger("retroscope.acquisition.jobs").setLevel(logging.CRITICAL)
+    cfg = _sim_config(sim_config)
+    try:
+        with _progress() as bar:
+            task = bar.add_task("autofocus trials", total=len(objectives) * trials * 2)
+            result = bench_autofocus(objectives, trials, cfg, seed,
+                                     progress=lambda i, n: bar.update(task, completed=i))
+    except ValueError as exc:
+        fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    for obj, r in result["objectives"].items():
+        for mode, m in r["modes"].items():
+            typer.echo(f"{obj:4s} {mode:8s} within DOF/4 {m['within_quarter_dof']:.2%}  median |err| "
+                       f"{m['median_abs_error_um']:.3f} µm  frames {m['median_frames']:g}  sim time "
+                       f"{m['median_sim_time_s']:.2f} s (one pass {r['one_pass_s']:.2f} s)  failures {m['failures']}")
+
+
+@bench_app.command("stack")
+def bench_stack_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Focus stacking at 40x on a two-layer section: SSIM of the fused image against the all-in-focus truth."""
+    from retroscope.bench.stack import bench_stack
+
+    cfg = _sim_config(sim_config)
+    with _progress() as bar:
+        bar.add_task("focus stack", total=None)
+        result = bench_stack(cfg)
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(f"{result['planes']} planes at 40x: SSIM fused {result['ssim_fused']:.4f}, best plane "
+               f"{result['ssim_best_plane']:.4f}, align + fuse {result['time_s']:.2f} s")
 
 
 if __name__ == "__main__":

@@ -270,7 +270,9 @@ def _sweep(axis, snap, latest, now, dof, params, start, score, exposure_s, progr
         track_z.append(axis.z_um())
         f = latest()
         if f.index == seen:
-            continue
+            # the chunk took less than a frame period (high NA: a short DOF): wait for the next frame
+            # rather than run ahead of the camera; the stage stands still during its exposure
+            f = snap()
         seen = f.index
         t_mid = f.timestamp_s - exposure_s / 2
         if t_mid - exposure_s / 2 < track_t[0]:
