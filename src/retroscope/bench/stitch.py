@@ -194,8 +194,11 @@ def peer_openflexure(folder: Path) -> dict:
     _, positions = out
     pos = np.array([positions[n] if n in positions else positions[os.path.splitext(n)[0]] for n in names], float)
     # openflexure returns (y, x)?  detect by correlation with the prediction
-    if np.corrcoef(pos[:, 0], pred[:, 0])[0, 1] < np.corrcoef(pos[:, 1], pred[:, 0])[0, 1]:
+    if abs(np.corrcoef(pos[:, 0], pred[:, 0])[0, 1]) < abs(np.corrcoef(pos[:, 1], pred[:, 0])[0, 1]):
         pos = pos[:, ::-1]
+    for k in range(2):  # its image frame may be flipped against ours: compare like with like
+        if np.corrcoef(pos[:, k], pred[:, k])[0, 1] < 0:
+            pos[:, k] = -pos[:, k]
     return {"positions": pos.tolist(), "stitch_s": dt}
 
 
