@@ -39,7 +39,8 @@ class StackResult(BaseModel):
     dof_um: float
     shifts_px: list[tuple[float, float]]
     unregistered: list[int]
-    fuse_s: float
+    align_s: float  # wall time of the plane alignment
+    fuse_s: float  # wall time of the fusion
     capture_id: str | None = None
     ome_path: str | None = None
 
@@ -98,8 +99,9 @@ class StackJob(Job):
             ctx.progress(0.85, "aligning and fusing")
             t0 = time.perf_counter()
             aligned = align_planes(images)
+            t1 = time.perf_counter()
             fused = fuse_stack(aligned.planes)
-            fuse_s = time.perf_counter() - t0
+            align_s, fuse_s = t1 - t0, time.perf_counter() - t1
             rec = None
             if library is not None:
                 from retroscope.storage import ObjectiveInfo
@@ -120,8 +122,8 @@ class StackJob(Job):
                 library.close()
         motion.move_to_um(z_um=z0, mode="overshoot")
         ctx.progress(1.0, f"fused {len(zs)} planes")
-        self.fused = fused  # for callers in-process (the benchmark); the result stays JSON
         return StackResult(planes=len(zs), z_um=zs, step_um=step, dof_um=dof, shifts_px=aligned.shifts_px,
-                           unregistered=aligned.unregistered, fuse_s=round(fuse_s, 4),
+                           unregistered=aligned.unregistered, align_s=round(align_s, 4),
+                           fuse_s=round(fuse_s, 4),
                            capture_id=rec.id if rec else None,
                            ome_path=str(library.root / rec.path) if rec and library else None)

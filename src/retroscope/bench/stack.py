@@ -6,7 +6,7 @@ user does once per objective); then the stack job runs with its defaults (planes
 through the runner, the capture pipeline and the capture library. SSIM is computed on luma against the
 simulator's noise-free all-in-focus render of the same field, after one linear gain that matches each
 image's brightness to the render (exposure and lamp colour are not what fusion is judged on); the same is
-done for every source plane (`ssim_best_plane`). `time_s` = alignment + fusion of the planes (wall time).
+done for every source plane (`ssim_best_plane`). `time_s` = the fusion of the planes (wall time), `align_s` = their alignment before it.
 """
 
 from __future__ import annotations
@@ -67,5 +67,5 @@ def bench_stack(cfg: SimConfig | None = None, objective: str = "40x", x_um: floa
         fused = fused.reshape(truth.shape) if fused.ndim == 3 else fused[0]
         best = max(ssim_to_truth(p, truth) for p in planes)
         return {"objective": objective, "planes": res["planes"], "ssim_fused": round(ssim_to_truth(fused, truth), 4),
-                "ssim_best_plane": round(best, 4), "time_s": res["fuse_s"], "step_um": round(res["step_um"], 4),
+                "ssim_best_plane": round(best, 4), "time_s": res["fuse_s"], "align_s": res["align_s"], "step_um": round(res["step_um"], 4),
                 "dof_um": round(res["dof_um"], 4), "unregistered": len(res["unregistered"])}

@@ -65,9 +65,11 @@ def align_planes(planes: Sequence[np.ndarray], reference: int | None = None,
     # pairs (planes focused on different layers look different) then does not add up along the chain,
     # and a drift too small to matter is not resampled at all (resampling blurs).
     steps, unregistered = [], []
+    # registered at half resolution (the subpixel peak keeps ~0.05 px there) — 4× less work per pair
+    small = [cv2.pyrDown(cv2.cvtColor(p, cv2.COLOR_RGB2GRAY)) for p in planes]
     for i in range(1, n):
-        s = phase_correlation(planes[i - 1], planes[i])
-        step = np.array([s.dx_px, s.dy_px])
+        s = phase_correlation(small[i - 1], small[i])
+        step = 2.0 * np.array([s.dx_px, s.dy_px])
         if np.hypot(*step) > max_step_px or s.quality < min_quality:
             unregistered.append(i)
         else:
@@ -109,22 +111,36 @@ def fuse_stack(planes: Sequence[np.ndarray], levels: int | None = None, sharpnes
     if not 0 < sharpness_power <= 16:
         raise ValueError(f"sharpness_power: {sharpness_power} is outside (0, 16]")
     luma_m = LUMA[None, :].astype(np.float32)
+    half_power = float(sharpness_power) / 2  # energy is a squared amplitude
     fused_bands: list[np.ndarray] = []
     choice_full = None
     gauss = [p.astype(np.float32) for p in planes]
     for level in range(n_levels):
         smaller = [cv2.pyrDown(g) for g in gauss]
         bands = [cv2.subtract(g, cv2.pyrUp(s, dstsize=(g.shape[1], g.shape[0]))) for g, s in zip(gauss, smaller)]
-        energy = np.stack([cv2.GaussianBlur(cv2.transform(b, luma_m) ** 2, (0, 0), energy_sigma) for b in bands])
-        if level == 0:
-            choice_full = np.argmax(energy, axis=0).astype(np.int16)
-        # weights (E / E_max)^(p/2) (energy is squared amplitude); scaled by the max first so no overflow
-        energy /= np.maximum(energy.max(axis=0, keepdims=True), 1e-12)
-        weights = energy ** np.float32(sharpness_power / 2)
-        weights /= weights.sum(axis=0, keepdims=True)
+        energy = []
+        for b in bands:
+            lum = cv2.transform(b, luma_m)
+            energy.append(cv2.GaussianBlur(cv2.multiply(lum, lum), (0, 0), energy_sigma))
+        e_max = energy[0].copy()
+        for e in energy[1:]:
+            cv2.max(e_max, e, dst=e_max)
+        if level == 0:  # which plane is sharpest where: a coarse depth map
+            choice_full = np.zeros(e_max.shape, np.int16)
+            for i, e in enumerate(energy):
+                choice_full[e >= e_max] = i
+        inv_max = 1.0 / np.maximum(e_max, np.float32(1e-12))
+        weights, w_sum = [], np.zeros_like(e_max)
+        for e in energy:  # (E / E_max)^(p/2): scaled by the max first, so no overflow
+            w = cv2.multiply(e, inv_max)
+            w = cv2.multiply(w, w) if half_power == 2 else cv2.pow(w, half_power)
+            weights.append(w)
+            cv2.add(w_sum, w, dst=w_sum)
+        inv_sum = 1.0 / w_sum  # >= 1 term equals 1 where e = e_max
         acc = np.zeros_like(bands[0])
-        for b, wgt in zip(bands, weights):
-            acc += b * wgt[..., None]
+        for b, w in zip(bands, weights):
+            w = cv2.multiply(w, inv_sum)
+            cv2.accumulateProduct(b, cv2.merge([w, w, w]), acc)
         fused_bands.append(acc)
         gauss = smaller
     out = np.mean(np.stack(gauss), axis=0)
