@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: run test install clean java
+.PHONY: run test install clean java chromium
 
 $(PY):
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -20,15 +20,20 @@ $(STAMP): $(PY) pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/retroscope demo
+	$(VENV)/bin/retroscope serve
 
-test: $(STAMP) java
+test: $(STAMP) java chromium
 	$(PY) -m pytest -q
 
 # The OME-TIFF tests open files with Bio-Formats (../shared/tools/bioformats-info), which needs java.
 java:
 	@command -v java >/dev/null || { echo "installing java for the Bio-Formats tests (needs root)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq default-jre-headless; }
+
+# The browser tests drive Debian's chromium headless (never a browser download).
+chromium:
+	@command -v chromium >/dev/null || { echo "installing chromium for the browser tests (needs root)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info

@@ -891,5 +891,65 @@ def bench_stack_cmd(
                f"{result['ssim_best_plane']:.4f}, align + fuse {result['time_s']:.2f} s")
 
 
+# --- the instrument server (issue 7) -----------------------------------------------------------------------
+
+@app.command("serve")
+def serve_cmd(
+    sim: bool = typer.Option(True, "--sim/--no-sim", help="The virtual microscope through the Sangaboard emulator "
+                             "and the real serial driver (default); --config implies --no-sim."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to bind; beyond loopback a token is required."),
+    port: int = typer.Option(8000, "--port", min=0, max=65535, help="TCP port (0: any free one)."),
+    sim_config: Optional[Path] = SimConfigOpt,
+    sim_speed: float = typer.Option(1.0, "--sim-speed", help="Simulated mechanics N times faster (tests)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Hardware configuration TOML (serial port, "
+                                          "camera): real hardware, never a fallback to the simulator."),
+    config_dir: Optional[Path] = typer.Option(None, "--config-dir", help="Profiles folder (default: the user "
+                                              "config dir; its 'sim' subfolder for the virtual microscope)."),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", envvar="RETROSCOPE_DATA_DIR",
+                                            help="Data folder (capture library, scans)."),
+    stream_fps: Optional[float] = typer.Option(None, "--stream-fps", help="Live view frame rate (default: the "
+                                               "camera mode's)."),
+) -> None:
+    """Run the instrument server: REST API at /api/v1 (OpenAPI at /docs), live stream, events, touch UI at /."""
+    import socket
+
+    import uvicorn
+
+    from retroscope.server import ServerError, build_runtime, create_app
+    from retroscope.server.runtime import is_loopback
+
+    if not sim_speed > 0:
+        fail(f"--sim-speed: must be > 0 (got {sim_speed})")
+    if stream_fps is not None and not 0 < stream_fps <= 120:
+        fail(f"--stream-fps: must be in (0, 120] (got {stream_fps})")
+    use_sim = sim and config is None
+    try:
+        rt = build_runtime(sim=use_sim, sim_config=sim_config, sim_speed=sim_speed, config_file=config,
+                           config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps, host=host)
+    except ServerError as exc:
+        fail(exc.message)
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        rt.close()
+        fail(f"--host/--port: cannot bind {host}:{port} ({exc.strerror})")
+    bound = sock.getsockname()[1]
+    shown = host if ":" not in host else f"[{host}]"
+    typer.echo(f"RetroScope ({rt.mode}) at http://{shown}:{bound}/  (API docs: http://{shown}:{bound}/docs)",
+               color=False)
+    if rt.token is not None and not is_loopback(host):
+        tok_file = rt.config_dir / "server-token"
+        typer.echo(f"token required beyond loopback: {rt.token}  (stored in {tok_file})")
+    app_ = create_app(rt, close_runtime_on_shutdown=True)
+    cfg = uvicorn.Config(app_, log_level="warning", timeout_graceful_shutdown=2, ws="auto")
+    server = uvicorn.Server(cfg)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        rt.close()
+
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,382 @@
+"""The FastAPI app: `/api/v1` routes, the MJPEG stream, `WS /api/v1/events` and the static touch UI at `/`.
+
+Routes validate and call `ServerRuntime`; none holds a workflow. Errors are `{"detail": message, "field": …}`
+with a 4xx status naming the field; never a stack trace.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+from fastapi import APIRouter, Depends, FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from retroscope.acquisition import JobNotFound, JobParamsError, UnknownJobKind
+from retroscope.server.runtime import ServerError, ServerRuntime
+
+log = logging.getLogger(__name__)
+
+WEB_DIR = Path(__file__).parent / "web"
+BOUNDARY = "retroscopeframe"
+MAX_SPEED_UM_S = 20000.0
+PUBLIC_PATHS = ("/", "/index.html", "/api/v1/status", "/favicon.ico")
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _finite(v):
+    if v is not None and not math.isfinite(v):
+        raise ValueError("must be a finite number")
+    return v
+
+
+class MoveBody(_Body):
+    x_um: Optional[float] = Field(None, ge=-1e6, le=1e6)
+    y_um: Optional[float] = Field(None, ge=-1e6, le=1e6)
+    z_um: Optional[float] = Field(None, ge=-1e6, le=1e6)
+    relative: bool = True
+    compensation: Optional[Literal["raw", "sign", "overshoot", "slack_state"]] = None
+    closed_loop: Optional[bool] = None
+
+    _f = field_validator("x_um", "y_um", "z_um")(lambda cls, v: _finite(v))
+
+
+class MoveImageBody(_Body):
+    dx_px: float = Field(..., ge=-1e5, le=1e5)
+    dy_px: float = Field(..., ge=-1e5, le=1e5)
+
+    _f = field_validator("dx_px", "dy_px")(lambda cls, v: _finite(v))
+
+
+class JogBody(_Body):
+    vx_um_s: float = Field(0.0, ge=-MAX_SPEED_UM_S, le=MAX_SPEED_UM_S)
+    vy_um_s: float = Field(0.0, ge=-MAX_SPEED_UM_S, le=MAX_SPEED_UM_S)
+    vz_um_s: float = Field(0.0, ge=-MAX_SPEED_UM_S, le=MAX_SPEED_UM_S)
+
+    _f = field_validator("vx_um_s", "vy_um_s", "vz_um_s")(lambda cls, v: _finite(v))
+
+
+class JobBody(_Body):
+    kind: str = Field(..., min_length=1, max_length=100)
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class ActiveObjectiveBody(_Body):
+    name: str = Field(..., min_length=1, max_length=100)
+
+
+class CameraSettingsBody(_Body):
+    exposure_ms: Optional[float] = None
+    gain: Optional[float] = None
+    white_balance: Optional[tuple[float, float, float]] = None
+    mode: Optional[str] = Field(None, min_length=1, max_length=50)
+
+    _f = field_validator("exposure_ms", "gain")(lambda cls, v: _finite(v))
+
+
+class LeaseBody(_Body):
+    name: Optional[str] = Field(None, min_length=1, max_length=100)
+    take_over: bool = False
+
+
+class CapturePatchBody(_Body):
+    tags: list[str] = Field(..., max_length=100)
+
+
+def client_id(request: Request) -> str:
+    """Who is asking: the page's `X-Client-Id` header (or `client` query / cookie); else its address."""
+    cid = request.headers.get("x-client-id") or request.query_params.get("client") \
+        or request.cookies.get("retroscope_client")
+    if cid:
+        return cid[:64]
+    host = request.client.host if request.client else "unknown"
+    return f"addr:{host}"
+
+
+def _err(status: int, message: str, field: str | None = None) -> JSONResponse:
+    return JSONResponse({"detail": message, "field": field}, status_code=status)
+
+
+def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) -> FastAPI:
+    from contextlib import asynccontextmanager
+
+    @asynccontextmanager
+    async def lifespan(app):
+        yield
+        if close_runtime_on_shutdown:
+            await asyncio.get_running_loop().run_in_executor(None, rt.close)
+
+    app = FastAPI(title="RetroScope instrument server", version="1", lifespan=lifespan,
+                  description="REST API, live stream and events of a RetroScope microscope.")
+    app.state.runtime = rt
+    api = APIRouter(prefix="/api/v1")
+
+    # --- errors -------------------------------------------------------------------------------------------
+    @app.exception_handler(ServerError)
+    async def _server_error(request, exc: ServerError):
+        return _err(exc.status if 400 <= exc.status < 600 else 400, exc.message, exc.field)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request, exc: RequestValidationError):
+        errs = exc.errors()
+        parts, first = [], None
+        for e in errs:
+            loc = [str(p) for p in e.get("loc", ()) if p not in ("body",)]
+            field = ".".join(loc) or "body"
+            first = first or field
+            msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+            parts.append(f"{field}: {msg}")
+        return JSONResponse({"detail": "; ".join(parts) or "invalid request", "field": first,
+                             "errors": [{"field": ".".join(str(p) for p in e.get("loc", ()) if p != "body"),
+                                         "message": str(e.get("msg"))} for e in errs]}, status_code=422)
+
+    @app.exception_handler(JobParamsError)
+    async def _params_error(request, exc: JobParamsError):
+        first = exc.errors[0]["field"] if exc.errors else None
+        return JSONResponse({"detail": str(exc), "field": f"params.{first}" if first else "params",
+                             "errors": exc.errors}, status_code=422)
+
+    @app.exception_handler(UnknownJobKind)
+    async def _kind_error(request, exc: UnknownJobKind):
+        return _err(422, f"kind: {exc}", "kind")
+
+    @app.exception_handler(JobNotFound)
+    async def _job_missing(request, exc: JobNotFound):
+        return _err(404, str(exc), "id")
+
+    # --- token (only when bound beyond loopback) ----------------------------------------------------------
+    @app.middleware("http")
+    async def _auth(request: Request, call_next):
+        if rt.token is not None and not _public(request.url.path) and not _authorized(request, rt.token):
+            return _err(401, "a token is required: send 'Authorization: Bearer <token>' (printed at the "
+                             "server's first start, stored in its config dir)")
+        return await call_next(request)
+
+    # --- status -------------------------------------------------------------------------------------------
+    @api.get("/status")
+    def status():
+        return rt.status()
+
+    # --- stage --------------------------------------------------------------------------------------------
+    @api.post("/stage/move")
+    def stage_move(body: MoveBody, client: str = Depends(client_id)):
+        if body.x_um is None and body.y_um is None and body.z_um is None:
+            raise ServerError(422, "x_um, y_um, z_um: give at least one", "x_um")
+        return rt.move(client, body.x_um, body.y_um, body.z_um, body.relative, body.compensation, body.closed_loop)
+
+    @api.post("/stage/move_image")
+    def stage_move_image(body: MoveImageBody, client: str = Depends(client_id)):
+        return rt.move_image(client, body.dx_px, body.dy_px)
+
+    @api.post("/stage/jog")
+    def stage_jog(body: JogBody, client: str = Depends(client_id)):
+        return rt.jog(client, body.vx_um_s, body.vy_um_s, body.vz_um_s)
+
+    @api.post("/stage/stop")
+    async def stage_stop():
+        # async: runs on the event loop at once, never behind the thread pool that blocking routes use
+        return rt.emergency_stop()
+
+    # --- camera -------------------------------------------------------------------------------------------
+    @api.get("/camera/stream.mjpg")
+    async def camera_stream(request: Request, fps: Optional[float] = Query(None, gt=0, le=60)):
+        async def parts():
+            rt.stream.add_viewer()
+            last, t_last = -1, 0.0
+            try:
+                while True:
+                    f = await rt.stream.next_frame(last)
+                    last = f.index
+                    head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(f.jpeg)}\r\n"
+                            f"X-Timestamp: {f.wall_s:.6f}\r\nX-Camera-Timestamp: {f.camera_s:.6f}\r\n"
+                            f"X-Frame-Index: {f.index}\r\n\r\n").encode()
+                    yield head + f.jpeg + b"\r\n"
+                    if fps:
+                        dt = 1.0 / fps - (time.monotonic() - t_last)
+                        if dt > 0:
+                            await asyncio.sleep(dt)
+                        t_last = time.monotonic()
+            finally:
+                rt.stream.remove_viewer()
+
+        return StreamingResponse(parts(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+                                 headers={"Cache-Control": "no-store"})
+
+    @api.get("/camera/snapshot.jpg")
+    async def camera_snapshot():
+        loop = asyncio.get_running_loop()
+        try:
+            f = await loop.run_in_executor(None, lambda: rt.stream.latest(-1, 10.0))
+        except TimeoutError as exc:
+            raise ServerError(503, str(exc)) from None
+        return Response(f.jpeg, media_type="image/jpeg",
+                        headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),
+                                 "Cache-Control": "no-store"})
+
+    @api.get("/camera/settings")
+    def camera_settings():
+        return rt.camera_settings()
+
+    @api.put("/camera/settings")
+    def camera_settings_put(body: CameraSettingsBody, client: str = Depends(client_id)):
+        return rt.set_camera_settings(client, body.model_dump(exclude_none=True))
+
+    # --- objectives ---------------------------------------------------------------------------------------
+    @api.get("/objectives")
+    def objectives():
+        return rt.objectives()
+
+    @api.put("/objectives/{name}")
+    def objective_put(name: str, body: dict[str, Any], client: str = Depends(client_id)):
+        return rt.update_objective(client, name, body)
+
+    @api.post("/objectives/active")
+    def objective_active(body: ActiveObjectiveBody, client: str = Depends(client_id)):
+        return rt.set_active_objective(client, body.name)
+
+    # --- jobs ---------------------------------------------------------------------------------------------
+    @api.post("/jobs", status_code=201)
+    def jobs_post(body: JobBody, client: str = Depends(client_id)):
+        job_id = rt.submit_job(client, body.kind, body.params)
+        info = rt.runner.info(job_id)
+        return {"id": job_id, "state": info.state.value, "kind": info.kind}
+
+    @api.get("/jobs")
+    def jobs_list():
+        return {"items": [rt.job_json(i) for i in rt.runner.list()]}
+
+    @api.get("/jobs/{job_id}")
+    def jobs_get(job_id: str):
+        return rt.job_json(rt.runner.info(job_id))
+
+    @api.delete("/jobs/{job_id}")
+    def jobs_delete(job_id: str, client: str = Depends(client_id)):
+        rt.check_control(client)
+        return rt.job_json(rt.runner.cancel(job_id))
+
+    # --- captures -----------------------------------------------------------------------------------------
+    @api.get("/captures")
+    def captures(type: Optional[str] = None, tag: list[str] = Query([]), slide_id: Optional[str] = None,
+                 objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
+                 sort: str = "-created", page: int = Query(1, ge=1, le=100000),
+                 page_size: int = Query(50, ge=1, le=500)):
+        return rt.captures(type=type, tags=tag, slide_id=slide_id, objective=objective, text=text, sort=sort,
+                           page=page, page_size=page_size)
+
+    @api.get("/captures/{capture_id}")
+    def capture(capture_id: str):
+        return rt.capture(capture_id)
+
+    @api.get("/captures/{capture_id}/file")
+    def capture_file(capture_id: str):
+        path = rt.capture_file(capture_id)
+        return FileResponse(path, filename=path.name)
+
+    @api.get("/captures/{capture_id}/preview.jpg")
+    def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
+        return Response(rt.preview_jpeg(capture_id, size), media_type="image/jpeg")
+
+    @api.patch("/captures/{capture_id}")
+    def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):
+        return rt.set_capture_tags(client, capture_id, body.tags)
+
+    @api.delete("/captures/{capture_id}", status_code=204)
+    def capture_delete(capture_id: str, client: str = Depends(client_id)):
+        rt.delete_capture(client, capture_id)
+        return Response(status_code=204)
+
+    # --- lease --------------------------------------------------------------------------------------------
+    @api.get("/lease")
+    def lease_get():
+        return {"lease": rt.lease}
+
+    @api.post("/lease")
+    def lease_post(body: LeaseBody | None = None, client: str = Depends(client_id)):
+        body = body or LeaseBody()
+        return {"lease": rt.take_lease(client, body.name, body.take_over)}
+
+    @api.delete("/lease")
+    def lease_delete(client: str = Depends(client_id)):
+        rt.release_lease(client)
+        return {"lease": rt.lease}
+
+    # --- sim ----------------------------------------------------------------------------------------------
+    @api.get("/sim/truth")
+    def sim_truth():
+        return rt.sim_truth()
+
+    # --- events -------------------------------------------------------------------------------------------
+    @api.websocket("/events")
+    async def events(ws: WebSocket):
+        if rt.token is not None and not _authorized(ws, rt.token):
+            await ws.close(code=4401)
+            return
+        await ws.accept()
+        client = ws.query_params.get("client") or f"ws:{ws.client.host if ws.client else '?'}"
+        hub_id, queue = rt.hub.add(asyncio.get_running_loop())
+        loop = asyncio.get_running_loop()
+
+        async def sender():
+            await ws.send_text(json.dumps({"type": "hello", "status": await loop.run_in_executor(None, rt.status)}))
+            while True:
+                ev = await queue.get()
+                await ws.send_text(json.dumps(ev, default=str))
+
+        async def receiver():
+            # the page may jog over this socket: the jog then ends when the socket does
+            while True:
+                msg = await ws.receive_text()
+                try:
+                    data = json.loads(msg)
+                    if isinstance(data, dict) and data.get("type") == "jog":
+                        body = JogBody.model_validate({k: v for k, v in data.items() if k != "type"})
+                        await loop.run_in_executor(None, rt.jog, client, body.vx_um_s, body.vy_um_s, body.vz_um_s)
+                except ServerError as exc:
+                    await queue.put({"type": "error", "status": exc.status, "detail": exc.message})
+                except Exception as exc:
+                    await queue.put({"type": "error", "status": 422, "detail": str(exc)[:300]})
+
+        tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            for t in tasks:
+                t.cancel()
+            rt.hub.remove(hub_id)
+            rt.jog_release(client)
+
+    app.include_router(api)
+
+    # --- the page -----------------------------------------------------------------------------------------
+    @app.get("/", include_in_schema=False)
+    def index():
+        return FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
+    return app
+
+
+def _public(path: str) -> bool:
+    return path in PUBLIC_PATHS or path.startswith("/static/")
+
+
+def _authorized(conn, token: str) -> bool:
+    import hmac
+
+    auth = conn.headers.get("authorization", "")
+    given = auth[7:].strip() if auth.lower().startswith("bearer ") else None
+    given = given or conn.cookies.get("retroscope_token") or conn.query_params.get("token")
+    return bool(given) and hmac.compare_digest(given, token)

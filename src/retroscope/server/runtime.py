@@ -1,0 +1,755 @@
+"""What the server holds while it runs: the instrument, the job runner, the jog dead-man, the live view, events.
+
+The routes (`retroscope.server.app`) only validate and call these methods; these methods only call the
+motion layer and the job runner. No workflow lives here: a manual move is one `Motion` call, everything
+longer is a job. Missing hardware fails with a `ServerError` naming the device, never a fallback to the sim.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import secrets
+import tempfile
+import threading
+import time
+import tomllib
+import uuid
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from retroscope.acquisition import JobEvent, JobRunner, JobState
+from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
+from retroscope.motion.controller import MotionError, SoftLimitError
+from retroscope.server.stream import FrameBroadcaster
+
+log = logging.getLogger(__name__)
+
+JOG_DEADMAN_S = 0.5  # a jog expires this long after its last renewal
+JOG_CHUNK_S = 0.1  # one coalesced jog move covers this much time
+POSITION_PERIOD_S = 0.25  # position events at most this often (and at least every 2 s)
+
+
+class ServerError(Exception):
+    """A request the instrument cannot honour: HTTP status, a message naming the field, the field."""
+
+    def __init__(self, status: int, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+        self.field = field
+
+
+# --- events ----------------------------------------------------------------------------------------------
+
+
+class EventHub:
+    """Fan-out of JSON events to WebSocket clients. Thread-safe publish; a slow client loses its oldest events."""
+
+    def __init__(self, maxsize: int = 256) -> None:
+        self._lock = threading.Lock()
+        self._clients: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = {}
+        self._maxsize = maxsize
+
+    def add(self, loop: asyncio.AbstractEventLoop) -> tuple[str, asyncio.Queue]:
+        cid = uuid.uuid4().hex[:8]
+        q: asyncio.Queue = asyncio.Queue(self._maxsize)
+        with self._lock:
+            self._clients[cid] = (loop, q)
+        return cid, q
+
+    def remove(self, cid: str) -> None:
+        with self._lock:
+            self._clients.pop(cid, None)
+
+    @property
+    def clients(self) -> int:
+        return len(self._clients)
+
+    def publish(self, event: dict) -> None:
+        event.setdefault("time_s", time.time())
+        with self._lock:
+            clients = list(self._clients.values())
+        for loop, q in clients:
+            try:
+                loop.call_soon_threadsafe(_put_dropping_oldest, q, event)
+            except RuntimeError:
+                pass  # that client's loop is gone
+
+
+def _put_dropping_oldest(q: asyncio.Queue, item: dict) -> None:
+    if q.full():
+        try:
+            q.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+    q.put_nowait(item)
+
+
+class _EventLogHandler(logging.Handler):
+    def __init__(self, hub: EventHub) -> None:
+        super().__init__(logging.INFO)
+        self.hub = hub
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.hub.publish({"type": "log", "level": record.levelname.lower(), "logger": record.name,
+                              "message": record.getMessage()})
+        except Exception:  # never let logging break the caller
+            pass
+
+
+# --- the runtime -------------------------------------------------------------------------------------------
+
+
+class ServerRuntime:
+    def __init__(self, inst, *, config_dir: Path, data_dir: Path, stream_fps: float | None = None,
+                 objective_profiles: dict | None = None, stage_profile=None, host: str = "127.0.0.1",
+                 token: str | None = None) -> None:
+        from retroscope.acquisition import scan as _scan  # noqa: F401  (registers "scan")
+        from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
+        from retroscope.motion.controller import Motion
+        from retroscope.motion.jog import Jogger
+        from retroscope.motion.profiles import ProfileStore
+        from retroscope.storage import CaptureLibrary
+
+        self.inst = inst
+        self.mode = inst.mode
+        self.host = host
+        self.token = token
+        self.config_dir = Path(config_dir)
+        self.data_dir = Path(data_dir)
+        self.store = ProfileStore(self.config_dir)
+        self._profile_overrides = dict(objective_profiles or {})  # e.g. the simulator's nominal profiles
+        self.stage_profile = stage_profile or self.store.load_stage()
+        self.library_root = self.data_dir / "library"
+        self.library = CaptureLibrary(self.library_root)
+        self._mlock = threading.RLock()  # one manual motion command at a time (and no status sync during one)
+        inst.motion = Motion(inst.stage, self.stage_profile, camera=inst.camera,
+                             objective=self.objective_profile(inst.nosepiece.active))
+        self.motion = inst.motion
+        self.jogger = Jogger(self.motion, chunk_s=JOG_CHUNK_S)
+        self._jog_deadline = 0.0
+        self._jog_owner: str | None = None
+        self._jog_last_chunk = 0.0
+        self.hub = EventHub()
+        self.runner = JobRunner(inst, clock=inst.clock)
+        self.runner.subscribe(self._on_job_event)
+        self.stream = FrameBroadcaster(inst.camera, inst.clock, fps=stream_fps)
+        self._lease: dict | None = None
+        self._lease_lock = threading.Lock()
+        self._closed = threading.Event()
+        self._log_handler = _EventLogHandler(self.hub)
+        logging.getLogger("retroscope").addHandler(self._log_handler)
+        self._threads = [threading.Thread(target=self._jog_loop, name="retroscope-jog", daemon=True),
+                         threading.Thread(target=self._position_loop, name="retroscope-position", daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    # --- lifecycle --------------------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        logging.getLogger("retroscope").removeHandler(self._log_handler)
+        try:
+            self.runner.shutdown(5.0)
+        except Exception:
+            log.exception("job runner shutdown")
+        for t in self._threads:
+            t.join(2.0)
+        self.stream.close()
+        try:
+            self.library.close()
+        finally:
+            self.inst.close()
+
+    # --- profiles ---------------------------------------------------------------------------------------
+    def objective_profile(self, name: str):
+        """The stored profile of an objective; where none is stored, the override (sim) or an uncalibrated one."""
+        if self.store.has_objective(name) or name not in self._profile_overrides:
+            return self.store.load_objective(name)
+        return self._profile_overrides[name]
+
+    def objective_source(self, name: str) -> str:
+        if self.store.has_objective(name):
+            return "profile"
+        return "sim-nominal" if name in self._profile_overrides else "default"
+
+    def um_per_px(self) -> float:
+        prof = self.objective_profile(self.inst.nosepiece.active)
+        mode = self.inst.camera.mode.name
+        if mode in prof.um_per_px:
+            return float(prof.um_per_px[mode])
+        for other, v in prof.um_per_px.items():  # scale by the modes' widths (same field of view)
+            widths = {m.name: m.width for m in self.inst.camera.modes}
+            if other in widths:
+                return float(v) * widths[other] / widths[mode]
+        raise ServerError(409, f"objective {prof.name!r} has no pixel-scale calibration (run the "
+                               "calibrate.pixel_scale job)")
+
+    # --- lease ------------------------------------------------------------------------------------------
+    @property
+    def lease(self) -> dict | None:
+        return dict(self._lease) if self._lease else None
+
+    def take_lease(self, client: str, name: str | None, take_over: bool) -> dict:
+        with self._lease_lock:
+            cur = self._lease
+            if cur is not None and cur["client"] != client and not take_over:
+                raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}); "
+                                       "send take_over: true to take it over")
+            self._lease = {"client": client, "name": name or client, "since_s": time.time()}
+            lease = dict(self._lease)
+        self.hub.publish({"type": "lease", "lease": lease})
+        return lease
+
+    def release_lease(self, client: str) -> None:
+        with self._lease_lock:
+            cur = self._lease
+            if cur is None:
+                return
+            if cur["client"] != client:
+                raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}), "
+                                       "not by you")
+            self._lease = None
+        self.hub.publish({"type": "lease", "lease": None})
+
+    def check_control(self, client: str) -> None:
+        cur = self._lease
+        if cur is not None and cur["client"] != client:
+            raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}); "
+                                   "only it may move or start jobs (take it over with POST /api/v1/lease)")
+
+    # --- status -----------------------------------------------------------------------------------------
+    def running_job(self):
+        for info in self.runner.list():
+            if info.state is JobState.running:
+                return info
+        return None
+
+    def _job_active(self):
+        for info in self.runner.list():
+            if info.state in (JobState.running, JobState.pending):
+                return info
+        return None
+
+    def stage_status(self) -> dict:
+        stage = self.inst.stage
+        steps = stage.position_steps()
+        moving = bool(stage.is_moving())
+        busy = moving or self.running_job() is not None
+        m = self.motion
+        pos = None
+        if not busy and self._mlock.acquire(blocking=False):
+            try:
+                if not stage.is_moving():
+                    pos = m.position_um()
+            finally:
+                self._mlock.release()
+        if pos is None:  # while anything moves, the estimate as last accounted (a sync now would miscount)
+            pos = tuple(m._q[a] * m._ups(a) for a in AXES)  # noqa: SLF001
+        return {"x_um": round(pos[0], 3), "y_um": round(pos[1], 3), "z_um": round(pos[2], 4),
+                "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": moving,
+                "position_verified": bool(getattr(stage, "position_verified", True))}
+
+    def status(self) -> dict:
+        job = self.running_job()
+        return {"mode": self.mode, "stage": self.stage_status(), "objective": self.inst.nosepiece.active,
+                "job": None if job is None else {"id": job.id, "kind": job.kind, "state": job.state.value,
+                                                 "progress": job.progress, "message": job.message},
+                "lease": self.lease}
+
+    # --- manual motion ----------------------------------------------------------------------------------
+    def _check_idle_for_manual(self, client: str) -> None:
+        self.check_control(client)
+        job = self._job_active()
+        if job is not None:
+            raise ServerError(409, f"job {job.id} ({job.kind}) is {job.state.value} and drives the hardware; "
+                                   "manual moves wait until it ends (POST /api/v1/stage/stop stops it)")
+
+    def _motion_call(self, fn):
+        try:
+            return fn()
+        except SoftLimitError as exc:
+            raise ServerError(422, str(exc)) from None
+        except (MotionError, DeviceError) as exc:
+            raise ServerError(409, str(exc)) from None
+
+    def move(self, client: str, x_um, y_um, z_um, relative: bool, compensation: str | None,
+             closed_loop: bool | None) -> dict:
+        self._check_idle_for_manual(client)
+        with self._mlock:
+            self.jogger.set_velocity(0, 0, 0)
+            if self.inst.stage.is_moving():
+                raise ServerError(409, "the stage is still moving; wait for it or stop it (POST /stage/stop)")
+            wait = bool(closed_loop)
+            kw = {"mode": compensation, "closed_loop": closed_loop, "wait": wait}
+            if relative:
+                rep = self._motion_call(lambda: self.motion.move_by_um(x_um or 0.0, y_um or 0.0, z_um or 0.0, **kw))
+            else:
+                rep = self._motion_call(lambda: self.motion.move_to_um(x_um, y_um, z_um, **kw))
+        return _report(rep)
+
+    def move_image(self, client: str, dx_px: float, dy_px: float) -> dict:
+        """Bring the point (dx_px, dy_px) from the image centre to the centre: the content moves by −(dx, dy)."""
+        w, h = self.inst.camera.resolution
+        if abs(dx_px) > w or abs(dy_px) > h:
+            raise ServerError(422, f"dx_px, dy_px: ({dx_px:g}, {dy_px:g}) lies outside the {w}×{h} image "
+                                   f"(|dx_px| ≤ {w}, |dy_px| ≤ {h})", "dx_px")
+        self._check_idle_for_manual(client)
+        with self._mlock:
+            self.jogger.set_velocity(0, 0, 0)
+            if self.inst.stage.is_moving():
+                raise ServerError(409, "the stage is still moving; wait for it or stop it (POST /stage/stop)")
+            rep = self._motion_call(lambda: self.motion.move_by_px(-dx_px, -dy_px, wait=False))
+        return _report(rep)
+
+    def jog(self, client: str, vx: float, vy: float, vz: float) -> dict:
+        self._check_idle_for_manual(client)
+        self.jogger.set_velocity(vx, vy, vz)
+        self._jog_owner = client
+        self._jog_deadline = time.monotonic() + JOG_DEADMAN_S
+        return {"vx_um_s": vx, "vy_um_s": vy, "vz_um_s": vz, "expires_s": JOG_DEADMAN_S}
+
+    def jog_release(self, client: str) -> None:
+        """The jogging client went away: its jog ends now."""
+        if self._jog_owner == client and self.jogger.velocity_um_s != (0.0, 0.0, 0.0):
+            self.jogger.set_velocity(0, 0, 0)
+            log.info("jog stopped: its client disconnected")
+
+    def _jog_loop(self) -> None:
+        while not self._closed.wait(0.02):
+            v = self.jogger.velocity_um_s
+            if v == (0.0, 0.0, 0.0):
+                continue
+            now = time.monotonic()
+            if now > self._jog_deadline:
+                self.jogger.set_velocity(0, 0, 0)  # dead-man: the chunk in flight (≤ JOG_CHUNK_S) ends the jog
+                continue
+            if now - self._jog_last_chunk < JOG_CHUNK_S or self.running_job() is not None:
+                continue
+            if not self._mlock.acquire(timeout=0.05):
+                continue
+            try:
+                if self.jogger.tick():
+                    self._jog_last_chunk = now
+                elif self.jogger.last_error:
+                    log.warning("jog: %s", self.jogger.last_error)
+                    self.jogger.last_error = None
+            except Exception as exc:
+                self.jogger.set_velocity(0, 0, 0)
+                log.warning("jog stopped: %s", exc)
+            finally:
+                self._mlock.release()
+
+    def emergency_stop(self) -> dict:
+        """Bypasses every queue: the jog ends, the running job is cancelled (the stage stopped under it), the
+        queue is cleared, and the stage is stopped even when no job runs."""
+        t0 = time.perf_counter()
+        self.jogger.set_velocity(0, 0, 0)
+        pending = [i.id for i in self.runner.list() if i.state in (JobState.pending, JobState.running)]
+        self.runner.cancel_all()  # stops the stage first thing, also when nothing runs
+        ms = (time.perf_counter() - t0) * 1000.0
+        log.warning("emergency stop (%.1f ms); cancelled jobs: %s", ms, ", ".join(pending) or "none")
+        self.hub.publish({"type": "estop", "cancelled": pending, "elapsed_ms": ms})
+        return {"stopped": True, "cancelled": pending, "elapsed_ms": round(ms, 2)}
+
+    def _position_loop(self) -> None:
+        last: dict | None = None
+        last_t = 0.0
+        while not self._closed.wait(POSITION_PERIOD_S):
+            if self.hub.clients == 0:
+                continue
+            try:
+                st = self.stage_status()
+            except Exception as exc:
+                st = {"error": str(exc)}
+            now = time.monotonic()
+            if st != last or now - last_t > 2.0:
+                self.hub.publish({"type": "position", "stage": st, "objective": self.inst.nosepiece.active})
+                last, last_t = st, now
+
+    # --- objectives -------------------------------------------------------------------------------------
+    def objectives(self) -> dict:
+        items = []
+        for name in self.inst.nosepiece.names:
+            p = self.objective_profile(name)
+            items.append({**p.model_dump(mode="json", exclude={"calibration"}), "dof_um": p.dof_um,
+                          "source": self.objective_source(name), "active": name == self.inst.nosepiece.active,
+                          "calibrated": sorted(p.calibration)})
+        return {"active": self.inst.nosepiece.active, "items": items}
+
+    def _known_objective(self, name: str) -> None:
+        if name not in self.inst.nosepiece.names:
+            raise ServerError(404, f"name: objective {name!r} is not one of {self.inst.nosepiece.names}", "name")
+
+    def update_objective(self, client: str, name: str, changes: dict) -> dict:
+        from pydantic import ValidationError
+
+        from retroscope.motion.profiles import ObjectiveProfile, ProfileError
+
+        self.check_control(client)
+        self._known_objective(name)
+        if "name" in changes and changes["name"] != name:
+            raise ServerError(422, f"name: the body's name {changes['name']!r} differs from the path's {name!r}",
+                              "name")
+        cur = self.objective_profile(name).model_dump(mode="json")
+        try:
+            prof = ObjectiveProfile.model_validate({**cur, **changes, "name": name})
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            field = ".".join(str(p) for p in e["loc"])
+            raise ServerError(422, f"{field}: {e['msg']}", field) from None
+        try:
+            self.store.save_objective(prof)
+        except ProfileError as exc:
+            raise ServerError(409, str(exc)) from None
+        if name == self.inst.nosepiece.active:
+            with self._mlock:
+                self.motion.objective = prof
+        return self.objectives()
+
+    def set_active_objective(self, client: str, name: str) -> dict:
+        self._check_idle_for_manual(client)
+        self._known_objective(name)
+        with self._mlock:
+            self.inst.nosepiece.set_active(name)
+            self.motion.objective = self.objective_profile(name)
+        self.hub.publish({"type": "objective", "objective": name})
+        return {"active": name}
+
+    # --- camera -----------------------------------------------------------------------------------------
+    def camera_settings(self) -> dict:
+        cam = self.inst.camera
+        s = cam.settings
+        w, h = cam.resolution
+        try:
+            upp = self.um_per_px()
+        except ServerError:
+            upp = None
+        return {"mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
+                                                  "fps": m.fps} for m in cam.modes],
+                "width": w, "height": h, "exposure_ms": s.exposure_ms, "gain": s.gain,
+                "white_balance": list(s.white_balance), "locked_by": cam.locked_by, "um_per_px": upp,
+                "stream_fps": self.stream.fps or cam.mode.fps}
+
+    def set_camera_settings(self, client: str, changes: dict) -> dict:
+        self.check_control(client)
+        cam = self.inst.camera
+        try:
+            if changes.get("mode") is not None:
+                if cam.locked_by is not None:
+                    raise CameraLockedError(f"camera settings are locked by {cam.locked_by!r}")
+                cam.set_mode(changes["mode"])
+            kw = {k: changes[k] for k in ("exposure_ms", "gain", "white_balance") if changes.get(k) is not None}
+            if kw:
+                cam.set_settings(**kw)
+        except CameraLockedError as exc:
+            raise ServerError(409, str(exc)) from None
+        except ValueError as exc:
+            field = next((k for k in ("exposure_ms", "gain", "white_balance", "mode") if str(exc).startswith(k)
+                          or k in str(exc)), None)
+            raise ServerError(422, str(exc), field) from None
+        return self.camera_settings()
+
+    # --- jobs -------------------------------------------------------------------------------------------
+    def _store_defaults(self, store: dict | None) -> dict:
+        store = dict(store or {})
+        store.setdefault("library", str(self.library_root))
+        if "um_per_px" not in store:
+            store["um_per_px"] = self.um_per_px()
+        if "position_um" not in store:
+            st = self.stage_status()
+            store["position_um"] = {"x_um": st["x_um"], "y_um": st["y_um"], "z_um": st["z_um"]}
+        if "objective_na" not in store:
+            store["objective_na"] = self.objective_profile(self.inst.nosepiece.active).na
+        return store
+
+    def prepare_params(self, kind: str, params: dict) -> dict:
+        """Fill what the client need not know from the server's profiles and folders (never a workflow)."""
+        p = dict(params or {})
+        if kind in ("snapshot", "stack"):
+            if kind == "stack" or p.get("out") is None or "store" in p:
+                if p.get("store", {}) is not None:
+                    p["store"] = self._store_defaults(p.get("store"))
+        elif kind == "scan":
+            active = self.inst.nosepiece.active
+            p.setdefault("objective", active)
+            p.setdefault("config_dir", str(self.config_dir))
+            if "out" not in p:
+                stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+                p["out"] = str(self.data_dir / "scans" / f"scan-{stamp}-{uuid.uuid4().hex[:6]}")
+            obj = p["objective"]
+            if isinstance(obj, str) and obj in self.inst.nosepiece.names and not self.store.has_objective(obj) \
+                    and obj in self._profile_overrides:
+                from retroscope.motion.controller import matrix_for_mode
+
+                modes = {m.name: (m.width, m.height) for m in self.inst.camera.modes}
+                m = matrix_for_mode(self._profile_overrides[obj], self.inst.camera.mode.name, modes)
+                if m is not None:
+                    p.setdefault("matrix", m.tolist())
+                p.setdefault("um_per_step", [self.stage_profile.axis(a).um_per_step for a in AXES])
+        elif kind.startswith("calibrate."):
+            p.setdefault("config_dir", str(self.config_dir))
+        return p
+
+    def submit_job(self, client: str, kind: str, params: dict) -> str:
+        self.check_control(client)
+        with self._mlock:
+            self.jogger.set_velocity(0, 0, 0)
+        try:
+            self.inst.stage.wait_until_idle(2.0)  # a jog chunk or manual move in flight ends first
+        except DeviceError:
+            raise ServerError(409, "the stage is still moving; wait for it or stop it (POST /stage/stop)") from None
+        from retroscope.acquisition import job_kinds
+
+        if kind not in job_kinds():
+            raise ServerError(422, f"kind: unknown job kind {kind!r}; known kinds: {', '.join(job_kinds())}",
+                              "kind")
+        return self.runner.submit(kind, self.prepare_params(kind, params))
+
+    def job_json(self, info) -> dict:
+        d = info.model_dump(mode="json")
+        res = d.get("result")
+        if isinstance(res, dict) and res.get("capture_id") and "capture_ids" not in res:
+            d["result"] = {**res, "capture_ids": [res["capture_id"]]}
+        return d
+
+    def _on_job_event(self, ev: JobEvent) -> None:
+        out = {"type": "job", "id": ev.job_id, "kind": ev.kind, "event": ev.event, "state": ev.state.value,
+               "progress": ev.progress, "message": ev.message}
+        if ev.data is not None and ev.event == "progress":
+            out["data"] = ev.data
+        self.hub.publish(out)
+        if ev.event == "state" and ev.state is JobState.completed:
+            data = ev.data or {}
+            if data.get("capture_id"):
+                self.hub.publish({"type": "capture_added", "id": data["capture_id"], "job_id": ev.job_id})
+            if ev.kind.startswith("calibrate."):  # the profiles may have changed under the motion layer
+                try:
+                    self.stage_profile = self.store.load_stage()
+                    with self._mlock:
+                        self.motion.set_profile(self.stage_profile)
+                        self.motion.objective = self.objective_profile(self.inst.nosepiece.active)
+                except Exception:
+                    log.exception("reloading the profiles after %s", ev.kind)
+
+    # --- captures ---------------------------------------------------------------------------------------
+    def capture_file(self, capture_id: str, role: str = "main") -> Path:
+        rec = self._capture(capture_id)
+        f = next((f for f in rec.files if f.role == role), None)
+        path = self.library.abspath(f.path if f is not None else rec.path)
+        if not path.exists():
+            raise ServerError(404, f"capture {capture_id}: its file {path} is missing")
+        return path
+
+    def _capture(self, capture_id: str):
+        try:
+            return self.library.get(capture_id)
+        except (KeyError, LookupError) as exc:
+            raise ServerError(404, f"id: no capture {capture_id!r}", "id") from exc
+        except Exception as exc:
+            if "no capture" in str(exc).lower() or "not found" in str(exc).lower():
+                raise ServerError(404, f"id: no capture {capture_id!r}", "id") from exc
+            raise
+
+    def capture(self, capture_id: str) -> dict:
+        return self._capture(capture_id).model_dump(mode="json")
+
+    def preview_jpeg(self, capture_id: str, max_px: int = 480) -> bytes:
+        import cv2
+        import numpy as np
+
+        self._capture(capture_id)
+        img = self.library.read(capture_id)
+        if img.ndim == 4:  # a stack: the middle plane
+            img = img[img.shape[0] // 2]
+        if img.ndim == 3 and img.shape[0] in (1, 3) and img.shape[-1] not in (1, 3):
+            img = np.moveaxis(img, 0, -1)
+        if img.dtype != np.uint8:
+            img = (img.astype(np.float64) / max(float(img.max()), 1.0) * 255).astype(np.uint8)
+        h, w = img.shape[:2]
+        s = min(1.0, max_px / max(h, w))
+        if s < 1.0:
+            img = cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)
+        if img.ndim == 3 and img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        return buf.tobytes()
+
+    def captures(self, **filters) -> dict:
+        try:
+            page = self.library.query(**filters)
+        except ValueError as exc:
+            raise ServerError(422, str(exc)) from None
+        return {"total": page.total, "page": page.page, "page_size": page.page_size,
+                "items": [r.model_dump(mode="json") for r in page.items]}
+
+    def set_capture_tags(self, client: str, capture_id: str, tags: list[str]) -> dict:
+        self.check_control(client)
+        self._capture(capture_id)
+        try:
+            self.library.catalog.set_tags(capture_id, tags)
+        except ValueError as exc:
+            raise ServerError(422, f"tags: {exc}", "tags") from None
+        return self.capture(capture_id)
+
+    def delete_capture(self, client: str, capture_id: str) -> None:
+        self.check_control(client)
+        rec = self._capture(capture_id)
+        self.library.catalog.delete(capture_id)
+        for f in rec.files:
+            try:
+                self.library.abspath(f.path).unlink()
+            except OSError:
+                pass
+
+    # --- simulator truth ---------------------------------------------------------------------------------
+    def sim_truth(self) -> dict:
+        vm = self.inst.sim
+        if vm is None:
+            raise ServerError(404, "/sim/truth exists only on the virtual microscope")
+        x, y, z = vm.truth_stage_um()
+        sx, sy, sz = vm.truth_slack_steps()
+        return {"stage_um": {"x": x, "y": y, "z": z}, "slack_steps": {"x": sx, "y": sy, "z": sz},
+                "focus_z_um": vm.truth_focus_z_um(x, y), "config": vm.cfg.model_dump(mode="json")}
+
+
+def _report(rep) -> dict:
+    return {"requested_um": list(rep.requested_um), "mode": rep.mode, "closed_loop": rep.closed_loop,
+            "commands": [list(c) for c in rep.commands], "converged": rep.converged,
+            "residual_um": None if rep.residual_um is None else list(rep.residual_um)}
+
+
+# --- building ----------------------------------------------------------------------------------------------
+
+
+def is_loopback(host: str) -> bool:
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
+
+
+def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
+    """The server token (created on first start with mode 0600); returns (token, created)."""
+    path = Path(config_dir) / "server-token"
+    if path.exists():
+        tok = path.read_text(encoding="utf-8").strip()
+        if tok:
+            return tok, False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tok = secrets.token_urlsafe(24)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(tok + "\n", encoding="utf-8")
+    tmp.chmod(0o600)
+    tmp.replace(path)
+    return tok, True
+
+
+def _sim_nominal_profiles(vm) -> dict:
+    """Objective profiles from the simulator's nominal optics, for objectives nobody calibrated yet."""
+    from retroscope.motion.profiles import ObjectiveProfile
+
+    out = {}
+    widths = {m.name: m.width for m in vm.camera.modes}
+    for name, o in vm.cfg.optics.objectives.items():
+        upp = {mode: o.um_per_px * widths["full"] / w for mode, w in widths.items()}
+        matrix = {mode: vm.truth_matrix(name, mode).tolist() for mode in widths}
+        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
+        out[name] = ObjectiveProfile(name=name, magnification=float(digits or 1), na=o.na, um_per_px=upp,
+                                     matrix=matrix, derived_from="simulator nominal optics (uncalibrated)")
+    return out
+
+
+def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
+                  serial: bool = True, config_file: Path | None = None, config_dir: Path | None = None,
+                  data_dir: Path | None = None, stream_fps: float | None = None, host: str = "127.0.0.1",
+                  nominal_profiles: bool = True) -> ServerRuntime:
+    """The instrument for `retroscope serve`: the virtual microscope behind the Sangaboard emulator and the real
+    serial driver (`sim`), or the hardware named in `config_file`. Raises `ServerError` naming what is missing."""
+    from retroscope.motion.profiles import default_config_dir
+    from retroscope.storage import default_data_dir
+
+    if sim:
+        from retroscope.instrument import build_sim_instrument
+        from retroscope.sim.clock import RealClock
+        from retroscope.sim.config import SimConfigError, load_sim_config
+
+        if not sim_speed > 0:
+            raise ServerError(2, f"--sim-speed: must be > 0 (got {sim_speed})")
+        try:
+            cfg = load_sim_config(sim_config)
+        except SimConfigError as exc:
+            raise ServerError(2, str(exc)) from None
+        # the virtual instrument keeps its calibrations apart from the real microscope's
+        config_dir = Path(config_dir) if config_dir else default_config_dir() / "sim"
+        data_dir = Path(data_dir) if data_dir else default_data_dir() / "sim"
+        run_dir = Path(tempfile.mkdtemp(prefix="retroscope-serve-"))
+        inst = build_sim_instrument(cfg, clock=RealClock(sim_speed), serial=serial,
+                                    link_path=run_dir / "sangaboard", state_path=run_dir / "sangaboard.json")
+        try:
+            vm = inst.sim
+            z = vm.truth_focus_z_um(0.0, 0.0)
+            vm.stage.place_um(0.0, 0.0, z)  # a fresh virtual slide: in focus at the centre ...
+            inst.stage.zero()  # ... and that is the origin (the position is then verified)
+            inst.camera.latest_frame()  # warm the specimen tiles: the first live frame comes at once
+            profiles = _sim_nominal_profiles(vm) if nominal_profiles else {}
+            stage_profile = None
+            from retroscope.motion.profiles import ProfileStore, StageProfile
+
+            store = ProfileStore(config_dir)
+            if not store.stage_path.exists() and nominal_profiles:
+                st = cfg.stage
+                base = StageProfile()
+                stage_profile = base.model_copy(update={
+                    a: base.axis(a).model_copy(update={"um_per_step": getattr(st, a).um_per_step})
+                    for a in AXES})
+            token = None
+            if not is_loopback(host):
+                token, created = load_or_create_token(config_dir)
+            rt = ServerRuntime(inst, config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps,
+                               objective_profiles=profiles, stage_profile=stage_profile, host=host, token=token)
+        except BaseException:
+            inst.close()
+            raise
+        return rt
+    return _build_hardware(config_file, config_dir, data_dir, stream_fps, host)
+
+
+def _build_hardware(config_file: Path | None, config_dir, data_dir, stream_fps, host) -> ServerRuntime:
+    """Real hardware from a TOML file: `[sangaboard] port = "/dev/ttyACM0"`, `[camera] driver = "..."`."""
+    from pydantic import ValidationError
+
+    from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
+    from retroscope.motion.profiles import default_config_dir
+    from retroscope.storage import default_data_dir
+
+    if config_file is None:
+        raise ServerError(2, "--config: give the hardware configuration file (or use --sim)")
+    try:
+        cfg = tomllib.loads(Path(config_file).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ServerError(2, f"--config: {config_file} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ServerError(2, f"--config: {config_file} is not valid TOML ({exc})") from None
+    sb = cfg.get("sangaboard")
+    if not isinstance(sb, dict) or not sb.get("port"):
+        raise ServerError(2, f"--config {config_file}: [sangaboard] port is missing (the stage controller's "
+                             "serial device, e.g. /dev/ttyACM0)")
+    cam = cfg.get("camera")
+    if not isinstance(cam, dict) or not cam.get("driver"):
+        raise ServerError(2, f"--config {config_file}: [camera] driver is missing")
+    if not Path(sb["port"]).exists():
+        raise ServerError(2, f"Sangaboard: serial device {sb['port']} not found (is the board plugged in?); "
+                             "not falling back to the virtual microscope")
+    try:
+        stage = SangaboardStage(SangaboardConfig(**sb))
+    except ValidationError as exc:
+        raise ServerError(2, f"--config [sangaboard]: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+    except Exception as exc:
+        raise ServerError(2, f"Sangaboard on {sb['port']}: {exc}; not falling back to the virtual microscope") \
+            from None
+    stage.close()
+    raise ServerError(2, f"camera: no driver {cam['driver']!r} is available in this RetroScope (only the virtual "
+                         "microscope's camera exists so far); not falling back to the virtual microscope")

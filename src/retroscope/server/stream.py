@@ -1,0 +1,160 @@
+"""Live view: one producer thread encodes each new camera frame to JPEG once; every client takes the newest.
+
+A slow client never slows the others or the motion: nothing is queued per client, a client that is busy
+simply skips the frames it missed (it gets the newest one when it asks again). The producer runs only while
+someone watches (a stream client, or a snapshot.jpg request in the last second).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import cv2
+
+log = logging.getLogger(__name__)
+
+IDLE_AFTER_S = 1.0  # the producer stops this long after the last viewer went away
+
+
+@dataclass(frozen=True)
+class JpegFrame:
+    jpeg: bytes
+    index: int  # the camera's frame counter
+    camera_s: float  # capture timestamp on the camera's clock (end of exposure)
+    wall_s: float  # capture timestamp on the wall clock (time.time()), what latency is measured against
+    width: int
+    height: int
+
+
+class FrameBroadcaster:
+    def __init__(self, camera, clock=None, *, fps: float | None = None, quality: int = 80) -> None:
+        self.camera = camera
+        self.clock = clock
+        self.fps = fps
+        self.quality = int(quality)
+        self._cond = threading.Condition()
+        self._latest: JpegFrame | None = None
+        self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = []
+        self._viewers = 0
+        self._last_wanted = 0.0
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self.frames_encoded = 0
+
+    # --- viewers ------------------------------------------------------------------------------------------
+    def add_viewer(self) -> None:
+        with self._cond:
+            self._viewers += 1
+            self._wake_locked()
+
+    def remove_viewer(self) -> None:
+        with self._cond:
+            self._viewers = max(0, self._viewers - 1)
+            self._last_wanted = time.monotonic()
+
+    @property
+    def viewers(self) -> int:
+        return self._viewers
+
+    def _wanted(self) -> bool:
+        return self._viewers > 0 or time.monotonic() - self._last_wanted < IDLE_AFTER_S
+
+    def _wake_locked(self) -> None:
+        self._last_wanted = time.monotonic()
+        if self._thread is None or not self._thread.is_alive():
+            if not self._closed:
+                self._thread = threading.Thread(target=self._run, name="retroscope-stream", daemon=True)
+                self._thread.start()
+        self._cond.notify_all()
+
+    # --- frames -------------------------------------------------------------------------------------------
+    def latest(self, newer_than: int = -1, timeout_s: float = 5.0) -> JpegFrame:
+        """Blocking: a frame with index > `newer_than` (for snapshot.jpg and tests)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            self._wake_locked()
+            while self._latest is None or self._latest.index <= newer_than:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError("camera: no new frame within %.1f s" % timeout_s)
+                self._cond.wait(min(left, 0.2))
+                self._last_wanted = time.monotonic()
+            return self._latest
+
+    async def next_frame(self, newer_than: int) -> JpegFrame:
+        """Async: the newest frame with index > `newer_than` (waits without blocking the event loop)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            with self._cond:
+                self._wake_locked()
+                f = self._latest
+                if f is not None and f.index > newer_than:
+                    return f
+                fut = loop.create_future()
+                self._waiters.append((loop, fut))
+            try:
+                await asyncio.wait_for(fut, timeout=1.0)
+            except asyncio.TimeoutError:
+                pass
+
+    def _publish(self, frame: JpegFrame) -> None:
+        with self._cond:
+            self._latest = frame
+            waiters, self._waiters = self._waiters, []
+            self._cond.notify_all()
+        for loop, fut in waiters:
+            try:
+                loop.call_soon_threadsafe(_resolve, fut)
+            except RuntimeError:  # the loop is closed (a client of a stopped server)
+                pass
+
+    def _wall_time(self, camera_s: float) -> float:
+        now = time.time()
+        if self.clock is None:
+            return now
+        age = max(0.0, self.clock.now() - camera_s) / float(getattr(self.clock, "speed", 1.0))
+        return now - age
+
+    def _run(self) -> None:
+        last_index = -1
+        while True:
+            with self._cond:
+                if self._closed or not self._wanted():
+                    self._thread = None
+                    return
+            t0 = time.monotonic()
+            fps = self.fps or self.camera.mode.fps
+            try:
+                f = self.camera.latest_frame()
+                if f.index != last_index:
+                    last_index = f.index
+                    wall = self._wall_time(f.timestamp_s)
+                    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR),
+                                           [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+                    if ok:
+                        h, w = f.image.shape[:2]
+                        self.frames_encoded += 1
+                        self._publish(JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h))
+            except Exception:
+                log.exception("live view: reading or encoding a frame failed")
+                time.sleep(0.5)
+            dt = 1.0 / max(fps, 0.1) - (time.monotonic() - t0)
+            if dt > 0:
+                time.sleep(dt)
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        t = self._thread
+        if t is not None:
+            t.join(2.0)
+
+
+def _resolve(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(None)

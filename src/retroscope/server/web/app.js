@@ -1,0 +1,237 @@
+// RetroScope touch UI: plain JS, no build step. Every action is an API call; workflows are jobs on the server.
+"use strict";
+const API = "/api/v1";
+const clientId = localStorage.getItem("retroscope_client") ||
+  (() => { const id = "ui-" + Math.random().toString(36).slice(2, 10); localStorage.setItem("retroscope_client", id); return id; })();
+const $ = (id) => document.getElementById(id);
+const state = { camera: null, objectives: null, status: null, frames: 0, lastFrameIndex: -1, ws: null,
+                jog: [0, 0, 0], jogTimer: null, jobs: {} };
+window.retroscope = state;  // for tests and the curious
+
+function log(msg) {
+  const d = document.createElement("div");
+  d.textContent = new Date().toLocaleTimeString() + " " + msg;
+  $("log").prepend(d);
+  while ($("log").childElementCount > 50) $("log").lastChild.remove();
+}
+
+async function api(method, path, body) {
+  const opts = { method, headers: { "X-Client-Id": clientId } };
+  if (body !== undefined) { opts.headers["Content-Type"] = "application/json"; opts.body = JSON.stringify(body); }
+  const r = await fetch(API + path, opts);
+  const text = await r.text();
+  let data = null;
+  try { data = text ? JSON.parse(text) : null; } catch (e) { data = text; }
+  if (!r.ok) {
+    const msg = (data && data.detail) || r.statusText;
+    log(`${method} ${path}: ${r.status} ${msg}`);
+    throw new Error(msg);
+  }
+  return data;
+}
+
+// --- live view: the MJPEG stream read with fetch, so each part's headers (timestamp, index) are seen ---------
+async function liveLoop() {
+  const img = $("live");
+  let prevUrl = null, t0 = performance.now(), n0 = 0;
+  for (;;) {
+    try {
+      const r = await fetch(API + "/camera/stream.mjpg?client=" + clientId, { cache: "no-store" });
+      const reader = r.body.getReader();
+      let buf = new Uint8Array(0);
+      const append = (chunk) => { const b = new Uint8Array(buf.length + chunk.length); b.set(buf); b.set(chunk, buf.length); buf = b; };
+      const findHeaderEnd = () => { for (let i = 0; i + 3 < buf.length; i++)
+        if (buf[i] === 13 && buf[i + 1] === 10 && buf[i + 2] === 13 && buf[i + 3] === 10) return i; return -1; };
+      for (;;) {
+        let he = findHeaderEnd();
+        while (he < 0) { const { value, done } = await reader.read(); if (done) throw new Error("stream ended"); append(value); he = findHeaderEnd(); }
+        const head = new TextDecoder().decode(buf.slice(0, he));
+        const len = parseInt((/Content-Length:\s*(\d+)/i.exec(head) || [])[1] || "0", 10);
+        const ts = parseFloat((/X-Timestamp:\s*([\d.]+)/i.exec(head) || [])[1] || "0");
+        const idx = parseInt((/X-Frame-Index:\s*(\d+)/i.exec(head) || [])[1] || "-1", 10);
+        while (buf.length < he + 4 + len) { const { value, done } = await reader.read(); if (done) throw new Error("stream ended"); append(value); }
+        const jpeg = buf.slice(he + 4, he + 4 + len);
+        buf = buf.slice(he + 4 + len);
+        const url = URL.createObjectURL(new Blob([jpeg], { type: "image/jpeg" }));
+        img.src = url;
+        if (prevUrl) URL.revokeObjectURL(prevUrl);
+        prevUrl = url;
+        state.frames++; state.lastFrameIndex = idx;
+        $("frame-index").textContent = idx;
+        $("latency").textContent = ts ? Math.round(Date.now() - ts * 1000) + " ms" : "";
+        const now = performance.now();
+        if (now - t0 > 1000) { $("fps").textContent = ((state.frames - n0) * 1000 / (now - t0)).toFixed(1) + " fps"; t0 = now; n0 = state.frames; }
+      }
+    } catch (e) {
+      await new Promise((res) => setTimeout(res, 1000));
+    }
+  }
+}
+
+function drawOverlay() {
+  const img = $("live"), cv = $("overlay");
+  if (!img.naturalWidth) return;
+  cv.width = img.clientWidth; cv.height = img.clientHeight;
+  cv.style.left = img.offsetLeft + "px"; cv.style.top = img.offsetTop + "px";
+  const g = cv.getContext("2d");
+  g.clearRect(0, 0, cv.width, cv.height);
+  g.strokeStyle = "rgba(255,255,0,.8)"; g.lineWidth = 1;
+  const cx = cv.width / 2, cy = cv.height / 2;
+  g.beginPath(); g.moveTo(cx - 20, cy); g.lineTo(cx + 20, cy); g.moveTo(cx, cy - 20); g.lineTo(cx, cy + 20); g.stroke();
+  if ($("grid").checked) {
+    g.strokeStyle = "rgba(255,255,255,.3)";
+    for (let i = 1; i < 3; i++) { g.beginPath(); g.moveTo(cv.width * i / 3, 0); g.lineTo(cv.width * i / 3, cv.height);
+      g.moveTo(0, cv.height * i / 3); g.lineTo(cv.width, cv.height * i / 3); g.stroke(); }
+  }
+  // scale bar: image pixels × calibrated µm/px, shown at the displayed scale (never screen pixels as µm)
+  const upp = state.camera && state.camera.um_per_px;
+  if (upp) {
+    const umPerScreenPx = upp * img.naturalWidth / img.clientWidth;
+    const target = umPerScreenPx * cv.width / 5;
+    const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].reduce((a, b) => (b <= target ? b : a), 1);
+    $("scalebar-bar").style.width = (nice / umPerScreenPx) + "px";
+    $("scalebar-label").textContent = nice + " µm";
+  }
+}
+
+// tap / click: bring that point to the centre
+$("live").addEventListener("click", async (ev) => {
+  const img = ev.currentTarget, rect = img.getBoundingClientRect();
+  const x = (ev.clientX - rect.left) * img.naturalWidth / rect.width;
+  const y = (ev.clientY - rect.top) * img.naturalHeight / rect.height;
+  const dx = x - (img.naturalWidth - 1) / 2, dy = y - (img.naturalHeight - 1) / 2;
+  try { await api("POST", "/stage/move_image", { dx_px: dx, dy_px: dy }); log(`tap-to-move ${dx.toFixed(0)}, ${dy.toFixed(0)} px`); } catch (e) {}
+});
+
+// --- events --------------------------------------------------------------------------------------------
+function connectEvents() {
+  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + API + "/events?client=" + clientId);
+  state.ws = ws;
+  ws.onopen = () => { $("conn").textContent = "online"; $("conn").classList.remove("off"); };
+  ws.onclose = () => { $("conn").textContent = "offline"; $("conn").classList.add("off"); state.ws = null; setTimeout(connectEvents, 1000); };
+  ws.onmessage = (m) => {
+    const ev = JSON.parse(m.data);
+    if (ev.type === "hello") showStatus(ev.status);
+    else if (ev.type === "position") showStage(ev.stage);
+    else if (ev.type === "job") showJob(ev);
+    else if (ev.type === "capture_added") loadGallery();
+    else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing"));
+    else if (ev.type === "log") log(ev.message);
+    else if (ev.type === "error") log("error: " + ev.detail);
+    else if (ev.type === "objective") { $("objective").value = ev.objective; loadCamera(); }
+  };
+}
+
+function showStage(s) {
+  if (!s || s.error) return;
+  $("position").textContent = `x ${s.x_um.toFixed(1)}  y ${s.y_um.toFixed(1)}  z ${s.z_um.toFixed(2)} µm` + (s.moving ? " ·moving" : "");
+  $("unverified").hidden = !!s.position_verified;
+}
+function showStatus(st) { state.status = st; $("mode").textContent = st.mode; showStage(st.stage); if (st.objective) $("objective").value = st.objective; }
+
+function showJob(ev) {
+  let el = document.getElementById("job-" + ev.id);
+  if (!el) {
+    el = document.createElement("div"); el.className = "job"; el.id = "job-" + ev.id;
+    el.innerHTML = `<button class="cancel" title="cancel">✕</button><span class="title"></span><progress max="1" value="0"></progress><div class="msg"></div>`;
+    el.querySelector(".cancel").onclick = () => api("DELETE", "/jobs/" + ev.id).catch(() => {});
+    $("jobs").prepend(el);
+    while ($("jobs").childElementCount > 5) $("jobs").lastChild.remove();
+  }
+  el.dataset.state = ev.state;
+  el.querySelector(".title").textContent = `${ev.kind} · ${ev.state}`;
+  el.querySelector("progress").value = ev.progress;
+  el.querySelector(".msg").textContent = ev.message || "";
+  if (["completed", "failed", "cancelled"].includes(ev.state)) el.querySelector(".cancel").disabled = true;
+  state.jobs[ev.id] = ev;
+}
+
+// --- jog: held buttons and arrow keys; renewed every 200 ms (the server's dead-man expires after 0.5 s) ------
+function sendJog() {
+  const [vx, vy, vz] = state.jog;
+  const msg = { type: "jog", vx_um_s: vx, vy_um_s: vy, vz_um_s: vz };
+  if (state.ws && state.ws.readyState === 1) state.ws.send(JSON.stringify(msg));
+  else api("POST", "/stage/jog", { vx_um_s: vx, vy_um_s: vy, vz_um_s: vz }).catch(() => {});
+}
+function startJog(dir) {
+  const speed = parseFloat($("jog-speed").value);
+  state.jog = dir.map((c) => c * speed);
+  sendJog();
+  clearInterval(state.jogTimer);
+  state.jogTimer = setInterval(sendJog, 200);
+}
+function stopJog() {
+  if (state.jogTimer === null && state.jog.every((c) => c === 0)) return;
+  clearInterval(state.jogTimer); state.jogTimer = null;
+  state.jog = [0, 0, 0]; sendJog();
+  document.querySelectorAll(".jog.held").forEach((b) => b.classList.remove("held"));
+}
+document.querySelectorAll(".jog").forEach((b) => {
+  const dir = b.dataset.v.split(",").map(Number);
+  b.addEventListener("pointerdown", (e) => { e.preventDefault(); b.classList.add("held"); b.setPointerCapture(e.pointerId); startJog(dir); });
+  ["pointerup", "pointercancel", "lostpointercapture"].forEach((t) => b.addEventListener(t, stopJog));
+});
+const KEYS = { ArrowUp: [0, -1, 0], ArrowDown: [0, 1, 0], ArrowLeft: [-1, 0, 0], ArrowRight: [1, 0, 0], PageUp: [0, 0, 1], PageDown: [0, 0, -1] };
+document.addEventListener("keydown", (e) => {
+  if (e.key === "Escape") { estop(); return; }
+  if (KEYS[e.key] && !e.repeat) { e.preventDefault(); startJog(KEYS[e.key]); }
+});
+document.addEventListener("keyup", (e) => { if (KEYS[e.key]) stopJog(); });
+window.addEventListener("blur", stopJog);
+
+// --- focus: steps in depth of field of the active objective ----------------------------------------------
+function dofUm() {
+  const o = state.objectives && state.objectives.items.find((i) => i.name === $("objective").value);
+  return o ? o.dof_um : 10;
+}
+document.querySelectorAll(".focus button").forEach((b) => b.addEventListener("click", () => {
+  api("POST", "/stage/move", { z_um: parseFloat(b.dataset.dz) * dofUm(), relative: true }).catch(() => {});
+}));
+$("live-wrap").addEventListener("wheel", (e) => {
+  e.preventDefault();
+  api("POST", "/stage/move", { z_um: (e.deltaY < 0 ? 0.25 : -0.25) * dofUm(), relative: true }).catch(() => {});
+}, { passive: false });
+
+// --- jobs ----------------------------------------------------------------------------------------------
+const JOB_PARAMS = { snapshot: {}, autofocus: {}, stack: { planes: 5 },
+                     scan: { plan: { kind: "grid", rows: 3, cols: 3, overlap_pct: 15 }, focus: { mode: "none" } } };
+document.querySelectorAll(".jobs button").forEach((b) => b.addEventListener("click", async () => {
+  stopJog();
+  try { const r = await api("POST", "/jobs", { kind: b.dataset.kind, params: JOB_PARAMS[b.dataset.kind] });
+        showJob({ id: r.id, kind: b.dataset.kind, state: r.state, progress: 0, message: "" }); } catch (e) {}
+}));
+
+async function estop() {
+  stopJog();
+  try { const r = await api("POST", "/stage/stop"); log(`stopped in ${r.elapsed_ms} ms`); } catch (e) {}
+}
+$("estop").addEventListener("pointerdown", (e) => { e.preventDefault(); estop(); });
+
+// --- objectives, camera, gallery -------------------------------------------------------------------------
+async function loadObjectives() {
+  state.objectives = await api("GET", "/objectives");
+  const sel = $("objective"); sel.innerHTML = "";
+  for (const o of state.objectives.items) { const op = document.createElement("option"); op.value = op.textContent = o.name; sel.append(op); }
+  sel.value = state.objectives.active;
+}
+$("objective").addEventListener("change", async (e) => {
+  try { await api("POST", "/objectives/active", { name: e.target.value }); await loadCamera(); } catch (err) { loadObjectives(); }
+});
+async function loadCamera() { state.camera = await api("GET", "/camera/settings"); }
+async function loadGallery() {
+  const r = await api("GET", "/captures?page_size=12");
+  const g = $("gallery"); g.innerHTML = "";
+  for (const c of r.items) {
+    const a = document.createElement("a"); a.href = `${API}/captures/${c.id}/file`; a.title = `${c.type} ${c.name || ""}`;
+    a.className = "capture"; a.dataset.id = c.id;
+    const im = document.createElement("img"); im.loading = "lazy"; im.src = `${API}/captures/${c.id}/preview.jpg?size=160`;
+    a.append(im); g.append(a);
+  }
+}
+
+setInterval(drawOverlay, 250);
+(async () => {
+  connectEvents();
+  liveLoop();
+  try { await loadObjectives(); await loadCamera(); showStatus(await api("GET", "/status")); await loadGallery(); } catch (e) { log(String(e)); }
+})();
