@@ -1,0 +1,281 @@
+"""The instrument server's API on the virtual microscope behind the Sangaboard emulator and the real serial driver.
+
+One runtime (RealClock speed 50) for the module; each test leaves the stage idle and no job running.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from retroscope.server import build_runtime, create_app
+
+STATUS_KEYS = {"mode", "stage", "objective", "job", "lease"}
+STAGE_KEYS = {"x_um", "y_um", "z_um", "x_steps", "y_steps", "z_steps", "moving", "position_verified"}
+
+
+@pytest.fixture(scope="module")
+def rt(tmp_path_factory):
+    d = tmp_path_factory.mktemp("server")
+    runtime = build_runtime(sim=True, sim_speed=50, config_dir=d / "cfg", data_dir=d / "data", stream_fps=10)
+    yield runtime
+    runtime.close()
+
+
+@pytest.fixture(scope="module")
+def client(rt):
+    with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
+        yield c
+
+
+@pytest.fixture(autouse=True)
+def _idle(rt):
+    yield
+    rt.emergency_stop()
+    rt._lease = None
+    rt.inst.stage.wait_until_idle(5)
+
+
+def wait_job(client, job_id, timeout_s=60):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        j = client.get(f"/api/v1/jobs/{job_id}").json()
+        if j["state"] in ("completed", "failed", "cancelled"):
+            return j
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} still {j['state']} after {timeout_s} s")
+
+
+def wait_idle(client, timeout_s=10):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        st = client.get("/api/v1/status").json()["stage"]
+        if not st["moving"]:
+            return st
+        time.sleep(0.05)
+    raise AssertionError("stage still moving")
+
+
+def test_status_has_exactly_the_contract_shape(client):
+    st = client.get("/api/v1/status").json()
+    assert set(st) == STATUS_KEYS
+    assert set(st["stage"]) == STAGE_KEYS
+    assert st["mode"] == "sim" and st["objective"] == "4x" and st["job"] is None and st["lease"] is None
+    assert st["stage"]["position_verified"] is True
+    assert client.get("/openapi.json").status_code == 200
+
+
+def test_relative_and_absolute_moves_reach_the_stage(client):
+    t0 = client.get("/api/v1/sim/truth").json()["stage_um"]
+    r = client.post("/api/v1/stage/move", json={"x_um": 300, "y_um": -200, "relative": True})
+    assert r.status_code == 200, r.text
+    st = wait_idle(client)
+    t1 = client.get("/api/v1/sim/truth").json()["stage_um"]
+    assert st["x_steps"] > 0 and st["y_steps"] < 0
+    assert t1["x"] - t0["x"] > 150 and t1["y"] - t0["y"] < -100  # the stage really moved (backlash aside)
+    r = client.post("/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False})
+    assert r.status_code == 200, r.text
+    st = wait_idle(client)
+    assert abs(st["x_um"]) < 3 and abs(st["y_um"]) < 4
+
+
+@pytest.mark.parametrize("body,field", [
+    ({"x_um": "far"}, "x_um"),
+    ({"x_um": 1e9}, "x_um"),
+    ({"x_um": 10, "speed": 3}, "speed"),
+    ({"x_um": 10, "compensation": "magic"}, "compensation"),
+    ({}, "x_um"),
+])
+def test_bad_moves_are_4xx_naming_the_field(client, body, field):
+    r = client.post("/api/v1/stage/move", json=body)
+    assert r.status_code == 422, r.text
+    assert field in r.json()["detail"] and r.json()["field"] == field
+
+
+def test_malformed_json_and_unknown_kind_are_4xx(client):
+    r = client.post("/api/v1/stage/move", content=b"{nope", headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "detail" in r.json()
+    r = client.post("/api/v1/jobs", json={"kind": "teleport", "params": {}})
+    assert r.status_code == 422 and r.json()["field"] == "kind" and "snapshot" in r.json()["detail"]
+    r = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 1}})
+    assert r.status_code == 422 and "planes" in r.json()["detail"]
+    assert client.get("/api/v1/jobs/doesnotexist").status_code == 404
+
+
+def test_soft_limit_move_is_refused_not_clamped(client):
+    r = client.post("/api/v1/stage/move", json={"x_um": 50000, "relative": False})
+    assert r.status_code == 422 and "soft limit" in r.json()["detail"]
+
+
+def test_jog_dead_man_expires_without_renewal(client, rt):
+    r = client.post("/api/v1/stage/jog", json={"vx_um_s": 800, "vy_um_s": 0, "vz_um_s": 0})
+    assert r.status_code == 200
+    x0 = client.get("/api/v1/status").json()["stage"]["x_steps"]
+    time.sleep(1.2)  # never renewed: expires 0.5 s after, the chunk in flight ends it
+    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    st = wait_idle(client)
+    x1 = st["x_steps"]
+    time.sleep(0.4)
+    assert client.get("/api/v1/status").json()["stage"]["x_steps"] == x1  # stopped for good
+    assert x1 > x0 or x0 > 0
+
+
+def test_renewed_jog_keeps_moving(client):
+    x0 = client.get("/api/v1/status").json()["stage"]["x_steps"]
+    for _ in range(8):
+        client.post("/api/v1/stage/jog", json={"vx_um_s": 1000})
+        time.sleep(0.15)
+    x_mid = client.get("/api/v1/status").json()["stage"]["x_steps"]
+    client.post("/api/v1/stage/jog", json={"vx_um_s": 0})
+    assert x_mid - x0 > 100  # ≈ 1.2 s × 1000 µm/s ÷ 2.2 µm/step, backlash and chunking aside
+
+
+def test_snapshot_job_over_events_and_in_the_gallery(client):
+    with client.websocket_connect("/api/v1/events?client=tester") as ws:
+        assert json.loads(ws.receive_text())["type"] == "hello"
+        r = client.post("/api/v1/jobs", json={"kind": "snapshot", "params": {}})
+        assert r.status_code == 201 and set(r.json()) >= {"id", "state"}
+        job_id = r.json()["id"]
+        seen, added = [], None
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end and added is None:
+            ev = json.loads(ws.receive_text())
+            if ev["type"] == "job" and ev["id"] == job_id:
+                seen.append((ev["event"], ev["state"], ev["progress"]))
+            if ev["type"] == "capture_added":
+                added = ev["id"]
+    assert ("state", "running", 0.0) in seen and any(s == "completed" for _, s, _ in seen)
+    j = client.get(f"/api/v1/jobs/{job_id}").json()
+    assert {"id", "kind", "state", "progress", "message", "result", "error"} <= set(j)
+    assert j["state"] == "completed" and j["result"]["capture_ids"] == [added]
+    caps = client.get("/api/v1/captures").json()
+    assert caps["total"] >= 1 and any(c["id"] == added and c["type"] == "snapshot" for c in caps["items"])
+    prev = client.get(f"/api/v1/captures/{added}/preview.jpg")
+    assert prev.status_code == 200 and prev.content[:2] == b"\xff\xd8"
+    assert client.get(f"/api/v1/captures/{added}/file").status_code == 200
+    assert client.get("/api/v1/captures/nope").status_code == 404
+
+
+def test_jog_over_the_socket_stops_when_the_socket_closes(client, rt):
+    with client.websocket_connect("/api/v1/events?client=wsjogger") as ws:
+        ws.receive_text()
+        ws.send_text(json.dumps({"type": "jog", "vx_um_s": -600}))
+        time.sleep(0.15)
+        assert rt.jogger.velocity_um_s[0] == -600
+    t_end = time.monotonic() + 2
+    while rt.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+
+
+def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):
+    a = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 30}}).json()["id"]
+    b = client.post("/api/v1/jobs", json={"kind": "snapshot", "params": {}}).json()["id"]
+    t_end = time.monotonic() + 20
+    while client.get(f"/api/v1/jobs/{a}").json()["state"] == "pending" and time.monotonic() < t_end:
+        time.sleep(0.02)
+    r = client.post("/api/v1/stage/move", json={"x_um": 10})
+    assert r.status_code == 409 and a in r.json()["detail"]
+    assert client.get("/api/v1/status").json()["job"]["id"] == a
+    r = client.post("/api/v1/stage/stop")
+    assert r.status_code == 200 and set(r.json()["cancelled"]) == {a, b}
+    assert wait_job(client, a)["state"] == "cancelled"
+    assert wait_job(client, b)["state"] == "cancelled"
+    assert not rt.inst.stage.is_moving()
+    assert client.post("/api/v1/stage/move", json={"x_um": 10}).status_code == 200
+
+
+def test_lease_holder_only_moves(client):
+    r = client.post("/api/v1/lease", json={"name": "bench pi"})
+    assert r.status_code == 200 and r.json()["lease"]["client"] == "tester"
+    other = {"X-Client-Id": "intruder"}
+    r = client.post("/api/v1/stage/move", json={"x_um": 5}, headers=other)
+    assert r.status_code == 409 and "bench pi" in r.json()["detail"]
+    assert client.post("/api/v1/lease", json={}, headers=other).status_code == 409
+    assert client.post("/api/v1/lease", json={"take_over": True}, headers=other).status_code == 200
+    assert client.post("/api/v1/stage/move", json={"x_um": 5}).status_code == 409
+    assert client.get("/api/v1/status").json()["lease"]["client"] == "intruder"
+
+
+def test_objectives_and_camera_settings(client):
+    obj = client.get("/api/v1/objectives").json()
+    assert obj["active"] == "4x" and {"4x", "40x"} <= {o["name"] for o in obj["items"]}
+    assert math.isclose(next(o for o in obj["items"] if o["name"] == "4x")["dof_um"], 55.0, rel_tol=1e-6)
+    assert client.post("/api/v1/objectives/active", json={"name": "10x"}).status_code == 200
+    assert client.get("/api/v1/status").json()["objective"] == "10x"
+    r = client.post("/api/v1/objectives/active", json={"name": "1000x"})
+    assert r.status_code == 404 and "1000x" in r.json()["detail"]
+    r = client.put("/api/v1/objectives/10x", json={"na": 7})
+    assert r.status_code == 422 and r.json()["field"] == "na"
+    r = client.put("/api/v1/objectives/10x", json={"parfocal_um": 3.5})
+    assert r.status_code == 200
+    assert next(o for o in r.json()["items"] if o["name"] == "10x")["parfocal_um"] == 3.5
+    client.post("/api/v1/objectives/active", json={"name": "4x"})
+    cam = client.get("/api/v1/camera/settings").json()
+    assert cam["width"] == 1280 and cam["um_per_px"] > 0
+    r = client.put("/api/v1/camera/settings", json={"exposure_ms": -5})
+    assert r.status_code == 422 and "exposure_ms" in r.json()["detail"]
+    r = client.put("/api/v1/camera/settings", json={"gain": 2.0})
+    assert r.status_code == 200 and r.json()["gain"] == 2.0
+
+
+def test_sim_truth_shape(client):
+    t = client.get("/api/v1/sim/truth").json()
+    assert set(t) == {"stage_um", "slack_steps", "focus_z_um", "config"}
+    assert set(t["stage_um"]) == set(t["slack_steps"]) == {"x", "y", "z"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_mjpeg_stream_over_real_uvicorn_carries_timestamps(rt):
+    import uvicorn
+
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(rt), host="127.0.0.1", port=port, log_level="warning",
+                                           timeout_graceful_shutdown=1))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    try:
+        t_end = time.monotonic() + 20
+        while not server.started and time.monotonic() < t_end:
+            time.sleep(0.05)
+        base = f"http://127.0.0.1:{port}"
+        assert httpx.get(base + "/api/v1/status", timeout=10).status_code == 200
+        parts, buf = [], b""
+        with httpx.stream("GET", base + "/api/v1/camera/stream.mjpg", timeout=20) as r:
+            assert r.headers["content-type"].startswith("multipart/x-mixed-replace")
+            for chunk in r.iter_bytes():
+                buf += chunk
+                while True:
+                    i = buf.find(b"\r\n\r\n")
+                    if i < 0:
+                        break
+                    head = dict(line.split(": ", 1) for line in buf[:i].decode().split("\r\n")[1:])
+                    n = int(head["Content-Length"])
+                    if len(buf) < i + 4 + n + 2:
+                        break
+                    assert buf[i + 4:i + 6] == b"\xff\xd8"
+                    parts.append((float(head["X-Timestamp"]), int(head["X-Frame-Index"]), time.time()))
+                    buf = buf[i + 4 + n + 2:]
+                if len(parts) >= 4:
+                    break
+        idx = [p[1] for p in parts]
+        assert idx == sorted(idx) and len(set(idx)) == len(idx)
+        for ts, _, got in parts:
+            assert 0 <= got - ts < 5.0  # capture timestamps are on the wall clock, and recent
+        snap = httpx.get(base + "/api/v1/camera/snapshot.jpg", timeout=20)
+        assert snap.status_code == 200 and snap.content[:2] == b"\xff\xd8" and "x-timestamp" in snap.headers
+    finally:
+        server.should_exit = True
+        th.join(10)
