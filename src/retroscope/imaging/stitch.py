@@ -9,12 +9,17 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
 1. **Candidate pairs**: tiles whose predicted footprints overlap by at least `min_overlap_px` along the
    shorter side (neighbours in the grid, diagonals only when they really overlap).
 2. **Pairwise registration** (`register_pair`): the predicted overlap strips plus a margin are cropped from
-   both tiles (flat-field corrected when a gain is given) and registered with
-   `retroscope.imaging.registration.register` (windowed subpixel phase correlation, template-matching
-   cross-check), with the predicted offset as prior. The **quality** is the normalised cross-correlation
-   (mean-subtracted) of the overlapping pixels at the measured shift. A pair is rejected when the quality
-   is below `min_quality`, the two methods disagree, the overlap has no texture (empty glass), or the shift
-   disagrees with the stage prediction by more than `max_stage_error_px`.
+   both tiles (flat-field corrected when a gain is given), shortened along the seam to the stretch with the
+   most texture in *both* directions, and band-passed (difference of Gaussians, σ 1.5–12 px: nuclei-scale
+   texture; shading, vignetting residue and tissue/glass edges removed). The integer shift maximises the
+   **masked NCC** over the exact overlap of the two crops at each candidate shift (within a radius of the
+   stage's prediction); it is refined on the common content by partially whitened phase correlation with
+   upsampled-DFT peak location. (Windowed phase correlation of the raw strips, as in
+   `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile is defocused or
+   the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The **quality** is the
+   NCC of the band-passed overlap at the measured shift. A pair is rejected when the band-passed overlap has
+   no texture (empty glass, lumina), the quality is below `min_quality`, or the shift disagrees with the
+   stage prediction by more than `max_stage_error_px`.
 3. **Global alignment** (`solve_positions`): weighted least squares over all accepted pair offsets at once
    (`p_j − p_i = m_ij`, weight from the quality), with a weak prior tying every tile to its predicted
    position (weight `1/stage_sigma_px²`, orders of magnitude below a registration's): it fixes the gauge,
@@ -37,9 +42,10 @@ from typing import Callable, Sequence
 
 import cv2
 import numpy as np
+from scipy.fft import irfft2, next_fast_len, rfft2
 
 from retroscope.imaging.focus import to_luma
-from retroscope.imaging.registration import RegistrationError, register
+from retroscope.imaging.registration import RegistrationError
 
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
@@ -48,6 +54,7 @@ DEFAULT_MAX_STAGE_ERROR_PX = 250.0
 DEFAULT_STAGE_SIGMA_PX = 30.0
 MIN_TEXTURE_SD = 2.0  # DN: an overlap flatter than this (after flat-field) is empty glass
 MIN_OVERLAP_PX = 48
+DEFAULT_MARGIN_PX = 32  # crops grown by this across the seam: room for the stage's error
 MIN_CROP_PX = 96  # retroscope.imaging.registration registers images of at least this size each way
 
 
@@ -199,12 +206,18 @@ def _best_segment(la: np.ndarray, sa: tuple[slice, slice], sb: tuple[slice, slic
         n, axis = SEGMENT_MAX[1], 1
     else:
         return sa, sb
-    crop = la[sa]
-    energy = np.abs(np.diff(crop, axis=1)).sum(axis=0) if axis == 0 else np.abs(np.diff(crop, axis=0)).sum(axis=1)
-    c = np.concatenate([[0.0], np.cumsum(energy, dtype=np.float64)])
-    length = len(energy)
-    starts = np.arange(0, length - n + 1, 16)
-    best = int(starts[int(np.argmax(c[starts + n] - c[starts]))])
+    # texture in both directions (the smaller of the x and y gradient energies of the band-passed crop), so
+    # that a straight edge (tissue against glass) does not pick a stretch that fixes only one coordinate
+    crop = _band(la[sa])
+    gx = np.diff(crop, axis=1)[:-1, :] ** 2
+    gy = np.diff(crop, axis=0)[:, :-1] ** 2
+    ax = 0 if axis == 0 else 1
+    ex = np.cumsum(np.concatenate([[0.0], gx.sum(axis=ax, dtype=np.float64)]))
+    ey = np.cumsum(np.concatenate([[0.0], gy.sum(axis=ax, dtype=np.float64)]))
+    length = len(ex) - 1
+    starts = np.arange(0, max(1, length - n + 1), 16)
+    score = np.minimum(ex[np.minimum(starts + n, length)] - ex[starts], ey[np.minimum(starts + n, length)] - ey[starts])
+    best = int(starts[int(np.argmax(score))])
     if axis == 0:
         return (ya, slice(xa.start + best, xa.start + best + n)), (yb, slice(xb.start + best, xb.start + best + n))
     return (slice(ya.start + best, ya.start + best + n), xa), (slice(yb.start + best, yb.start + best + n), xb)
@@ -215,21 +228,6 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> float:
     b = b - b.mean()
     den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
     return float((a * b).sum() / den) if den > 0 else 0.0
-
-
-def _overlap_ncc(la: np.ndarray, lb: np.ndarray, dx: float, dy: float) -> tuple[float, float]:
-    """NCC and texture SD of the pixels of a and b showing the same content when it moved by (dx, dy)."""
-    h, w = la.shape
-    ix, iy = int(round(dx)), int(round(dy))
-    x0, x1 = max(0, -ix), min(w, w - ix)
-    y0, y1 = max(0, -iy), min(h, h - iy)
-    if x1 - x0 < 8 or y1 - y0 < 8:
-        return 0.0, 0.0
-    pa = la[y0:y1, x0:x1]
-    pb = lb[y0 + iy:y1 + iy, x0 + ix:x1 + ix]
-    # texture: the SD after removing the smooth shading (lumina and glass are flat; tissue is not)
-    sd = float(min(pa.std(), pb.std()))
-    return _ncc(pa, pb), sd
 
 
 def register_pair(a: np.ndarray, b: np.ndarray, predicted: tuple[float, float], *, i: int = 0, j: int = 1,
@@ -244,34 +242,171 @@ def register_pair(a: np.ndarray, b: np.ndarray, predicted: tuple[float, float], 
     return _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_px, upsample)
 
 
+# --- band-passed phase correlation of overlap strips -----------------------------------------------------
+
+BAND_LOW_SIGMA = 12.0  # px: the smooth part removed before windowing (shading, tissue/glass edges)
+BAND_HIGH_SIGMA = 1.5  # px: sensor noise removed
+MIN_HP_SD = 1.0  # DN: band-passed SD below which an overlap has no texture (glass, lumen)
+
+
+def _band(x: np.ndarray) -> np.ndarray:
+    """Band-pass (difference of Gaussians): keeps nuclei-scale texture, drops shading and noise."""
+    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA) - cv2.GaussianBlur(x, (0, 0), BAND_LOW_SIGMA)
+
+
+COARSE_WHITEN = 0.0
+FINE_WHITEN = 0.5
+
+
+def _xpower(a: np.ndarray, b: np.ndarray, whiten: float = 1.0) -> np.ndarray:
+    """Cross-power spectrum of windowed a, b (whitened to the power `whiten`: 1 = phase correlation, 0 =
+    plain cross-correlation), without the lowest frequencies (period > 24 px)."""
+    h, w = a.shape
+    win = cv2.createHanningWindow((w, h), cv2.CV_32F)
+    fa = np.fft.rfft2((a - a.mean()) * win)
+    fb = np.fft.rfft2((b - b.mean()) * win)
+    r = fb * np.conj(fa)
+    mag = np.abs(r)
+    if whiten > 0:
+        r /= (mag + 1e-3 * float(mag.max()) + 1e-12) ** whiten
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.rfftfreq(w)[None, :]
+    r[(fx * fx + fy * fy) < (1 / 24.0) ** 2] = 0
+    return r
+
+
+MIN_COMMON_PX = 32  # a candidate shift must leave the crops at least this much common content each way
+
+
+def _masked_ncc_peak(a: np.ndarray, b: np.ndarray, prior: tuple[float, float], radius: tuple[float, float]
+                     ) -> tuple[int, int, float]:
+    """Integer shift d of the content from a to b (b(x + d) = a(x)) maximising the normalised
+    cross-correlation computed over the exact overlap of the two crops at d (masked NCC: Σab by one FFT
+    correlation, the overlap sums Σa, Σa², Σb, Σb² from integral images; no window, so a shift that leaves only
+    a thin common band is scored as fairly as one near the centre), searched within `radius` of `prior`."""
+    h, w = a.shape
+    rx = int(min(radius[0], w - MIN_COMMON_PX))
+    ry = int(min(radius[1], h - MIN_COMMON_PX))
+    px, py = int(round(prior[0])), int(round(prior[1]))
+    xs = np.arange(max(px - rx, -(w - MIN_COMMON_PX)), min(px + rx, w - MIN_COMMON_PX) + 1)
+    ys = np.arange(max(py - ry, -(h - MIN_COMMON_PX)), min(py + ry, h - MIN_COMMON_PX) + 1)
+    if len(xs) == 0 or len(ys) == 0:
+        raise RegistrationError("no admissible shift")
+    H, W = next_fast_len(2 * h - 1, real=True), next_fast_len(2 * w - 1, real=True)
+    a32 = np.ascontiguousarray(a, np.float32)
+    b32 = np.ascontiguousarray(b, np.float32)
+    cab = irfft2(np.conj(rfft2(a32, (H, W))) * rfft2(b32, (H, W)), (H, W))  # Σ_x a(x) b(x + d)
+    sab = cab[np.ix_(ys % H, xs % W)].astype(np.float64)
+
+    def integral(u):
+        return cv2.integral(np.ascontiguousarray(u, np.float64))
+
+    ia, iaa = integral(a), integral(a.astype(np.float64) ** 2)
+    ib, ibb = integral(b), integral(b.astype(np.float64) ** 2)
+    ax0, ax1 = np.maximum(0, -xs), np.minimum(w, w - xs)  # overlap in a (columns), per dx
+    ay0, ay1 = np.maximum(0, -ys), np.minimum(h, h - ys)
+    bx0, bx1, by0, by1 = ax0 + xs, ax1 + xs, ay0 + ys, ay1 + ys
+    Y0, X0 = np.ix_(ay0, ax0)
+    Y1, X1 = np.ix_(ay1, ax1)
+    V0, U0 = np.ix_(by0, bx0)
+    V1, U1 = np.ix_(by1, bx1)
+
+    def rect(ii, y0, y1, x0, x1):
+        return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+
+    n = ((ay1 - ay0)[:, None] * (ax1 - ax0)[None, :]).astype(np.float64)
+    sa, saa = rect(ia, Y0, Y1, X0, X1), rect(iaa, Y0, Y1, X0, X1)
+    sb, sbb = rect(ib, V0, V1, U0, U1), rect(ibb, V0, V1, U0, U1)
+    num = sab - sa * sb / n
+    den = np.sqrt(np.maximum((saa - sa * sa / n) * (sbb - sb * sb / n), 0.0))
+    c = np.where(den > 1e-9, num / np.where(den > 1e-9, den, 1.0), -np.inf)
+    iy, ix = np.unravel_index(int(np.argmax(c)), c.shape)
+    if not np.isfinite(c[iy, ix]):
+        raise RegistrationError("no texture at any admissible shift")
+    return int(xs[ix]), int(ys[iy]), float(c[iy, ix])
+
+
+def _common(shape: tuple[int, int], dx: int, dy: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    h, w = shape
+    x0, x1 = max(0, -dx), min(w, w - dx)
+    y0, y1 = max(0, -dy), min(h, h - dy)
+    return (slice(y0, y1), slice(x0, x1)), (slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx))
+
+
+def _subpixel(a: np.ndarray, b: np.ndarray, upsample: int) -> tuple[float, float]:
+    """Residual subpixel shift from a to b (already aligned to the pixel): partially whitened phase
+    correlation, its integer peak within ±2 px, then upsampled-DFT refinement (Guizar-Sicairos) ±0.75 px."""
+    h, w = a.shape
+    r = _xpower(np.asarray(a, np.float32), np.asarray(b, np.float32), FINE_WHITEN)
+    corr = np.fft.irfft2(r, s=(h, w))
+    near = np.roll(np.roll(corr, 2, axis=0), 2, axis=1)[:5, :5]  # shifts −2..2
+    iy, ix = np.unravel_index(int(np.argmax(near)), near.shape)
+    dx0, dy0 = ix - 2, iy - 2
+    full = _full_spectrum(r, h, w).astype(np.complex64)
+    fy, fx = np.fft.fftfreq(h), np.fft.fftfreq(w)
+    cx, cy = float(dx0), float(dy0)
+    for step, half in ((0.25, 3), (1.0 / max(upsample, 4), 3)):  # ±0.75 px at 1/4, then ±3/upsample
+        grid = np.arange(-half, half + 1) * step
+        ky = np.exp(2j * np.pi * np.outer(cy + grid, fy)).astype(np.complex64)
+        kx = np.exp(2j * np.pi * np.outer(fx, cx + grid)).astype(np.complex64)
+        cc = (ky @ full @ kx).real
+        iy, ix = np.unravel_index(int(np.argmax(cc)), cc.shape)
+        cx, cy = cx + grid[ix], cy + grid[iy]
+    return float(cx), float(cy)
+
+
+def _full_spectrum(r: np.ndarray, h: int, w: int) -> np.ndarray:
+    full = np.empty((h, w), complex)
+    m = r.shape[1]
+    full[:, :m] = r
+    cols = np.arange(m, w)
+    full[:, m:] = np.conj(r[(-np.arange(h)) % h][:, (w - cols) % w])
+    return full
+
+
 def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_px, upsample) -> PairShift:
     win = overlap_windows(pred, la.shape, margin_px)
     if win is None:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "no overlap")
     (sa, sb, prior) = win
     sa, sb = _best_segment(la, sa, sb)
-    ca, cb = la[sa], lb[sb]
+    ba, bb = _band(la[sa]), _band(lb[sb])
     # the crop offsets: crop i starts at (xa0, ya0) in tile i, crop j at (xb0, yb0) in tile j
     ya0, xa0 = sa[0].start, sa[1].start
     yb0, xb0 = sb[0].start, sb[1].start
+    h, w = ba.shape
+    # searched a little beyond the plausible range, so that an implausible shift is seen and named as such
+    radius = (1.5 * max_stage_error_px + 16, 1.5 * max_stage_error_px + 16)
     try:
-        reg = register(ca, cb, prior=prior, upsample=upsample, check=False)
+        dx, dy, _ = _masked_ncc_peak(ba, bb, prior, radius)
     except RegistrationError as exc:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, f"registration failed: {exc}")
-    # content moved by (dx, dy) from crop i to crop j: a point at (xa0 + u) in tile i is at (xb0 + u + dx) in
-    # tile j; so p_j - p_i = xa0 - xb0 - dx
-    off = (float(xa0 - xb0 - reg.dx_px), float(ya0 - yb0 - reg.dy_px))
-    ncc, sd = _overlap_ncc(ca, cb, reg.dx_px, reg.dy_px)
+    for _ in range(3):  # refine on the common content; move to the next pixel if the peak is beyond ±0.5
+        ca, cb = _common(ba.shape, dx, dy)
+        pa, pb = ba[ca], bb[cb]
+        if min(pa.shape) < 16:
+            return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "overlap too small at the measured shift")
+        fx, fy = _subpixel(pa, pb, upsample)
+        if abs(fx) <= 0.6 and abs(fy) <= 0.6:
+            break
+        dx, dy = dx + int(round(fx)), dy + int(round(fy))
+        fx, fy = fx - round(fx), fy - round(fy)
+    ncc = _ncc(pa, pb)
+    sd = float(min(pa.std(), pb.std()))
+    rdx, rdy = dx + fx, dy + fy
+    # content moved by (rdx, rdy) from crop i to crop j: a point at (xa0 + u) in tile i is at (xb0 + u + rdx)
+    # in tile j; so p_j - p_i = xa0 - xb0 - rdx
+    off = (float(xa0 - xb0 - rdx), float(ya0 - yb0 - rdy))
     quality = max(0.0, ncc)
     err = math.hypot(off[0] - pred[0], off[1] - pred[1])
     reason = ""
-    if sd < MIN_TEXTURE_SD:
-        reason = f"no texture in the overlap (sd {sd:.1f} DN)"
+    if sd < MIN_HP_SD:
+        reason = f"no texture in the overlap (band-passed sd {sd:.2f} DN)"
     elif quality < min_quality:
         reason = f"low quality (NCC {quality:.2f} < {min_quality})"
     elif err > max_stage_error_px:
         reason = f"shift disagrees with the stage by {err:.0f} px (> {max_stage_error_px:.0f})"
-    return PairShift(i, j, pred, off, quality, bool(reg.agree), float(reg.disagreement_px), not reason, reason)
+    return PairShift(i, j, pred, off, quality, True, 0.0, not reason, reason)
 
 
 def register_pairs(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple[int, int], *,
@@ -397,7 +532,7 @@ def stitch_positions(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple
     """Pairwise registration of all overlapping neighbours, then the global solve."""
     t0 = time.perf_counter()
     if margin_px is None:
-        margin_px = 0
+        margin_px = DEFAULT_MARGIN_PX
     pairs = register_pairs(tiles, predicted, tile_shape, gain=gain, margin_px=margin_px,
                            min_quality=min_quality, max_stage_error_px=max_stage_error_px, workers=workers)
     t1 = time.perf_counter()
