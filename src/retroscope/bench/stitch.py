@@ -168,6 +168,9 @@ def _peer_inputs(folder: Path, work: Path):
     return meta, recs, pred
 
 
+OFS_CSM = [[0.0, 1.0], [1.0, 0.0]]
+
+
 def peer_openflexure(folder: Path) -> dict:
     import cv2
     from retroscope.acquisition.scan import read_tile
@@ -175,9 +178,10 @@ def peer_openflexure(folder: Path) -> dict:
     meta, recs, pred = _peer_inputs(folder, folder)
     work = Path(tempfile.mkdtemp(prefix="ofs-", dir=folder))
     names = []
-    # stage position in 1/100 px units through a scaled identity camera-to-sample matrix
+    # whole-pixel stage positions in the file names (its overlap search reads them as pixels whatever the
+    # matrix says), as (x, y) with the swap matrix [[0, 1], [1, 0]]: its pixel frame is (row, col)
     for rec, (x, y) in zip(recs, pred):
-        name = f"img_{int(round(x * 100))}_{int(round(y * 100))}.png"
+        name = f"img_{int(round(x))}_{int(round(y))}.png"
         cv2.imwrite(str(work / name), cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2BGR),
                     [cv2.IMWRITE_PNG_COMPRESSION, 1])
         names.append(name)
@@ -186,7 +190,7 @@ def peer_openflexure(folder: Path) -> dict:
                                                 TilingSettings)
 
     t0 = time.perf_counter()
-    out = load_tile_and_stitch(str(work), loading_settings=LoadingSettings(csm_matrix=[[100.0, 0.0], [0.0, 100.0]]),
+    out = load_tile_and_stitch(str(work), loading_settings=LoadingSettings(csm_matrix=OFS_CSM),
                                correlation_settings=CorrelationSettings(minimum_overlap=0.1),
                                tiling_settings=TilingSettings(),
                                output_settings=OutputSettings(output_dir=str(work), stitching_mode="return_positions"))
