@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
 import tomllib
 from pathlib import Path
 
 import pytest
+from shared_paths import shared_file
 
 from retroscope.sim.config import SimConfigError, load_sim_config, reference_dict
 
@@ -14,11 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _shared_reference() -> Path | None:
-    candidates = [os.environ.get("RETROSCOPE_SHARED", ""), REPO.parent / "shared", Path("/work/shared")]
-    for c in candidates:
-        if c and (Path(c) / "sim-reference.toml").is_file():
-            return Path(c) / "sim-reference.toml"
-    return None
+    return shared_file("sim-reference.toml")
 
 
 def _leaves(d: dict, prefix: str = ""):

@@ -8,12 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_paths import shared_file
 import tifffile
 
 from retroscope.storage.metadata import ImageMeta
 from retroscope.storage.mosaic import write_pyramid_strips
 
-TOOL = Path(__file__).resolve().parents[2] / "shared" / "tools" / "bioformats-info"
+TOOL = shared_file("tools", "bioformats-info") or Path("/nonexistent/bioformats-info")
 
 
 def _image(h, w):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_paths import shared_file
 import tifffile
 from pydantic import ValidationError
 
@@ -246,10 +247,7 @@ def test_disk_full_on_a_real_tiny_file_system(tiny_fs: Path):
 
 
 def bioformats_tool() -> Path | None:
-    env = os.environ.get("RETROSCOPE_SHARED_DIR")
-    candidates = [Path(env) / "tools" / "bioformats-info"] if env else []
-    candidates += [REPO.parent / "shared" / "tools" / "bioformats-info", Path("/work/shared/tools/bioformats-info")]
-    return next((c for c in candidates if c.is_file()), None)
+    return shared_file("tools", "bioformats-info")
 
 
 @pytest.fixture(scope="module")
