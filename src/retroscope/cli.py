@@ -891,6 +891,44 @@ def bench_stack_cmd(
                f"{result['ssim_best_plane']:.4f}, align + fuse {result['time_s']:.2f} s")
 
 
+@bench_app.command("stream")
+def bench_stream_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    clients: int = typer.Option(3, "--clients", min=1, max=16, help="MJPEG clients reading the live view."),
+    pairs: int = typer.Option(2, "--pairs", min=1, max=10, help="Scans without and with the clients, alternated."),
+    sim_speed: float = typer.Option(1.0, "--sim-speed", help="Simulated mechanics N times faster (1: real)."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Live view under load: N clients on the MJPEG stream while a 3×3 scan job runs (fps, latency, slowdown)."""
+    from rich.console import Console
+
+    from retroscope.bench.stream import TARGETS, StreamBenchError, bench_stream, targets_met
+
+    if not sim_speed > 0:
+        fail(f"--sim-speed: must be > 0 (got {sim_speed})")
+    if sim_config is not None:
+        _sim_config(sim_config)  # a bad file fails here, naming it
+    details: dict = {}
+    with Console(stderr=True).status("bench stream") as st:
+        try:
+            result = bench_stream(clients, pairs=pairs, sim_config=sim_config, sim_speed=sim_speed,
+                                  progress=lambda m: st.update(f"bench stream: {m}"), details=details)
+        except StreamBenchError as exc:
+            fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    met = targets_met(result, details["width"], details["height"])
+    typer.echo(f"{result['clients']} clients at {details['width']}×{details['height']} "
+               f"(camera {details['camera_fps']:g} fps, sim speed {details['sim_speed']:g})")
+    for key, op in (("fps_min", "≥"), ("latency_ms_p95", "≤"), ("scan_slowdown", "≤")):
+        typer.echo(f"  {key:15s} {result[key]:>8g}   target {op} {TARGETS[key]:g}   "
+                   f"{'met' if met[key] else 'NOT met'}")
+    typer.echo(f"  per client fps {details['fps_per_client']}; latency median {details['latency_ms_median']} ms "
+               f"over {details['parts']} parts; scans without {[round(s, 2) for s in details['scan_s_without']]} s, "
+               f"with {[round(s, 2) for s in details['scan_s_with']]} s")
+
+
 # --- the instrument server (issue 7) -----------------------------------------------------------------------
 
 @app.command("serve")

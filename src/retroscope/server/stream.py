@@ -119,6 +119,21 @@ class FrameBroadcaster:
         age = max(0.0, self.clock.now() - camera_s) / float(getattr(self.clock, "speed", 1.0))
         return now - age
 
+    def _until_next(self, last_index: int, fps: float, t0: float) -> float:
+        """Seconds to sleep before asking the camera again: until its next frame is due (when its clock says
+        when), so each frame is taken once, as soon as it exists; else one period after the last ask."""
+        period = 1.0 / max(fps, 0.1)
+        fixed = max(0.0, period - (time.monotonic() - t0))
+        if self.fps is not None or self.clock is None or self._latest is None or self._latest.index != last_index:
+            return fixed
+        try:
+            cam_period = max(1.0 / self.camera.mode.fps, float(self.camera.settings.exposure_ms) / 1000.0)
+            due = self._latest.camera_s + cam_period - self.clock.now()  # on the camera's clock
+            wait = due / float(getattr(self.clock, "speed", 1.0)) + 0.001
+        except Exception:  # a camera without a mode or settings: the fixed period
+            return fixed
+        return min(max(wait, 0.002), period * 2)
+
     def _run(self) -> None:
         last_index = -1
         while True:
@@ -142,9 +157,7 @@ class FrameBroadcaster:
             except Exception:
                 log.exception("live view: reading or encoding a frame failed")
                 time.sleep(0.5)
-            dt = 1.0 / max(fps, 0.1) - (time.monotonic() - t0)
-            if dt > 0:
-                time.sleep(dt)
+            time.sleep(self._until_next(last_index, fps, t0))
 
     def close(self) -> None:
         with self._cond:
