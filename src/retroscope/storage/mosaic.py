@@ -21,11 +21,12 @@ import cv2
 import numpy as np
 import tifffile
 
-from retroscope.storage.atomic import atomic_file
+from retroscope.atomic import atomic_file
 from retroscope.storage.metadata import ImageMeta
 from retroscope.storage.ometiff import DEFAULT_TILE, _levels, build_ome
 
 COMPRESSIONS = ("zlib", "jpeg", "none")
+RENDER_BLOCK_PX = 2048  # a strip is blended this many columns at a time
 
 
 def _halve(strip: np.ndarray) -> np.ndarray:
@@ -154,7 +155,13 @@ def write_mosaic(path: Path, tiles, positions: np.ndarray, tile_shape: tuple[int
                 del cache[i]
         sel = sorted(need)
         sk = None if skip is None else [skip[i] for i in sel]
-        return render_region(lambda k: get(sel[k]), p[sel], tile_shape, (0, y0, mw, n), gain=gain, skip=sk)
+        # rendered in column blocks: the float accumulators of a block, not of the whole strip width
+        out = np.empty((n, mw, 3), np.uint8)
+        for bx in range(0, mw, RENDER_BLOCK_PX):
+            bw = min(RENDER_BLOCK_PX, mw - bx)
+            out[:, bx:bx + bw] = render_region(lambda k: get(sel[k]), p[sel], tile_shape, (bx, y0, bw, n),
+                                               gain=gain, skip=sk)
+        return out
 
     meta = ImageMeta(name=name, um_per_px=um_per_px, workflow="scan", workflow_params=workflow_params or {},
                      objective=ObjectiveInfo.from_name(objective) if objective else None)
