@@ -251,7 +251,12 @@ MIN_HP_SD = 1.0  # DN: band-passed SD below which an overlap has no texture (gla
 
 def _band(x: np.ndarray) -> np.ndarray:
     """Band-pass (difference of Gaussians): keeps nuclei-scale texture, drops shading and noise."""
-    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA) - cv2.GaussianBlur(x, (0, 0), BAND_LOW_SIGMA)
+    # the wide Gaussian as three box passes (same variance; cost independent of σ)
+    k = int(round(math.sqrt(4 * BAND_LOW_SIGMA ** 2 + 1))) | 1
+    low = x
+    for _ in range(3):
+        low = cv2.blur(low, (k, k), borderType=cv2.BORDER_REFLECT)
+    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA) - low
 
 
 COARSE_WHITEN = 0.0
@@ -278,18 +283,18 @@ def _xpower(a: np.ndarray, b: np.ndarray, whiten: float = 1.0) -> np.ndarray:
 MIN_COMMON_PX = 32  # a candidate shift must leave the crops at least this much common content each way
 
 
-def _masked_ncc_peak(a: np.ndarray, b: np.ndarray, prior: tuple[float, float], radius: tuple[float, float]
-                     ) -> tuple[int, int, float]:
+def _masked_ncc_peak(a: np.ndarray, b: np.ndarray, prior: tuple[float, float], radius: tuple[float, float],
+                     min_common_px: int = MIN_COMMON_PX) -> tuple[int, int, float]:
     """Integer shift d of the content from a to b (b(x + d) = a(x)) maximising the normalised
     cross-correlation computed over the exact overlap of the two crops at d (masked NCC: Σab by one FFT
     correlation, the overlap sums Σa, Σa², Σb, Σb² from integral images; no window, so a shift that leaves only
     a thin common band is scored as fairly as one near the centre), searched within `radius` of `prior`."""
     h, w = a.shape
-    rx = int(min(radius[0], w - MIN_COMMON_PX))
-    ry = int(min(radius[1], h - MIN_COMMON_PX))
+    rx = int(min(radius[0], w - min_common_px))
+    ry = int(min(radius[1], h - min_common_px))
     px, py = int(round(prior[0])), int(round(prior[1]))
-    xs = np.arange(max(px - rx, -(w - MIN_COMMON_PX)), min(px + rx, w - MIN_COMMON_PX) + 1)
-    ys = np.arange(max(py - ry, -(h - MIN_COMMON_PX)), min(py + ry, h - MIN_COMMON_PX) + 1)
+    xs = np.arange(max(px - rx, -(w - min_common_px)), min(px + rx, w - min_common_px) + 1)
+    ys = np.arange(max(py - ry, -(h - min_common_px)), min(py + ry, h - min_common_px) + 1)
     if len(xs) == 0 or len(ys) == 0:
         raise RegistrationError("no admissible shift")
     H, W = next_fast_len(2 * h - 1, real=True), next_fast_len(2 * w - 1, real=True)
@@ -342,26 +347,23 @@ def _subpixel(a: np.ndarray, b: np.ndarray, upsample: int) -> tuple[float, float
     near = np.roll(np.roll(corr, 2, axis=0), 2, axis=1)[:5, :5]  # shifts −2..2
     iy, ix = np.unravel_index(int(np.argmax(near)), near.shape)
     dx0, dy0 = ix - 2, iy - 2
-    full = _full_spectrum(r, h, w).astype(np.complex64)
-    fy, fx = np.fft.fftfreq(h), np.fft.fftfreq(w)
+    # the real part of the inverse DFT from the half spectrum (Hermitian): columns other than 0 and Nyquist
+    # count twice
+    alpha = np.full(r.shape[1], 2.0)
+    alpha[0] = 1.0
+    if w % 2 == 0:
+        alpha[-1] = 1.0
+    half = (r * alpha[None, :]).astype(np.complex64)
+    fy, fx = np.fft.fftfreq(h), np.fft.rfftfreq(w)
     cx, cy = float(dx0), float(dy0)
-    for step, half in ((0.25, 3), (1.0 / max(upsample, 4), 3)):  # ±0.75 px at 1/4, then ±3/upsample
-        grid = np.arange(-half, half + 1) * step
+    for step, n_half in ((0.25, 3), (1.0 / max(upsample, 4), 3)):  # ±0.75 px at 1/4, then ±3/upsample
+        grid = np.arange(-n_half, n_half + 1) * step
         ky = np.exp(2j * np.pi * np.outer(cy + grid, fy)).astype(np.complex64)
         kx = np.exp(2j * np.pi * np.outer(fx, cx + grid)).astype(np.complex64)
-        cc = (ky @ full @ kx).real
+        cc = (ky @ half @ kx).real
         iy, ix = np.unravel_index(int(np.argmax(cc)), cc.shape)
         cx, cy = cx + grid[ix], cy + grid[iy]
     return float(cx), float(cy)
-
-
-def _full_spectrum(r: np.ndarray, h: int, w: int) -> np.ndarray:
-    full = np.empty((h, w), complex)
-    m = r.shape[1]
-    full[:, :m] = r
-    cols = np.arange(m, w)
-    full[:, m:] = np.conj(r[(-np.arange(h)) % h][:, (w - cols) % w])
-    return full
 
 
 def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_px, upsample) -> PairShift:
@@ -378,7 +380,14 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
     # searched a little beyond the plausible range, so that an implausible shift is seen and named as such
     radius = (1.5 * max_stage_error_px + 16, 1.5 * max_stage_error_px + 16)
     try:
-        dx, dy, _ = _masked_ncc_peak(ba, bb, prior, radius)
+        if min(h, w) >= 4 * MIN_COMMON_PX:  # the search at half resolution (the band is below Nyquist/3)
+            ha = cv2.resize(ba, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            hb = cv2.resize(bb, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            dx, dy, _ = _masked_ncc_peak(ha, hb, (prior[0] / 2, prior[1] / 2), (radius[0] / 2, radius[1] / 2),
+                                         MIN_COMMON_PX // 2)
+            dx, dy = 2 * dx, 2 * dy
+        else:
+            dx, dy, _ = _masked_ncc_peak(ba, bb, prior, radius)
     except RegistrationError as exc:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, f"registration failed: {exc}")
     for _ in range(3):  # refine on the common content; move to the next pixel if the peak is beyond ±0.5
@@ -387,7 +396,7 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
         if min(pa.shape) < 16:
             return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "overlap too small at the measured shift")
         fx, fy = _subpixel(pa, pb, upsample)
-        if abs(fx) <= 0.6 and abs(fy) <= 0.6:
+        if abs(fx) <= 1.5 and abs(fy) <= 1.5:  # common region exact to a pixel or so: good enough
             break
         dx, dy = dx + int(round(fx)), dy + int(round(fy))
         fx, fy = fx - round(fx), fy - round(fy)
