@@ -23,7 +23,7 @@ from retroscope.storage import (
     StagePosition,
     read_ome_tiff,
 )
-from retroscope.storage.atomic import parse_temp_name, temp_name
+from retroscope.atomic import parse_temp_name, temp_name
 from retroscope.storage.ometiff import NS_CAPTURE
 
 T0 = datetime(2025, 3, 1, 9, 0, tzinfo=timezone.utc)

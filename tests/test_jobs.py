@@ -34,7 +34,7 @@ from retroscope.acquisition import (
     register_job,
     write_png_atomic,
 )
-from retroscope.acquisition import snapshot as snapshot_module
+from retroscope import atomic as atomic_module
 from retroscope.sim.clock import RealClock, VirtualClock
 from retroscope.sim.config import load_sim_config
 from retroscope.sim.mechanics import SimStage
@@ -526,7 +526,7 @@ def test_write_png_atomic_failure_leaves_old_file_and_no_temp(tmp_path: Path, mo
     def broken_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(snapshot_module.os, "replace", broken_replace)
+    monkeypatch.setattr(atomic_module.os, "replace", broken_replace)
     with pytest.raises(OSError, match="disk full"):
         write_png_atomic(out, np.zeros((4, 4, 3), np.uint8))
     assert out.read_bytes() == b"old picture"

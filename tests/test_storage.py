@@ -30,7 +30,7 @@ from retroscope.storage import (
     read_ome_tiff,
     write_ome_tiff,
 )
-from retroscope.storage import atomic as atomic_module
+from retroscope import atomic as atomic_module
 from retroscope.storage.ometiff import NS_CAMERA, NS_SLIDE, NS_SOFTWARE, NS_WORKFLOW, software_version
 
 REPO = Path(__file__).resolve().parents[1]

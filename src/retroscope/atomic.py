@@ -1,6 +1,7 @@
 """Atomic file writes: a temp file in the same folder, fsync, rename over the target, fsync the folder.
 
-A reader (or a crash) sees either no file or the whole file, never half of one. Temp files are named
+A reader (or a crash) sees either no file or the whole file, never half of one. The one implementation
+for every layer (profiles, driver state, captures); standard library only. Temp files are named
 `.<name>.<pid>.<random>.tmp` so that a later cleanup can tell a dead writer's leftovers from a live one's.
 """
 

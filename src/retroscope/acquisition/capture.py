@@ -38,7 +38,7 @@ from retroscope.imaging.correction import (
     smooth_flat,
     white_balance_gains,
 )
-from retroscope.storage.atomic import atomic_file
+from retroscope.atomic import atomic_file
 
 RefKind = Literal["flat", "dark"]
 MAX_REFERENCE_FRAMES = 256

@@ -9,8 +9,6 @@ pixel, the stage position in µm, the objective's NA) is given by the caller, wh
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -18,6 +16,7 @@ import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.atomic import write_bytes_atomic
 from retroscope.storage.metadata import SlideInfo, StagePosition
 
 
@@ -67,18 +66,6 @@ class SnapshotResult(BaseModel):
     corrections: list[str] = []  # applied by the capture pipeline: "dark", "flat"
 
 
-def _new_file_mode() -> int:
-    """The mode a plain `open(path, "w")` would give: 0o666 less the umask (mkstemp alone gives 0o600)."""
-    try:
-        with open("/proc/self/status", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    return 0o666 & ~int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0o644  # no thread-safe way to read the umask here; the common default
-
-
 def write_png_atomic(path: Path, rgb: np.ndarray) -> None:
     """Write an RGB (or grey) image as PNG via a temp file in the same folder, then rename it over `path`.
 
@@ -96,30 +83,7 @@ def write_png_atomic(path: Path, rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise OSError(f"out: could not encode a PNG for {str(path)!r}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), _new_file_mode())
-            f.write(buf.tobytes())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # make the rename itself durable; best effort (not every file system lets a folder be opened)
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
+    write_bytes_atomic(path, buf.tobytes())
 
 
 @register_job

@@ -33,9 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import re
-import tempfile
 import threading
 import time
 from collections import deque
@@ -46,6 +44,7 @@ from typing import Any, Callable, Literal
 import serial
 from pydantic import BaseModel, ConfigDict, Field
 
+from retroscope.atomic import write_bytes_atomic
 from retroscope.devices.protocols import AXES, Axis, DeviceError, StageTimeout, StepLimitError
 
 log = logging.getLogger(__name__)
@@ -305,21 +304,9 @@ def parse_modules(command: str, lines: list[str]) -> list[str]:
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
-    """temp file in the same folder, fsync, rename: a reader sees the old or the new file, never half."""
+    """A reader sees the old or the new file, never half (see `retroscope.atomic`)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_bytes_atomic(path, json.dumps(data).encode("utf-8"))
 
 
 def read_state(path: Path) -> dict | None:

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import tomllib
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from retroscope.atomic import write_bytes_atomic
 
 FORMAT_VERSION = 1
 WAVELENGTH_UM = 0.55  # DOF = 0.55 µm / NA² everywhere
@@ -201,19 +202,7 @@ def _inline(v: dict) -> bool:
 def write_text_atomic(path: Path, text: str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def _strip_none(d):

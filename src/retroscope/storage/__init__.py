@@ -5,7 +5,7 @@ Storage takes calibrated values (µm per pixel, stage position in µm) from its 
 motor steps itself.
 """
 
-from retroscope.storage.atomic import StorageFullError, atomic_file, write_bytes_atomic
+from retroscope.atomic import StorageFullError, atomic_file, write_bytes_atomic
 from retroscope.storage.catalog import SORT_KEYS, Catalog, CatalogError, CaptureFile, CaptureRecord, Page
 from retroscope.storage.library import (
     ENV_DATA_DIR,

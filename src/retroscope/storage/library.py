@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from retroscope.storage.atomic import parse_temp_name, pid_alive
+from retroscope.atomic import parse_temp_name, pid_alive
 from retroscope.storage.catalog import Catalog, CaptureFile, CaptureRecord, iso_utc
 from retroscope.storage.metadata import (
     CAPTURE_TYPES,

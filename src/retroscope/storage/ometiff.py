@@ -28,7 +28,7 @@ import tifffile
 from ome_types import OME, from_xml
 from ome_types import model as om
 
-from retroscope.storage.atomic import atomic_file
+from retroscope.atomic import atomic_file
 from retroscope.storage.metadata import ImageMeta
 
 NS_WORKFLOW = "retroscope:workflow"

@@ -22,7 +22,7 @@ import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
-from retroscope.storage.atomic import atomic_file
+from retroscope.atomic import atomic_file
 from retroscope.storage.catalog import CaptureRecord
 
 if TYPE_CHECKING:
