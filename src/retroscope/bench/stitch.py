@@ -206,6 +206,11 @@ def peer_openflexure(folder: Path) -> dict:
     return {"positions": pos.tolist(), "stitch_s": dt}
 
 
+M2_OVERLAP_DIFF_PCT = 20.0  # its search window around the stage guess, % of the tile (default 10: ±72 px in
+# y, less than the reference stage's error across a snake reversal)
+M2_NCC_THRESHOLD = 0.5  # its default; with mean-subtracted tiles good pairs score 0.7–0.97
+
+
 def peer_m2stitch(folder: Path) -> dict:
     import cv2
     import m2stitch
@@ -218,11 +223,19 @@ def peer_m2stitch(folder: Path) -> dict:
         g = cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2GRAY).astype(np.float32)
         imgs.append(g - g.mean())
     imgs = np.array(imgs)
-    rows = [r.row for r in recs]
-    cols = [r.col for r in recs]
+    rows = np.array([r.row for r in recs])
+    cols = np.array([r.col for r in recs])
+    # its grid model wants the "left" neighbour (col − 1) on the left and the "top" one (row − 1) above, in
+    # the frame of the positions it is given: number rows and columns the way our mosaic x and y run (with a
+    # stage moving +x, p = −A·s runs the other way)
+    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
+        cols = cols.max() - cols
+    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
+        rows = rows.max() - rows
     guess = pred - pred.min(axis=0)
-    grid, _ = m2stitch.stitch_images(imgs, rows, cols, row_col_transpose=False,
-                                     position_initial_guess=guess[:, ::-1])
+    grid, _ = m2stitch.stitch_images(imgs, rows.tolist(), cols.tolist(), row_col_transpose=False,
+                                     position_initial_guess=guess[:, ::-1],  # (y, x)
+                                     overlap_diff_threshold=M2_OVERLAP_DIFF_PCT, ncc_threshold=M2_NCC_THRESHOLD)
     dt = time.perf_counter() - t0
     pos = np.stack([grid["x_pos"].to_numpy(float), grid["y_pos"].to_numpy(float)], axis=1)
     return {"positions": pos.tolist(), "stitch_s": dt}
