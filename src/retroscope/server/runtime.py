@@ -109,6 +109,7 @@ class ServerRuntime:
                  objective_profiles: dict | None = None, stage_profile=None, host: str = "127.0.0.1",
                  token: str | None = None) -> None:
         from retroscope.acquisition import scan as _scan  # noqa: F401  (registers "scan")
+        from retroscope.acquisition import timelapse as _timelapse  # noqa: F401  (registers "timelapse")
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
         from retroscope.motion.jog import Jogger
@@ -139,6 +140,7 @@ class ServerRuntime:
         self.runner.subscribe(self._on_job_event)
         self.stream = FrameBroadcaster(inst.camera, inst.clock, fps=stream_fps)
         self._lease: dict | None = None
+        self._released: set[str] = set()  # running jobs that let go of the hardware for now (a time-lapse between points)
         self._lease_lock = threading.Lock()
         self._closed = threading.Event()
         self._log_handler = _EventLogHandler(self.hub)
@@ -231,16 +233,21 @@ class ServerRuntime:
         return None
 
     def _job_active(self):
+        """The job that drives the hardware now, or will: a pending job, or a running one that holds it."""
         for info in self.runner.list():
-            if info.state in (JobState.running, JobState.pending):
+            if info.state is JobState.pending or (info.state is JobState.running and info.id not in self._released):
                 return info
         return None
+
+    def _job_holds_hardware(self) -> bool:
+        job = self.running_job()
+        return job is not None and job.id not in self._released
 
     def stage_status(self) -> dict:
         stage = self.inst.stage
         steps = stage.position_steps()
         moving = bool(stage.is_moving())
-        busy = moving or self.running_job() is not None
+        busy = moving or self._job_holds_hardware()
         m = self.motion
         pos = None
         if not busy and self._mlock.acquire(blocking=False):
@@ -329,7 +336,7 @@ class ServerRuntime:
             if now > self._jog_deadline:
                 self.jogger.set_velocity(0, 0, 0)  # dead-man: the chunk in flight (≤ JOG_CHUNK_S) ends the jog
                 continue
-            if now - self._jog_last_chunk < JOG_CHUNK_S or self.running_job() is not None:
+            if now - self._jog_last_chunk < JOG_CHUNK_S or self._job_holds_hardware():
                 continue
             if not self._mlock.acquire(timeout=0.05):
                 continue
@@ -494,6 +501,16 @@ class ServerRuntime:
                 p.setdefault("um_per_step", [self.stage_profile.axis(a).um_per_step for a in AXES])
         elif kind.startswith("calibrate."):
             p.setdefault("config_dir", str(self.config_dir))
+        elif kind == "timelapse":
+            action = p.get("action", "snapshot")
+            if isinstance(action, str) and action in ("snapshot", "stack", "scan"):
+                inner = p.get("params")
+                p["params"] = self.prepare_params(action, inner if isinstance(inner, dict) else {})
+                if action == "scan":
+                    p["params"].pop("out", None)  # each time point gets its own folder under the time-lapse's
+            if "out" not in p:
+                stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+                p["out"] = str(self.data_dir / "timelapses" / f"timelapse-{stamp}-{uuid.uuid4().hex[:6]}")
         return p
 
     def submit_job(self, client: str, kind: str, params: dict) -> str:
@@ -523,6 +540,12 @@ class ServerRuntime:
                "progress": ev.progress, "message": ev.message}
         if ev.data is not None and ev.event == "progress":
             out["data"] = ev.data
+            if ev.data.get("holding") is False:
+                self._released.add(ev.job_id)
+            elif ev.data.get("holding") is True:
+                self._released.discard(ev.job_id)
+        if ev.event == "state" and ev.state.finished:
+            self._released.discard(ev.job_id)
         self.hub.publish(out)
         if ev.event == "state" and ev.state is JobState.completed:
             data = ev.data or {}
