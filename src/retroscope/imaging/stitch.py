@@ -418,6 +418,18 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
     return PairShift(i, j, pred, off, quality, True, 0.0, not reason, reason)
 
 
+def _single_threaded_blas():
+    """The pairs run on our own threads; BLAS threads on top of them (for the tiny DFT matrix products)
+    only contend: 2.4x slower on a busy 2-core machine. threadpoolctl when installed, else nothing."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
 def register_pairs(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple[int, int], *,
                    pairs: list[tuple[int, int]] | None = None, gain: np.ndarray | None = None,
                    margin_px: int = 0, min_quality: float = DEFAULT_MIN_QUALITY,
@@ -442,7 +454,7 @@ def register_pairs(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple[i
 
     results: list[PairShift | None] = [None] * len(pairs)
     order = sorted(range(len(pairs)), key=lambda k: (max(pairs[k]), min(pairs[k])))
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+    with _single_threaded_blas(), ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = []
         for k in order:
             i, j = pairs[k]
