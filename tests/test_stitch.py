@@ -157,3 +157,19 @@ def test_blend_reproduces_the_scene():
     fx, fy = x - p[0, 0], y - p[0, 1]
     assert abs(float(m[y, x, 0]) - float(cv2.getRectSubPix(tiles[0][..., 0].astype(np.float32), (1, 1),
                                                            (fx, fy))[0, 0])) < 12
+
+
+def test_defocused_tile_and_thin_true_overlap_still_register():
+    # what broke the first version on the bench (42 px on one corner tile): one tile badly defocused, a big
+    # tissue/glass-like step in the overlaps, and a stage error that puts the true overlap at the edge of the
+    # predicted strip. Windowed phase correlation of the raw strips locked onto the window/shading pattern.
+    rng = np.random.default_rng(7)
+    tiles, truth, pred = make_scan(2, 3, overlap=0.15, stage_sd=0.0, seed=11)
+    blur = 2
+    g = cv2.GaussianBlur(tiles[blur].astype(np.float32), (0, 0), 3.5)
+    tiles[blur] = np.clip(g + rng.normal(0, 2.5, g.shape), 0, 255).astype(np.uint8)
+    pred = pred + np.array([[0, 0], [22, -9], [-18, 14], [9, 30], [-25, -20], [15, 8]], float)
+    al = stitch_positions(tiles, pred, (H, W))
+    err = position_errors(al.positions, truth)
+    assert al.unregistered == [], [(p.i, p.j, p.reason) for p in al.pairs]
+    assert err.max() < 0.3, err
