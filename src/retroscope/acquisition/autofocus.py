@@ -94,11 +94,14 @@ SWEEP_CHUNK_DOF = 1 / 6  # the sweep is a chain of short moves: this long each, 
 
 
 class _Curve:
-    def __init__(self) -> None:
+    def __init__(self, on_sample: Callable[[float, float], None] | None = None) -> None:
         self.samples: list[tuple[float, float]] = []
+        self.on_sample = on_sample  # told of every measured sample (the UI draws the curve while it runs)
 
     def add(self, z: float, s: float) -> None:
         self.samples.append((float(z), float(s)))
+        if self.on_sample is not None:
+            self.on_sample(float(z), float(s))
 
     def best(self) -> tuple[float, float]:
         return max(self.samples, key=lambda p: p[1])
@@ -143,9 +146,10 @@ def run_autofocus(axis: FocusAxis, snap: Callable[[], "object"], dof_um: float, 
                   latest: Callable[[], "object"] | None = None, now: Callable[[], float] | None = None,
                   exposure_s: float = 0.01, score: Score | None = None,
                   progress: Callable[[float, str], None] = lambda f, m: None,
-                  check_cancelled: Callable[[], None] = lambda: None) -> AutofocusOutcome:
+                  check_cancelled: Callable[[], None] = lambda: None,
+                  on_sample: Callable[[float, float], None] | None = None) -> AutofocusOutcome:
     """Find focus. `snap()` returns a fresh Frame; the sweep also needs `latest()` (the newest frame) and
-    `now()` (the clock the frame timestamps are on)."""
+    `now()` (the clock the frame timestamps are on). `on_sample(z_um, score)` hears of each measured sample."""
     if not dof_um > 0:
         raise ValueError(f"dof_um must be > 0 (got {dof_um})")
     report, done = progress, [0.0]
@@ -161,12 +165,12 @@ def run_autofocus(axis: FocusAxis, snap: Callable[[], "object"], dof_um: float, 
     start = axis.z_um()
     try:
         if params.mode == "stepped":
-            out = _stepped(axis, snap, dof_um, params, start, score, progress, check_cancelled)
+            out = _stepped(axis, snap, dof_um, params, start, score, progress, check_cancelled, on_sample)
         else:
             if latest is None or now is None:
                 raise ValueError("sweep mode needs latest() and now()")
             out = _sweep(axis, snap, latest, now, dof_um, params, start, score, exposure_s, progress,
-                         check_cancelled)
+                         check_cancelled, on_sample)
     except BaseException:
         axis.stop()
         axis.move_z_to(start)
@@ -191,12 +195,12 @@ def _refuse_if_flat(axis: FocusAxis, curve: _Curve, start: float, params: Autofo
     return conf
 
 
-def _stepped(axis, snap, dof, params, start, score, progress, check_cancelled) -> AutofocusOutcome:
+def _stepped(axis, snap, dof, params, start, score, progress, check_cancelled, on_sample=None) -> AutofocusOutcome:
     limits = axis.z_limits_um()
     coarse = params.coarse_step_dof * dof
     fine = params.fine_step_dof * dof
     half = params.range_dof * dof / 2
-    curve = _Curve()
+    curve = _Curve(on_sample)
     lo, hi = start - half, start + half
     widened = 0
     frames = 0
@@ -227,14 +231,13 @@ def _stepped(axis, snap, dof, params, start, score, progress, check_cancelled) -
         break
     _refuse_if_flat(axis, curve, start, params)
     z_c = curve.best()[0]
-    fine_curve = _Curve()
+    fine_curve = _Curve(on_sample)
     for k, z in enumerate(np.arange(z_c - coarse, z_c + coarse + fine / 2, fine)):
         check_cancelled()
         _measure(axis, snap, score, _within(float(z), limits), fine_curve)
         frames += 1
         progress(0.6 + 0.35 * (k + 1) / (2 * coarse / fine + 1), f"fine: z {z:.2f} µm")
-    for p in fine_curve.samples:
-        curve.add(*p)
+    curve.samples.extend(fine_curve.samples)  # already told to on_sample
     z_best = _within(gaussian_peak(fine_curve.samples, fine), limits)
     axis.move_z_to(z_best)
     progress(1.0, f"focus at z {z_best:.2f} µm")
@@ -242,9 +245,9 @@ def _stepped(axis, snap, dof, params, start, score, progress, check_cancelled) -
 
 
 def _sweep(axis, snap, latest, now, dof, params, start, score, exposure_s, progress,
-           check_cancelled) -> AutofocusOutcome:
+           check_cancelled, on_sample=None) -> AutofocusOutcome:
     limits = axis.z_limits_um()
-    curve = _Curve()
+    curve = _Curve(on_sample)
     frames = 0
     hop = 0.5 * dof
     # Which way is focus? The start and a short hop up.
@@ -346,9 +349,12 @@ class AutofocusJob(Job):
         dof = params.dof_um or inst.nosepiece.dof_um()
         ctx.lock_camera()
         cam = inst.camera
+        curve: list[list[float]] = []  # (z µm, score) so far: each progress event carries it for a live plot
         out = run_autofocus(MotionFocusAxis(inst.motion), cam.snap, dof, params, latest=cam.latest_frame,
                             now=inst.clock.now, exposure_s=cam.settings.exposure_ms / 1000.0,
-                            progress=ctx.progress, check_cancelled=ctx.check_cancelled)
+                            progress=lambda f, m: ctx.progress(f, m, {"curve": list(curve)}),
+                            check_cancelled=ctx.check_cancelled,
+                            on_sample=lambda z, s: curve.append([round(z, 4), s]))
         return AutofocusResult(z_um=out.z_um, start_z_um=out.start_z_um, confidence=out.confidence,
                                frames=out.frames, mode=out.mode, widened=out.widened, dof_um=dof,
                                samples=out.samples)

@@ -36,6 +36,7 @@ import numpy as np
 from pydantic import BaseModel, Field, field_validator, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.acquisition.snapshot import SnapshotStore
 
 SCAN_FORMAT = 1
 
@@ -92,6 +93,9 @@ class ScanParams(JobParams):
     um_per_step: tuple[float, float, float] | None = None
     matrix: list[list[float]] | None = None  # A (px per µm) for the camera mode in use
     config_dir: Path | None = None
+    # also store an overview (tiles placed at their stage positions, downsampled) in the capture library, so the
+    # scan shows in the gallery; the tiles stay in `out` for stitching
+    store: SnapshotStore | None = None
 
     @field_validator("out")
     @classmethod
@@ -122,6 +126,7 @@ class ScanResult(BaseModel):
     scan_s: float  # on the instrument's clock
     motor_bound_s: float  # Σ (moves + exposures)
     tile_shape: tuple[int, int]
+    capture_id: str | None = None  # the overview's catalog id when stored
 
 
 # --- planning ---------------------------------------------------------------------------------------------
@@ -472,9 +477,61 @@ class ScanJob(Job):
         ctx.lock_camera()
         motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=obj, wait=ctx.wait_stage,
                         check_cancelled=ctx.check_cancelled)
-        return run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
-                        progress=lambda f, m, d=None: ctx.progress(f, m, d), check_cancelled=ctx.check_cancelled,
-                        dof_um=obj.dof_um)
+        res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
+                       progress=lambda f, m, d=None: ctx.progress(f, m, d), check_cancelled=ctx.check_cancelled,
+                       dof_um=obj.dof_um)
+        if params.store is not None and params.matrix is not None:
+            res.capture_id = store_overview(Path(params.out), params, obj, ctx.job_id).id
+        return res
+
+
+def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, float, tuple[float, float, float]]:
+    """The scan's tiles pasted at their predicted positions (−A·s), downsampled so the longer side ≤ `max_px`:
+    (image, downsampling factor, mean measured stage position). A preview, not a stitch."""
+    import cv2
+
+    _, recs = load_scan(folder)
+    recs = [r for r in recs if r.kept]
+    if not recs:
+        raise ScanError(f"{folder}: no tiles to show")
+    pos = predicted_positions_px(recs, matrix)
+    pos -= pos.min(axis=0)
+    first = read_tile(folder / "tiles" / recs[0].file)
+    h, w = first.shape[:2]
+    full_w, full_h = pos[:, 0].max() + w, pos[:, 1].max() + h
+    f = max(1.0, max(full_w, full_h) / max_px)
+    out = np.zeros((int(math.ceil(full_h / f)), int(math.ceil(full_w / f)), 3), np.uint8)
+    for rec, (px, py) in zip(recs, pos):
+        t = read_tile(folder / "tiles" / rec.file)
+        if t.ndim == 2:
+            t = np.repeat(t[:, :, None], 3, axis=2)
+        t = cv2.resize(t[:, :, :3], (max(1, int(round(w / f))), max(1, int(round(h / f)))),
+                       interpolation=cv2.INTER_AREA)
+        x0, y0 = int(round(px / f)), int(round(py / f))
+        hh, ww = min(t.shape[0], out.shape[0] - y0), min(t.shape[1], out.shape[1] - x0)
+        out[y0:y0 + hh, x0:x0 + ww] = t[:hh, :ww]
+    centre = tuple(float(v) for v in np.mean([r.measured_um for r in recs], axis=0))
+    return out, f, centre  # type: ignore[return-value]
+
+
+def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: str | None = None):
+    """Catalog the scan's overview (type "scan") with the grid centre as its position; returns the record."""
+    from retroscope.storage import CaptureLibrary
+    from retroscope.storage.metadata import ObjectiveInfo, StagePosition
+
+    st = params.store
+    img, f, (x, y, z) = overview(folder, params.matrix)
+    lib = CaptureLibrary(st.library) if st.library is not None else CaptureLibrary()
+    try:
+        obj = ObjectiveInfo(name=objective_profile.name, magnification=objective_profile.magnification,
+                            na=st.objective_na or objective_profile.na)
+        return lib.save_snapshot(img, um_per_px=st.um_per_px * f, position=StagePosition(x_um=x, y_um=y, z_um=z),
+                                 objective=obj, slide=st.slide, name=st.name or f"scan {params.plan.rows}×"
+                                 f"{params.plan.cols} {folder.name}", tags=st.tags, job_id=job_id,
+                                 workflow="scan", params={"folder": str(folder), "downsample": f},
+                                 capture_type="scan")
+    finally:
+        lib.close()
 
 
 # --- entry points for the CLI -----------------------------------------------------------------------------

@@ -485,6 +485,9 @@ class ServerRuntime:
         elif kind == "scan":
             active = self.inst.nosepiece.active
             p.setdefault("objective", active)
+            if p.setdefault("store", {}) is not None and isinstance(p["store"], dict) \
+                    and p["objective"] == active:  # the overview lands in the gallery
+                p["store"] = self._store_defaults(p["store"])
             p.setdefault("config_dir", str(self.config_dir))
             if "out" not in p:
                 stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
