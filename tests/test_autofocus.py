@@ -150,3 +150,22 @@ def test_stack_step_beyond_the_dof_or_the_z_limit_is_refused_without_moving():
 def test_autofocus_defaults_follow_the_dof_rule():
     p = AutofocusParams()
     assert p.range_dof == 10 and p.coarse_step_dof == 1 and p.fine_step_dof == pytest.approx(1 / 3)
+
+
+def _cli(*args: str, tmp_path) -> dict:
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "retroscope.cli", *args, "--json", "--config-dir", str(tmp_path / "cfg")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_cli_autofocus_and_stack(tmp_path):
+    af = _cli("autofocus", "--objective", "20x", "--mode", "sweep", "--defocus-dof", "-1.5", tmp_path=tmp_path)
+    assert abs(af["truth_error_um"]) <= af["dof_um"] / 4
+    st = _cli("stack", "--objective", "20x", "--planes", "4", "--data-dir", str(tmp_path / "data"), tmp_path=tmp_path)
+    assert st["planes"] == 4 and st["capture_id"]
+    assert (tmp_path / "data" / "library").is_dir()
