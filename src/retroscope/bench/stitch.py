@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -195,6 +196,7 @@ def peer_openflexure(folder: Path) -> dict:
                                tiling_settings=TilingSettings(),
                                output_settings=OutputSettings(output_dir=str(work), stitching_mode="return_positions"))
     dt = time.perf_counter() - t0
+    shutil.rmtree(work, ignore_errors=True)  # 64 PNGs and its plots: not kept in the scan folder
     _, positions = out
     pos = np.array([positions[n] if n in positions else positions[os.path.splitext(n)[0]] for n in names], float)
     # openflexure returns (y, x)?  detect by correlation with the prediction
@@ -262,8 +264,6 @@ def run_peer(name: str, folder: Path, timeout_s: float = 1200) -> dict:
 
 def mosaic_child(folder: Path, out: Path) -> dict:
     """Stitch and write the pyramid (run in its own process to measure peak RSS)."""
-    import resource
-
     from retroscope.acquisition.scan import read_tile
     from retroscope.storage.mosaic import write_mosaic
 
@@ -273,8 +273,22 @@ def mosaic_child(folder: Path, out: Path) -> dict:
     write_mosaic(out, load, al.positions, tuple(meta["tile_shape"]), um_per_px=meta["um_per_px"], gain=gain,
                  name=folder.name, objective=meta.get("objective"))
     mosaic_s = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return {"stitch_s": stitch_s, "mosaic_s": mosaic_s, "peak_rss_mb": rss}
+    return {"stitch_s": stitch_s, "mosaic_s": mosaic_s, "peak_rss_mb": peak_rss_mb()}
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process, MB: VmHWM, the high-water mark of this process's own address
+    space. (`getrusage(RUSAGE_SELF).ru_maxrss` survives execve on Linux: a child started from the benchmark
+    reports the benchmark's own peak, 2.8 GB of simulator and in-memory mosaics, not its own.)"""
+    import resource
+
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _child(args: list[str], timeout_s: float = 3600) -> dict:
