@@ -25,8 +25,9 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
    position (weight `1/stage_sigma_px²`, orders of magnitude below a registration's): it fixes the gauge,
    anchors a tile with no good neighbour at its stage position and a disconnected group at the mean of its
    stage positions, and biases connected tiles by far less than 0.01 px. Outliers are rejected iteratively:
-   the pair with the largest residual is dropped while that residual exceeds `max(outlier_px,
-   outlier_k · robust σ)`, and the system solved again.
+   among the pairs sharing the largest residual, the one the stage finds least plausible (disagreement in
+   units of `stage_sigma_px`) whose leave-one-out residual exceeds `max(outlier_px, outlier_k · robust σ)`
+   is dropped, and the system solved again.
 
 Pure functions: arrays in, numbers out; tiles may be given lazily (a callable `i → array`) so that a big scan
 is never held in memory at once.
@@ -523,19 +524,29 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     pos = _solve(n, edges_of(active), pred, w_prior)
     res = residuals(pos, active)
     while len(active) and len(outliers) < limit:
-        worst = int(np.argmax(res))
-        if res[worst] <= outlier_px:
+        top = float(res.max())
+        if top <= outlier_px:
             break
-        # leave-one-out: what the other pairs say about this one
-        rest = active[:worst] + active[worst + 1:]
-        pos_loo = _solve(n, edges_of(rest), pred, w_prior)
-        r_loo = float(residuals(pos_loo, [active[worst]])[0])
-        res_rest = residuals(pos_loo, rest)
-        sigma = 1.4826 * float(np.median(res_rest)) if len(res_rest) else 0.0
-        if r_loo <= max(outlier_px, outlier_k * sigma):
+        # The pairs sharing the largest misfit (a bad pair spreads its error over its neighbours' pairs; a tile
+        # with two conflicting pairs splits it evenly between them): tried in order of how implausible the
+        # stage finds them (a registration that disagrees with the stage far beyond its error is the likely
+        # culprit), then by residual; the first that the others contradict (leave-one-out) is dropped.
+        cand = [m for m in range(len(active)) if res[m] >= max(outlier_px, 0.5 * top)]
+        cand.sort(key=lambda m: (-round(pairs[active[m]].stage_error_px / stage_sigma_px), -res[m]))
+        dropped = False
+        for worst in cand[:8]:
+            rest = active[:worst] + active[worst + 1:]
+            pos_loo = _solve(n, edges_of(rest), pred, w_prior)
+            r_loo = float(residuals(pos_loo, [active[worst]])[0])
+            res_rest = residuals(pos_loo, rest)
+            sigma = 1.4826 * float(np.median(res_rest)) if len(res_rest) else 0.0
+            if r_loo > max(outlier_px, outlier_k * sigma):
+                outliers.append(active[worst])
+                active, pos, res = rest, pos_loo, res_rest
+                dropped = True
+                break
+        if not dropped:
             break
-        outliers.append(active[worst])
-        active, pos, res = rest, pos_loo, res_rest
     registered = np.zeros(n, bool)
     for k in active:
         registered[pairs[k].i] = registered[pairs[k].j] = True
