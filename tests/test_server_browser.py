@@ -2,7 +2,9 @@
 
 `retroscope serve` runs as a subprocess on a free port (virtual microscope through the Sangaboard emulator,
 `--sim-speed 50`). The test opens the page, sees live frames arrive, holds the jog pad and sees the stage and
-the image move, taps to move, starts a snapshot job and finds it in the gallery, and presses the e-stop.
+the image move, taps to move, starts a snapshot job and finds it in the gallery, presses the e-stop, runs
+autofocus and watches its progress and focus curve, runs a 3×3 scan and finds it in the gallery (measures on it
+and goes to its position), and measures a distance on the live view.
 Screenshots are kept in build/test-artifacts/ (or $RETROSCOPE_TEST_ARTIFACTS).
 """
 
@@ -162,3 +164,91 @@ def test_estop_stops_a_running_job(page, server):
     assert not httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["moving"]
     page.wait_for_function("document.getElementById('log').textContent.includes('stopped in')")
     page.screenshot(path=str(ARTIFACTS / "ui-estop.png"))
+
+
+def _client_headers(page) -> dict:
+    return {"X-Client-Id": page.evaluate("localStorage.getItem('retroscope_client')")}
+
+
+def test_autofocus_shows_progress_and_the_focus_curve(page, server):
+    _wait_idle(server)
+    r = httpx.post(server + "/api/v1/stage/move", json={"z_um": 60, "relative": True}, headers=_client_headers(page),
+                   timeout=10)  # about one DOF off focus at 4x
+    assert r.status_code == 200, r.text
+    _wait_idle(server)
+    page.evaluate("window.retroscope.afHistory = []")
+    page.click("#job-autofocus")
+    page.wait_for_function("window.retroscope.afJob && (window.retroscope.jobs[window.retroscope.afJob] || {}).state"
+                           " === 'running' && (window.retroscope.afCurve || []).length >= 3", timeout=60_000)
+    page.screenshot(path=str(ARTIFACTS / "ui-autofocus-running.png"))
+    job = page.evaluate("window.retroscope.afJob")
+    page.wait_for_function(f"['completed', 'failed', 'cancelled'].includes((window.retroscope.jobs['{job}'] || {{}})"
+                           ".state)", timeout=90_000)
+    final = httpx.get(f"{server}/api/v1/jobs/{job}", timeout=10).json()
+    assert final["state"] == "completed", final
+    page.wait_for_function("document.getElementById('af-info').textContent.startsWith('focus at z')",
+                           timeout=TIMEOUT_MS)
+    hist = page.evaluate("window.retroscope.afHistory")
+    running = [h for h in hist if h["id"] == job and h["state"] == "running"]
+    assert any(0 < h["progress"] < 1 and h["n"] >= 3 for h in running), running
+    assert [h["progress"] for h in running] == sorted(h["progress"] for h in running)
+    assert page.locator("#af-panel").is_visible()
+    page.screenshot(path=str(ARTIFACTS / "ui-autofocus-done.png"))
+
+
+def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
+    _wait_idle(server)
+    page.click("#job-scan")
+    page.wait_for_function("Object.values(window.retroscope.jobs).some(j => j.kind === 'scan' && "
+                           "j.state === 'running')", timeout=60_000)
+    page.wait_for_function("Object.values(window.retroscope.jobs).some(j => j.kind === 'scan' && "
+                           "['completed', 'failed', 'cancelled'].includes(j.state))", timeout=180_000)
+    states = page.evaluate("Object.values(window.retroscope.jobs).filter(j => j.kind === 'scan').map(j => j.state)")
+    assert "completed" in states, states
+    thumb = page.locator("#gallery a.capture[data-type='scan']").first
+    thumb.wait_for(timeout=TIMEOUT_MS)
+    page.wait_for_function("[...document.querySelectorAll(\"#gallery a.capture[data-type='scan'] img\")]"
+                           ".some(i => i.complete && i.naturalWidth > 0)", timeout=TIMEOUT_MS)
+    thumb.scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "ui-gallery-scan.png"))
+    thumb.click()
+    page.wait_for_selector("#viewer:not([hidden])", timeout=TIMEOUT_MS)
+    page.wait_for_function("document.getElementById('viewer-img').naturalWidth > 0", timeout=TIMEOUT_MS)
+    cap = page.evaluate("window.retroscope.viewer.cap")
+    assert cap["type"] == "scan" and cap["um_per_px"] > 0
+    # measure on the stored image: preview pixels × (capture width / preview width) × its µm/px
+    page.click("#viewer-measure")
+    box = page.locator("#viewer-img").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.2, box["y"] + box["height"] * 0.5)
+    page.mouse.click(box["x"] + box["width"] * 0.7, box["y"] + box["height"] * 0.5)
+    um = page.evaluate("window.retroscope.viewerMeasure.um")
+    expected = 0.5 * cap["width"] * cap["um_per_px"]
+    assert um == pytest.approx(expected, rel=0.03), (um, expected)
+    page.screenshot(path=str(ARTIFACTS / "ui-gallery-viewer-measure.png"))
+    before = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    page.click("#viewer-goto")
+    page.wait_for_selector("#viewer[hidden]", state="attached", timeout=TIMEOUT_MS)
+    t_end = time.monotonic() + 30
+    st = before
+    while time.monotonic() < t_end:
+        st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+        if not st["moving"] and abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5:
+            break
+        time.sleep(0.1)
+    assert abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5, (before, st, cap)
+
+
+def test_measure_a_distance_on_the_live_view(page):
+    cam = page.evaluate("window.retroscope.camera")
+    page.click("#measure-btn")
+    box = page.locator("#live").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.25, box["y"] + box["height"] * 0.5)
+    page.mouse.click(box["x"] + box["width"] * 0.75, box["y"] + box["height"] * 0.5)
+    um = page.evaluate("window.retroscope.liveMeasure.um")
+    expected = 0.5 * cam["width"] * cam["um_per_px"]  # half the image width, in image pixels × µm/px
+    assert um == pytest.approx(expected, rel=0.02), (um, expected)
+    assert "µm" in page.locator("#measure-result").text_content()
+    page.wait_for_timeout(400)  # the overlay redraws every 250 ms
+    page.screenshot(path=str(ARTIFACTS / "ui-measure.png"))
+    page.click("#measure-btn")  # off again: taps move the stage
+    assert page.evaluate("window.retroscope.liveMeasure.active") is False

@@ -83,6 +83,7 @@ function drawOverlay() {
     for (let i = 1; i < 3; i++) { g.beginPath(); g.moveTo(cv.width * i / 3, 0); g.lineTo(cv.width * i / 3, cv.height);
       g.moveTo(0, cv.height * i / 3); g.lineTo(cv.width, cv.height * i / 3); g.stroke(); }
   }
+  liveMeasure.draw(g, cv.width / img.naturalWidth);
   // scale bar: image pixels × calibrated µm/px, shown at the displayed scale (never screen pixels as µm)
   const upp = state.camera && state.camera.um_per_px;
   if (upp) {
@@ -99,6 +100,7 @@ $("live").addEventListener("click", async (ev) => {
   const img = ev.currentTarget, rect = img.getBoundingClientRect();
   const x = (ev.clientX - rect.left) * img.naturalWidth / rect.width;
   const y = (ev.clientY - rect.top) * img.naturalHeight / rect.height;
+  if (liveMeasure.active) { liveMeasure.add(x, y); return; }
   const dx = x - (img.naturalWidth - 1) / 2, dy = y - (img.naturalHeight - 1) / 2;
   try { await api("POST", "/stage/move_image", { dx_px: dx, dy_px: dy }); log(`tap-to-move ${dx.toFixed(0)}, ${dy.toFixed(0)} px`); } catch (e) {}
 });
@@ -144,7 +146,77 @@ function showJob(ev) {
   el.querySelector(".msg").textContent = ev.message || "";
   if (["completed", "failed", "cancelled"].includes(ev.state)) el.querySelector(".cancel").disabled = true;
   state.jobs[ev.id] = ev;
+  if (ev.kind === "autofocus") showFocus(ev);
 }
+
+// --- autofocus: the focus curve while it runs (each progress event carries the samples so far) -------------
+function showFocus(ev) {
+  $("af-panel").hidden = false;
+  if (state.afJob !== ev.id) {
+    state.afJob = ev.id; state.afCurve = []; state.afResult = null;
+    $("af-panel").scrollIntoView({ block: "nearest" });  // the curve in sight while it runs (800×480 scrolls)
+  }
+  if (ev.state === "completed" && !state.afResult && !ev.data) {  // the final event has no result: ask once
+    state.afResult = "pending";
+    api("GET", "/jobs/" + ev.id).then((j) => { state.afResult = j.result; showFocus({ ...ev, data: j.result }); }).catch(() => {});
+  }
+  if (ev.data && ev.data.curve) state.afCurve = ev.data.curve;
+  const pts = state.afCurve || [];
+  const cv = $("focus-curve"), g = cv.getContext("2d");
+  g.clearRect(0, 0, cv.width, cv.height);
+  const pad = 14;
+  let info = `${ev.state} · ${Math.round(100 * (ev.progress || 0))} % · ${pts.length} samples`;
+  if (pts.length) {
+    const zs = pts.map((p) => p[0]), ss = pts.map((p) => p[1]);
+    const z0 = Math.min(...zs), z1 = Math.max(...zs), s1 = Math.max(...ss, 1e-12);
+    const X = (z) => pad + (cv.width - 2 * pad) * (z1 > z0 ? (z - z0) / (z1 - z0) : 0.5);
+    const Y = (v) => cv.height - pad - (cv.height - 2 * pad) * v / s1;
+    g.strokeStyle = "#555"; g.beginPath(); g.moveTo(pad, cv.height - pad); g.lineTo(cv.width - pad, cv.height - pad); g.stroke();
+    const sorted = pts.slice().sort((a, b) => a[0] - b[0]);
+    g.strokeStyle = "#4af"; g.lineWidth = 1.5; g.beginPath();
+    sorted.forEach((p, i) => (i ? g.lineTo(X(p[0]), Y(p[1])) : g.moveTo(X(p[0]), Y(p[1])))); g.stroke();
+    g.fillStyle = "#fff"; for (const p of pts) { g.beginPath(); g.arc(X(p[0]), Y(p[1]), 2.5, 0, 7); g.fill(); }
+    const last = pts[pts.length - 1]; g.fillStyle = "#ff0"; g.beginPath(); g.arc(X(last[0]), Y(last[1]), 4, 0, 7); g.fill();
+    g.fillStyle = "#aaa"; g.font = "10px sans-serif";
+    g.fillText(`z ${z0.toFixed(1)}`, pad, cv.height - 2); g.fillText(`${z1.toFixed(1)} µm`, cv.width - pad - 40, cv.height - 2);
+  }
+  if (ev.state === "completed" && ev.data && ev.data.z_um !== undefined) {
+    info = `focus at z ${ev.data.z_um.toFixed(2)} µm · confidence ${ev.data.confidence.toFixed(2)} · ${pts.length} samples`;
+    if (ev.data.samples) state.afCurve = ev.data.samples;
+  } else if (ev.state === "failed") info = "autofocus failed: " + (ev.message || "");
+  $("af-info").textContent = info;
+  (state.afHistory = state.afHistory || []).push({ id: ev.id, state: ev.state, progress: ev.progress, n: pts.length });
+}
+
+// --- measure: distance between two taps, in image pixels × calibrated µm/px (never screen pixels) -----------
+class Measure {
+  constructor(result, umPerPx) { this.result = result; this.umPerPx = umPerPx; this.active = false; this.points = []; this.um = null; }
+  toggle(on) { this.active = on === undefined ? !this.active : on; this.points = []; this.um = null;
+               this.result.textContent = this.active ? "tap two points" : ""; }
+  add(x, y) {
+    if (this.points.length >= 2) this.points = [];
+    this.points.push([x, y]);
+    if (this.points.length === 2) {
+      const [[x0, y0], [x1, y1]] = this.points, upp = this.umPerPx();
+      const px = Math.hypot(x1 - x0, y1 - y0);
+      this.um = upp ? px * upp : null;
+      this.result.textContent = upp ? `${this.um.toFixed(1)} µm (${px.toFixed(0)} px)` : `${px.toFixed(0)} px (no µm/px calibration)`;
+    } else { this.um = null; this.result.textContent = "tap the second point"; }
+    this.redraw && this.redraw();
+  }
+  draw(g, scale) {
+    if (!this.active || !this.points.length) return;
+    g.strokeStyle = "#ff0"; g.fillStyle = "#ff0"; g.lineWidth = 2;
+    const pts = this.points.map(([x, y]) => [x * scale, y * scale]);
+    g.beginPath(); pts.forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y))); g.stroke();
+    for (const [x, y] of pts) { g.beginPath(); g.arc(x, y, 4, 0, 7); g.fill(); }
+    if (this.um !== null) { g.font = "bold 14px sans-serif"; g.fillText(this.result.textContent, pts[1][0] + 8, pts[1][1] - 8); }
+  }
+}
+const liveMeasure = new Measure($("measure-result"), () => state.camera && state.camera.um_per_px);
+state.liveMeasure = liveMeasure;
+$("measure-btn").addEventListener("click", () => { liveMeasure.toggle(); $("measure-btn").classList.toggle("active", liveMeasure.active); });
+
 
 // --- jog: held buttons and arrow keys; renewed every 200 ms (the server's dead-man expires after 0.5 s) ------
 function sendJog() {
@@ -223,13 +295,72 @@ async function loadGallery() {
   const g = $("gallery"); g.innerHTML = "";
   for (const c of r.items) {
     const a = document.createElement("a"); a.href = `${API}/captures/${c.id}/file`; a.title = `${c.type} ${c.name || ""}`;
-    a.className = "capture"; a.dataset.id = c.id;
+    a.className = "capture"; a.dataset.id = c.id; a.dataset.type = c.type;
     const im = document.createElement("img"); im.loading = "lazy"; im.src = `${API}/captures/${c.id}/preview.jpg?size=160`;
-    a.append(im); g.append(a);
+    const lab = document.createElement("span"); lab.textContent = c.type;
+    a.append(im, lab); g.append(a);
+    a.addEventListener("click", (e) => { e.preventDefault(); openViewer(c.id); });
   }
 }
 
+// --- the capture viewer: a stored image, its numbers, go to its position, measure on it ---------------------
+const viewer = { cap: null };
+const viewerMeasure = new Measure($("viewer-measure-result"), () => viewer.cap && viewer.cap.um_per_px &&
+  viewer.cap.um_per_px * viewer.cap.width / ($("viewer-img").naturalWidth || viewer.cap.width));
+state.viewerMeasure = viewerMeasure; state.viewer = viewer;
+async function openViewer(id) {
+  const c = await api("GET", "/captures/" + id);
+  viewer.cap = c; viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active");
+  const img = $("viewer-img");
+  img.onload = drawViewer;
+  img.src = `${API}/captures/${id}/preview.jpg?size=1024`;
+  const f = (v, d = 1) => (v === null || v === undefined ? "—" : v.toFixed(d));
+  $("viewer-info").innerHTML = "";
+  for (const line of [`${c.type} · ${c.name}`, `${c.width} × ${c.height} px${c.planes > 1 ? ` × ${c.planes} planes` : ""}`,
+                      `${c.objective || "?"} · ${f(c.um_per_px, 3)} µm/px`, `x ${f(c.x_um)}  y ${f(c.y_um)}  z ${f(c.z_um, 2)} µm`,
+                      new Date(c.created).toLocaleString()]) {
+    const d = document.createElement("div"); d.textContent = line; $("viewer-info").append(d);
+  }
+  $("viewer-goto").disabled = c.x_um === null || c.y_um === null;
+  $("viewer-download").href = `${API}/captures/${id}/file`;
+  $("viewer").hidden = false;
+}
+function drawViewer() {
+  const img = $("viewer-img"), cv = $("viewer-overlay");
+  if (!img.naturalWidth) return;
+  cv.width = img.clientWidth; cv.height = img.clientHeight;
+  cv.style.left = img.offsetLeft + "px"; cv.style.top = img.offsetTop + "px";
+  const g = cv.getContext("2d"); g.clearRect(0, 0, cv.width, cv.height);
+  viewerMeasure.draw(g, cv.width / img.naturalWidth);
+}
+viewerMeasure.redraw = drawViewer;
+$("viewer-img").addEventListener("click", (ev) => {
+  if (!viewerMeasure.active) return;
+  const img = ev.currentTarget, rect = img.getBoundingClientRect();
+  viewerMeasure.add((ev.clientX - rect.left) * img.naturalWidth / rect.width, (ev.clientY - rect.top) * img.naturalHeight / rect.height);
+});
+$("viewer-measure").addEventListener("click", () => { viewerMeasure.toggle(); $("viewer-measure").classList.toggle("active", viewerMeasure.active); drawViewer(); });
+$("viewer-close").addEventListener("click", () => { $("viewer").hidden = true; });
+$("viewer-goto").addEventListener("click", async () => {
+  const c = viewer.cap; if (!c) return;
+  const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
+  if (c.z_um !== null && c.z_um !== undefined) body.z_um = c.z_um;
+  try { await api("POST", "/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); $("viewer").hidden = true; } catch (e) {}
+});
+
 setInterval(drawOverlay, 250);
+// events may be lost (a socket that reconnects, a loaded Pi): jobs the page shows as unfinished are re-read
+setInterval(async () => {
+  for (const j of Object.values(state.jobs)) {
+    if (["completed", "failed", "cancelled"].includes(j.state)) continue;
+    try { const r = await api("GET", "/jobs/" + j.id);
+          if (r.state !== j.state || r.progress !== j.progress)
+            showJob({ id: r.id, kind: r.kind, state: r.state, progress: r.progress, message: r.error || r.message,
+                      event: "poll", data: r.state === "completed" ? r.result : undefined });
+          if (r.state === "completed" && r.result && (r.result.capture_id || r.result.capture_ids)) loadGallery();
+    } catch (e) { if (String(e).includes("no job")) delete state.jobs[j.id]; }
+  }
+}, 2000);
 (async () => {
   connectEvents();
   liveLoop();
