@@ -18,6 +18,7 @@ import cv2
 log = logging.getLogger(__name__)
 
 IDLE_AFTER_S = 1.0  # the producer stops this long after the last viewer went away
+STREAM_NICE = 5  # the producer thread runs this much nicer than the rest of the server (motion and jobs first)
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,7 @@ class FrameBroadcaster:
 
     def _run(self) -> None:
         last_index = -1
+        _lower_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
         while True:
             with self._cond:
                 if self._closed or not self._wanted():
@@ -166,6 +168,17 @@ class FrameBroadcaster:
         t = self._thread
         if t is not None:
             t.join(2.0)
+
+
+def _lower_priority(nice: int) -> None:
+    """Raise this thread's nice value (Linux: a thread is a task of its own); elsewhere nothing happens."""
+    try:
+        import os
+
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except (AttributeError, OSError):
+        pass
 
 
 def _resolve(fut: asyncio.Future) -> None:
