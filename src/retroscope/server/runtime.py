@@ -552,8 +552,9 @@ class ServerRuntime:
         self.hub.publish(out)
         if ev.event == "state" and ev.state is JobState.completed:
             data = ev.data or {}
-            if data.get("capture_id"):
-                self.hub.publish({"type": "capture_added", "id": data["capture_id"], "job_id": ev.job_id})
+            ids = list(data.get("capture_ids") or []) or ([data["capture_id"]] if data.get("capture_id") else [])
+            for cid in ids:  # a time-lapse makes several
+                self.hub.publish({"type": "capture_added", "id": cid, "job_id": ev.job_id})
             if ev.kind.startswith("calibrate."):  # the profiles may have changed under the motion layer
                 try:
                     self.stage_profile = self.store.load_stage()
