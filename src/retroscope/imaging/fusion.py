@@ -112,38 +112,37 @@ def fuse_stack(planes: Sequence[np.ndarray], levels: int | None = None, sharpnes
         raise ValueError(f"sharpness_power: {sharpness_power} is outside (0, 16]")
     luma_m = LUMA[None, :].astype(np.float32)
     half_power = float(sharpness_power) / 2  # energy is a squared amplitude
-    fused_bands: list[np.ndarray] = []
-    choice_full = None
-    gauss = [p.astype(np.float32) for p in planes]
-    for level in range(n_levels):
-        smaller = [cv2.pyrDown(g) for g in gauss]
-        bands = [cv2.subtract(g, cv2.pyrUp(s, dstsize=(g.shape[1], g.shape[0]))) for g, s in zip(gauss, smaller)]
-        energy = []
-        for b in bands:
-            lum = cv2.transform(b, luma_m)
-            energy.append(cv2.GaussianBlur(cv2.multiply(lum, lum), (0, 0), energy_sigma))
-        e_max = energy[0].copy()
-        for e in energy[1:]:
-            cv2.max(e_max, e, dst=e_max)
-        if level == 0:  # which plane is sharpest where: a coarse depth map
-            choice_full = np.zeros(e_max.shape, np.int16)
-            for i, e in enumerate(energy):
-                choice_full[e >= e_max] = i
-        inv_max = 1.0 / np.maximum(e_max, np.float32(1e-12))
-        weights, w_sum = [], np.zeros_like(e_max)
-        for e in energy:  # (E / E_max)^(p/2): scaled by the max first, so no overflow
-            w = cv2.multiply(e, inv_max)
-            w = cv2.multiply(w, w) if half_power == 2 else cv2.pow(w, half_power)
-            weights.append(w)
-            cv2.add(w_sum, w, dst=w_sum)
-        inv_sum = 1.0 / w_sum  # >= 1 term equals 1 where e = e_max
-        acc = np.zeros_like(bands[0])
-        for b, w in zip(bands, weights):
-            w = cv2.multiply(w, inv_sum)
-            cv2.accumulateProduct(b, cv2.merge([w, w, w]), acc)
-        fused_bands.append(acc)
-        gauss = smaller
-    out = np.mean(np.stack(gauss), axis=0)
+    # weight_i = E_i^(p/2) / Σ_j E_j^(p/2): one pass over the planes with running sums per level, so only
+    # one plane's pyramid is in memory at a time (fresh memory costs more here than the arithmetic)
+    num: list[np.ndarray | None] = [None] * n_levels
+    den: list[np.ndarray | None] = [None] * n_levels
+    top_sum = None
+    best_e = choice_full = None
+    for i, plane in enumerate(planes):
+        g = plane.astype(np.float32)
+        for level in range(n_levels):
+            smaller = cv2.pyrDown(g)
+            band = cv2.subtract(g, cv2.pyrUp(smaller, dstsize=(g.shape[1], g.shape[0])))
+            lum = cv2.transform(band, luma_m)
+            e = cv2.GaussianBlur(cv2.multiply(lum, lum), (0, 0), energy_sigma)
+            if level == 0:  # which plane is sharpest where: a coarse depth map
+                if best_e is None:
+                    best_e, choice_full = e.copy(), np.zeros(e.shape, np.int16)
+                else:
+                    better = e > best_e
+                    choice_full[better] = i
+                    np.copyto(best_e, e, where=better)
+            w = cv2.multiply(e, e) if half_power == 2 else cv2.pow(e, half_power)
+            w += np.float32(1e-20)  # flat everywhere: equal weights, no 0/0
+            if num[level] is None:
+                num[level] = np.zeros_like(band)
+                den[level] = np.zeros_like(w)
+            cv2.accumulateProduct(band, cv2.merge([w, w, w]), num[level])
+            cv2.add(den[level], w, dst=den[level])
+            g = smaller
+        top_sum = g if top_sum is None else cv2.add(top_sum, g)
+    fused_bands = [cv2.divide(nu, cv2.merge([d, d, d])) for nu, d in zip(num, den)]
+    out = top_sum * np.float32(1.0 / len(planes))
     for band in reversed(fused_bands):
         out = cv2.pyrUp(out, dstsize=(band.shape[1], band.shape[0])) + band
     return Fused(np.clip(out + 0.5, 0, 255).astype(np.uint8), choice_full)
