@@ -8,6 +8,8 @@ the frame index, so runs repeat; never the same pattern twice in a row).
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 
@@ -25,6 +27,7 @@ class Sensor:
         self._bank_rng = np.random.default_rng([seed, 7])
         self._last_offset = -1
         self._gain_maps: dict[tuple, np.ndarray] = {}
+        self._local = threading.local()  # per-thread scratch buffers
 
     def _vignetting(self, w: int, h: int) -> np.ndarray:
         x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2)
@@ -57,10 +60,19 @@ class Sensor:
             return cv2.multiply(transmittance, dn_map, dtype=cv2.CV_8U)
         # Noise-free DN rounded to 8 bits, then shot + read noise with sd looked up per DN value:
         # var_DN = k·DN + (k·read)² for k DN per electron. The rounding is far below the noise.
-        dn0 = cv2.multiply(transmittance, dn_map, dtype=cv2.CV_8U)
-        sd = cv2.LUT(dn0, self._sd_lut(tuple(dn_per_e)))
-        noise = cv2.multiply(sd, self._noise(h * w * 3, frame_index).reshape(h, w, 3))
-        return cv2.add(dn0, noise, dtype=cv2.CV_8U)
+        buf = self._buffers(h, w)  # intermediates reused: fresh 11 MB arrays per frame cost page faults
+        dn0 = cv2.multiply(transmittance, dn_map, dst=buf["dn0"], dtype=cv2.CV_8U)
+        sd = cv2.LUT(dn0, self._sd_lut(tuple(dn_per_e)), dst=buf["sd"])
+        noise = cv2.multiply(sd, self._noise(h * w * 3, frame_index).reshape(h, w, 3), dst=buf["noise"])
+        return cv2.add(dn0, noise, dtype=cv2.CV_8U)  # a new array: frames are handed out
+
+    def _buffers(self, h: int, w: int) -> dict[str, np.ndarray]:
+        bufs = getattr(self._local, "bufs", None)
+        if bufs is None or bufs["dn0"].shape[:2] != (h, w):
+            bufs = {"dn0": np.empty((h, w, 3), np.uint8), "sd": np.empty((h, w, 3), np.float32),
+                    "noise": np.empty((h, w, 3), np.float32)}
+            self._local.bufs = bufs
+        return bufs
 
     def _dn_map(self, w, h, exposure_ms, illumination, dn_per_e) -> np.ndarray:
         key = ("dn", w, h, round(exposure_ms, 6), round(illumination, 6), dn_per_e)
