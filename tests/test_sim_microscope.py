@@ -214,9 +214,9 @@ def test_no_frame_is_rendered_from_more_than_twice_its_pixels():
     seen = []
     real_region = vm.tiles.region
 
-    def spy(upp, layer, col0, row0, cols, rows):
+    def spy(upp, layer, col0, row0, cols, rows, out=None):
         seen.append(cols * rows)
-        return real_region(upp, layer, col0, row0, cols, rows)
+        return real_region(upp, layer, col0, row0, cols, rows, out=out)
 
     vm.tiles.region = spy
     for mode in ("full", "half"):

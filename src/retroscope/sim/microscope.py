@@ -195,7 +195,7 @@ class VirtualMicroscope:
         p0 = np.array(self.stage.true_position_um(t0))
         p1 = np.array(self.stage.true_position_um(t1))
         mid = tuple((p0 + p1) / 2)
-        image = self.renderer.render(mid, self.objective, binning, size)
+        image = self.renderer.render(mid, self.objective, binning, size, scratch=True)
         if self.cfg.camera.motion_blur:
             image = motion_blur(image, self.optics.matrix(self.objective, binning) @ (p1[:2] - p0[:2]))
         image = self.sensor.expose(image, index, settings.exposure_ms, settings.gain, settings.white_balance,

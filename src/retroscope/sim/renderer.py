@@ -33,6 +33,14 @@ class Renderer:
         self.layers_um = list(tiles.specimen.layer_depths_um())
         self._blurred: OrderedDict[tuple, np.ndarray] = OrderedDict()  # last blurred regions (static live view)
         self._lock = threading.Lock()
+        self._local = threading.local()  # per-thread scratch images: fresh 3-11 MB arrays per frame cost page faults
+
+    def _scratch(self, name: str, shape: tuple, dtype=np.uint8) -> np.ndarray:
+        bufs = self._local.__dict__.setdefault("bufs", {})
+        b = bufs.get(name)
+        if b is None or b.shape != shape or b.dtype != dtype:
+            b = bufs[name] = np.empty(shape, dtype)
+        return b
 
     def forget_blurred(self) -> None:
         """Drop the cached blurred regions (benchmarks that must not profit from a static view)."""
@@ -52,9 +60,13 @@ class Renderer:
         return stage_xyz[2] - (self.optics.surface_z_um(-mx, -my) + parfocal + layer_um)
 
     def render(self, stage_xyz: tuple[float, float, float], objective: str, binning: int,
-               size: tuple[int, int], in_focus: bool = False) -> np.ndarray:
-        """RGB uint8 transmittance of the field of view, (h, w, 3); `in_focus`: diffraction blur only."""
+               size: tuple[int, int], in_focus: bool = False, scratch: bool = False) -> np.ndarray:
+        """RGB uint8 transmittance of the field of view, (h, w, 3); `in_focus`: diffraction blur only.
+
+        `scratch`: the result may live in this thread's scratch memory, valid until the next render (the
+        camera passes it straight to the sensor); otherwise it is a fresh array."""
         out = None
+        n = len(self.layers_um)
         for layer, depth in enumerate(self.layers_um):
             if in_focus:
                 sig = np.full(GRID[::-1], float(self.optics.sigma_px(objective, 0.0, binning)))
@@ -63,10 +75,10 @@ class Renderer:
                 sig = np.asarray(self.optics.sigma_px(objective, dz, binning))
             img = self._render_layer(stage_xyz, objective, binning, size, layer, sig)
             if out is None:
-                out = img
+                out = img if n == 1 else img.copy()  # the next layer reuses the scratch images
             else:  # layers absorb in turn: transmittances multiply
                 out = cv2.multiply(out, img, scale=1.0 / 255.0)
-        return out
+        return out if scratch or n > 1 else out.copy()
 
     # ------------------------------------------------------------------------------------------------
     def _render_layer(self, stage_xyz, objective, binning, size, layer, sig_grid) -> np.ndarray:
@@ -80,19 +92,22 @@ class Renderer:
             sigmas = list(np.linspace(s_lo, s_hi, k))
         f = _level_factor(sigmas[0])
         if _level_factor(sigmas[-1]) != f:  # the blurs need different specimen levels: blend after warping
+            w, h = size
             return self._blend(sig_grid, sigmas, size, [
                 self._warp(*self._blurred_region(stage_xyz, objective, binning, size, layer, s, _level_factor(s)),
-                           size) for s in sigmas])
+                           size, dst=self._scratch(f"warp{i}", (h, w, 3))) for i, s in enumerate(sigmas)])
         # One region for every blur level; blend in its frame, then warp once.
         geo = self._geometry(stage_xyz, objective, binning, size, f, sigmas[-1] / f)
         regions = [self._blurred_region(stage_xyz, objective, binning, size, layer, s, f, geo)[0] for s in sigmas]
+        w, h = size
         if len(regions) == 1:
-            return self._warp(regions[0], geo, size)
+            return self._warp(regions[0], geo, size, dst=self._scratch("warp0", (h, w, 3)))
         lin, off, col0, row0, cols, rows = geo
         # Region pixel (c, r) -> output pixel: invert L = lin·(j, i) + off.
         inv = np.linalg.inv(lin)
         to_out = np.hstack([inv, (inv @ (np.array([col0, row0]) - off))[:, None]])
-        return self._warp(self._blend(sig_grid, sigmas, size, regions, to_out, (cols, rows)), geo, size)
+        return self._warp(self._blend(sig_grid, sigmas, size, regions, to_out, (cols, rows)), geo, size,
+                          dst=self._scratch("warp0", (h, w, 3)))
 
     def _blend(self, sig_grid, sigmas, size, images, to_out=None, image_size=None) -> np.ndarray:
         """Per-pixel blend of blur levels by the defocus at each pixel (piecewise linear in σ)."""
@@ -103,12 +118,17 @@ class Renderer:
         to_grid = np.array([[(GRID[0] - 1) / (w - 1), 0, 0], [0, (GRID[1] - 1) / (h - 1), 0], [0, 0, 1]])
         if to_out is not None:
             to_grid = to_grid @ np.vstack([to_out, [0, 0, 1]])
-        pos = cv2.warpAffine(grid_pos, to_grid[:2], image_size or size,
+        bw, bh = image_size or size
+        pos = cv2.warpAffine(grid_pos, to_grid[:2], (bw, bh), dst=self._scratch("pos", (bh, bw), np.float32),
                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        t = self._scratch("t", (bh, bw), np.float32)
+        u = self._scratch("u", (bh, bw), np.float32)
         out = images[0]
         for i in range(1, k):  # pixels past level i take it; between i-1 and i they mix
-            t = np.clip(pos - np.float32(i - 1), 0.0, 1.0)
-            out = cv2.blendLinear(out, images[i], 1.0 - t, t)
+            np.subtract(pos, np.float32(i - 1), out=t)
+            np.clip(t, 0.0, 1.0, out=t)
+            np.subtract(np.float32(1.0), t, out=u)
+            out = cv2.blendLinear(out, images[i], u, t, dst=self._scratch(f"blend{i % 2}", images[i].shape))
         return out
 
     def _geometry(self, stage_xyz, objective, binning, size, f: int, s_level: float) -> tuple:
@@ -138,8 +158,10 @@ class Renderer:
             if region is not None:
                 self._blurred.move_to_end(key)
         if region is None:
-            region = self.tiles.region(self.optics.um_per_px(objective, binning) * f, layer, col0, row0, cols, rows)
-            if s_level > SIGMA_NONE_PX:
+            blur = s_level > SIGMA_NONE_PX
+            region = self.tiles.region(self.optics.um_per_px(objective, binning) * f, layer, col0, row0, cols, rows,
+                                       out=self._scratch("region", (rows, cols, 3)) if blur else None)
+            if blur:  # the blurred copy is what the cache keeps
                 region = cv2.GaussianBlur(region, (0, 0), s_level, borderType=cv2.BORDER_REPLICATE)
             with self._lock:
                 self._blurred[key] = region
@@ -148,10 +170,10 @@ class Renderer:
         return region, geo
 
     @staticmethod
-    def _warp(region: np.ndarray, geo: tuple, size: tuple[int, int]) -> np.ndarray:
+    def _warp(region: np.ndarray, geo: tuple, size: tuple[int, int], dst: np.ndarray | None = None) -> np.ndarray:
         lin, off, col0, row0, _, _ = geo
         m = np.hstack([lin, (off - np.array([col0, row0]))[:, None]])
-        return cv2.warpAffine(region, m, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        return cv2.warpAffine(region, m, size, dst=dst, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
 
 

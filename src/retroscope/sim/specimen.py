@@ -380,9 +380,11 @@ class TileCache:
                 self._tiles.popitem(last=False)
         return t
 
-    def region(self, um_per_px: float, layer: int, col0: int, row0: int, cols: int, rows: int) -> np.ndarray:
-        """Level pixels [row0, row0+rows) x [col0, col0+cols) of one layer, assembled from tiles."""
-        out = np.empty((rows, cols, 3), np.uint8)
+    def region(self, um_per_px: float, layer: int, col0: int, row0: int, cols: int, rows: int,
+               out: np.ndarray | None = None) -> np.ndarray:
+        """Level pixels [row0, row0+rows) x [col0, col0+cols) of one layer, assembled from tiles (into `out`)."""
+        if out is None or out.shape != (rows, cols, 3):
+            out = np.empty((rows, cols, 3), np.uint8)
         for ty in range(row0 // TILE, (row0 + rows - 1) // TILE + 1):
             for tx in range(col0 // TILE, (col0 + cols - 1) // TILE + 1):
                 t = self.tile(um_per_px, layer, tx, ty)
