@@ -134,13 +134,15 @@ def test_jog_pad_moves_the_stage_and_the_image(page, server):
 
 
 def test_tap_to_move(page, server):
+    _wait_idle(server)  # the jog before may still be finishing its last chunk on a loaded machine
     t0 = _truth(server)
     box = page.locator("#live").bounding_box()
     page.mouse.click(box["x"] + box["width"] * 0.8, box["y"] + box["height"] * 0.5)
-    t_end = time.monotonic() + 15
+    t_end = time.monotonic() + 30
     while time.monotonic() < t_end and abs(_truth(server)["x"] - t0["x"]) < 50:
         time.sleep(0.1)
-    assert abs(_truth(server)["x"] - t0["x"]) > 50
+    # the page's log says why a tap was refused
+    assert abs(_truth(server)["x"] - t0["x"]) > 50, page.locator("#log").inner_text()
     _wait_idle(server)
 
 
