@@ -125,9 +125,10 @@ class Renderer:
         u = self._scratch("u", (bh, bw), np.float32)
         out = images[0]
         for i in range(1, k):  # pixels past level i take it; between i-1 and i they mix
-            np.subtract(pos, np.float32(i - 1), out=t)
-            np.clip(t, 0.0, 1.0, out=t)
-            np.subtract(np.float32(1.0), t, out=u)
+            cv2.subtract(pos, float(i - 1), dst=t)  # OpenCV's passes run on both cores; numpy's on one
+            cv2.threshold(t, 1.0, 1.0, cv2.THRESH_TRUNC, dst=t)
+            cv2.threshold(t, 0.0, 0.0, cv2.THRESH_TOZERO, dst=t)
+            cv2.subtract(1.0, t, dst=u)
             out = cv2.blendLinear(out, images[i], u, t, dst=self._scratch(f"blend{i % 2}", images[i].shape))
         return out
 
