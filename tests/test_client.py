@@ -6,21 +6,15 @@ header, and a client without it is refused with 401.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+from serve_process import free_port
 
 from retroscope.client import JobFailed, Microscope, MicroscopeError
 from retroscope.server import build_runtime, create_app
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +24,7 @@ def server(tmp_path_factory):
     d = tmp_path_factory.mktemp("client")
     rt = build_runtime(sim=True, sim_speed=50, config_dir=d / "cfg", data_dir=d / "data", stream_fps=10,
                        host="0.0.0.0")
-    port = _free_port()
+    port = free_port()
     srv = uvicorn.Server(uvicorn.Config(create_app(rt), host="127.0.0.1", port=port, log_level="warning",
                                         timeout_graceful_shutdown=1))
     th = threading.Thread(target=srv.run, daemon=True)

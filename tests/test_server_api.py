@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 
 import httpx
 import pytest
+from serve_process import free_port
 from fastapi.testclient import TestClient
 
 from retroscope.server import build_runtime, create_app
@@ -232,16 +232,10 @@ def test_sim_truth_shape(client):
     assert set(t["stage_um"]) == set(t["slack_steps"]) == {"x", "y", "z"}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_mjpeg_stream_over_real_uvicorn_carries_timestamps(rt):
     import uvicorn
 
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(rt), host="127.0.0.1", port=port, log_level="warning",
                                            timeout_graceful_shutdown=1))
     th = threading.Thread(target=server.run, daemon=True)

@@ -8,15 +8,10 @@ minute. The live stream (an endless multipart response) is left out: its tests r
 from __future__ import annotations
 
 import os
-import signal
-import socket
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import httpx
 import pytest
+from serve_process import retroscope_serve
 
 schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
@@ -25,41 +20,10 @@ MAX_EXAMPLES = int(os.environ.get("RETROSCOPE_SCHEMATHESIS_EXAMPLES", "30"))
 SKIP_PATHS = ("/api/v1/camera/stream.mjpg",)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    d = tmp_path_factory.mktemp("schemathesis")
-    port = _free_port()
-    exe = Path(sys.executable).with_name("retroscope")
-    proc = subprocess.Popen([str(exe), "serve", "--port", str(port), "--sim-speed", "200", "--stream-fps", "5",
-                             "--config-dir", str(d / "cfg"), "--data-dir", str(d / "data")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        t_end = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(base + "/api/v1/status", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() > t_end:
-                out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
-                pytest.fail(f"retroscope serve did not come up: {out}")
-            time.sleep(0.2)
+    with retroscope_serve(tmp_path_factory.mktemp("schemathesis"), sim_speed=200, stream_fps=5) as (base, proc):
         yield base, proc
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(5)
 
 
 def test_generated_requests_never_get_a_server_error(server):
