@@ -90,12 +90,9 @@ class Renderer:
         else:
             k = min(MAX_BLUR_LEVELS, max(2, math.ceil((s_hi - s_lo) / 1.5) + 1))
             sigmas = list(np.linspace(s_lo, s_hi, k))
+        # One specimen level for every blur level, the one the sharpest needs (measured faster than warping
+        # each level from its own coarser level and blending the warped images, and no resampling between).
         f = _level_factor(sigmas[0])
-        if _level_factor(sigmas[-1]) != f:  # the blurs need different specimen levels: blend after warping
-            w, h = size
-            return self._blend(sig_grid, sigmas, size, [
-                self._warp(*self._blurred_region(stage_xyz, objective, binning, size, layer, s, _level_factor(s)),
-                           size, dst=self._scratch(f"warp{i}", (h, w, 3))) for i, s in enumerate(sigmas)])
         # One region for every blur level; blend in its frame, then warp once.
         geo = self._geometry(stage_xyz, objective, binning, size, f, sigmas[-1] / f)
         regions = [self._blurred_region(stage_xyz, objective, binning, size, layer, s, f, geo)[0] for s in sigmas]
