@@ -122,6 +122,14 @@ def test_scan_acquires_resumes_and_refuses_another_plan(sim_scan_setup, tmp_path
 
     result = stitch_scan_folder(out, flat=False)
     assert result["tiles"] == 4 and result["unregistered"] == []
+    # the pairs with the resumed tiles were registered while the scan ran (2 with the 3rd tile and the 4th), and
+    # are reused; the first run's pair is in the journal or registered by the stitch
+    assert res.pairs_registered == 3 and result["pairs_reused"] >= 3 and result["pairs_used"] >= 3
+    reused = [t["solved_px"] for t in json.loads((out / "stitch.json").read_text())["per_tile"]]
+    stitch_scan_folder(out, flat=False, reuse_pairs=False)
+    again = [t["solved_px"] for t in json.loads((out / "stitch.json").read_text())["per_tile"]]
+    assert np.allclose(reused, again, atol=1e-6)
+    result = stitch_scan_folder(out, flat=False)
     with tifffile.TiffFile(result["mosaic"]) as tf:
         s = tf.series[0]
         assert s.shape[:2] == (result["height"], result["width"])

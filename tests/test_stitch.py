@@ -173,3 +173,49 @@ def test_defocused_tile_and_thin_true_overlap_still_register():
     err = position_errors(al.positions, truth)
     assert al.unregistered == [], [(p.i, p.j, p.reason) for p in al.pairs]
     assert err.max() < 0.3, err
+
+
+def test_registrar_while_scanning_measures_the_pairs_an_offline_stitch_would():
+    from retroscope.imaging.stitch import DEFAULT_MARGIN_PX, PairRegistrar, register_pairs
+
+    rows, cols = 3, 4
+    tiles, truth, pred = make_scan(rows, cols, stage_sd=6.0, seed=4)
+    # snake order, as a scan takes them; keys are the acquisition order
+    order = [r * cols + (c if r % 2 == 0 else cols - 1 - c) for r in range(rows) for c in range(cols)]
+    planned = {k: tuple(pred[i]) for k, i in enumerate(order)}
+    reg = PairRegistrar((H, W), planned=planned, max_pending=2)
+    held = []
+    for k, i in enumerate(order):
+        reg.add(k, tiles[i], tuple(pred[i]))
+        held.append(reg.held_tiles)
+    online = reg.finish()
+    offline = register_pairs([tiles[i] for i in order], pred[order], (H, W), gain=None,
+                             margin_px=DEFAULT_MARGIN_PX)  # what stitch_positions uses
+    assert sorted((p.i, p.j) for p in online) == sorted((p.i, p.j) for p in offline)
+    by_pair = {(p.i, p.j): p for p in offline}
+    for p in online:
+        q = by_pair[(p.i, p.j)]
+        assert p.accepted == q.accepted and np.allclose(p.offset, q.offset, atol=1e-9)
+    # memory: about one row of tiles is held, never the scan
+    assert max(held) <= cols + 2 and reg.held_tiles <= cols + 1
+    al = solve_positions(pred[order], online)
+    assert position_errors(al.positions, truth[order]).max() < 0.5
+
+
+def test_known_pairs_are_reused_and_only_the_missing_registered():
+    tiles, truth, pred = make_scan(3, 3, stage_sd=5.0, seed=2)
+    full = stitch_positions(tiles, pred, (H, W))
+    known = [p for p in full.pairs if p.j != 8]
+    again = stitch_positions(tiles, pred, (H, W), known=known)
+    assert again.pairs_reused == len(known) and len(again.pairs) == len(full.pairs)
+    assert np.allclose(again.positions, full.positions, atol=1e-6)
+
+
+def test_groups_that_register_only_among_themselves_are_reported_detached():
+    # a column of empty glass splits the scan: the right column registers within itself, not to the rest
+    tiles, truth, pred = make_scan(3, 4, stage_sd=5.0, seed=3, blank=[(0, 2), (1, 2), (2, 2)])
+    al = stitch_positions(tiles, pred, (H, W))
+    right = [3, 7, 11]
+    assert al.detached_groups == [right], al.groups
+    assert not al.registered[right].any() and al.registered[[0, 1, 4, 5, 8, 9]].all()
+    assert set(right) <= set(al.unregistered) and al.summary()["detached_groups"] == [right]

@@ -711,6 +711,8 @@ def stitch_cmd(
     compression: str = typer.Option("zlib", "--compression", help="zlib (lossless), jpeg or none."),
     grid: bool = typer.Option(False, "--grid", help="Grid mosaic from the stage positions, no registration."),
     flat: bool = typer.Option(True, "--flat/--no-flat", help="Flat-field correction estimated from the tiles."),
+    reuse_pairs: bool = typer.Option(True, "--reuse-pairs/--register-again",
+                                     help="Use the pairs the scan registered while it ran (pairs.jsonl)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Stitch a scan folder: register, align globally, blend, write a pyramidal OME-TIFF and tile configs."""
@@ -720,7 +722,7 @@ def stitch_cmd(
         task = bar.add_task("stitching", total=100)
         try:
             result = stitch_scan_folder(folder, out=out, compression=compression, grid=grid, flat=flat,
-                                        progress=lambda f, m: bar.update(task, completed=round(f * 100),
+                                        reuse_pairs=reuse_pairs, progress=lambda f, m: bar.update(task, completed=round(f * 100),
                                                                          description=m))
         except (ScanError, ValueError, OSError) as exc:
             fail(str(exc))
@@ -728,7 +730,8 @@ def stitch_cmd(
         typer.echo(json.dumps(result, default=str))
     else:
         typer.echo(f"mosaic {result['mosaic']} ({result['width']}×{result['height']} px), "
-                   f"{result['tiles']} tiles, unregistered {result['unregistered']}")
+                   f"{result['tiles']} tiles, unregistered {result['unregistered']}"
+                   + (f", detached groups {result['detached_groups']}" if result.get("detached_groups") else ""))
 
 
 @bench_app.command("stitch")
@@ -738,14 +741,18 @@ def bench_stitch_cmd(
     overlap: float = typer.Option(15.0, "--overlap", min=1, max=90),
     peers: bool = typer.Option(True, "--peers/--no-peers", help="Run openflexure-stitching and m2stitch too."),
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scans (default: a temp folder)."),
+    focus: str = typer.Option("auto", "--focus", help="Scan focus mode: auto (a focus map above 9 tiles, as "
+                                                     "a scan does by default), map, every or none."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Scan, stitch and compare with the truth on the reference virtual microscope at 10x (3 variants)."""
     from retroscope.bench.stitch import run_bench
 
+    if focus not in ("auto", "map", "every", "none"):
+        fail(f"--focus: must be auto, map, every or none (got {focus!r})")
     with _progress() as bar:
         task = bar.add_task("bench stitch", total=100)
-        result = run_bench(rows, cols, overlap, work=work, peers=peers,
+        result = run_bench(rows, cols, overlap, work=work, peers=peers, focus=focus,
                            progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
 

@@ -89,6 +89,9 @@ class ScanParams(JobParams):
     empty_sd: float = Field(3.0, ge=0)  # DN
     skip_empty: bool = False
     resume: bool = True
+    # register overlapping tile pairs on a worker thread while the stage moves on (journal: pairs.jsonl);
+    # `retroscope stitch` then only solves the positions (and registers any pair the journal lacks)
+    register_while_scanning: bool = True
     # calibration, given by the caller from the profiles (ScanJob reads them from the ProfileStore if None)
     um_per_step: tuple[float, float, float] | None = None
     matrix: list[list[float]] | None = None  # A (px per µm) for the camera mode in use
@@ -126,6 +129,8 @@ class ScanResult(BaseModel):
     scan_s: float  # on the instrument's clock
     motor_bound_s: float  # Σ (moves + exposures)
     tile_shape: tuple[int, int]
+    pairs_registered: int = 0  # pairs registered during the scan (journal pairs.jsonl)
+    register_busy_s: float = 0.0  # wall time the registration worker spent on them
     capture_id: str | None = None  # the overview's catalog id when stored
 
 
@@ -371,20 +376,21 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
     af_points: list[tuple[float, float, float]] = []
     if focus_mode in ("map", "every"):
         try:
-            from retroscope.acquisition.autofocus import AutofocusParams, MotionFocusAxis, run_autofocus
+            from retroscope.acquisition.autofocus import (AutofocusError, AutofocusParams, MotionFocusAxis,
+                                                          run_autofocus)
         except ImportError as exc:  # pragma: no cover - the autofocus module ships with the package
             raise ScanError(f"focus {focus_mode!r} needs autofocus ({exc})") from None
         axis = MotionFocusAxis(motion)
         dof = dof_um if dof_um is not None else 10.0
 
         def autofocus_here() -> float | None:
-            t = now()
+            t, before = now(), motor[0]
             try:
                 res = run_autofocus(axis, snap, dof, AutofocusParams(), check_cancelled=check_cancelled)
-            except Exception:
-                return None
-            finally:
-                motor[0] += 0.0 * (now() - t)
+            except AutofocusError:
+                return None  # a flat curve (glass): the tile keeps the map's or the current z
+            finally:  # autofocus is moves, settles and exposures: all of it motor-bound
+                motor[0] = before + (now() - t)
             return res.z_um if res.confidence >= 0.3 else None
 
     if focus_mode == "map" and len(done) < len(plan):
@@ -414,41 +420,127 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
     records = dict(done)
     acquired = 0
-    lines_path = out / "tiles.jsonl"
-    with open(lines_path, "a", encoding="utf-8") as lines:
-        for index, (r, c, x, y) in enumerate(plan):
-            if index in done:
-                continue
-            check_cancelled()
-            z = motion.position_um()[2] if z_of is None else z_of(x, y)
-            timed_move(x_um=x, y_um=y, z_um=z)
-            focus_z = None
-            if focus_mode == "every" and acquired % params.focus.every_n == 0:
-                focus_z = autofocus_here()
-            frame = snap()
-            image = frame.image
-            sd = texture_sd(image)
-            empty = sd < params.empty_sd
-            kept = not (empty and params.skip_empty)
-            name = f"tile_{index:04d}.tif"
-            if kept:
-                write_tile(out / "tiles" / name, image)
-            rec = TileRecord(index=index, row=r, col=c, file=name, commanded_um=(x, y, z),
-                             measured_um=tuple(motion.position_um()), time_s=frame.timestamp_s,
-                             focus_z_um=focus_z, texture_sd=sd, empty=empty, kept=kept)
-            if kept:
-                lines.write(rec.model_dump_json() + "\n")
-                lines.flush()
-                os.fsync(lines.fileno())
-            records[index] = rec
-            acquired += 1
-            progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",
-                     {"index": index, "row": r, "col": c, "empty": empty})
+    journal = PairJournal(out, plan, done, a, (height, width)) if params.register_while_scanning else None
+    try:
+        with open(out / "tiles.jsonl", "a", encoding="utf-8") as lines:
+            for index, (r, c, x, y) in enumerate(plan):
+                if index in done:
+                    continue
+                check_cancelled()
+                z = motion.position_um()[2] if z_of is None else z_of(x, y)
+                timed_move(x_um=x, y_um=y, z_um=z)
+                focus_z = None
+                if focus_mode == "every" and acquired % params.focus.every_n == 0:
+                    focus_z = autofocus_here()
+                frame = snap()
+                image = frame.image
+                sd = texture_sd(image)
+                empty = sd < params.empty_sd
+                kept = not (empty and params.skip_empty)
+                name = f"tile_{index:04d}.tif"
+                rec = TileRecord(index=index, row=r, col=c, file=name, commanded_um=(x, y, z),
+                                 measured_um=tuple(motion.position_um()), time_s=frame.timestamp_s,
+                                 focus_z_um=focus_z, texture_sd=sd, empty=empty, kept=kept)
+                if kept:
+                    if journal is not None:  # registered on the worker while the stage moves on
+                        journal.add(rec, image)
+                    write_tile(out / "tiles" / name, image)
+                    lines.write(rec.model_dump_json() + "\n")
+                    lines.flush()
+                    os.fsync(lines.fileno())
+                records[index] = rec
+                acquired += 1
+                progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",
+                         {"index": index, "row": r, "col": c, "empty": empty})
+        if journal is not None:
+            journal.finish()
+    finally:
+        if journal is not None:
+            journal.close()
     kept_recs = [records[i] for i in sorted(records) if records[i].kept]
     write_tile_configuration(out, kept_recs, predicted_positions_px(kept_recs, a))
     return ScanResult(out=out, tiles=len(plan), acquired=acquired, resumed_from=len(done),
                       empty=[i for i, rr in sorted(records.items()) if rr.empty], scan_s=now() - t_start,
-                      motor_bound_s=motor[0], tile_shape=(height, width))
+                      motor_bound_s=motor[0], tile_shape=(height, width),
+                      pairs_registered=journal.written if journal is not None else 0,
+                      register_busy_s=round(journal.busy_s, 3) if journal is not None else 0.0)
+
+
+PAIRS_JOURNAL = "pairs.jsonl"
+
+
+class PairJournal:
+    """A scan's pair registrar and its journal: each pair is appended to `pairs.jsonl` (keys = plan indices)
+    once measured, so a resumed scan and `retroscope stitch` reuse it. On resume, the tiles on disk that a
+    remaining tile may overlap are handed back to the registrar (not registered again among themselves)."""
+
+    def __init__(self, out: Path, plan, done: dict[int, TileRecord], matrix: np.ndarray,
+                 tile_shape: tuple[int, int]) -> None:
+        from retroscope.imaging.stitch import PairRegistrar
+
+        self._a = np.asarray(matrix, float)
+        planned = {k: self._px(x, y) for k, (_, _, x, y) in enumerate(plan)}
+        self._reg = PairRegistrar(tile_shape, planned=planned)
+        self._file = open(Path(out) / PAIRS_JOURNAL, "a", encoding="utf-8")
+        self.written = 0
+        todo = [k for k in range(len(plan)) if k not in done]
+        for k in sorted(done) if todo else []:
+            if done[k].kept and self._reg.last_overlapping(k) >= todo[0]:
+                self._reg.add(k, read_tile(Path(out) / "tiles" / done[k].file), self._px(*done[k].measured_um[:2]),
+                              register=False)
+
+    def _px(self, x_um: float, y_um: float) -> tuple[float, float]:
+        p = -(self._a @ np.array([x_um, y_um], float))
+        return float(p[0]), float(p[1])
+
+    @property
+    def busy_s(self) -> float:
+        return self._reg.busy_s
+
+    def add(self, rec: TileRecord, image: np.ndarray) -> None:
+        self._reg.add(rec.index, image, self._px(*rec.measured_um[:2]))
+        self._write(self._reg.take_new())
+
+    def finish(self) -> None:
+        self._reg.finish()
+        self._write(self._reg.take_new())
+
+    def close(self) -> None:
+        self._reg.cancel()
+        self._file.close()
+
+    def _write(self, pairs) -> None:
+        for p in pairs:
+            self._file.write(json.dumps(p.as_dict()) + "\n")
+        if pairs:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self.written += len(pairs)
+
+
+def load_pair_journal(folder: Path, records: list[TileRecord]):
+    """The pairs a scan registered while it ran, re-keyed to positions in `records` (pairs of tiles not in
+    `records` are left out; a line cut by a crash is skipped; a pair measured twice keeps its last line)."""
+    from dataclasses import replace
+
+    from retroscope.imaging.stitch import PairShift
+
+    path = Path(folder) / PAIRS_JOURNAL
+    if not path.exists():
+        return []
+    pos = {r.index: k for k, r in enumerate(records)}
+    found = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            d = json.loads(line)
+            d.pop("stage_error_px", None)
+            p = PairShift(**{**d, "predicted": tuple(d["predicted"]),
+                             "offset": None if d["offset"] is None else tuple(d["offset"])})
+        except (ValueError, TypeError, KeyError):
+            continue
+        if p.i in pos and p.j in pos:
+            found[(pos[p.i], pos[p.j])] = replace(p, i=pos[p.i], j=pos[p.j])
+    return [found[k] for k in sorted(found)]
 
 
 @register_job
@@ -567,8 +659,10 @@ def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float
 
 
 def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: str = "zlib", grid: bool = False,
-                       flat: bool = True, progress=lambda f, m: None, workers: int = 2) -> dict:
-    """Stitch a scan folder: positions (or the grid mosaic), tile configurations, result JSON, pyramid."""
+                       flat: bool = True, progress=lambda f, m: None, workers: int = 2,
+                       reuse_pairs: bool = True) -> dict:
+    """Stitch a scan folder: positions (or the grid mosaic), tile configurations, result JSON, pyramid.
+    `reuse_pairs`: take the pairs the scan registered while it ran (pairs.jsonl) instead of registering again."""
     import time
 
     from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
@@ -601,7 +695,8 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
         registered = [False] * len(recs)
     else:
         progress(0.1, "registering")
-        al = stitch_positions(load, pred, shape, gain=gain, workers=workers)
+        al = stitch_positions(load, pred, shape, gain=gain, workers=workers,
+                              known=load_pair_journal(folder, recs) if reuse_pairs else None)
         positions = al.positions
         summary = {"mode": "registered", **al.summary()}
         registered = al.registered.tolist()
@@ -630,4 +725,5 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     os.replace(tmp, folder / "stitch.json")
     progress(1.0, "done")
     return {k: v for k, v in result.items() if k not in ("per_tile", "summary")} | \
-        {"outliers": summary.get("outliers"), "pairs_used": summary.get("pairs_used")}
+        {"outliers": summary.get("outliers"), "pairs_used": summary.get("pairs_used"),
+         "pairs_reused": summary.get("pairs_reused"), "detached_groups": summary.get("detached_groups")}

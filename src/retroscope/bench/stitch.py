@@ -125,15 +125,18 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     (out / "truth.json").write_text(json.dumps({"truth_px": truth_px.tolist(), "region_tissue_fraction": frac,
                                                 "centre_um": [cx, cy]}), encoding="utf-8")
     info = {"scan_s": res.scan_s, "motor_bound_s": res.motor_bound_s, "tissue_fraction": frac,
-            "tiles": res.tiles}
+            "tiles": res.tiles, "pairs_registered_while_scanning": res.pairs_registered,
+            "register_busy_s": res.register_busy_s, "focus": focus}
     done.write_text(json.dumps(info), encoding="utf-8")
     return info
 
 
 # --- ours ---------------------------------------------------------------------------------------------------
 
-def stitch_folder(folder: Path, *, workers: int = 2):
-    from retroscope.acquisition.scan import load_scan, predicted_positions_px, read_tile
+def stitch_folder(folder: Path, *, workers: int = 2, reuse_pairs: bool = False):
+    """Positions from the tiles on disk: every pair registered again (`reuse_pairs=False`, the work the peers
+    do), or the pairs the scan registered while it ran plus the solve (what `retroscope stitch` does)."""
+    from retroscope.acquisition.scan import load_pair_journal, load_scan, predicted_positions_px, read_tile
     from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
     from retroscope.imaging.stitch import stitch_positions
 
@@ -146,7 +149,8 @@ def stitch_folder(folder: Path, *, workers: int = 2):
         gain = gain_from_tiles(load, len(recs), max_tiles=64)
     except FlatFieldError:
         gain = None
-    al = stitch_positions(load, pred, shape, gain=gain, workers=workers)
+    al = stitch_positions(load, pred, shape, gain=gain, workers=workers,
+                          known=load_pair_journal(folder, recs) if reuse_pairs else None)
     return al, recs, meta, gain, time.perf_counter() - t0
 
 
@@ -319,7 +323,7 @@ def seam_contrasts(folder: Path, al, recs, meta, gain) -> tuple[float, float]:
 # --- the benchmark ------------------------------------------------------------------------------------------
 
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
-              peers: bool = True, progress=lambda f, m: None, focus: str = "none") -> dict:
+              peers: bool = True, progress=lambda f, m: None, focus: str = "auto") -> dict:
     work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="retroscope-bench-stitch-"))
     variants = {}
     totals = {}
@@ -329,23 +333,35 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
         progress(k / 3, f"{v}: scanning {rows}×{cols}")
         info = acquire(v, folder, rows, cols, overlap, focus=focus)
         progress((k + 0.4) / 3, f"{v}: stitching")
-        al, recs, meta, gain, stitch_s = stitch_folder(folder)
+        # the product's path: pairs registered while the scan ran, then the solve after it
+        al, recs, meta, gain, after_scan_s = stitch_folder(folder, reuse_pairs=True)
+        # every pair registered again from the tiles on disk: the same work as the peers, timed like theirs
+        al_again, _, _, _, stitch_s = stitch_folder(folder, reuse_pairs=False)
         truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
         entry: dict = {"tiles": len(recs)}
+        again = _errors(al_again.positions, truth)
+        during = {"pairs_registered_while_scanning": info.get("pairs_registered_while_scanning", 0),
+                  "pairs_reused": al.pairs_reused, "register_busy_s": round(info.get("register_busy_s", 0.0), 2),
+                  "stitch_after_scan_s": round(after_scan_s, 2),
+                  "registered_again": {"mean_abs_error_px": round(again[0], 3),
+                                       "max_abs_error_px": round(again[1], 3)}}
         if v == "sparse":
             reg = al.registered
             mean, mx = _errors(al.positions, truth)
             entry.update({"unregistered": int((~reg).sum()),
-                          "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3)})
+                          "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
+                          "detached_groups": al.detached_groups,
+                          "no_pair": int(len(recs) - sum(len(g) for g in al.groups))})
             if (~reg).any():
                 um, ux = _errors(al.positions, truth, ~reg)
                 entry["unregistered_mean_error_px"] = round(um, 2)
                 entry["unregistered_max_error_px"] = round(ux, 2)
             entry["tissue_fraction"] = round(info["tissue_fraction"], 3)
+            entry.update(during)
         else:
             mean, mx = _errors(al.positions, truth)
             entry.update({"mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
-                          "stitch_s": round(stitch_s, 2)})
+                          "stitch_s": round(stitch_s, 2), **during})
             if peers:
                 entry["peers"] = {}
                 for j, peer in enumerate(("openflexure", "m2stitch")):
