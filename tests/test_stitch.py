@@ -219,3 +219,18 @@ def test_groups_that_register_only_among_themselves_are_reported_detached():
     assert al.detached_groups == [right], al.groups
     assert not al.registered[right].any() and al.registered[[0, 1, 4, 5, 8, 9]].all()
     assert set(right) <= set(al.unregistered) and al.summary()["detached_groups"] == [right]
+
+
+def test_seam_contrast_against_a_shading_free_reference_measures_the_shading_alone():
+    shaded, truth, _ = make_scan(3, 3, stage_sd=0.0, vignette=0.25, seed=5)
+    plain, _, _ = make_scan(3, 3, stage_sd=0.0, vignette=0.0, seed=5)  # the same specimen, no vignetting
+    pairs = candidate_pairs(truth, (H, W))
+    ref, p = render_mosaic(plain, truth, (H, W))
+    shaded_mosaic, _ = render_mosaic(shaded, truth, (H, W))
+    # the reference itself has no seam, exactly; the shaded mosaic's seams are darker by about what the
+    # vignetting predicts at the overlap's middle against a quarter tile inside
+    assert seam_contrast(ref, p, (H, W), pairs, reference=ref) < 1e-6
+    measured = seam_contrast(shaded_mosaic, p, (H, W), pairs, reference=ref)
+    assert 0.02 < measured < 0.12, measured
+    assert seam_contrast(render_mosaic(shaded, truth, (H, W), gain=gain_from_tiles(shaded))[0], p, (H, W), pairs,
+                         reference=ref) < 0.2 * measured

@@ -123,7 +123,8 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     tile_truth = cam.truth[-res.tiles:]
     truth_px = -(np.array(tile_truth) @ a_true.T)
     (out / "truth.json").write_text(json.dumps({"truth_px": truth_px.tolist(), "region_tissue_fraction": frac,
-                                                "centre_um": [cx, cy]}), encoding="utf-8")
+                                                "centre_um": [cx, cy], "truth_stage_um": [list(t) for t in tile_truth],
+                                                "variant": variant}), encoding="utf-8")
     info = {"scan_s": res.scan_s, "motor_bound_s": res.motor_bound_s, "tissue_fraction": frac,
             "tiles": res.tiles, "pairs_registered_while_scanning": res.pairs_registered,
             "register_busy_s": res.register_busy_s, "focus": focus}
@@ -138,20 +139,27 @@ def stitch_folder(folder: Path, *, workers: int = 2, reuse_pairs: bool = False):
     do), or the pairs the scan registered while it ran plus the solve (what `retroscope stitch` does)."""
     from retroscope.acquisition.scan import load_pair_journal, load_scan, predicted_positions_px, read_tile
     from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
-    from retroscope.imaging.stitch import stitch_positions
+    from retroscope.imaging.stitch import candidate_pairs, stitch_positions
 
     meta, recs = load_scan(folder)
     pred = predicted_positions_px(recs, meta["matrix"])
     shape = tuple(meta["tile_shape"])
-    t0 = time.perf_counter()
     load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
-    try:
-        gain = gain_from_tiles(load, len(recs), max_tiles=64)
-    except FlatFieldError:
-        gain = None
-    al = stitch_positions(load, pred, shape, gain=gain, workers=workers,
-                          known=load_pair_journal(folder, recs) if reuse_pairs else None)
-    return al, recs, meta, gain, time.perf_counter() - t0
+
+    def flat_gain():
+        try:
+            return gain_from_tiles(load, len(recs), max_tiles=64)
+        except FlatFieldError:
+            return None
+
+    t0 = time.perf_counter()
+    known = load_pair_journal(folder, recs) if reuse_pairs else None
+    have = {(p.i, p.j) for p in known or []}
+    # the flat field is needed here only to register pairs (it is estimated anyway for the mosaic)
+    gain = flat_gain() if any(c not in have for c in candidate_pairs(pred, shape)) else None
+    al = stitch_positions(load, pred, shape, gain=gain, workers=workers, known=known)
+    dt = time.perf_counter() - t0
+    return al, recs, meta, gain if gain is not None else flat_gain(), dt
 
 
 def _errors(positions: np.ndarray, truth: np.ndarray, mask=None) -> tuple[float, float]:
@@ -303,7 +311,24 @@ def _child(args: list[str], timeout_s: float = 3600) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def seam_contrasts(folder: Path, al, recs, meta, gain) -> tuple[float, float]:
+def truth_twin(folder: Path, recs) -> list[np.ndarray] | None:
+    """The scan's tiles as the simulator's truth renders them (at each tile's true stage position, in focus,
+    without shading, lamp colour or noise): blended at the same positions, the mosaic's specimen alone."""
+    from retroscope.sim.config import load_sim_config
+    from retroscope.sim.microscope import VirtualMicroscope
+
+    truth = json.loads((folder / "truth.json").read_text(encoding="utf-8"))
+    if "truth_stage_um" not in truth:  # a --work folder from an older run
+        return None
+    vm = VirtualMicroscope(load_sim_config(None), objective=OBJECTIVE)
+    stage = truth["truth_stage_um"]
+    return [vm.truth_render(stage[k][0], stage[k][1], OBJECTIVE) for k in range(len(recs))]
+
+
+def seam_contrasts(folder: Path, al, recs, meta, gain) -> dict:
+    """Seam contrast of the blended mosaic without and with the flat-field correction: measured against the
+    truth twin (the specimen divided out), and plainly (the specimen's texture left in: its noise floor on an
+    8×8 scan of tissue in focus is about 0.007)."""
     from retroscope.acquisition.scan import read_tile
     from retroscope.imaging.blend import render_mosaic, seam_contrast
     from retroscope.imaging.stitch import candidate_pairs
@@ -311,13 +336,16 @@ def seam_contrasts(folder: Path, al, recs, meta, gain) -> tuple[float, float]:
     shape = tuple(meta["tile_shape"])
     tiles = [read_tile(folder / "tiles" / r.file) for r in recs]
     pairs = candidate_pairs(al.positions, shape)
-    m0, p0 = render_mosaic(tiles, al.positions, shape)
-    before = seam_contrast(m0, p0, shape, pairs)
-    del m0
-    if gain is None:
-        return before, before
-    m1, p1 = render_mosaic(tiles, al.positions, shape, gain=gain)
-    return before, seam_contrast(m1, p1, shape, pairs)
+    twin = truth_twin(folder, recs)
+    ref = render_mosaic(twin, al.positions, shape)[0] if twin is not None else None
+    out = {}
+    for name, g in (("before", None), ("after", gain)):
+        m, p = render_mosaic(tiles, al.positions, shape, gain=g)
+        out[f"seam_contrast_plain_{name}"] = round(seam_contrast(m, p, shape, pairs), 4)
+        out[f"seam_contrast_{name}"] = round(seam_contrast(m, p, shape, pairs, reference=ref), 4) \
+            if ref is not None else out[f"seam_contrast_plain_{name}"]
+        del m
+    return out
 
 
 # --- the benchmark ------------------------------------------------------------------------------------------
@@ -372,9 +400,7 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
             totals["scan_s"] = round(info["scan_s"], 2)
             totals["motor_bound_s"] = round(info["motor_bound_s"], 2)
             progress((k + 0.9) / 3, "reference: seams and mosaic")
-            before, after = seam_contrasts(folder, al, recs, meta, gain)
-            totals["seam_contrast_before"] = round(before, 4)
-            totals["seam_contrast_after"] = round(after, 4)
+            totals.update(seam_contrasts(folder, al, recs, meta, gain))
             child = _child(["mosaic", str(folder), str(work / "reference.ome.tif")])
             totals["mosaic_s"] = round(child["mosaic_s"], 2)
             totals["peak_rss_mb"] = round(child["peak_rss_mb"], 1)
@@ -382,7 +408,9 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
     return {"variants": variants, "mosaic_s": totals.get("mosaic_s"), "peak_rss_mb": totals.get("peak_rss_mb"),
             "scan_s": totals.get("scan_s"), "motor_bound_s": totals.get("motor_bound_s"),
             "seam_contrast_before": totals.get("seam_contrast_before"),
-            "seam_contrast_after": totals.get("seam_contrast_after")}
+            "seam_contrast_after": totals.get("seam_contrast_after"),
+            "seam_contrast_plain_before": totals.get("seam_contrast_plain_before"),
+            "seam_contrast_plain_after": totals.get("seam_contrast_plain_after")}
 
 
 def main(argv: list[str]) -> int:

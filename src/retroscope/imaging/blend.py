@@ -101,47 +101,64 @@ def render_mosaic(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[in
 
 
 def seam_contrast(mosaic: np.ndarray, positions: np.ndarray, tile_shape: tuple[int, int],
-                  pairs: Sequence[tuple[int, int]], band_px: int = 16) -> float:
+                  pairs: Sequence[tuple[int, int]], band_px: int = 16, reference: np.ndarray | None = None) -> float:
     """Mean relative intensity step across tile borders: for each pair of side-by-side tiles, the mean
     luma of a band along the middle of their overlap against that of bands of the same width a quarter
     tile away on either side (inside each tile), both averaged along the shared length of the seam:
     `1 − band / flanks` (> 0: the seam is darker), averaged over all seams, absolute value. The specimen
-    makes single seams brighter or darker at random; averaged over the seams of a scan that cancels, while
-    shading (vignetting makes every seam darker) does not. 0: no systematic seam."""
-    grey = cv2.cvtColor(mosaic, cv2.COLOR_RGB2GRAY).astype(np.float32) if mosaic.ndim == 3 else \
-        mosaic.astype(np.float32)
-    H, W = grey.shape
+    makes single seams brighter or darker at random; averaged over the seams of a scan that mostly cancels
+    (an 8×8 scan of tissue in focus: standard error ≈ 0.007), while shading (vignetting makes every seam
+    darker) does not. With a `reference` — the same mosaic without shading, e.g. from a simulator's truth —
+    each band is measured as mosaic / reference per colour channel, which removes the specimen from the
+    measure. 0: no systematic seam."""
+    def planes(img):
+        img = np.asarray(img)
+        if reference is None:
+            return [cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) if img.ndim == 3 else
+                    img.astype(np.float32)]
+        return [img[..., c].astype(np.float32) for c in range(3)] if img.ndim == 3 else [img.astype(np.float32)]
+
+    mos = planes(mosaic)
+    ref = planes(reference) if reference is not None else None
+    H, W = mos[0].shape
     h, w = tile_shape[:2]
     p = np.asarray(positions, float)
+
+    def band(c: int, rows: slice, cols: slice) -> float:
+        m = float(mos[c][rows, cols].mean())
+        return m if ref is None else m / max(float(ref[c][rows, cols].mean()), 1e-6)
+
     steps = []
     for i, j in pairs:
         d = p[j] - p[i]
+        bands: list[tuple[slice, slice]] = []
         if abs(d[0]) > abs(d[1]) * (w / h):  # side by side in x
             a, b = (i, j) if d[0] > 0 else (j, i)
             seam_x = 0.5 * (p[b, 0] + p[a, 0] + w)  # middle of the overlap
             y0 = int(max(p[a, 1], p[b, 1])) + 8
             y1 = int(min(p[a, 1], p[b, 1]) + h) - 8
-            off = w / 4
-            xs = [seam_x - off, seam_x, seam_x + off]
-            vals = []
-            for x in xs:
+            for x in (seam_x - w / 4, seam_x, seam_x + w / 4):
                 c0, c1 = int(round(x - band_px / 2)), int(round(x + band_px / 2))
                 if c0 < 0 or c1 > W or y1 - y0 < 16:
                     break
-                vals.append(float(grey[y0:y1, c0:c1].mean()))
+                bands.append((slice(y0, y1), slice(c0, c1)))
         else:
             a, b = (i, j) if d[1] > 0 else (j, i)
             seam_y = 0.5 * (p[b, 1] + p[a, 1] + h)
             x0 = int(max(p[a, 0], p[b, 0])) + 8
             x1 = int(min(p[a, 0], p[b, 0]) + w) - 8
-            off = h / 4
-            ys = [seam_y - off, seam_y, seam_y + off]
-            vals = []
-            for y in ys:
+            for y in (seam_y - h / 4, seam_y, seam_y + h / 4):
                 r0, r1 = int(round(y - band_px / 2)), int(round(y + band_px / 2))
                 if r0 < 0 or r1 > H or x1 - x0 < 16:
                     break
-                vals.append(float(grey[r0:r1, x0:x1].mean()))
-        if len(vals) == 3 and vals[0] + vals[2] > 0:
-            steps.append(1.0 - vals[1] / (0.5 * (vals[0] + vals[2])))
+                bands.append((slice(r0, r1), slice(x0, x1)))
+        if len(bands) < 3:
+            continue
+        per_plane = []
+        for c in range(len(mos)):
+            left, mid, right = (band(c, *bb) for bb in bands)
+            if left + right > 0:
+                per_plane.append(1.0 - mid / (0.5 * (left + right)))
+        if per_plane:
+            steps.append(float(np.mean(per_plane)))
     return abs(float(np.mean(steps))) if steps else 0.0
