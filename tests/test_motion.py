@@ -175,8 +175,15 @@ def test_state_persists_and_resets(tmp_path):
     inst.stage.zero()  # a board reset: counters differ, state not trusted
     m3 = Motion(inst.stage, prof, store=store)
     assert m3.slack_steps()["x"] == 0.0 and not m3.slack_known["x"]
-    m2.release()
-    assert not m2.slack_known["x"] and m2.slack_steps()["x"] == 0.0
+    # released motors keep position and slack (the gearbox holds the shaft); a hand move forgets them
+    m3.move_raw_steps(dx=-300)
+    before = (m3.position_um(), m3.slack_steps())
+    m3.release()
+    assert (m3.position_um(), m3.slack_steps()) == before and m3.slack_known["x"]
+    m3.manual_motion()
+    assert not m3.slack_known["x"] and m3.slack_steps()["x"] == 0.0 and not m3.position_verified
+    m4 = Motion(inst.stage, prof, store=store)  # unverified survives a restart
+    assert not m4.position_verified and "by hand" in m4.unverified_reason
 
 
 def test_profiles_corrupt_or_newer_are_reported_and_kept(tmp_path):
@@ -227,3 +234,22 @@ def test_jog_coalesces_and_stops_within_a_chunk():
     jog.tick()
     jog.stop()
     assert not inst.stage.is_moving()
+
+
+def test_unverified_position_refuses_absolute_moves_until_set_again():
+    from retroscope.motion.controller import PositionUnverifiedError
+
+    inst, vm, prof, obj = _rig()
+    m = Motion(inst.stage, prof)
+    m.move_by_um(200.0, 0.0, mode="slack_state")
+    m.manual_motion("the view moved by 340 px with the motors idle")
+    steps = inst.stage.position_steps()
+    with pytest.raises(PositionUnverifiedError, match="340 px"):
+        m.move_to_um(x_um=0.0)
+    assert inst.stage.position_steps() == steps  # nothing moved
+    m.move_by_um(-50.0, 0.0)  # relative moves need no absolute position
+    m.set_position_um(x_um=1234.5, y_um=-20.0)
+    assert m.position_verified and m.position_um()[:2] == pytest.approx((1234.5, -20.0), abs=0.5)
+    assert not m.slack_known["x"] and not m.slack_known["y"]
+    m.move_to_um(x_um=1200.0)
+    assert m.position_um()[0] == pytest.approx(1200.0, abs=2 * prof.x.um_per_step)

@@ -26,10 +26,18 @@ the next correction would be zero steps (the half-step floor), or `max_iteration
 Soft limits (µm) are checked before anything moves — every leg, detours included — and are also given to
 the driver as its step guard. A move that would cross one is refused (`SoftLimitError`), never clipped.
 
-What resets the slack state: `release()` (coils off: the gears may relax), a counter mismatch at start-up
-or between moves (a reconnect, a board reset, or someone else driving the stage: the difference is taken
-as a raw move), and `manual_motion()` (someone turned the knobs; the software cannot see that). The state
-is saved with the stage state (`ProfileStore.state_path`) after every move when a store is given.
+What resets the slack state: a counter mismatch at start-up or between moves (a reconnect, a board reset,
+or someone else driving the stage: the difference is taken as a raw move), `manual_motion()` (someone
+turned the knobs) and a new position from `set_position_um()` (re-localization). `release()` keeps it: a
+28BYJ-48's 64:1 gearbox holds its shaft with the coils off, and the board re-energises the phase it left,
+so neither the position nor the slack changes unless someone turns a knob — which the camera watches for
+(`retroscope.acquisition.watch`). The state is saved with the stage state (`ProfileStore.state_path`)
+after every move when a store is given.
+
+**Position verified**: after manual motion the position estimate is no longer trusted
+(`mark_unverified`); absolute moves are then refused (`PositionUnverifiedError`) until the position is
+set again (`set_position_um`, e.g. by re-localization against an overview) or confirmed by the user
+(`confirm_position`). Relative moves still work: they need no absolute position.
 """
 
 from __future__ import annotations
@@ -59,6 +67,10 @@ class SoftLimitError(MotionError, ValueError):
 
 class ClosedLoopError(MotionError):
     """A closed-loop move could not measure its displacement (no texture, no calibration)."""
+
+
+class PositionUnverifiedError(MotionError):
+    """An absolute move was asked while the position is unverified; nothing was moved."""
 
 
 @dataclass
@@ -113,6 +125,8 @@ class Motion:
         self._s = {a: 0.0 for a in AXES}  # slack estimate, steps
         self._last_dir = {a: 0 for a in AXES}
         self.slack_known = {a: False for a in AXES}
+        self.position_verified = True
+        self.unverified_reason = ""
         if store is not None:
             self._restore(store.load_state())
         self.set_profile(profile)
@@ -159,13 +173,16 @@ class Motion:
                 self._s[a] = float(state["slack_steps"][a])
                 self._last_dir[a] = int(state["last_dir"][a])
                 self.slack_known[a] = bool(state["slack_known"][a])
+            self.position_verified = bool(state.get("position_verified", True))
+            self.unverified_reason = str(state.get("unverified_reason", ""))
         except (KeyError, TypeError, ValueError):
             log.warning("stage state file unreadable; slack and position not restored")
 
     def state(self) -> dict:
         return {"counters": dict(self._counter), "position_steps": dict(self._q), "slack_steps": dict(self._s),
                 "last_dir": dict(self._last_dir), "slack_known": dict(self.slack_known),
-                "position_um": {a: self._q[a] * self._ups(a) for a in AXES}}
+                "position_um": {a: self._q[a] * self._ups(a) for a in AXES},
+                "position_verified": self.position_verified, "unverified_reason": self.unverified_reason}
 
     def save_state(self) -> None:
         if self.store is not None:
@@ -180,15 +197,41 @@ class Motion:
             self._last_dir[a] = 0
             self.slack_known[a] = False
 
-    def manual_motion(self) -> None:
-        """Someone moved the stage by hand: the slack is unknown (and so is the position)."""
+    def manual_motion(self, reason: str = "the stage was moved by hand") -> None:
+        """Someone moved the stage by hand: the slack is unknown, and so is the position."""
         self.forget_slack()
+        self.mark_unverified(reason)
+
+    def mark_unverified(self, reason: str) -> None:
+        self.position_verified = False
+        self.unverified_reason = reason
+        log.warning("position unverified: %s", reason)
         self.save_state()
 
+    def confirm_position(self) -> None:
+        """The user vouches for the position estimate as it stands."""
+        self.position_verified = True
+        self.unverified_reason = ""
+        self.save_state()
+
+    def set_position_um(self, x_um: float | None = None, y_um: float | None = None,
+                        z_um: float | None = None) -> None:
+        """The stage is at this position (µm; None: that axis unchanged), as measured (re-localization):
+        the estimate is set, the slack of those axes forgotten, the position verified."""
+        self._sync()
+        for a, v in zip(AXES, (x_um, y_um, z_um)):
+            if v is None:
+                continue
+            if not math.isfinite(v):
+                raise ValueError(f"{a}_um must be a finite number (got {v})")
+            self._q[a] = v / self._ups(a)
+            self.forget_slack((a,))
+        self._apply_step_guard()
+        self.confirm_position()
+
     def release(self) -> None:
-        """De-energise the motors; the slack is no longer known."""
+        """De-energise the motors (28BYJ-48s get hot holding); position and slack are kept (see above)."""
         self.stage.release()
-        self.forget_slack()
         self.save_state()
 
     # --- readings -----------------------------------------------------------------------------------
@@ -371,6 +414,10 @@ class Motion:
     def move_to_um(self, x_um: float | None = None, y_um: float | None = None, z_um: float | None = None,
                    **kw) -> MoveReport:
         """Absolute move to the position estimate given (None: leave that axis)."""
+        if not self.position_verified:
+            raise PositionUnverifiedError(
+                f"absolute move refused: the position is unverified ({self.unverified_reason}); re-localize "
+                "against an overview (job 'relocalize'), confirm the position, or move relatively")
         self._sync()
         steps = []
         for a, v in zip(AXES, (x_um, y_um, z_um)):
