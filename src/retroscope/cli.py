@@ -757,6 +757,25 @@ def bench_stitch_cmd(
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
 
 
+@bench_app.command("relocalize")
+def bench_relocalize_cmd(
+    trials: int = typer.Option(30, "--trials", min=1, max=500, help="Trials per objective (4x and 10x)."),
+    session_s: float = typer.Option(600.0, "--session-s", min=0, help="Simulated ordinary-use session for false "
+                                                                     "alarms (s)."),
+    seed: int = typer.Option(0, "--seed"),
+    work: Optional[Path] = typer.Option(None, "--work", help="Folder for the overview (default: a temp folder)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Hand-move detection and re-localization against a 4x overview on the reference virtual microscope."""
+    from retroscope.bench.relocalize import run_bench
+
+    with _progress() as bar:
+        task = bar.add_task("bench relocalize", total=100)
+        result = run_bench(trials, seed=seed, work=work, session_s=session_s,
+                           progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+    typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
+
+
 # --- autofocus and focus stacking ---------------------------------------------------------------------------
 
 def _sim_with_motion(cfg, objective: str, x_um: float, y_um: float, z_um: Optional[float], dz_um: float,

@@ -1,0 +1,181 @@
+"""Re-localization: find the current view on an overview of the slide and set the stage position from it.
+
+An **overview** is a finished scan (any objective, usually a quick low-magnification one): its tiles at
+their solved positions are a map of the slide tied to the stage. A tile at stage position `s` has its origin
+at `p = −A·s + c` in the overview's mosaic (`A` the overview objective's matrix, `c` the mean of `p + A·s`
+over the tiles — the overview's frame is the stage frame it was scanned in). The current view is searched
+on the overview (`retroscope.imaging.localize.locate`: coarse over the whole map, fine around the hit),
+after mapping it into the overview's pixels with `A_overview · A_view⁻¹`; its centre `q` gives the stage
+position for the overview objective `s = −A⁻¹(q − centre − c)`, and for the objective in use that plus the
+difference of their parcentric offsets. The motion layer then takes that position (the slack of x and y
+forgotten: a hand move leaves it anywhere) and the position is verified again.
+
+A view that matches nowhere (off the scanned region, blank glass, ambiguous) is reported "not found" with
+its best score, and the position is left as it was (unverified).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel
+
+from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.acquisition.scan import ScanError, load_pair_journal, load_scan, predicted_positions_px, read_tile
+from retroscope.imaging.blend import mosaic_bounds, render_region
+from retroscope.imaging.focus import to_luma
+from retroscope.imaging.localize import Location, locate
+
+COARSE_MAX_PX = 1600  # the coarse map's longer side
+
+
+class RelocalizeError(RuntimeError):
+    """The view was not found on the overview (the message gives the best score); nothing was changed."""
+
+
+class Overview:
+    """A scan folder as a map of the slide."""
+
+    def __init__(self, folder: Path) -> None:
+        from retroscope.imaging.stitch import stitch_positions
+
+        self.folder = Path(folder)
+        meta, recs = load_scan(self.folder)
+        recs = [r for r in recs if r.kept]
+        if not recs:
+            raise ScanError(f"{self.folder}: the scan has no tiles; it cannot serve as an overview")
+        self.objective = str(meta.get("objective", ""))
+        self.matrix = np.asarray(meta["matrix"], float)
+        self.tile_shape = tuple(int(v) for v in meta["tile_shape"])
+        self._files = [self.folder / "tiles" / r.file for r in recs]
+        pred = predicted_positions_px(recs, self.matrix)
+        positions = self._solved(recs)
+        if positions is None:
+            al = stitch_positions(self._tile, pred, self.tile_shape, known=load_pair_journal(self.folder, recs))
+            positions = al.positions
+        origin, (self.width, self.height) = mosaic_bounds(positions, self.tile_shape)
+        self.positions = np.asarray(positions, float) - origin
+        self.c = (self.positions - pred).mean(axis=0)  # p = −A·s + c
+        self.coarse_factor = max(1, int(math.ceil(max(self.width, self.height) / COARSE_MAX_PX)))
+        self.coarse = self._render_coarse()
+
+    def _solved(self, recs) -> np.ndarray | None:
+        path = self.folder / "stitch.json"
+        if not path.exists():
+            return None
+        try:
+            per = {t["index"]: t["solved_px"] for t in json.loads(path.read_text(encoding="utf-8"))["per_tile"]}
+            return np.array([per[r.index] for r in recs], float)
+        except (KeyError, ValueError, TypeError):
+            return None  # a stitch of other tiles (the scan was resumed since): solve again
+
+    def _tile(self, i: int) -> np.ndarray:
+        return read_tile(self._files[i])
+
+    def _render_coarse(self) -> np.ndarray:
+        k = self.coarse_factor
+        h, w = self.tile_shape
+        sh = (h // k, w // k)
+
+        def small(i: int) -> np.ndarray:
+            return cv2.resize(self._tile(i), (sh[1], sh[0]), interpolation=cv2.INTER_AREA)
+
+        img = render_region(small, self.positions / k, sh, (0, 0, math.ceil(self.width / k), math.ceil(self.height / k)))
+        return to_luma(img)
+
+    def window(self, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        """The overview's luma at full resolution over (x0, y0, w, h) (outside the map: blank)."""
+        return to_luma(render_region(self._tile, self.positions, self.tile_shape, (int(x0), int(y0), int(w), int(h))))
+
+    def stage_um(self, x_px: float, y_px: float) -> tuple[float, float]:
+        """Stage position (overview objective) that puts overview pixel (x, y) at the field centre."""
+        h, w = self.tile_shape
+        p = np.array([x_px - (w - 1) / 2, y_px - (h - 1) / 2]) - self.c
+        s = -np.linalg.solve(self.matrix, p)
+        return float(s[0]), float(s[1])
+
+
+class RelocalizeResult(BaseModel):
+    found: bool
+    x_um: float | None = None  # the stage position set (µm), when found
+    y_um: float | None = None
+    previous_x_um: float | None = None  # what the motion layer believed before
+    previous_y_um: float | None = None
+    score: float
+    second_score: float
+    reason: str = ""
+    overview: str
+    objective: str
+    time_s: float
+
+
+def relocalize(motion, camera, overview: Overview, view_matrix, *, parcentric_um=(0.0, 0.0),
+               overview_parcentric_um=(0.0, 0.0), apply: bool = True) -> tuple[RelocalizeResult, Location]:
+    """Snap, find the view on the overview, and (`apply`) give the motion layer the position found."""
+    t0 = time.perf_counter()
+    a_view = np.asarray(view_matrix, float)
+    frame = camera.snap()
+    loc = locate(frame.image, overview.matrix @ np.linalg.inv(a_view), overview.coarse, overview.coarse_factor,
+                 overview.window)
+    before = motion.position_um()
+    common = {"score": round(loc.score, 4), "second_score": round(loc.second_score, 4), "reason": loc.reason,
+              "overview": str(overview.folder), "objective": getattr(getattr(motion, "objective", None), "name", ""),
+              "previous_x_um": before[0], "previous_y_um": before[1]}
+    if not loc.found:
+        return RelocalizeResult(found=False, time_s=time.perf_counter() - t0, **common), loc
+    sx, sy = overview.stage_um(loc.x_px, loc.y_px)
+    x = sx + parcentric_um[0] - overview_parcentric_um[0]
+    y = sy + parcentric_um[1] - overview_parcentric_um[1]
+    if apply:
+        motion.set_position_um(x_um=x, y_um=y)
+    return RelocalizeResult(found=True, x_um=x, y_um=y, time_s=time.perf_counter() - t0, **common), loc
+
+
+class RelocalizeParams(JobParams):
+    overview: Path  # a scan folder (its tiles and stitch)
+    objective: str | None = None  # the objective in use (default: the active one)
+    config_dir: Path | None = None
+
+
+@register_job
+class RelocalizeJob(Job):
+    kind = "relocalize"
+    Params = RelocalizeParams
+    Result = RelocalizeResult
+
+    def run(self, ctx: JobContext, params: RelocalizeParams) -> RelocalizeResult:
+        from retroscope.motion import ProfileStore, matrix_for_mode
+
+        inst = ctx.instrument
+        motion = getattr(inst, "motion", None)
+        if motion is None:
+            raise RelocalizeError("relocalize needs the motion layer (a stage profile); none is configured")
+        ctx.progress(0.05, "loading the overview")
+        try:
+            overview = Overview(params.overview)
+        except (ScanError, OSError, KeyError, ValueError) as exc:
+            raise RelocalizeError(f"overview {params.overview}: {exc}") from None
+        store = ProfileStore(params.config_dir)
+        name = params.objective or inst.nosepiece.active
+        obj = store.load_objective(name)
+        modes = {m.name: (m.width, m.height) for m in inst.camera.modes}
+        a_view = matrix_for_mode(obj, inst.camera.mode.name, modes)
+        if a_view is None:
+            raise RelocalizeError(f"objective {name!r}: no camera↔stage matrix (run 'retroscope calibrate "
+                                  f"camera-stage --objective {name}' first)")
+        # both offsets are relative to the same reference objective (which has none)
+        ov_parc = store.load_objective(overview.objective).parcentric_um if overview.objective else (0.0, 0.0)
+        ctx.check_cancelled()
+        ctx.progress(0.3, "searching the view on the overview")
+        res, _ = relocalize(motion, inst.camera, overview, a_view, parcentric_um=obj.parcentric_um,
+                            overview_parcentric_um=ov_parc)
+        if not res.found:
+            raise RelocalizeError(f"not found on the overview: {res.reason} (best NCC {res.score:.2f}); the "
+                                  "position stays unverified")
+        ctx.progress(1.0, f"position set to ({res.x_um:.1f}, {res.y_um:.1f}) µm")
+        return res
