@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import statistics
 import tempfile
 import time
@@ -85,13 +86,14 @@ class _Truth:
         return f
 
 
-def overview_scan(inst, motion, objs, out: Path, rows: int, cols: int, centre: tuple[float, float]):
+def overview_scan(inst, motion, objs, out: Path, rows: int, cols: int, centre: tuple[float, float],
+                  mode: str = "full"):
     """The overview at 4x; returns the Overview and its frame offset (mean true − measured, µm)."""
     from retroscope.acquisition.relocalize import Overview
     from retroscope.acquisition.scan import FocusPlan, ScanParams, ScanPlan, load_scan, run_scan
 
     cam = _Truth(inst.camera, inst.sim)
-    a = np.array(objs[OVERVIEW_OBJECTIVE].matrix["full"])
+    a = np.array(objs[OVERVIEW_OBJECTIVE].matrix[mode])
     params = ScanParams(plan=ScanPlan(rows=rows, cols=cols, center_um=centre, overlap_pct=15.0), out=out,
                         objective=OVERVIEW_OBJECTIVE, matrix=a.tolist(), focus=FocusPlan(mode="map"))
     res = run_scan(motion, cam, params, clock=inst.clock, dof_um=objs[OVERVIEW_OBJECTIVE].dof_um)
@@ -132,6 +134,7 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
                       vm.truth_focus_z_um(*centre, OVERVIEW_OBJECTIVE))
     progress(0.02, f"overview scan {rows}×{cols} at {OVERVIEW_OBJECTIVE}")
     t0 = time.perf_counter()
+    shutil.rmtree(work / "overview", ignore_errors=True)  # a fresh scan: its truth is recorded as it goes
     overview, offset = overview_scan(inst, motion, objs, work / "overview", rows, cols, centre)
     overview_s = time.perf_counter() - t0
 
@@ -270,11 +273,11 @@ def ordinary_session(inst, motion, objs, watcher, alarms, centre, duration_s: fl
             except Exception:  # blank field: no focus found, an ordinary outcome
                 pass
         elif action == "lamp":  # flicker: a few frames at another level, then back
-            for level in rng.uniform(0.85, 1.15, 4):
-                vm.illumination.level = float(level)
+            for level in rng.uniform(0.8, 1.0, 4):
+                vm.illumination.set_level(float(level))
                 clock.sleep(0.1)
                 watcher.step()
-            vm.illumination.level = 1.0
+            vm.illumination.set_level(1.0)
         elif action == "exposure":
             cam.set_settings(exposure_ms=float(base_exposure * rng.uniform(0.7, 1.3)))
         elif action == "objective":

@@ -139,19 +139,20 @@ def view_in_overview_frame(view_rgb: np.ndarray, m: np.ndarray) -> tuple[np.ndar
     out = cv2.warpAffine(grey, aff, (ow, oh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     mask = cv2.warpAffine(np.ones_like(grey), aff, (ow, oh), flags=cv2.INTER_NEAREST,
                           borderMode=cv2.BORDER_CONSTANT)
+    mask = cv2.erode(mask, np.ones((5, 5), np.uint8))  # the edge pixels blend with the empty border
     return out, mask
 
 
 def _crop_valid(template: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
-    """The largest axis-aligned block of the template fully covered (a rotated view leaves corners empty)."""
-    rows = np.flatnonzero(mask.min(axis=1) > 0)
-    cols = np.flatnonzero(mask.min(axis=0) > 0)
-    if len(rows) < 8 or len(cols) < 8:
-        ys, xs = np.nonzero(mask)
-        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    else:
-        y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    return template[y0:y1, x0:x1], (int(x0), int(y0))
+    """The largest centred axis-aligned block of the template fully covered (a rotated view leaves its
+    bounding box's corners empty): the bounding box, shrunk evenly until no empty pixel is left."""
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+    aspect = (x1 - x0) / max(1, y1 - y0)
+    dx, dy = (max(1, round(aspect)), 1) if aspect >= 1 else (1, max(1, round(1 / aspect)))
+    while (y1 - y0) > 8 and (x1 - x0) > 8 and mask[y0:y1, x0:x1].min() == 0:
+        y0, y1, x0, x1 = y0 + dy, y1 - dy, x0 + dx, x1 - dx
+    return template[y0:y1, x0:x1], (x0, y0)
 
 
 def _match(image: np.ndarray, templ: np.ndarray) -> np.ndarray:
@@ -190,7 +191,7 @@ def locate(view_rgb: np.ndarray, m: np.ndarray, coarse: np.ndarray, coarse_facto
     if tc.shape[0] >= coarse.shape[0] or tc.shape[1] >= coarse.shape[1]:
         return Location(0.0, 0.0, 0.0, 0.0, 0.0, False, "the view is larger than the overview")
     tbp, tsd = _normalise(band_pass(tc, sig, 6 * sig))
-    if tsd < 0.2:
+    if tsd < MIN_TEXTURE_SD:
         return Location(0.0, 0.0, 0.0, 0.0, 0.0, False, f"the view has nothing to match (texture sd {tsd:.2f})")
     cc = _match(band_pass(coarse, sig, 6 * sig), tbp)
     iy, ix = np.unravel_index(int(np.argmax(cc)), cc.shape)
