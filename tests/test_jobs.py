@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -241,6 +242,33 @@ class FailJob(Job):
         if params.move_first:
             ctx.instrument.stage.move_steps(dx=LONG_MOVE)
         raise RuntimeError("boom")
+
+
+class YieldParams(JobParams):
+    name: str = "yield"
+
+
+@register_job
+class YieldJob(Job):
+    """Releases the hardware until gate "back:<name>" is set, takes it back, then moves 5 steps."""
+
+    kind = "test.yield"
+    Params = YieldParams
+    Result = Done
+
+    def run(self, ctx: JobContext, params: YieldParams) -> Done:
+        rig: Rig = ctx.instrument
+        ctx.release_hardware()
+        rig.note("released", params.name)
+        rig.gate(f"released:{params.name}").set()
+        back = rig.gate(f"back:{params.name}")
+        while not back.is_set():
+            ctx.sleep(0.25)
+        ctx.acquire_hardware()
+        rig.note("holding", params.name)
+        rig.stage.move_steps(dx=5)
+        ctx.wait_stage(timeout_s=60)
+        return Done(name=params.name, x_steps=rig.stage.position_steps()[0])
 
 
 def wait_gate(rig: Rig, name: str) -> None:
@@ -648,3 +676,43 @@ def test_progress_after_the_job_ended_is_refused(rig: Rig, runner: JobRunner):
     with pytest.raises(RuntimeError, match="completed; it can no longer report progress"):
         ctx.progress(1.0, "late")
     assert rec.states(job) == ["running", "completed"] and len(rec.of(job)) == 2
+
+
+# --- releasing the hardware ---------------------------------------------------------------------------------
+
+
+def test_a_job_that_releases_the_hardware_lets_the_queue_run_and_takes_it_back(rig: Rig, runner: JobRunner):
+    y = runner.submit("test.yield")
+    wait_gate(rig, "released:yield")
+    assert runner.info(y).state is JobState.running and runner.info(y).holding is False
+    a = runner.submit("test.record", {"name": "a", "steps": 10})
+    assert runner.wait(a, timeout_s=T).state is JobState.completed  # ran while the yielding job waited
+    assert runner.info(y).state is JobState.running
+    b = runner.submit("test.record", {"name": "b", "hold": True})
+    wait_gate(rig, "started:b")
+    assert runner.info(b).holding is True
+    rig.gate("back:yield").set()
+    time.sleep(0.1)
+    assert runner.info(y).holding is False  # waits for b, the holder, to end
+    c = runner.submit("test.record", {"name": "c", "steps": 1})
+    rig.gate("release:b").set()
+    info = runner.wait(y, timeout_s=T)
+    assert info.state is JobState.completed and info.result["x_steps"] == 10 + 20 + 5
+    assert runner.wait(c, timeout_s=T).state is JobState.completed
+    # the job taking the hardware back goes before the queued c
+    assert rig.log.index(("holding", "yield")) < rig.log.index(("start", "c"))
+    assert rig.max_active == 1  # never two of the moving jobs at once
+
+
+def test_cancelling_a_released_job_leaves_the_holders_move_alone(rig: Rig, runner: JobRunner):
+    y = runner.submit("test.yield")
+    wait_gate(rig, "released:yield")
+    m = runner.submit("test.long-move")
+    wait_gate(rig, "started:move")
+    stops = rig.stage.stop_calls
+    runner.cancel(y)
+    assert runner.wait(y, timeout_s=T).state is JobState.cancelled
+    assert rig.stage.stop_calls == stops and rig.stage.is_moving()  # the long move goes on
+    assert runner.info(m).state is JobState.running
+    runner.cancel_all()
+    assert runner.wait(m, timeout_s=T).state is JobState.cancelled and not rig.stage.is_moving()

@@ -90,3 +90,20 @@ def test_bad_timelapse_params_are_422_naming_the_field(client, params, field):
     r = client.post("/api/v1/jobs", json={"kind": "timelapse", "params": params})
     assert r.status_code == 422, r.text
     assert r.json()["field"].startswith(field), r.json()
+
+
+def test_other_jobs_run_between_time_points_and_the_series_resumes(client, tmp_path):
+    out = tmp_path / "tl3"
+    jid = client.post("/api/v1/jobs", json={"kind": "timelapse", "params": {
+        "action": "snapshot", "interval_s": 3.0, "duration_s": 3.0, "out": str(out)}}).json()["id"]
+    j = _wait(client, jid, lambda j: re.fullmatch(r"t2/2 in \d+ s", j["message"]))
+    assert j["holding"] is False and client.get("/api/v1/status").json()["job"]["id"] == jid
+    # a snapshot job submitted between the points runs now, not after the series
+    sid = client.post("/api/v1/jobs", json={"kind": "snapshot", "params": {}}).json()["id"]
+    s = _wait(client, sid, lambda j: j["state"] in ("completed", "failed", "cancelled"), 30)
+    assert s["state"] == "completed", s
+    assert client.get(f"/api/v1/jobs/{jid}").json()["state"] == "running"  # still waiting for point 2
+    assert s["finished_s"] < client.get(f"/api/v1/jobs/{jid}").json()["created_s"] + 3.0
+    j = _wait(client, jid, lambda j: j["state"] in ("completed", "failed", "cancelled"), 60)
+    assert j["state"] == "completed" and [p["index"] for p in j["result"]["done"]] == [0, 1], j
+    assert j["result"]["done"][1]["started_s"] > s["finished_s"]

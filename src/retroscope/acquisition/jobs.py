@@ -1,7 +1,8 @@
 """The job runner: every workflow is a job with typed parameters, progress events, cancellation and a typed result.
 
-One worker thread drives the hardware; submitted jobs queue in order behind it (FIFO, never two at a time). The
-CLI, the server and the UI all start jobs through a `JobRunner`; none of them runs a workflow itself.
+One job at a time holds the hardware (stage, camera settings); submitted jobs queue in order behind it (FIFO,
+never two holding at a time). The CLI, the server and the UI all start jobs through a `JobRunner`; none of them
+runs a workflow itself.
 
 A job is a `Job` subclass with `kind`, `Params` and `Result` pydantic models and a `run(ctx, params)` that
 returns a `Result` (or something `Result.model_validate` accepts). It reports through `ctx.progress(...)` and
@@ -22,6 +23,12 @@ Rules the runner enforces (and the tests check):
 - Progress: `fraction` must be a finite number in [0, 1] and never smaller than the fraction reported before.
   Anything else is a bug in the job, so `ctx.progress` raises `ValueError` (the job then fails with that
   message) instead of clamping silently. A job with phases maps each phase onto its own sub-range.
+- Hardware: a job starts holding the hardware. `ctx.release_hardware()` lets go of it while the job waits or
+  only reads the camera (a time-lapse between points, a video recording): the next queued job then starts, and
+  `JobInfo.holding` is False so the server lets manual moves through. `ctx.acquire_hardware()` takes it back,
+  waiting until the job holding it ends or releases it (a job taking it back goes before the queued ones). Each
+  job runs on its own thread; a cancel stops the stage only if the cancelled job holds the hardware (a
+  released job's cancel must not stop another job's or the user's move; the emergency stop always stops it).
 - Events: per job, subscribers see `running`, then the progress events in the order reported, then the final
   state event (carrying the result JSON in `data` when completed, the error in `message` when failed). A
   raising subscriber is logged and skipped; it never affects the job or the other subscribers. `wait()`
@@ -87,6 +94,7 @@ class JobInfo(BaseModel):
     error: str | None  # "ExceptionType: message" when failed
     params: dict  # the validated Params as JSON
     cancel_requested: bool = False  # cancel() was called; a running job may still be winding down
+    holding: bool = False  # running and driving the hardware now (False while it released it, see the module doc)
     created_s: float
     started_s: float | None = None
     finished_s: float | None = None
@@ -272,6 +280,19 @@ class JobContext:
         """Freeze camera settings for this job; released by the runner however the job ends."""
         self.instrument.camera.lock(self.owner)
 
+    @property
+    def holding(self) -> bool:
+        return self._rec.holding
+
+    def release_hardware(self) -> None:
+        """Let go of the stage and the camera settings (this job's camera lock ends) until `acquire_hardware()`:
+        queued jobs and manual moves may then run. The job keeps running (it may still read frames)."""
+        self._runner._release_hardware(self._rec, self.owner)
+
+    def acquire_hardware(self) -> None:
+        """Take the hardware back: waits until the job holding it ends or releases it; `JobCancelled` on cancel."""
+        self._runner._acquire_hardware(self._rec)
+
 
 class _Record:
     def __init__(self, job_id: str, cls: type[Job], params: BaseModel) -> None:
@@ -289,11 +310,13 @@ class _Record:
         self.finished_s: float | None = None
         self.cancel_event = threading.Event()
         self.settled = False  # finished and its final event delivered: what wait() waits for
+        self.holding = False  # drives the hardware now (the runner's one holder)
 
     def info(self) -> JobInfo:
         return JobInfo(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
                        message=self.message, result=self.result_json, error=self.error,
                        params=self.params.model_dump(mode="json"), cancel_requested=self.cancel_event.is_set(),
+                       holding=self.holding,
                        created_s=self.created_s, started_s=self.started_s, finished_s=self.finished_s)
 
     def event(self, kind: Literal["state", "progress"], data: dict | None = None) -> JobEvent:
@@ -302,12 +325,12 @@ class _Record:
 
 
 class JobRunner:
-    """Runs jobs one at a time, in submission order, on one worker thread.
+    """Runs jobs in submission order, one holding the hardware at a time; each job on its own thread.
 
-    Subscriber callbacks are called synchronously from the worker thread (keep them quick: hand the event to
+    Subscriber callbacks are called synchronously from the job's thread (keep them quick: hand the event to
     a queue), except the `cancelled` event of a job cancelled while still pending, which comes from the
-    thread that cancelled it; a subscriber may therefore be called from two threads at once. Callbacks may
-    call the runner (submit, cancel, info); `wait()` from a callback on the worker thread for an unfinished
+    thread that cancelled it; a subscriber may therefore be called from several threads at once. Callbacks may
+    call the runner (submit, cancel, info); `wait()` from a callback on a job's thread for an unfinished
     job raises `RuntimeError` rather than deadlock. `clock` (optional, with `wait(event, dt_s)`) is what
     `ctx.sleep` waits on; without it, the wall clock.
     """
@@ -319,10 +342,13 @@ class JobRunner:
         self._cond = threading.Condition()
         self._jobs: OrderedDict[str, _Record] = OrderedDict()
         self._queue: deque[str] = deque()
-        self._running: _Record | None = None
+        self._running: dict[str, _Record] = {}  # started, not finished (at most one of them holding)
+        self._holder: _Record | None = None  # the job that holds the hardware
+        self._reacquiring: deque[_Record] = deque()  # released jobs waiting to take the hardware back
+        self._job_threads: dict[int, threading.Thread] = {}  # ident → thread of each running job
         self._subscribers: list[Callable[[JobEvent], None]] = []
         self._closed = False
-        self._thread = threading.Thread(target=self._worker, name="retroscope-jobs", daemon=True)
+        self._thread = threading.Thread(target=self._dispatch, name="retroscope-jobs", daemon=True)
         self._thread.start()
 
     # -- public API ---------------------------------------------------------------------------------
@@ -376,7 +402,9 @@ class JobRunner:
                 self._cancel_pending(rec)
             elif was is JobState.running:
                 rec.cancel_event.set()
-                self._stop_stage()  # under the lock, so the next job cannot have started yet
+                if rec.holding:
+                    self._stop_stage()  # under the lock, so the next job cannot have started yet
+                self._cond.notify_all()  # a job waiting to take the hardware back notices
             info = rec.info()
         if was is JobState.pending:
             self._finish_event(rec, rec.event("state"))
@@ -385,9 +413,9 @@ class JobRunner:
     def cancel_all(self) -> None:
         """Cancel the running job (stopping the stage) and every queued one. For the emergency stop."""
         with self._cond:
-            running = self._running
-            if running is not None:
+            for running in self._running.values():
                 running.cancel_event.set()
+            self._cond.notify_all()
             self._stop_stage()  # always, and first: the stage may be moving without a job, too
             dropped = [self._jobs[i] for i in self._queue]
             for rec in dropped:
@@ -401,7 +429,7 @@ class JobRunner:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         with self._cond:
             rec = self._get(job_id)
-            if not rec.settled and threading.current_thread() is self._thread:
+            if not rec.settled and threading.get_ident() in self._job_threads:
                 if rec.state.finished:
                     return rec.info()  # called from a subscriber of this job's own final event
                 raise RuntimeError(f"wait() for job {job_id} from the job runner's own thread would deadlock")
@@ -435,10 +463,15 @@ class JobRunner:
         self.cancel_all()
         with self._cond:
             self._cond.notify_all()
-        if threading.current_thread() is self._thread:
-            return True  # called from a subscriber: the worker exits once this job's events are out
+        if threading.get_ident() in self._job_threads:
+            return True  # called from a subscriber: the threads exit once this job's events are out
+        deadline = time.monotonic() + timeout_s
         self._thread.join(timeout_s)
-        if self._thread.is_alive():
+        with self._cond:
+            threads = list(self._job_threads.values())
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        if self._thread.is_alive() or any(t.is_alive() for t in threads):
             log.warning("job runner: the running job did not stop within %s s of shutdown", timeout_s)
             return False
         return True
@@ -512,32 +545,85 @@ class JobRunner:
         # order still holds: this job's final state event comes later from this same thread.
         self._emit(event)
 
-    def _worker(self) -> None:
+    def _dispatch(self) -> None:
+        """Start the next queued job whenever nobody holds the hardware (nor waits to take it back)."""
         while True:
             with self._cond:
-                while not self._queue and not self._closed:
+                while not self._closed and not (self._queue and self._holder is None and not self._reacquiring):
                     self._cond.wait()
-                if not self._queue:
+                if self._closed and not self._queue:
                     return  # closed and drained
+                if not (self._queue and self._holder is None and not self._reacquiring):
+                    self._cond.wait(WAIT_SLICE_S)
+                    continue
                 rec = self._jobs[self._queue.popleft()]
                 rec.state = JobState.running
                 rec.started_s = time.time()
-                self._running = rec
+                rec.holding = True
+                self._holder = rec
+                self._running[rec.id] = rec
+                t = threading.Thread(target=self._job_thread, args=(rec,), name=f"retroscope-job-{rec.id}",
+                                     daemon=True)
+                t.start()
+                self._job_threads[t.ident] = t
                 self._cond.notify_all()
+
+    def _job_thread(self, rec: _Record) -> None:
+        try:
+            with self._cond:
                 event = rec.event("state")
+            self._emit(event)
+            self._run(rec)
+        except BaseException:  # the runner's own bug: never leave a job running or a waiter hanging
+            log.exception("job runner: internal error around job %s", rec.id)
+            with self._cond:
+                if not rec.state.finished:
+                    rec.state = JobState.failed
+                    rec.error = rec.message = "internal error in the job runner (see the log)"
+                    rec.finished_s = time.time()
+                self._let_go(rec)
+                rec.settled = True
+                self._cond.notify_all()
+        finally:
+            with self._cond:
+                self._job_threads.pop(threading.get_ident(), None)
+                self._cond.notify_all()
+
+    def _let_go(self, rec: _Record) -> None:  # caller holds the lock; the job is over
+        self._running.pop(rec.id, None)
+        if self._holder is rec:
+            self._holder = None
+        rec.holding = False
+        if rec in self._reacquiring:
+            self._reacquiring.remove(rec)
+
+    def _release_hardware(self, rec: _Record, owner: str) -> None:
+        with self._cond:
+            if self._holder is not rec:
+                return
+            self._release_camera(owner)  # the next job may need to lock the camera settings
+            self._holder = None
+            rec.holding = False
+            self._cond.notify_all()
+
+    def _acquire_hardware(self, rec: _Record) -> None:
+        with self._cond:
+            if self._holder is rec:
+                return
+            self._reacquiring.append(rec)
             try:
-                self._emit(event)
-                self._run(rec)
-            except BaseException:  # the runner's own bug: never leave a job running or a waiter hanging
-                log.exception("job runner: internal error around job %s", rec.id)
-                with self._cond:
-                    if not rec.state.finished:
-                        rec.state = JobState.failed
-                        rec.error = rec.message = "internal error in the job runner (see the log)"
-                        rec.finished_s = time.time()
-                    self._running = None
-                    rec.settled = True
-                    self._cond.notify_all()
+                while not (self._holder is None and self._reacquiring[0] is rec):
+                    if rec.cancel_event.is_set():
+                        raise JobCancelled(f"job {rec.id} cancelled")
+                    self._cond.wait(WAIT_SLICE_S)
+                if rec.cancel_event.is_set():
+                    raise JobCancelled(f"job {rec.id} cancelled")
+                self._holder = rec
+                rec.holding = True
+            finally:
+                if rec in self._reacquiring:
+                    self._reacquiring.remove(rec)
+                self._cond.notify_all()
 
     def _run(self, rec: _Record) -> None:
         ctx = JobContext(self, rec, self.instrument, self._clock)
@@ -566,7 +652,7 @@ class JobRunner:
                 state = JobState.failed
             else:
                 state = JobState.completed
-            if state is not JobState.completed:
+            if state is not JobState.completed and rec.holding:
                 self._stop_stage()  # again: the job may have started a move after a cancel
             self._release_camera(ctx.owner)
             rec.state = state
@@ -581,7 +667,7 @@ class JobRunner:
                 rec.message = "cancelled"
             else:
                 rec.message = error or ""
-            self._running = None
+            self._let_go(rec)
             self._prune()
             self._cond.notify_all()
             event = rec.event("state", result_json)

@@ -3,11 +3,13 @@
 - Time point k is due at `start + k × interval_s`, for every k with `k × interval_s ≤ duration_s`. A time point
   runs the inner job's own `run` (no workflow is reimplemented here) with its progress mapped onto the
   time-lapse's range; each scan time point writes its own folder `<out>/t0003/`.
-- **The hardware is held only during a time point.** Between points the job reports `holding: false` in its
-  progress data (with `next_s`, the wall time of the next point) and releases the camera lock; the server
-  then lets manual moves and jogs through. Before a point it reports `holding: true`, waits for the stage to
-  stop, and (with `return_to_position`) drives back to where the time-lapse started, so a user who moved the
-  stage between points does not shift the series.
+- **The hardware is held only during a time point.** Between points the job releases it
+  (`ctx.release_hardware()`: the camera lock ends, the runner starts the queued jobs, the server lets manual
+  moves and jogs through) and reports `holding: false` in its progress data (with `next_s`, the wall time of
+  the next point). When a point is due it takes the hardware back (`ctx.acquire_hardware()`, which waits for a
+  job that runs meanwhile to end: that point then starts late), reports `holding: true`, waits for the stage
+  to stop, and (with `return_to_position`) drives back to where the time-lapse started, so a user who moved
+  the stage between points does not shift the series.
 - **Resumable**: the state is `<out>/timelapse.json` (written atomically after each point): the start time,
   the points done with their results, the points missed. Submitted again with the same `out` (and
   `resume: true`) the job keeps the original schedule: points already done are not repeated, points whose
@@ -133,6 +135,16 @@ class _PointContext:
     def lock_camera(self) -> None:
         self._ctx.lock_camera()
 
+    @property
+    def holding(self) -> bool:
+        return self._ctx.holding
+
+    def release_hardware(self) -> None:  # a time point holds the hardware throughout
+        pass
+
+    def acquire_hardware(self) -> None:
+        pass
+
 
 @register_job
 class TimelapseJob(Job):
@@ -176,7 +188,7 @@ class TimelapseJob(Job):
                 _save_state(out, state)
                 continue
             if wait > 0:
-                self._release(ctx)
+                ctx.release_hardware()
                 ctx.progress(k / n, f"t{k + 1}/{n} in {wait:.0f} s", {"holding": False, "point": k, "next_s": due})
                 while True:  # on the wall clock: a time-lapse is about the specimen's time
                     left = due - time.time()
@@ -184,6 +196,7 @@ class TimelapseJob(Job):
                         break
                     ctx._cancel.wait(min(left, 0.25))  # noqa: SLF001
                     ctx.check_cancelled()
+            ctx.acquire_hardware()
             ctx.progress(k / n, f"t{k + 1}/{n}", {"holding": True, "point": k})
             ctx.wait_stage(120.0)  # a manual move between points ends first
             if params.return_to_position and pos is not None and motion is not None:
@@ -196,17 +209,9 @@ class TimelapseJob(Job):
             state["done"].append({"index": k, "due_s": due, "started_s": t0, "finished_s": time.time(),
                                   "result": res.model_dump(mode="json")})
             _save_state(out, state)
-        self._release(ctx)
+        ctx.release_hardware()
         ctx.progress(1.0, f"{len(state['done'])} of {n} time points", {"holding": False})
         points = [TimePoint(**p) for p in sorted(state["done"], key=lambda p: p["index"])]
         ids = [p.result["capture_id"] for p in points if p.result.get("capture_id")]
         return TimelapseResult(out=out, points=n, done=points, missed=sorted(state["missed"]),
                                resumed_from=resumed_from, capture_ids=ids)
-
-    @staticmethod
-    def _release(ctx: JobContext) -> None:
-        try:
-            if ctx.instrument.camera.locked_by == ctx.owner:
-                ctx.instrument.camera.unlock(ctx.owner)
-        except Exception:  # noqa: BLE001  (the runner unlocks at the end in any case)
-            pass

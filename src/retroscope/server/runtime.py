@@ -140,7 +140,6 @@ class ServerRuntime:
         self.runner.subscribe(self._on_job_event)
         self.stream = FrameBroadcaster(inst.camera, inst.clock, fps=stream_fps)
         self._lease: dict | None = None
-        self._released: set[str] = set()  # running jobs that let go of the hardware for now (a time-lapse between points)
         self._lease_lock = threading.Lock()
         self._closed = threading.Event()
         self._log_handler = _EventLogHandler(self.hub)
@@ -227,21 +226,20 @@ class ServerRuntime:
 
     # --- status -----------------------------------------------------------------------------------------
     def running_job(self):
-        for info in self.runner.list():
-            if info.state is JobState.running:
-                return info
-        return None
+        """The running job that holds the hardware, else any running one (a time-lapse between points, a recording)."""
+        running = [i for i in self.runner.list() if i.state is JobState.running]
+        return next((i for i in running if i.holding), running[0] if running else None)
 
     def _job_active(self):
         """The job that drives the hardware now, or will: a pending job, or a running one that holds it."""
         for info in self.runner.list():
-            if info.state is JobState.pending or (info.state is JobState.running and info.id not in self._released):
+            if info.state is JobState.pending or (info.state is JobState.running and info.holding):
                 return info
         return None
 
     def _job_holds_hardware(self) -> bool:
         job = self.running_job()
-        return job is not None and job.id not in self._released
+        return job is not None and job.holding
 
     def stage_status(self) -> dict:
         stage = self.inst.stage
@@ -543,12 +541,6 @@ class ServerRuntime:
                "progress": ev.progress, "message": ev.message}
         if ev.data is not None and ev.event == "progress":
             out["data"] = ev.data
-            if ev.data.get("holding") is False:
-                self._released.add(ev.job_id)
-            elif ev.data.get("holding") is True:
-                self._released.discard(ev.job_id)
-        if ev.event == "state" and ev.state.finished:
-            self._released.discard(ev.job_id)
         self.hub.publish(out)
         if ev.event == "state" and ev.state is JobState.completed:
             data = ev.data or {}
