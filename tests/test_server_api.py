@@ -273,3 +273,54 @@ def test_mjpeg_stream_over_real_uvicorn_carries_timestamps(rt):
     finally:
         server.should_exit = True
         th.join(10)
+
+
+def test_record_job_stores_an_h264_video_while_the_stage_stays_free(client, rt, tmp_path):
+    from retroscope.storage.video import probe_mp4
+
+    r = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 1.5, "fps": 10,
+                                                                        "max_width": 640}})
+    assert r.status_code == 201, r.text
+    jid = r.json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{jid}").json()["progress"] <= 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    # recording only reads the camera: a manual move goes through meanwhile
+    mv = client.post("/api/v1/stage/move", json={"x_um": 50, "relative": True})
+    assert mv.status_code == 200, mv.text
+    j = wait_job(client, jid, 30)
+    assert j["state"] == "completed", j
+    res = j["result"]
+    assert res["frames"] == 15 and res["capture_ids"] == [res["capture_id"]]
+    cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
+    assert cap["type"] == "video" and cap["params"]["frames"] == 15
+    body = client.get(f"/api/v1/captures/{res['capture_id']}/file")
+    assert body.status_code == 200 and body.headers["content-type"] == "video/mp4"
+    f = tmp_path / "v.mp4"
+    f.write_bytes(body.content)
+    info = probe_mp4(f)
+    w, h = rt.inst.camera.resolution
+    assert info["codec"] == "h264" and info["frames"] == 15 and info["fps"] == 10
+    assert (info["width"], info["height"]) == (640, round(h * 640 / w) // 2 * 2)
+    prev = client.get(f"/api/v1/captures/{res['capture_id']}/preview.jpg?size=160")
+    assert prev.status_code == 200 and prev.headers["content-type"] == "image/jpeg"
+
+
+def test_cancelled_recording_keeps_nothing(client, rt):
+    before = client.get("/api/v1/captures?type=video").json()["total"]
+    jid = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 30}}).json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{jid}").json()["progress"] <= 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    client.delete(f"/api/v1/jobs/{jid}")
+    assert wait_job(client, jid, 10)["state"] == "cancelled"
+    assert client.get("/api/v1/captures?type=video").json()["total"] == before
+    assert not list((rt.library_root / "captures").glob(".recording*"))
+
+
+@pytest.mark.parametrize("params,field", [({"duration_s": 0}, "params.duration_s"),
+                                          ({"duration_s": 5000}, "params.duration_s"),
+                                          ({"fps": 100}, "params.fps")])
+def test_bad_record_params_name_the_field(client, params, field):
+    r = client.post("/api/v1/jobs", json={"kind": "record", "params": params})
+    assert r.status_code == 422 and r.json()["field"] == field, r.text

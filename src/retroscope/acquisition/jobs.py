@@ -256,6 +256,13 @@ class JobContext:
             self._cancel.wait(max(dt_s, 0.0))
         self.check_cancelled()
 
+    def wait_wall(self, dt_s: float) -> None:
+        """Wait `dt_s` s of wall-clock time (what a viewer or a specimen lives by, whatever the simulator's
+        speed); raises `JobCancelled` early on cancel."""
+        self.check_cancelled()
+        self._cancel.wait(max(dt_s, 0.0))
+        self.check_cancelled()
+
     def wait_stage(self, timeout_s: float = 60.0) -> None:
         """Wait for the stage to stop, in slices so a cancel is noticed; `StageTimeout` after `timeout_s`.
 

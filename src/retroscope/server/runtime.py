@@ -110,6 +110,7 @@ class ServerRuntime:
                  token: str | None = None) -> None:
         from retroscope.acquisition import scan as _scan  # noqa: F401  (registers "scan")
         from retroscope.acquisition import timelapse as _timelapse  # noqa: F401  (registers "timelapse")
+        from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
         from retroscope.motion.jog import Jogger
@@ -476,7 +477,10 @@ class ServerRuntime:
     def prepare_params(self, kind: str, params: dict) -> dict:
         """Fill what the client need not know from the server's profiles and folders (never a workflow)."""
         p = dict(params or {})
-        if kind in ("snapshot", "stack"):
+        if kind == "record":
+            if p.get("store", {}) is not None:
+                p["store"] = self._store_defaults(p.get("store"))
+        elif kind in ("snapshot", "stack"):
             if kind == "stack" or p.get("out") is None or "store" in p:
                 if p.get("store", {}) is not None:
                     p["store"] = self._store_defaults(p.get("store"))
@@ -582,8 +586,8 @@ class ServerRuntime:
         import cv2
         import numpy as np
 
-        self._capture(capture_id)
-        img = self.library.read(capture_id)
+        rec = self._capture(capture_id)
+        img = self.library.read(capture_id, "poster" if rec.type == "video" else "main")
         if img.ndim == 4:  # a stack: the middle plane
             img = img[img.shape[0] // 2]
         if img.ndim == 3 and img.shape[0] in (1, 3) and img.shape[-1] not in (1, 3):

@@ -24,7 +24,7 @@ SCHEMA_VERSION = 1
 SORT_KEYS = {"created": "created_utc", "name": "name", "type": "type", "size": "file_bytes",
              "slide": "slide_id", "objective": "objective"}
 MAX_PAGE_SIZE = 1000
-FileRole = Literal["main", "raw", "planes", "fused"]
+FileRole = Literal["main", "raw", "planes", "fused", "poster"]  # poster: a video's still (preview)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS captures (

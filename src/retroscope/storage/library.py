@@ -7,7 +7,8 @@ with a pyramid). Each call writes the file(s) atomically, then inserts the catal
 Layout of a library root::
 
     catalog.sqlite              the catalog (WAL: also catalog.sqlite-wal, -shm)
-    captures/YYYY/MM/DD/        <type>_<HHMMSS>_<id8>.ome.tif (+ .raw.ome.tif, .planes.ome.tif)
+    captures/YYYY/MM/DD/        <type>_<HHMMSS>_<id8>.ome.tif (+ .raw.ome.tif, .planes.ome.tif);
+                                a video: <id>.mp4 + .poster.ome.tif (its still, carrying the record)
     references/                 blank-field and dark references of the capture pipeline
 
 Crash consistency. The order "file(s) complete → row" means a crash can leave (a) a temp file, (b) a
@@ -30,7 +31,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from retroscope.atomic import parse_temp_name, pid_alive
+from retroscope.atomic import fsync_dir, parse_temp_name, pid_alive, temp_name
 from retroscope.storage.catalog import Catalog, CaptureFile, CaptureRecord, iso_utc
 from retroscope.storage.metadata import (
     CAPTURE_TYPES,
@@ -264,6 +265,51 @@ class CaptureLibrary:
         return self.save("stack", fused, fused_meta, tags=tags, job_id=job_id,
                          extra={"planes": (stack, planes_meta)})
 
+    def video_temp_path(self) -> Path:
+        """Where a video being recorded is written: a temp name inside the library (so `reconcile` removes it
+        if its writer dies); `save_video` renames it into place."""
+        folder = self.root / CAPTURES_DIR
+        return temp_name(folder / "recording.mp4")
+
+    def save_video(self, video: Path, poster: np.ndarray, meta: ImageMeta, *, frames: int, fps: float,
+                   tags: Sequence[str] = (), job_id: str | None = None) -> CaptureRecord:
+        """Store a recorded MP4 (`video`, a file inside the library from `video_temp_path`, moved into place)
+        with `poster` (RGB, one frame) as its still: type "video", the main file is the MP4, the poster an
+        OME-TIFF (role "poster", carrying the record like every capture file). Nothing is cataloged on error."""
+        video = Path(video)
+        cid = _new_id()
+        base = self._new_paths("video", meta.acquired, cid)
+        main = base.with_name(base.name + ".mp4")
+        poster_path = base.with_name(base.name + ".poster" + OME_SUFFIX)
+        pos = meta.planes[0].position if meta.planes and meta.planes[0].position is not None else None
+        h, w = poster.shape[:2]
+        rec = CaptureRecord(
+            id=cid, type="video", created=meta.acquired, name=meta.name, path=self.rel(main), width=w, height=h,
+            planes=1, objective=meta.objective.name if meta.objective else None,
+            magnification=meta.objective.magnification if meta.objective else None,
+            na=meta.objective.na if meta.objective else None, um_per_px=meta.um_per_px,
+            x_um=pos.x_um if pos else None, y_um=pos.y_um if pos else None, z_um=pos.z_um if pos else None,
+            slide=meta.slide, tags=list(tags), job_id=job_id,
+            params={"workflow": meta.workflow, "frames": int(frames), "fps": float(fps),
+                    "duration_s": frames / fps, **({"params": meta.workflow_params} if meta.workflow_params else {})},
+            files=[CaptureFile(role="poster", path=self.rel(poster_path), bytes=0),
+                   CaptureFile(role="main", path=self.rel(main), bytes=0)])
+        ann = {**meta.annotations, NS_CAPTURE: {"record": rec.model_dump_json(), "role": "poster",
+                                                "writer_pid": str(os.getpid())}}
+        try:
+            write_ome_tiff(poster_path, poster, meta.model_copy(update={"annotations": ann}), hook=self.hook)
+            os.replace(video, main)  # the main file last (reconcile relies on that)
+            fsync_dir(main.parent)
+            sizes = {"poster": poster_path.stat().st_size, "main": main.stat().st_size}
+            rec.files = [f.model_copy(update={"bytes": sizes[f.role]}) for f in rec.files]
+            rec.file_bytes = sum(sizes.values())
+            self.catalog.add(rec, hook=self.hook)
+        except BaseException:
+            for p in (poster_path, main):
+                p.unlink(missing_ok=True)
+            raise
+        return rec
+
     # -- reading --------------------------------------------------------------------------------------
 
     def get(self, capture_id: str) -> CaptureRecord:
@@ -323,7 +369,9 @@ class CaptureLibrary:
                     continue
                 rec, role, writer_pid = found
                 main = next((f for f in rec.files if f.role == "main"), None)
-                if role == "main" and all(self.abspath(f.path).exists() for f in rec.files):
+                # a video's record is carried by its poster (the MP4 has no OME-XML)
+                carrier = role == "main" or (role == "poster" and rec.type == "video")
+                if carrier and all(self.abspath(f.path).exists() for f in rec.files):
                     if self.catalog.add(rec):
                         report.adopted.append(rec.id)
                     for f in rec.files:

@@ -1,0 +1,117 @@
+"""The `record` job: the live view to an H.264 MP4 (for teaching), stored in the capture library as a "video".
+
+- **It does not hold the hardware**: a recording only reads the camera, so it releases the hardware at once
+  (`ctx.release_hardware()`). Manual moves, jogs, focus and other jobs (a scan, an autofocus) go on while it
+  records, which is what a teacher wants to film. It never locks the camera settings either; a change of
+  exposure shows in the video. A change of camera mode (frame size) ends the recording early, as it is.
+- Frame k is taken at k / fps on the wall clock (the newest frame then: a slow camera repeats a frame, a fast
+  one skips some), so the video plays in real time whatever the simulator's speed.
+- `duration_s` is the length; a cancel keeps nothing (a cancelled job's result is not trusted). Progress is
+  the fraction recorded.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.acquisition.snapshot import SnapshotStore
+
+MAX_DURATION_S = 600.0  # 10 min: ~100 MB at 1280×720, 10 fps
+
+
+class RecordParams(JobParams):
+    duration_s: float = Field(10.0, gt=0, le=MAX_DURATION_S, description="length of the video")
+    fps: float = Field(10.0, ge=1, le=30, description="frames per second of the video")
+    max_width: int = Field(1280, ge=64, le=4096, description="wider frames are scaled down to this width")
+    store: SnapshotStore | None = None  # the library and the calibration (the server fills them)
+
+
+class RecordResult(BaseModel):
+    capture_id: str
+    path: Path
+    frames: int
+    fps: float
+    width: int
+    height: int
+    duration_s: float
+    repeated: int  # frames that repeat the previous camera frame (the camera was slower than fps)
+
+
+def _scaled(img: np.ndarray, max_width: int) -> np.ndarray:
+    h, w = img.shape[:2]
+    if w <= max_width:
+        return img
+    return cv2.resize(img, (max_width, max(2, round(h * max_width / w))), interpolation=cv2.INTER_AREA)
+
+
+@register_job
+class RecordJob(Job):
+    kind = "record"
+    Params = RecordParams
+    Result = RecordResult
+
+    def run(self, ctx: JobContext, params: RecordParams) -> RecordResult:
+        from retroscope.storage import CaptureLibrary, ObjectiveInfo
+        from retroscope.storage.metadata import ImageMeta, PlaneInfo, utc_now
+        from retroscope.storage.video import Mp4Writer
+
+        ctx.release_hardware()  # reading frames only: moves and other jobs go on meanwhile
+        store = params.store
+        if store is None:
+            raise ValueError("store: give the library and um_per_px (the server fills them)")
+        cam = ctx.instrument.camera
+        n = max(1, round(params.duration_s * params.fps))
+        library = CaptureLibrary(store.library, reconcile=False)
+        tmp = library.video_temp_path()
+        writer = None
+        try:
+            first = cam.latest_frame()
+            img0 = _scaled(first.image, params.max_width)
+            scale = img0.shape[1] / first.image.shape[1]
+            writer = Mp4Writer(tmp, img0.shape[1], img0.shape[0], params.fps)
+            acquired = utc_now()
+            poster = img0
+            t0 = time.monotonic()
+            last_index, repeated = None, 0
+            for k in range(n):
+                left = t0 + k / params.fps - time.monotonic()
+                if left > 0:
+                    ctx.wait_wall(left)
+                f = first if k == 0 else cam.latest_frame()
+                if f.image.shape[1] != first.image.shape[1]:
+                    break  # the camera mode changed: the video ends here
+                repeated += f.index == last_index
+                last_index = f.index
+                img = img0 if k == 0 else _scaled(f.image, params.max_width)
+                writer.write(img)
+                if k == n // 2:
+                    poster = img  # the middle frame says more about the video than the first
+                if k % max(1, round(params.fps / 2)) == 0 or k == n - 1:
+                    ctx.progress((k + 1) / n, f"recording {(k + 1) / params.fps:.1f} / {params.duration_s:g} s")
+            writer.close()
+            frames = writer.frames
+            ctx.check_cancelled()
+            obj = ObjectiveInfo.from_name(ctx.instrument.nosepiece.active, store.objective_na)
+            meta = ImageMeta(name=store.name or f"video {acquired.astimezone():%Y-%m-%d %H:%M:%S}",
+                             um_per_px=store.um_per_px / scale, objective=obj, acquired=acquired,
+                             workflow="record", workflow_params=params.model_dump(mode="json", exclude={"store"}),
+                             slide=store.slide, planes=[PlaneInfo(position=store.position_um, delta_t_s=0.0)])
+            rec = library.save_video(tmp, poster, meta, frames=frames, fps=params.fps, tags=store.tags,
+                                     job_id=ctx.job_id)
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        finally:
+            library.close()
+        ctx.progress(1.0, f"stored {frames} frames")
+        return RecordResult(capture_id=rec.id, path=library.abspath(rec.path), frames=frames, fps=params.fps,
+                            width=writer.width, height=writer.height, duration_s=frames / params.fps,
+                            repeated=repeated)
