@@ -324,3 +324,43 @@ def test_cancelled_recording_keeps_nothing(client, rt):
 def test_bad_record_params_name_the_field(client, params, field):
     r = client.post("/api/v1/jobs", json={"kind": "record", "params": params})
     assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+def _decode_jpeg(content: bytes):
+    import cv2
+    import numpy as np
+
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+@pytest.mark.parametrize("pyramid", [True, False])
+def test_tiles_of_a_capture_come_from_its_levels(client, rt, pyramid):
+    import numpy as np
+
+    yy, xx = np.mgrid[0:1500, 0:2100]
+    img = np.stack([(xx // 7) % 256, (yy // 5) % 256, ((xx + yy) // 11) % 256], axis=-1).astype(np.uint8)
+    rec = rt.library.save_snapshot(img, um_per_px=1.5, capture_type="scan", pyramid=pyramid)
+    info = client.get(f"/api/v1/captures/{rec.id}/tiles").json()
+    t = info["tile_size"]
+    assert t == (512 if pyramid else 256) and info["um_per_px"] == 1.5
+    lv = info["levels"]
+    assert (lv[0]["width"], lv[0]["height"]) == (2100, 1500) and lv[1]["width"] == 1050
+    assert max(lv[-1]["width"], lv[-1]["height"]) <= t
+    # a full-resolution tile equals the image there (JPEG: within its loss); the edge tile is cropped
+    r = client.get(f"/api/v1/captures/{rec.id}/tiles/0/1_2.jpg")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+    tile = _decode_jpeg(r.content)
+    want = img[2 * t:3 * t, t:2 * t]
+    assert tile.shape == want.shape
+    assert np.abs(tile.astype(int) - want).mean() < 6
+    last = lv[0]["cols"] - 1, lv[0]["rows"] - 1
+    edge = _decode_jpeg(client.get(f"/api/v1/captures/{rec.id}/tiles/0/{last[0]}_{last[1]}.jpg").content)
+    assert edge.shape[:2] == (1500 - last[1] * t, 2100 - last[0] * t)
+    # level 1 is the image halved
+    half = _decode_jpeg(client.get(f"/api/v1/captures/{rec.id}/tiles/1/0_0.jpg").content)
+    assert half.shape[:2] == (min(t, 750), min(t, 1050))
+    for bad in (f"{len(lv)}/0_0", f"0/{lv[0]['cols']}_0", f"0/0_{lv[0]['rows']}"):
+        r = client.get(f"/api/v1/captures/{rec.id}/tiles/{bad}.jpg")
+        assert r.status_code == 404 and r.json()["field"] in ("level", "col_row"), (bad, r.text)
+    assert client.get(f"/api/v1/captures/{rec.id}/tiles/0/a_b.jpg").status_code == 422
+    assert client.get("/api/v1/captures/nope/tiles/0/0_0.jpg").status_code == 404

@@ -621,7 +621,7 @@ def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: 
                                  objective=obj, slide=st.slide, name=st.name or f"scan {params.plan.rows}×"
                                  f"{params.plan.cols} {folder.name}", tags=st.tags, job_id=job_id,
                                  workflow="scan", params={"folder": str(folder), "downsample": f},
-                                 capture_type="scan")
+                                 capture_type="scan", pyramid=True)  # tiled levels for the zoomable viewer
     finally:
         lib.close()
 

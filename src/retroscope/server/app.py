@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal, Optional
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import Path as Path_
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
@@ -286,6 +287,16 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @api.get("/captures/{capture_id}/preview.jpg")
     def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
         return Response(rt.preview_jpeg(capture_id, size), media_type="image/jpeg")
+
+    @api.get("/captures/{capture_id}/tiles")
+    def capture_tiles(capture_id: str):
+        return rt.capture_tiles(capture_id)
+
+    @api.get("/captures/{capture_id}/tiles/{level}/{col}_{row}.jpg")
+    def capture_tile(capture_id: str, level: int = Path_(..., ge=0, le=64), col: int = Path_(..., ge=0, le=10**6),
+                     row: int = Path_(..., ge=0, le=10**6)):
+        return Response(rt.capture_tile_jpeg(capture_id, level, col, row), media_type="image/jpeg",
+                        headers={"Cache-Control": "max-age=3600"})
 
     @api.patch("/captures/{capture_id}")
     def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):

@@ -603,6 +603,27 @@ class ServerRuntime:
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
         return buf.tobytes()
 
+    def _tiles(self, capture_id: str):
+        from retroscope.storage.tiles import image_tiles
+
+        rec = self._capture(capture_id)
+        return image_tiles(self.capture_file(capture_id, "poster" if rec.type == "video" else "main"))
+
+    def capture_tiles(self, capture_id: str) -> dict:
+        """The tile pyramid of a capture: tile size and levels (0 = full resolution, each next one halved)."""
+        rec = self._capture(capture_id)
+        info = self._tiles(capture_id).info()
+        return {**info, "um_per_px": rec.um_per_px}
+
+    def capture_tile_jpeg(self, capture_id: str, level: int, col: int, row: int) -> bytes:
+        from retroscope.storage.tiles import TileOutOfRange, encode_jpeg
+
+        tiles = self._tiles(capture_id)
+        try:
+            return encode_jpeg(tiles.tile(level, col, row))
+        except TileOutOfRange as exc:
+            raise ServerError(404, str(exc), str(exc).split(":")[0]) from None
+
     def captures(self, **filters) -> dict:
         try:
             page = self.library.query(**filters)
