@@ -332,3 +332,21 @@ def test_writer_killed_at_random_moments(tmp_path: Path):
         _, rows = assert_consistent(root)
         assert len(rows) >= total + 2
         total = len(rows)
+
+
+def test_a_version_1_catalog_gains_the_specimen_column(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "c.sqlite"
+    Catalog(path).close()
+    db = sqlite3.connect(path)
+    db.execute("ALTER TABLE captures DROP COLUMN specimen")
+    db.execute("PRAGMA user_version=1")
+    db.commit()
+    db.close()
+    cat = Catalog(path)
+    rec = record(1, slide=SlideInfo(slide_id="S1", specimen="liver"))
+    cat.add(rec)
+    assert cat.get(rec.id).slide.specimen == "liver"
+    assert [r.id for r in cat.query(specimen="liver").items] == [rec.id]
+    cat.close()

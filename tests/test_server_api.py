@@ -364,3 +364,32 @@ def test_tiles_of_a_capture_come_from_its_levels(client, rt, pyramid):
         assert r.status_code == 404 and r.json()["field"] in ("level", "col_row"), (bad, r.text)
     assert client.get(f"/api/v1/captures/{rec.id}/tiles/0/a_b.jpg").status_code == 422
     assert client.get("/api/v1/captures/nope/tiles/0/0_0.jpg").status_code == 404
+
+
+def test_patch_slide_metadata_and_tags_then_filter_by_them(client, rt):
+    import numpy as np
+
+    a = rt.library.save_snapshot(np.zeros((32, 48, 3), np.uint8), um_per_px=1.0)
+    b = rt.library.save_snapshot(np.zeros((32, 48, 3), np.uint8), um_per_px=1.0)
+    r = client.patch(f"/api/v1/captures/{a.id}", json={
+        "tags": ["teaching", "liver"], "slide": {"slide_id": "PATH-2024-17 A1", "specimen": "liver",
+                                                  "stain": "H&E", "notes": "portal triad, centre"}})
+    assert r.status_code == 200, r.text
+    c = r.json()
+    assert c["tags"] == ["teaching", "liver"]
+    assert c["slide"] == {"slide_id": "PATH-2024-17 A1", "specimen": "liver", "stain": "H&E", "operator": None,
+                          "notes": "portal triad, centre"}
+    # only the slide fields given change; "" clears one
+    c = client.patch(f"/api/v1/captures/{a.id}", json={"slide": {"stain": "PAS", "notes": ""}}).json()
+    assert c["slide"]["stain"] == "PAS" and c["slide"]["notes"] is None and c["slide"]["specimen"] == "liver"
+    assert c["tags"] == ["teaching", "liver"]
+    client.patch(f"/api/v1/captures/{b.id}", json={"slide": {"specimen": "kidney", "stain": "PAS"}, "name": "glom"})
+    ids = lambda q: {i["id"] for i in client.get("/api/v1/captures?page_size=500&" + q).json()["items"]}  # noqa
+    assert ids("specimen=liver") == {a.id} and ids("stain=PAS") >= {a.id, b.id}
+    assert ids("tag=teaching&tag=liver") == {a.id} and ids("text=2024-17") == {a.id} and ids("text=kidney") == {b.id}
+    assert client.get(f"/api/v1/captures/{b.id}").json()["name"] == "glom"
+    for body, field in [({"slide": {"stain": "x" * 201}}, "slide.stain"), ({"slide": {"colour": "red"}}, "slide.colour"),
+                        ({"tags": [""]}, "tags"), ({}, "tags"), ({"name": ""}, "name")]:
+        r = client.patch(f"/api/v1/captures/{a.id}", json=body)
+        assert r.status_code == 422 and r.json()["field"] == field, (body, r.text)
+    assert client.patch("/api/v1/captures/nope", json={"tags": []}).status_code == 404

@@ -91,8 +91,20 @@ class LeaseBody(_Body):
     take_over: bool = False
 
 
+class SlidePatch(_Body):
+    """Slide metadata for a teaching or pathology collection; a field given as null is cleared."""
+
+    slide_id: Optional[str] = Field(None, max_length=200, description="label on the slide: case, block, level")
+    specimen: Optional[str] = Field(None, max_length=200, description="tissue, organ or organism")
+    stain: Optional[str] = Field(None, max_length=200, description="e.g. H&E, PAS, Gram")
+    operator: Optional[str] = Field(None, max_length=200, description="who took it")
+    notes: Optional[str] = Field(None, max_length=10_000, description="free text: findings, teaching points")
+
+
 class CapturePatchBody(_Body):
-    tags: list[str] = Field(..., max_length=100)
+    tags: Optional[list[str]] = Field(None, max_length=100)
+    slide: Optional[SlidePatch] = None  # only the fields given change
+    name: Optional[str] = Field(None, min_length=1, max_length=500)
 
 
 def client_id(request: Request) -> str:
@@ -269,10 +281,12 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     # --- captures -----------------------------------------------------------------------------------------
     @api.get("/captures")
     def captures(type: Optional[str] = None, tag: list[str] = Query([]), slide_id: Optional[str] = None,
+                 specimen: Optional[str] = Query(None, max_length=200), stain: Optional[str] = Query(None, max_length=200),
                  objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
                  sort: str = "-created", page: int = Query(1, ge=1, le=100000),
                  page_size: int = Query(50, ge=1, le=500)):
-        return rt.captures(type=type, tags=tag, slide_id=slide_id, objective=objective, text=text, sort=sort,
+        return rt.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
+                           objective=objective, text=text, sort=sort,
                            page=page, page_size=page_size)
 
     @api.get("/captures/{capture_id}")
@@ -300,7 +314,10 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
 
     @api.patch("/captures/{capture_id}")
     def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):
-        return rt.set_capture_tags(client, capture_id, body.tags)
+        if body.tags is None and body.slide is None and body.name is None:
+            raise ServerError(422, "tags, slide, name: give at least one", "tags")
+        return rt.update_capture(client, capture_id, tags=body.tags, name=body.name,
+                                 slide=None if body.slide is None else body.slide.model_dump(exclude_unset=True))
 
     @api.delete("/captures/{capture_id}", status_code=204)
     def capture_delete(capture_id: str, client: str = Depends(client_id)):

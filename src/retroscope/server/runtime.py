@@ -632,14 +632,40 @@ class ServerRuntime:
         return {"total": page.total, "page": page.page, "page_size": page.page_size,
                 "items": [r.model_dump(mode="json") for r in page.items]}
 
-    def set_capture_tags(self, client: str, capture_id: str, tags: list[str]) -> dict:
+    def update_capture(self, client: str, capture_id: str, *, tags: list[str] | None = None,
+                       slide: dict | None = None, name: str | None = None) -> dict:
+        """Tags, name and slide metadata (only the slide fields given change) of a capture, in the catalog."""
+        from pydantic import ValidationError
+
+        from retroscope.storage.metadata import SlideInfo
+
         self.check_control(client)
-        self._capture(capture_id)
-        try:
-            self.library.catalog.set_tags(capture_id, tags)
-        except ValueError as exc:
-            raise ServerError(422, f"tags: {exc}", "tags") from None
-        return self.capture(capture_id)
+        rec = self._capture(capture_id)
+        cat = self.library.catalog
+        new_slide = None
+        if slide is not None:
+            try:
+                given = {k: (v.strip() or None) if isinstance(v, str) else v for k, v in slide.items()}  # "" clears
+                new_slide = SlideInfo.model_validate({**rec.slide.model_dump(), **given})
+            except ValidationError as exc:
+                e = exc.errors()[0]
+                field = "slide." + ".".join(str(p) for p in e["loc"])
+                raise ServerError(422, f"{field}: {e['msg']}", field) from None
+        if tags is not None:
+            try:
+                cat.set_tags(capture_id, tags)
+            except ValueError as exc:
+                raise ServerError(422, f"tags: {exc}", "tags") from None
+        if name is not None:
+            try:
+                cat.set_name(capture_id, name)
+            except ValueError as exc:
+                raise ServerError(422, str(exc), "name") from None
+        if new_slide is not None:
+            cat.set_slide(capture_id, new_slide)
+        out = self.capture(capture_id)
+        self.hub.publish({"type": "capture_updated", "id": capture_id})
+        return out
 
     def delete_capture(self, client: str, capture_id: str) -> None:
         self.check_control(client)

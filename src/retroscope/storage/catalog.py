@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.storage.metadata import CAPTURE_TYPES, CaptureType, SlideInfo
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: captures.specimen
 SORT_KEYS = {"created": "created_utc", "name": "name", "type": "type", "size": "file_bytes",
              "slide": "slide_id", "objective": "objective"}
 MAX_PAGE_SIZE = 1000
@@ -42,7 +42,7 @@ CREATE TABLE IF NOT EXISTS captures (
     na REAL,
     um_per_px REAL,
     x_um REAL, y_um REAL, z_um REAL,
-    slide_id TEXT, stain TEXT, operator TEXT, notes TEXT,
+    slide_id TEXT, specimen TEXT, stain TEXT, operator TEXT, notes TEXT,
     job_id TEXT,                        -- the job that made it
     parent_id TEXT,                     -- a capture this one belongs to (a tile of a scan, ...)
     params_json TEXT NOT NULL DEFAULT '{}',
@@ -185,6 +185,9 @@ class Catalog:
                         if statement.strip():
                             self._db.execute(statement)
                     self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                elif version == 1:  # a catalog from before the slide's specimen field
+                    self._db.execute("ALTER TABLE captures ADD COLUMN specimen TEXT")
+                    self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         except sqlite3.DatabaseError as e:
             raise CatalogError(f"catalog {self.path}: {e}") from e
 
@@ -233,12 +236,12 @@ class Catalog:
         with self._tx() as db:
             cur = db.execute(
                 "INSERT INTO captures (id, type, created_utc, name, path, file_bytes, width, height, planes, "
-                "objective, magnification, na, um_per_px, x_um, y_um, z_um, slide_id, stain, operator, notes, "
-                "job_id, parent_id, params_json, status) "
-                "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?) ON CONFLICT(id) DO NOTHING",
+                "objective, magnification, na, um_per_px, x_um, y_um, z_um, slide_id, specimen, stain, operator, "
+                "notes, job_id, parent_id, params_json, status) "
+                "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?) ON CONFLICT(id) DO NOTHING",
                 (rec.id, rec.type, iso_utc(rec.created), rec.name, rec.path, rec.file_bytes, rec.width,
                  rec.height, rec.planes, rec.objective, rec.magnification, rec.na, rec.um_per_px, *main_pos,
-                 s.slide_id, s.stain, s.operator, s.notes, rec.job_id, rec.parent_id,
+                 s.slide_id, s.specimen, s.stain, s.operator, s.notes, rec.job_id, rec.parent_id,
                  json.dumps(rec.params, sort_keys=True, default=str), rec.status))
             if cur.rowcount == 0:
                 return False
@@ -262,6 +265,22 @@ class Catalog:
             db.execute("DELETE FROM capture_tags WHERE capture_id = ?", (capture_id,))
             db.executemany("INSERT INTO capture_tags (capture_id, tag) VALUES (?, ?)",
                            [(capture_id, t) for t in tags])
+
+    def set_slide(self, capture_id: str, slide: SlideInfo) -> None:
+        """Replace the slide metadata of a capture (the catalog's copy: the file keeps what it was taken with)."""
+        with self._tx() as db:
+            cur = db.execute("UPDATE captures SET slide_id = ?, specimen = ?, stain = ?, operator = ?, notes = ? "
+                             "WHERE id = ?", (slide.slide_id, slide.specimen, slide.stain, slide.operator,
+                                              slide.notes, capture_id))
+            if cur.rowcount == 0:
+                raise KeyError(f"no capture with id {capture_id!r}")
+
+    def set_name(self, capture_id: str, name: str) -> None:
+        if not name.strip():
+            raise ValueError("name: must not be empty")
+        with self._tx() as db:
+            if db.execute("UPDATE captures SET name = ? WHERE id = ?", (name.strip(), capture_id)).rowcount == 0:
+                raise KeyError(f"no capture with id {capture_id!r}")
 
     def delete(self, capture_id: str) -> None:
         """Forget a capture (its files are the caller's business)."""
@@ -290,8 +309,8 @@ class Catalog:
                 file_bytes=r["file_bytes"], width=r["width"], height=r["height"], planes=r["planes"],
                 objective=r["objective"], magnification=r["magnification"], na=r["na"],
                 um_per_px=r["um_per_px"], x_um=r["x_um"], y_um=r["y_um"], z_um=r["z_um"],
-                slide=SlideInfo(slide_id=r["slide_id"], stain=r["stain"], operator=r["operator"],
-                                notes=r["notes"]),
+                slide=SlideInfo(slide_id=r["slide_id"], specimen=r["specimen"], stain=r["stain"],
+                                operator=r["operator"], notes=r["notes"]),
                 tags=tags[r["id"]], job_id=r["job_id"], parent_id=r["parent_id"],
                 params=json.loads(r["params_json"]), files=files[r["id"]], status=r["status"]))
         return out
@@ -326,13 +345,14 @@ class Catalog:
                 "SELECT tag, COUNT(*) FROM capture_tags GROUP BY tag ORDER BY tag")}
 
     def query(self, *, type: str | Iterable[str] | None = None, tags: Iterable[str] = (),
-              slide_id: str | None = None, objective: str | None = None, job_id: str | None = None,
+              slide_id: str | None = None, specimen: str | None = None, stain: str | None = None,
+              objective: str | None = None, job_id: str | None = None,
               parent_id: str | None = None, status: str | None = None, ids: Iterable[str] | None = None,
               since: datetime | str | None = None, until: datetime | str | None = None,
               text: str | None = None, sort: str = "-created", page: int = 1,
               page_size: int = 50) -> Page:
         """Gallery query. Filters combine with AND; `tags` must all be present; `since` ≤ created < `until`;
-        `text` searches name and notes. `sort` is a key of `SORT_KEYS`, `-` in front for descending."""
+        `text` searches name, notes, slide id, specimen and stain. `sort` is a key of `SORT_KEYS`, `-` in front for descending."""
         where: list[str] = []
         args: list[Any] = []
         if type is not None:
@@ -345,7 +365,8 @@ class Catalog:
         for tag in tags:
             where.append("EXISTS (SELECT 1 FROM capture_tags t WHERE t.capture_id = captures.id AND t.tag = ?)")
             args.append(tag)
-        for col, val in (("slide_id", slide_id), ("objective", objective), ("job_id", job_id),
+        for col, val in (("slide_id", slide_id), ("specimen", specimen), ("stain", stain),
+                         ("objective", objective), ("job_id", job_id),
                          ("parent_id", parent_id), ("status", status)):
             if val is not None:
                 where.append(f"{col} = ?")
@@ -364,9 +385,10 @@ class Catalog:
             where.append("created_utc < ?")
             args.append(u)
         if text:
-            where.append("(name LIKE ? ESCAPE '\\' OR notes LIKE ? ESCAPE '\\')")
+            cols = ("name", "notes", "slide_id", "specimen", "stain")
+            where.append("(" + " OR ".join(f"{c} LIKE ? ESCAPE '\\'" for c in cols) + ")")
             pat = "%" + text.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
-            args += [pat, pat]
+            args += [pat] * len(cols)
         key = sort.lstrip("-")
         if key not in SORT_KEYS:
             raise ValueError(f"sort: {sort!r} is not one of {', '.join(SORT_KEYS)} (prefix - for descending)")

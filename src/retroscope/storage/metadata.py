@@ -30,7 +30,8 @@ def _finite(name: str, v: float | None) -> float | None:
 class SlideInfo(_Model):
     """Who made what from which slide. All optional; kept in the file and the catalog."""
 
-    slide_id: str | None = Field(None, max_length=200)
+    slide_id: str | None = Field(None, max_length=200)  # the label on the slide (case / block / level)
+    specimen: str | None = Field(None, max_length=200)  # what is on it: tissue, organ, organism
     stain: str | None = Field(None, max_length=200)
     operator: str | None = Field(None, max_length=200)
     notes: str | None = Field(None, max_length=10_000)
