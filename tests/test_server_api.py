@@ -393,3 +393,66 @@ def test_patch_slide_metadata_and_tags_then_filter_by_them(client, rt):
         r = client.patch(f"/api/v1/captures/{a.id}", json=body)
         assert r.status_code == 422 and r.json()["field"] == field, (body, r.text)
     assert client.patch("/api/v1/captures/nope", json={"tags": []}).status_code == 404
+
+
+def test_motion_settings_change_the_stage_profile(client, rt):
+    st = client.get("/api/v1/motion/settings").json()
+    assert st["compensation"] == "slack_state" and st["step_delay_settable"] is True
+    assert st["axes"]["x"]["um_per_step"] > 0 and st["limits"]["z_min_um"] is not None
+    old_limits = st["limits"]
+    try:
+        r = client.put("/api/v1/motion/settings", json={"compensation": "sign", "limits": {"x_um": [-500, 500]},
+                                                        "step_delay_us": 1500})
+        assert r.status_code == 200, r.text
+        got = r.json()
+        assert got["compensation"] == "sign" and got["limits"]["x_um"] == [-500, 500]
+        assert got["limits"]["y_um"] == old_limits["y_um"]  # untouched
+        assert got["step_delay_us"] == 1500  # as the board (emulator) reports it back
+        assert rt.store.load_stage().motion.compensation == "sign"  # saved in the profile
+        # the new soft limit is in force at once, refused not clamped
+        r = client.post("/api/v1/stage/move", json={"x_um": 800, "relative": False})
+        assert r.status_code == 422 and "soft limit" in r.json()["detail"]
+        for body, field in [({"limits": {"x_um": [5, -5]}}, "limits.x_um"), ({"compensation": "magic"}, "compensation"),
+                            ({"step_delay_us": 10}, "step_delay_us"), ({"tolerance_um": -1}, "tolerance_um"),
+                            ({"speed": 3}, "speed"), ({}, "body")]:
+            r = client.put("/api/v1/motion/settings", json=body)
+            assert r.status_code == 422 and r.json()["field"] == field, (body, r.text)
+    finally:
+        client.put("/api/v1/motion/settings", json={"compensation": "slack_state", "step_delay_us": 1000,
+                                                    "limits": {"x_um": old_limits["x_um"]}})
+
+
+def test_storage_and_server_info(client, rt):
+    s = client.get("/api/v1/storage").json()
+    assert s["data_dir"] == str(rt.data_dir) and 0 < s["free_bytes"] <= s["total_bytes"]
+    info = client.get("/api/v1/server").json()
+    assert info["token_required"] is False and info["token"] is None
+
+
+def test_calibration_job_result_numbers_and_report_plots(client, rt):
+    # stage scale measures with the camera↔stage matrix: store the one the server uses (the sim's nominal)
+    rt.store.save_objective(rt.objective_profile("4x"))
+    try:
+        _stage_scale_report(client)
+    finally:
+        rt.store.objective_path("4x").unlink()
+
+
+def _stage_scale_report(client):
+    r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
+                                          "params": {"n": 3, "steps": 120, "write_profile": False}})
+    assert r.status_code == 201, r.text
+    j = wait_job(client, r.json()["id"], 120)
+    assert j["state"] == "completed", j
+    res = j["result"]
+    assert set(res["x"]) == {"um_per_step", "sd", "n"} and res["x"]["n"] == 3 and res["y"]["um_per_step"] > 0
+    name = res["report_name"]
+    listed = client.get("/api/v1/calibration/reports?kind=stage_scale").json()["items"]
+    assert name in [i["name"] for i in listed]
+    rep = client.get(f"/api/v1/calibration/reports/{name}").json()
+    assert rep["kind"] == "stage_scale" and rep["plots"]
+    png = client.get(f"/api/v1/calibration/reports/{name}/{rep['plots'][0].removesuffix('.png')}.png")
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert client.get(f"/api/v1/calibration/reports/{name}/nope.png").json()["field"] == "plot"
+    assert client.get("/api/v1/calibration/reports/..%2Fcfg").status_code == 404
+    assert client.get("/api/v1/calibration/reports/nothere").status_code == 404

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 from scipy.optimize import least_squares
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
@@ -73,6 +73,17 @@ class AxisBacklash(BaseModel):
 class BacklashResult(BaseModel):
     axes: list[AxisBacklash]
     report: str
+    # per axis in the API's short form: {"steps", "sd"} (filled from `axes`)
+    x: dict | None = None
+    y: dict | None = None
+    z: dict | None = None
+
+    @model_validator(mode="after")
+    def _by_axis(self) -> "BacklashResult":
+        for a in self.axes:
+            if a.axis in ("x", "y", "z") and getattr(self, a.axis) is None:
+                setattr(self, a.axis, {"steps": a.steps, "sd": a.sd_steps})
+        return self
 
 
 class _XYSensor:

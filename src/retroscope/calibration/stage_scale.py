@@ -9,7 +9,7 @@ fails or disagrees are rejected (counted) and replaced, up to twice n attempts.
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
 from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
@@ -37,6 +37,16 @@ class AxisScale(BaseModel):
 class StageScaleResult(BaseModel):
     axes: list[AxisScale]
     report: str
+    # per axis in the API's short form: {"um_per_step", "sd", "n"} (filled from `axes`)
+    x: dict | None = None
+    y: dict | None = None
+
+    @model_validator(mode="after")
+    def _by_axis(self) -> "StageScaleResult":
+        for a in self.axes:
+            if a.axis in ("x", "y") and getattr(self, a.axis) is None:
+                setattr(self, a.axis, {"um_per_step": a.mean_um_per_step, "sd": a.sd_um_per_step, "n": a.n})
+        return self
 
 
 @register_job

@@ -837,6 +837,15 @@ class SangaboardStage:
         """Send any one-line command and return its reply line (errors still raise). For tools and tests."""
         return self._guarded(lambda: self._query(command, timeout_s=timeout_s, parse=False))
 
+    def set_step_delay_us(self, us: int) -> int:
+        """Set the board's minimum step delay (`dt`: µs per step, i.e. the motor speed) and keep it for
+        reconnects; returns what the board then reports."""
+        us = int(us)
+        self._guarded(lambda: self._query(f"dt {us}"))
+        self.config = self.config.model_copy(update={"step_delay_us": us})
+        self.step_delay_us = self._guarded(lambda: self._query("dt?"))
+        return self.step_delay_us
+
     # --- the Stage protocol -------------------------------------------------------------------------
     def move_steps(self, dx: int = 0, dy: int = 0, dz: int = 0) -> None:
         d = tuple(int(v) for v in (dx, dy, dz))

@@ -80,6 +80,7 @@ class MotionDefaults(_Model):
     tolerance_um: float = Field(1.0, gt=0)  # closed loop: stop when the residual is within this
     max_iterations: int = Field(8, ge=1, le=50)  # closed loop: correction rounds at most
     hop_fraction: float = Field(0.35, gt=0.05, le=0.6)  # closed loop: longest hop as a share of the field
+    step_delay_us: int | None = Field(None, ge=500, le=100_000)  # controller's µs per step (speed); None: its own
 
 
 class StageProfile(_Model):

@@ -86,6 +86,31 @@ class CameraSettingsBody(_Body):
     _f = field_validator("exposure_ms", "gain")(lambda cls, v: _finite(v))
 
 
+class LimitsBody(_Body):
+    x_um: Optional[tuple[float, float]] = Field(None, description="[low, high] µm")
+    y_um: Optional[tuple[float, float]] = Field(None, description="[low, high] µm")
+    z_min_um: Optional[float] = Field(None, ge=-1e6, le=1e6, description="collision side: the lowest z (µm)")
+
+    _f = field_validator("z_min_um")(lambda cls, v: _finite(v))
+
+    @field_validator("x_um", "y_um")
+    @classmethod
+    def _finite_pair(cls, v):
+        if v is not None and not all(math.isfinite(c) and abs(c) <= 1e6 for c in v):
+            raise ValueError("must be two finite numbers within ±1e6 µm")
+        return v
+
+
+class MotionSettingsBody(_Body):
+    compensation: Optional[Literal["raw", "sign", "overshoot", "slack_state"]] = None
+    closed_loop: Optional[bool] = None
+    tolerance_um: Optional[float] = Field(None, gt=0, le=1000)
+    limits: Optional[LimitsBody] = None
+    step_delay_us: Optional[int] = Field(None, ge=500, le=100_000, description="µs per motor step (speed)")
+
+    _f = field_validator("tolerance_um")(lambda cls, v: _finite(v))
+
+
 class LeaseBody(_Body):
     name: Optional[str] = Field(None, min_length=1, max_length=100)
     take_over: bool = False
@@ -244,6 +269,43 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @api.put("/camera/settings")
     def camera_settings_put(body: CameraSettingsBody, client: str = Depends(client_id)):
         return rt.set_camera_settings(client, body.model_dump(exclude_none=True))
+
+    # --- motion settings, storage, network, calibration reports ---------------------------------------------
+    @api.get("/motion/settings")
+    def motion_settings():
+        return rt.motion_settings()
+
+    @api.put("/motion/settings")
+    def motion_settings_put(body: MotionSettingsBody, client: str = Depends(client_id)):
+        changes = body.model_dump(exclude_unset=True, exclude_none=True)
+        if body.limits is not None:
+            changes["limits"] = body.limits.model_dump(exclude_unset=True)  # z_min_um: null removes the bound
+        if not changes:
+            raise ServerError(422, "body: give at least one of compensation, closed_loop, tolerance_um, limits, "
+                                   "step_delay_us", "body")
+        return rt.set_motion_settings(client, changes)
+
+    @api.get("/storage")
+    def storage():
+        return rt.storage_info()
+
+    @api.get("/server")
+    def server_info(request: Request):
+        return rt.server_info(request.client.host if request.client else None)
+
+    @api.get("/calibration/reports")
+    def calibration_reports(kind: Optional[str] = Query(None, max_length=100),
+                            objective: Optional[str] = Query(None, max_length=100),
+                            limit: int = Query(50, ge=1, le=500)):
+        return rt.calibration_reports(kind, objective, limit)
+
+    @api.get("/calibration/reports/{name}")
+    def calibration_report(name: str):
+        return rt.calibration_report(name)
+
+    @api.get("/calibration/reports/{name}/{plot}.png")
+    def calibration_plot(name: str, plot: str):
+        return FileResponse(rt.calibration_plot(name, plot), media_type="image/png")
 
     # --- objectives ---------------------------------------------------------------------------------------
     @api.get("/objectives")

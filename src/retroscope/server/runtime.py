@@ -149,6 +149,7 @@ class ServerRuntime:
                          threading.Thread(target=self._position_loop, name="retroscope-position", daemon=True)]
         for t in self._threads:
             t.start()
+        self._apply_stored_step_delay()
 
     # --- lifecycle --------------------------------------------------------------------------------------
     def close(self) -> None:
@@ -427,6 +428,129 @@ class ServerRuntime:
         self.hub.publish({"type": "objective", "objective": name})
         return {"active": name}
 
+    # --- motion settings ----------------------------------------------------------------------------------
+    def motion_settings(self) -> dict:
+        """The stage profile's motion defaults and soft limits (editable), its calibrated mechanics (read-only),
+        and the controller's step delay."""
+        prof = self.stage_profile
+        lim = prof.limits
+        return {"compensation": prof.motion.compensation, "closed_loop": prof.motion.closed_loop,
+                "tolerance_um": prof.motion.tolerance_um,
+                "limits": {"x_um": list(lim.x_um), "y_um": list(lim.y_um), "z_min_um": lim.z_min_um},
+                "step_delay_us": getattr(self.inst.stage, "step_delay_us", None),
+                "step_delay_settable": hasattr(self.inst.stage, "set_step_delay_us"),
+                "axes": {a: {"um_per_step": prof.axis(a).um_per_step, "backlash_steps": prof.axis(a).backlash_steps,
+                             "calibrated": sorted(prof.axis(a).calibration)} for a in AXES},
+                "compensations": ["raw", "sign", "overshoot", "slack_state"]}
+
+    def set_motion_settings(self, client: str, changes: dict) -> dict:
+        """Change the stage profile's motion defaults, soft limits and the step delay; validated as a whole
+        (422 naming the field), saved, and in use at once. Refused while a job drives the hardware."""
+        from pydantic import ValidationError
+
+        from retroscope.motion.profiles import ProfileError, StageProfile
+
+        self._check_idle_for_manual(client)
+        changes = dict(changes)
+        delay = changes.pop("step_delay_us", None)
+        limits = changes.pop("limits", None) or {}
+        if delay is not None and not hasattr(self.inst.stage, "set_step_delay_us"):
+            raise ServerError(422, "step_delay_us: this stage controller has no settable step delay",
+                              "step_delay_us")
+        cur = self.stage_profile.model_dump(mode="json")
+        motion = {**cur["motion"], **changes}
+        if delay is not None:
+            motion["step_delay_us"] = delay
+        try:
+            prof = StageProfile.model_validate({**cur, "motion": motion, "limits": {**cur["limits"], **limits}})
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            loc = [str(x) for x in e["loc"]]
+            field = ".".join(loc[1:] if loc[0] == "motion" else loc)
+            raise ServerError(422, f"{field}: {e['msg'].removeprefix('Value error, ')}", field) from None
+        with self._mlock:
+            if self.inst.stage.is_moving():
+                raise ServerError(409, "the stage is moving; change the settings when it stands still")
+            try:
+                self.store.save_stage(prof)
+            except ProfileError as exc:
+                raise ServerError(409, str(exc)) from None
+            self.stage_profile = prof
+            self.motion.set_profile(prof)
+            if delay is not None:
+                self._motion_call(lambda: self.inst.stage.set_step_delay_us(delay))
+        self.hub.publish({"type": "settings", "what": "motion"})
+        return self.motion_settings()
+
+    def _apply_stored_step_delay(self) -> None:
+        delay = self.stage_profile.motion.step_delay_us
+        if delay is not None and hasattr(self.inst.stage, "set_step_delay_us"):
+            try:
+                self.inst.stage.set_step_delay_us(delay)
+            except Exception as exc:  # noqa: BLE001  (the board's own delay stays; say so)
+                log.warning("step delay %s µs from the stage profile not applied: %s", delay, exc)
+
+    # --- storage, network ---------------------------------------------------------------------------------
+    def storage_info(self) -> dict:
+        import shutil
+
+        du = shutil.disk_usage(self.library_root)
+        return {"data_dir": str(self.data_dir), "library": str(self.library_root), "config_dir": str(self.config_dir),
+                "free_bytes": du.free, "total_bytes": du.total, "captures": self.library.catalog.count()}
+
+    def server_info(self, client_host: str | None) -> dict:
+        """Whether a token is required; the token itself only to a client on this machine (the touchscreen)."""
+        local = client_host is not None and is_loopback(client_host)
+        return {"host": self.host, "token_required": self.token is not None, "client_is_local": local,
+                "token": self.token if (local and self.token is not None) else None}
+
+    # --- calibration reports ------------------------------------------------------------------------------
+    def _report_dir(self, name: str) -> Path:
+        import re
+
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,200}", name):
+            raise ServerError(404, f"name: no calibration report {name!r}", "name")
+        folder = self.store.reports_dir / name
+        if not (folder / "report.json").is_file():
+            raise ServerError(404, f"name: no calibration report {name!r}", "name")
+        return folder
+
+    def calibration_reports(self, kind: str | None = None, objective: str | None = None, limit: int = 50) -> dict:
+        import json
+
+        items = []
+        root = self.store.reports_dir
+        folders = sorted((d for d in root.iterdir() if (d / "report.json").is_file()), reverse=True,
+                         key=lambda d: d.stat().st_mtime) if root.is_dir() else []
+        for d in folders:
+            try:
+                rep = json.loads((d / "report.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if (kind and rep.get("kind") != kind) or (objective and rep.get("objective") != objective):
+                continue
+            items.append({"name": d.name, "kind": rep.get("kind"), "objective": rep.get("objective"),
+                          "when": rep.get("when"), "plots": rep.get("plots", [])})
+            if len(items) >= limit:
+                break
+        return {"items": items}
+
+    def calibration_report(self, name: str) -> dict:
+        import json
+
+        folder = self._report_dir(name)
+        rep = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+        return {"name": name, **rep}
+
+    def calibration_plot(self, name: str, plot: str) -> Path:
+        folder = self._report_dir(name)
+        rep = self.calibration_report(name)
+        if f"{plot}.png" not in rep.get("plots", []):
+            raise ServerError(404, f"plot: report {name!r} has no plot {plot!r} (has: "
+                                   f"{', '.join(p.removesuffix('.png') for p in rep.get('plots', [])) or 'none'})",
+                              "plot")
+        return folder / f"{plot}.png"
+
     # --- camera -----------------------------------------------------------------------------------------
     def camera_settings(self) -> dict:
         cam = self.inst.camera
@@ -537,7 +661,9 @@ class ServerRuntime:
         d = info.model_dump(mode="json")
         res = d.get("result")
         if isinstance(res, dict) and res.get("capture_id") and "capture_ids" not in res:
-            d["result"] = {**res, "capture_ids": [res["capture_id"]]}
+            d["result"] = res = {**res, "capture_ids": [res["capture_id"]]}
+        if isinstance(res, dict) and isinstance(res.get("report"), str) and info.kind.startswith("calibrate."):
+            d["result"] = {**res, "report_name": Path(res["report"]).parent.name}  # GET /calibration/reports/{name}
         return d
 
     def _on_job_event(self, ev: JobEvent) -> None:
