@@ -456,3 +456,41 @@ def _stage_scale_report(client):
     assert client.get(f"/api/v1/calibration/reports/{name}/nope.png").json()["field"] == "plot"
     assert client.get("/api/v1/calibration/reports/..%2Fcfg").status_code == 404
     assert client.get("/api/v1/calibration/reports/nothere").status_code == 404
+
+
+def test_a_recording_stopped_early_is_kept(client):
+    from retroscope.storage.video import probe_mp4
+
+    jid = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 60, "fps": 10,
+                                                                          "max_width": 320}}).json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{jid}").json()["progress"] < 1 / 60 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    r = client.post(f"/api/v1/jobs/{jid}/finish")
+    assert r.status_code == 200, r.text
+    j = wait_job(client, jid, 20)
+    assert j["state"] == "completed", j
+    assert 10 <= j["result"]["frames"] < 60
+    cap = client.get(f"/api/v1/captures/{j['result']['capture_id']}").json()
+    assert cap["params"]["frames"] == j["result"]["frames"]
+    # a job that cannot finish early says so
+    sid = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 30}}).json()["id"]
+    r = client.post(f"/api/v1/jobs/{sid}/finish")
+    assert r.status_code == 409 and "cancel" in r.json()["detail"]
+    client.delete(f"/api/v1/jobs/{sid}")
+
+
+def test_live_focus_score_is_higher_in_focus(client, rt):
+    truth = client.get("/api/v1/sim/truth").json()
+    client.post("/api/v1/stage/move", json={"z_um": truth["focus_z_um"] - truth["stage_um"]["z"], "relative": True})
+    wait_idle(client)
+    time.sleep(0.2)
+    inf = client.get("/api/v1/camera/focus").json()["score"]
+    client.post("/api/v1/stage/move", json={"z_um": 150, "relative": True})
+    wait_idle(client)
+    time.sleep(0.2)
+    off = client.get("/api/v1/camera/focus").json()["score"]
+    client.post("/api/v1/stage/move", json={"z_um": -150, "relative": True})
+    wait_idle(client)
+    assert inf > 1.5 * off, (inf, off)

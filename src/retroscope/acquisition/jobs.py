@@ -154,6 +154,8 @@ class Job:
     kind: ClassVar[str]
     Params: ClassVar[type[BaseModel]] = JobParams
     Result: ClassVar[type[BaseModel]]
+    # True: the job honours `runner.finish(id)` (end early and keep what it has, e.g. a recording)
+    finishable: ClassVar[bool] = False
 
     def run(self, ctx: "JobContext", params: Any) -> BaseModel:
         raise NotImplementedError
@@ -291,6 +293,11 @@ class JobContext:
     def holding(self) -> bool:
         return self._rec.holding
 
+    @property
+    def finish_requested(self) -> bool:
+        """`runner.finish()` asked this job to end early and keep its result (only `finishable` jobs look)."""
+        return self._rec.finish_event.is_set()
+
     def release_hardware(self) -> None:
         """Let go of the stage and the camera settings (this job's camera lock ends) until `acquire_hardware()`:
         queued jobs and manual moves may then run. The job keeps running (it may still read frames)."""
@@ -318,6 +325,7 @@ class _Record:
         self.cancel_event = threading.Event()
         self.settled = False  # finished and its final event delivered: what wait() waits for
         self.holding = False  # drives the hardware now (the runner's one holder)
+        self.finish_event = threading.Event()  # finish(): end early, keeping the result
 
     def info(self) -> JobInfo:
         return JobInfo(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
@@ -416,6 +424,19 @@ class JobRunner:
         if was is JobState.pending:
             self._finish_event(rec, rec.event("state"))
         return info
+
+    def finish(self, job_id: str) -> JobInfo:
+        """Ask a running `finishable` job to end early and keep its result (a recording stopped by the user).
+        `ValueError` if the job is not running or cannot finish early (cancel it instead)."""
+        with self._cond:
+            rec = self._get(job_id)
+            if not rec.cls.finishable:
+                raise ValueError(f"job {job_id} ({rec.cls.kind}) cannot finish early; cancel it instead")
+            if rec.state is not JobState.running:
+                raise ValueError(f"job {job_id} is {rec.state.value}, not running")
+            rec.finish_event.set()
+            self._cond.notify_all()
+            return rec.info()
 
     def cancel_all(self) -> None:
         """Cancel the running job (stopping the stage) and every queued one. For the emergency stop."""

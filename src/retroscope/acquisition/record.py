@@ -6,8 +6,8 @@
   exposure shows in the video. A change of camera mode (frame size) ends the recording early, as it is.
 - Frame k is taken at k / fps on the wall clock (the newest frame then: a slow camera repeats a frame, a fast
   one skips some), so the video plays in real time whatever the simulator's speed.
-- `duration_s` is the length; a cancel keeps nothing (a cancelled job's result is not trusted). Progress is
-  the fraction recorded.
+- `duration_s` is the longest length: `runner.finish(id)` (the UI's stop button) ends the video early and keeps
+  it; a cancel keeps nothing (a cancelled job's result is not trusted). Progress is the fraction recorded.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ class RecordJob(Job):
     kind = "record"
     Params = RecordParams
     Result = RecordResult
+    finishable = True
 
     def run(self, ctx: JobContext, params: RecordParams) -> RecordResult:
         from retroscope.storage import CaptureLibrary, ObjectiveInfo
@@ -81,8 +82,11 @@ class RecordJob(Job):
             last_index, repeated = None, 0
             for k in range(n):
                 left = t0 + k / params.fps - time.monotonic()
-                if left > 0:
-                    ctx.wait_wall(left)
+                while left > 0 and not ctx.finish_requested:  # in slices: a stop is noticed within 50 ms
+                    ctx.wait_wall(min(left, 0.05))
+                    left = t0 + k / params.fps - time.monotonic()
+                if ctx.finish_requested and k > 0:
+                    break
                 f = first if k == 0 else cam.latest_frame()
                 if f.image.shape[1] != first.image.shape[1]:
                     break  # the camera mode changed: the video ends here

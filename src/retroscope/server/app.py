@@ -262,6 +262,10 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
                         headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),
                                  "Cache-Control": "no-store"})
 
+    @api.get("/camera/focus")
+    def camera_focus():
+        return rt.live_focus()
+
     @api.get("/camera/settings")
     def camera_settings():
         return rt.camera_settings()
@@ -334,6 +338,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @api.get("/jobs/{job_id}")
     def jobs_get(job_id: str):
         return rt.job_json(rt.runner.info(job_id))
+
+    @api.post("/jobs/{job_id}/finish")
+    def jobs_finish(job_id: str, client: str = Depends(client_id)):
+        """End a finishable job early and keep its result (a recording); others: 409 (cancel them)."""
+        return rt.finish_job(client, job_id)
 
     @api.delete("/jobs/{job_id}")
     def jobs_delete(job_id: str, client: str = Depends(client_id)):

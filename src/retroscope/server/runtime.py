@@ -551,7 +551,21 @@ class ServerRuntime:
                               "plot")
         return folder / f"{plot}.png"
 
+    def finish_job(self, client: str, job_id: str) -> dict:
+        self.check_control(client)
+        try:
+            return self.job_json(self.runner.finish(job_id))
+        except ValueError as exc:
+            raise ServerError(409, str(exc), "id") from None
+
     # --- camera -----------------------------------------------------------------------------------------
+    def live_focus(self) -> dict:
+        """The focus score (`retroscope.imaging.focus.focus_score`, centre region) of the newest camera frame."""
+        from retroscope.imaging.focus import focus_score
+
+        f = self.inst.camera.latest_frame()
+        return {"score": float(focus_score(f.image)), "frame_index": f.index}
+
     def camera_settings(self) -> dict:
         cam = self.inst.camera
         s = cam.settings
