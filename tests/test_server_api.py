@@ -482,6 +482,8 @@ def test_a_recording_stopped_early_is_kept(client):
 
 
 def test_live_focus_score_is_higher_in_focus(client, rt):
+    client.post("/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False})  # textured at the centre
+    wait_idle(client)
     truth = client.get("/api/v1/sim/truth").json()
     client.post("/api/v1/stage/move", json={"z_um": truth["focus_z_um"] - truth["stage_um"]["z"], "relative": True})
     wait_idle(client)
