@@ -34,23 +34,29 @@ def server(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(server):
+def browser():
     from playwright.sync_api import sync_playwright
 
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, timeout=60_000,
-                                    args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                                          "--disable-component-update", "--disable-sync", "--no-first-run",
-                                          "--disable-quic"])
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, timeout=60_000,
+                              args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                                    "--disable-component-update", "--disable-sync", "--no-first-run",
+                                    "--disable-quic"])
         try:
-            ctx = browser.new_context(viewport={"width": 800, "height": 480})  # the Pi touchscreen
-            pg = ctx.new_page()
-            pg.set_default_timeout(TIMEOUT_MS)
-            pg.goto(server + "/")
-            yield pg
+            yield b
         finally:
-            browser.close()
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def page(server, browser):
+    ctx = browser.new_context(viewport={"width": 800, "height": 480})  # the Pi touchscreen
+    pg = ctx.new_page()
+    pg.set_default_timeout(TIMEOUT_MS)
+    pg.goto(server + "/")
+    yield pg
+    ctx.close()
 
 
 def _truth(server) -> dict:
@@ -65,6 +71,11 @@ def _wait_idle(server, timeout_s=15):
         time.sleep(0.05)
 
 
+def _tab(page, name: str) -> None:
+    page.click(f"#tab-btn-{name}")
+    page.wait_for_selector(f"#tab-{name}:not([hidden])", timeout=TIMEOUT_MS)
+
+
 def _frame_png(page) -> bytes:
     return page.locator("#live").screenshot()
 
@@ -75,7 +86,7 @@ def test_page_shows_live_frames(page):
     page.wait_for_function(f"window.retroscope.lastFrameIndex > {first}", timeout=TIMEOUT_MS)
     page.wait_for_function("document.getElementById('conn').textContent === 'online'", timeout=TIMEOUT_MS)
     assert page.locator("#mode").text_content() == "sim"
-    assert "µm" in page.locator("#scalebar-label").text_content()
+    page.wait_for_function("document.getElementById('scalebar-label').textContent.includes('µm')")  # camera read
     page.screenshot(path=str(ARTIFACTS / "ui-live.png"))
 
 
@@ -116,8 +127,10 @@ def test_snapshot_button_starts_a_job_that_lands_in_the_gallery(page):
     page.click("#job-snapshot")
     page.wait_for_selector(".job[data-state='completed']", timeout=60_000)
     assert page.locator(".job[data-state='completed'] progress").first.get_attribute("max") == "1"
+    _tab(page, "gallery")
     page.wait_for_selector("#gallery a.capture img", timeout=TIMEOUT_MS)
     page.screenshot(path=str(ARTIFACTS / "ui-snapshot.png"))
+    _tab(page, "control")
 
 
 def test_estop_stops_a_running_job(page, server):
@@ -173,6 +186,7 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
                            "['completed', 'failed', 'cancelled'].includes(j.state))", timeout=180_000)
     states = page.evaluate("Object.values(window.retroscope.jobs).filter(j => j.kind === 'scan').map(j => j.state)")
     assert "completed" in states, states
+    _tab(page, "gallery")
     thumb = page.locator("#gallery a.capture[data-type='scan']").first
     thumb.wait_for(timeout=TIMEOUT_MS)
     page.wait_for_function("[...document.querySelectorAll(\"#gallery a.capture[data-type='scan'] img\")]"
@@ -181,17 +195,18 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     page.screenshot(path=str(ARTIFACTS / "ui-gallery-scan.png"))
     thumb.click()
     page.wait_for_selector("#viewer:not([hidden])", timeout=TIMEOUT_MS)
-    page.wait_for_function("document.getElementById('viewer-img').naturalWidth > 0", timeout=TIMEOUT_MS)
+    page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0", timeout=TIMEOUT_MS)
     cap = page.evaluate("window.retroscope.viewer.cap")
     assert cap["type"] == "scan" and cap["um_per_px"] > 0
-    # measure on the stored image: preview pixels × (capture width / preview width) × its µm/px
+    # measure on the stored image: its own pixels (through the view's scale) × its µm/px
     page.click("#viewer-measure")
-    box = page.locator("#viewer-img").bounding_box()
-    page.mouse.click(box["x"] + box["width"] * 0.2, box["y"] + box["height"] * 0.5)
+    box = page.locator("#viewer-canvas").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.5)
     page.mouse.click(box["x"] + box["width"] * 0.7, box["y"] + box["height"] * 0.5)
     um = page.evaluate("window.retroscope.viewerMeasure.um")
-    expected = 0.5 * cap["width"] * cap["um_per_px"]
-    assert um == pytest.approx(expected, rel=0.03), (um, expected)
+    scale = page.evaluate("window.retroscope.tileViewer.scale")
+    expected = 0.4 * box["width"] / scale * cap["um_per_px"]
+    assert um == pytest.approx(expected, rel=0.01), (um, expected)
     page.screenshot(path=str(ARTIFACTS / "ui-gallery-viewer-measure.png"))
     before = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
     page.click("#viewer-goto")
@@ -204,6 +219,7 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
             break
         time.sleep(0.1)
     assert abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5, (before, st, cap)
+    _tab(page, "control")
 
 
 def test_measure_a_distance_on_the_live_view(page):
@@ -220,3 +236,271 @@ def test_measure_a_distance_on_the_live_view(page):
     page.screenshot(path=str(ARTIFACTS / "ui-measure.png"))
     page.click("#measure-btn")  # off again: taps move the stage
     assert page.evaluate("window.retroscope.liveMeasure.active") is False
+
+
+def _live_click(page, fx: float, fy: float) -> None:
+    box = page.locator("#live").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * fx, box["y"] + box["height"] * fy)
+
+
+def test_live_overlays_zoom_and_angle_and_area_measure(page):
+    cam = page.evaluate("window.retroscope.camera")
+    w, h, upp = cam["width"], cam["height"], cam["um_per_px"]
+    page.check("#grid")
+    page.check("#show-focus")
+    page.check("#show-hist")
+    page.wait_for_function("window.retroscope.focusScore > 0 && window.retroscope.histogram", timeout=TIMEOUT_MS)
+    hist = page.evaluate("window.retroscope.histogram[3]")
+    assert sum(hist) == 160 * 90  # every pixel of the downsampled frame counted once
+    page.click("#zoom-in")
+    page.click("#zoom-in")
+    assert page.evaluate("window.retroscope.zoom") == 2
+    page.select_option("#measure-mode", "angle")
+    page.click("#measure-btn")
+    # zoomed 2×, the image's box is twice the view: its visible part is the middle half (fractions 0.25–0.75).
+    # A right angle on the screen is one in image pixels (square pixels, one scale)
+    for fx, fy in ((0.4, 0.35), (0.4, 0.6), (0.6, 0.6)):
+        _live_click(page, fx, fy)
+    deg = page.evaluate("window.retroscope.liveMeasure.deg")
+    assert deg == pytest.approx(90.0, abs=0.5), deg
+    page.wait_for_timeout(400)
+    page.screenshot(path=str(ARTIFACTS / "ui-live-angle-zoom2.png"))
+    page.select_option("#measure-mode", "area")
+    for fx, fy in ((0.35, 0.35), (0.65, 0.35), (0.65, 0.65), (0.35, 0.65)):
+        _live_click(page, fx, fy)
+    um2 = page.evaluate("window.retroscope.liveMeasure.um2")
+    # a rectangle over 0.3 of the image's width and height: in image pixels × µm/px, whatever the zoom
+    expected = (0.3 * w * upp) * (0.3 * h * upp)
+    assert um2 == pytest.approx(expected, rel=0.02), (um2, expected)
+    assert "µm²" in page.locator("#measure-result").text_content() or "mm²" in page.locator("#measure-result").text_content()
+    page.wait_for_timeout(400)
+    page.screenshot(path=str(ARTIFACTS / "ui-live-area-overlays.png"))
+    page.click("#measure-btn")
+    page.select_option("#measure-mode", "distance")
+    page.click("#zoom-out")
+    page.click("#zoom-out")
+    page.uncheck("#show-hist")
+
+
+def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
+    _tab(page, "gallery")
+    page.select_option("#gallery-type", "scan")
+    page.wait_for_function("[...document.querySelectorAll('#gallery a.capture')].length > 0 && "
+                           "[...document.querySelectorAll('#gallery a.capture')].every(a => a.dataset.type === 'scan')")
+    page.locator("#gallery a.capture").first.click()
+    page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0", timeout=TIMEOUT_MS)
+    info = page.evaluate("window.retroscope.tileViewer.info")
+    assert len(info["levels"]) >= 2  # a pyramid
+    top = len(info["levels"]) - 1
+    fit = page.evaluate("window.retroscope.tileViewer.scale")
+    box = page.locator("#viewer-canvas").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(cx, cy)
+    for _ in range(6):
+        page.mouse.wheel(0, -300)
+        page.wait_for_timeout(50)
+    page.wait_for_function(f"window.retroscope.tileViewer.scale > {fit * 3}")
+    level = page.evaluate("window.retroscope.tileViewer.level")
+    assert level < top
+    page.wait_for_function(f"[...window.retroscope.tileViewer.tiles.keys()].some(k => k.startsWith('{level}/') && "
+                           f"window.retroscope.tileViewer.tiles.get(k).naturalWidth > 0)", timeout=TIMEOUT_MS)
+    # the image point under the cursor stays under it while zooming
+    ix, iy = page.evaluate(f"window.retroscope.tileViewer.toImage({box['width'] / 2}, {box['height'] / 2})")
+    assert ix == pytest.approx(info["width"] / 2, abs=3) and iy == pytest.approx(info["height"] / 2, abs=3)
+    page.screenshot(path=str(ARTIFACTS / "ui-mosaic-zoomed.png"))
+    ox0 = page.evaluate("window.retroscope.tileViewer.ox")
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx - 120, cy, steps=6)
+    page.mouse.up()
+    assert page.evaluate("window.retroscope.tileViewer.ox") == pytest.approx(ox0 - 120, abs=2)
+    cap = page.evaluate("window.retroscope.viewer.cap")
+    scale = page.evaluate("window.retroscope.tileViewer.scale")
+    page.select_option("#viewer-measure-mode", "area")
+    page.click("#viewer-measure")
+    for dx, dy in ((-100, -60), (100, -60), (100, 60), (-100, 60)):
+        page.mouse.click(cx + dx, cy + dy)
+    um2 = page.evaluate("window.retroscope.viewerMeasure.um2")
+    expected = (200 / scale * cap["um_per_px"]) * (120 / scale * cap["um_per_px"])
+    assert um2 == pytest.approx(expected, rel=0.02), (um2, expected)
+    page.wait_for_timeout(200)
+    page.screenshot(path=str(ARTIFACTS / "ui-mosaic-measure-area.png"))
+    page.click("#viewer-close")
+    page.select_option("#gallery-type", "")
+
+
+def test_slide_metadata_edit_and_filter(page, server):
+    _tab(page, "gallery")
+    page.fill("#gallery-text", "")
+    page.wait_for_selector("#gallery a.capture[data-type='snapshot']", timeout=TIMEOUT_MS)
+    page.locator("#gallery a.capture[data-type='snapshot']").first.click()
+    page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.viewer.cap.type === 'snapshot'")
+    cid = page.evaluate("window.retroscope.viewer.cap.id")
+    form = page.locator("#viewer-meta")
+    form.locator("[name=tags]").fill("teaching, kidney")
+    form.locator("[name=slide_id]").fill("T-2026-031 B2")
+    form.locator("[name=specimen]").fill("kidney cortex")
+    form.locator("[name=stain]").fill("PAS")
+    form.locator("[name=notes]").fill("glomeruli: basement membrane")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("document.querySelector('#viewer-meta .msg').textContent === 'saved'")
+    cap = httpx.get(f"{server}/api/v1/captures/{cid}", timeout=10).json()
+    assert cap["tags"] == ["teaching", "kidney"]
+    assert cap["slide"]["slide_id"] == "T-2026-031 B2" and cap["slide"]["specimen"] == "kidney cortex"
+    assert cap["slide"]["stain"] == "PAS" and cap["slide"]["notes"] == "glomeruli: basement membrane"
+    page.screenshot(path=str(ARTIFACTS / "ui-viewer-metadata.png"))
+    page.click("#viewer-close")
+    page.fill("#gallery-text", "kidney cortex")
+    page.wait_for_function("document.getElementById('gallery-count').textContent.startsWith('1 of 1')")
+    assert page.locator("#gallery a.capture").first.get_attribute("data-id") == cid
+    page.fill("#gallery-text", "")
+    page.fill("#gallery-tag", "teaching")
+    page.wait_for_function("document.getElementById('gallery-count').textContent.startsWith('1 of 1')")
+    page.screenshot(path=str(ARTIFACTS / "ui-gallery-filtered.png"))
+    page.fill("#gallery-tag", "")
+
+
+def test_record_a_video_while_jogging_and_play_it(page, server):
+    _tab(page, "control")
+    page.select_option("#record-duration", "30")
+    page.click("#record-btn")
+    page.wait_for_function("window.retroscope.recordJob && (window.retroscope.jobs[window.retroscope.recordJob] || {})"
+                           ".progress > 0", timeout=TIMEOUT_MS)
+    job = page.evaluate("window.retroscope.recordJob")
+    x0 = _truth(server)["x"]
+    page.locator("#jog-left").hover()
+    page.mouse.down()
+    page.wait_for_timeout(800)  # the stage is free while recording: the jog moves it
+    page.mouse.up()
+    _wait_idle(server)
+    assert _truth(server)["x"] < x0 - 50
+    page.wait_for_timeout(500)
+    page.click("#record-btn")  # stop: the video is kept
+    page.wait_for_function(f"(window.retroscope.jobs['{job}'] || {{}}).state === 'completed'", timeout=TIMEOUT_MS)
+    res = httpx.get(f"{server}/api/v1/jobs/{job}", timeout=10).json()["result"]
+    assert 5 <= res["frames"] < 300
+    _tab(page, "gallery")
+    page.wait_for_selector("#gallery a.capture[data-type='video']", timeout=TIMEOUT_MS)
+    page.locator("#gallery a.capture[data-type='video']").first.click()
+    page.wait_for_function("document.getElementById('viewer-video').readyState >= 2 && "
+                           "document.getElementById('viewer-video').videoWidth > 0", timeout=TIMEOUT_MS)
+    dur = page.evaluate("document.getElementById('viewer-video').duration")
+    assert dur == pytest.approx(res["frames"] / res["fps"], abs=0.25)
+    page.screenshot(path=str(ARTIFACTS / "ui-video-in-gallery.png"))
+    page.click("#viewer-close")
+    _tab(page, "control")
+
+
+def test_settings_motion_saved_and_bad_values_marked(page, server):
+    _tab(page, "settings")
+    form = page.locator("#set-motion")
+    page.wait_for_function("document.querySelector('#set-motion [name=x_lo]').value !== ''")
+    page.wait_for_function("document.querySelector('#set-storage .info').textContent.includes('free')")
+    assert "no token" in page.locator("#set-network .info").text_content()
+    form.locator("[name=compensation]").select_option("sign")
+    form.locator("[name=x_lo]").fill("-8000")
+    form.locator("[name=step_delay_us]").fill("1200")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("document.querySelector('#set-motion .msg').textContent === 'saved'")
+    st = httpx.get(f"{server}/api/v1/motion/settings", timeout=10).json()
+    assert st["compensation"] == "sign" and st["limits"]["x_um"][0] == -8000 and st["step_delay_us"] == 1200
+    form.locator("[name=x_lo]").fill("13000")  # above the high limit (12000): refused, the field marked
+    form.locator("button[type=submit]").click()
+    page.wait_for_selector("#set-motion [name=x_lo].bad-field")
+    assert "limits.x_um" in form.locator(".msg").text_content()
+    page.screenshot(path=str(ARTIFACTS / "ui-settings-motion-error.png"))
+    form.locator("[name=x_lo]").fill("-12000")
+    form.locator("[name=compensation]").select_option("slack_state")
+    form.locator("[name=step_delay_us]").fill("1000")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("document.querySelector('#set-motion .msg').textContent === 'saved'")
+    page.locator("#set-storage").scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "ui-settings-storage.png"))
+    _tab(page, "control")
+
+
+def _run_wizard(page, wid: str, fill: dict | None = None, timeout_ms: int = 120_000) -> str:
+    page.click(f"#wizard-{wid}")
+    page.wait_for_selector("#wizard[data-step='prepare']")
+    for name, value in (fill or {}).items():
+        page.locator(f"#wizard-form [name={name}]").fill(str(value))
+    page.click("#wizard-start")
+    page.wait_for_selector("#wizard[data-step='result']", timeout=timeout_ms)
+    return page.locator("#wizard-result").inner_text()
+
+
+def test_calibration_wizards_show_numbers_and_plots(page, server):
+    _wait_idle(server)
+    httpx.post(server + "/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False},
+               headers=_client_headers(page), timeout=10)
+    _wait_idle(server)
+    cam = page.evaluate("window.retroscope.camera")
+    _tab(page, "calibrate")
+    page.wait_for_selector("#wizard-pixel_scale")
+    page.screenshot(path=str(ARTIFACTS / "ui-calibrate-list.png"))
+    # pixel scale by hand: two taps on the live image and the distance between them (here: the true one)
+    page.click("#wizard-pixel_scale")
+    page.wait_for_selector("#wizard[data-step='prepare']")
+    page.check("#wizard-form [name=manual]")
+    _live_click(page, 0.2, 0.5)
+    _live_click(page, 0.8, 0.5)
+    pts = page.evaluate("window.retroscope.liveMeasure.points")
+    px = abs(pts[1][0] - pts[0][0])
+    page.fill("#wizard-form [name=distance_um]", f"{px * cam['um_per_px']:.3f}")
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-pixel-scale-prepare.png"))
+    page.click("#wizard-start")
+    page.wait_for_selector("#wizard[data-step='result']", timeout=60_000)
+    text = page.locator("#wizard-result").inner_text()
+    assert f"{cam['um_per_px']:.3f}"[:-1] in text, text
+    page.click("#wizard-done")
+    # camera ↔ stage: the job moves and measures; the wizard shows the matrix and the report's plots
+    text = _run_wizard(page, "camera_stage", {"moves": 3})
+    assert "rotation" in text and "A = [" in text, text
+    page.wait_for_function("[...document.querySelectorAll('#wizard-plots img')].some(i => i.naturalWidth > 0)",
+                           timeout=TIMEOUT_MS)
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-camera-stage-result.png"))
+    page.locator("#wizard-plots img").first.click()
+    page.wait_for_selector("#plot-view:not([hidden])")
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-plot.png"))
+    page.click("#plot-close")
+    page.click("#wizard-done")
+    # stage scale: progress while it runs, then µm/step ± sd per axis
+    page.click("#wizard-stage_scale")
+    page.locator("#wizard-form [name=n]").fill("3")
+    page.click("#wizard-start")
+    page.wait_for_selector("#wizard[data-step='run']", timeout=TIMEOUT_MS)
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-stage-scale-running.png"))
+    page.wait_for_selector("#wizard[data-step='result']", timeout=120_000)
+    text = page.locator("#wizard-result").inner_text()
+    assert "x:" in text and "µm/step" in text and "(n 3)" in text, text
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-stage-scale-result.png"))
+    page.click("#wizard-done")
+    page.wait_for_function("document.querySelector('#wizard-stage_scale b').textContent.startsWith('✓')")
+    assert page.locator("#wizard-camera_stage b").text_content().startswith("✓")
+    _tab(page, "control")
+
+
+def test_desktop_layout_screenshots(server, browser):
+    """The same page at a desktop size: live view, mosaic viewer, settings."""
+    ctx = browser.new_context(viewport={"width": 1366, "height": 800})
+    try:
+        pg = ctx.new_page()
+        pg.set_default_timeout(TIMEOUT_MS)
+        pg.goto(server + "/")
+        pg.wait_for_function("window.retroscope.frames >= 3")
+        pg.check("#show-hist")
+        pg.check("#show-focus")
+        pg.wait_for_timeout(800)
+        pg.screenshot(path=str(ARTIFACTS / "ui-desktop-live.png"))
+        _tab(pg, "gallery")
+        pg.wait_for_selector("#gallery a.capture[data-type='scan']")
+        pg.locator("#gallery a.capture[data-type='scan']").first.click()
+        pg.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0")
+        pg.wait_for_timeout(300)
+        pg.screenshot(path=str(ARTIFACTS / "ui-desktop-mosaic.png"))
+        pg.click("#viewer-close")
+        _tab(pg, "settings")
+        pg.wait_for_timeout(500)
+        pg.screenshot(path=str(ARTIFACTS / "ui-desktop-settings.png"))
+    finally:
+        ctx.close()

@@ -5,7 +5,8 @@ const clientId = localStorage.getItem("retroscope_client") ||
   (() => { const id = "ui-" + Math.random().toString(36).slice(2, 10); localStorage.setItem("retroscope_client", id); return id; })();
 const $ = (id) => document.getElementById(id);
 const state = { camera: null, objectives: null, status: null, frames: 0, lastFrameIndex: -1, ws: null,
-                jog: [0, 0, 0], jogTimer: null, jobs: {} };
+                jog: [0, 0, 0], jogTimer: null, jobs: {}, zoom: 1, tab: "control", tabListeners: {},
+                jobListeners: [], focusMax: 0 };
 window.retroscope = state;  // for tests and the curious
 
 function log(msg) {
@@ -25,10 +26,34 @@ async function api(method, path, body) {
   if (!r.ok) {
     const msg = (data && data.detail) || r.statusText;
     log(`${method} ${path}: ${r.status} ${msg}`);
-    throw new Error(msg);
+    if (r.status === 401) askToken();
+    const err = new Error(msg); err.status = r.status; err.field = data && data.field;
+    throw err;
   }
   return data;
 }
+
+// bound beyond loopback the server wants a token: kept as a cookie, so streams and the socket carry it too
+function setToken(tok) {
+  document.cookie = `retroscope_token=${encodeURIComponent(tok)}; path=/; SameSite=Strict`;
+}
+function askToken() {
+  if (state.askedToken) return;
+  state.askedToken = true;
+  switchTab("settings");
+  $("set-network").querySelector(".msg").textContent = "This server wants a token (printed where it was started).";
+  $("set-network").elements.token.focus();
+}
+
+// --- side panel tabs -------------------------------------------------------------------------------------
+function switchTab(name) {
+  document.querySelectorAll("#tabs button").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
+  document.querySelectorAll("#side .tab").forEach((t) => { t.hidden = t.id !== "tab-" + name; });
+  state.tab = name;
+  (state.tabListeners[name] || []).forEach((fn) => fn());
+}
+function onTab(name, fn) { (state.tabListeners[name] = state.tabListeners[name] || []).push(fn); }
+document.querySelectorAll("#tabs button").forEach((b) => b.addEventListener("click", () => switchTab(b.dataset.tab)));
 
 // --- live view: the MJPEG stream read with fetch, so each part's headers (timestamp, index) are seen ---------
 async function liveLoop() {
@@ -83,17 +108,77 @@ function drawOverlay() {
     for (let i = 1; i < 3; i++) { g.beginPath(); g.moveTo(cv.width * i / 3, 0); g.lineTo(cv.width * i / 3, cv.height);
       g.moveTo(0, cv.height * i / 3); g.lineTo(cv.width, cv.height * i / 3); g.stroke(); }
   }
-  liveMeasure.draw(g, cv.width / img.naturalWidth);
+  const k = cv.width / img.naturalWidth;
+  liveMeasure.draw(g, (x, y) => [x * k, y * k]);
   // scale bar: image pixels × calibrated µm/px, shown at the displayed scale (never screen pixels as µm)
   const upp = state.camera && state.camera.um_per_px;
   if (upp) {
-    const umPerScreenPx = upp * img.naturalWidth / img.clientWidth;
+    const umPerScreenPx = upp * img.naturalWidth / (img.clientWidth * state.zoom);
     const target = umPerScreenPx * cv.width / 5;
     const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].reduce((a, b) => (b <= target ? b : a), 1);
     $("scalebar-bar").style.width = (nice / umPerScreenPx) + "px";
     $("scalebar-label").textContent = nice + " µm";
   }
 }
+
+// --- live view zoom: the centre of the image enlarged (taps and measures map through the transform) --------
+const ZOOMS = [1, 1.5, 2, 3, 4, 6, 8];
+function setZoom(z) {
+  state.zoom = z;
+  $("live-zoom").style.transform = z === 1 ? "" : `scale(${z})`;
+  $("zoom-level").textContent = (Number.isInteger(z) ? z : z.toFixed(1)) + "×";
+  drawOverlay();
+}
+function stepZoom(dir) {
+  const i = ZOOMS.indexOf(state.zoom) + dir;
+  setZoom(ZOOMS[Math.min(Math.max(i, 0), ZOOMS.length - 1)]);
+}
+$("zoom-in").addEventListener("click", () => stepZoom(1));
+$("zoom-out").addEventListener("click", () => stepZoom(-1));
+
+// --- histogram of the displayed frame (R, G, B and luma), drawn over the live view -------------------------
+const histSrc = document.createElement("canvas"); histSrc.width = 160; histSrc.height = 90;
+function drawHistogram() {
+  const img = $("live"), cv = $("histogram");
+  if (cv.hidden || !img.naturalWidth) return;
+  const sg = histSrc.getContext("2d", { willReadFrequently: true });
+  sg.drawImage(img, 0, 0, histSrc.width, histSrc.height);
+  const px = sg.getImageData(0, 0, histSrc.width, histSrc.height).data, B = 64;
+  const h = [new Array(B).fill(0), new Array(B).fill(0), new Array(B).fill(0), new Array(B).fill(0)];
+  for (let i = 0; i < px.length; i += 4) {
+    h[0][px[i] >> 2]++; h[1][px[i + 1] >> 2]++; h[2][px[i + 2] >> 2]++;
+    h[3][(0.299 * px[i] + 0.587 * px[i + 1] + 0.114 * px[i + 2]) >> 2]++;
+  }
+  const g = cv.getContext("2d"), W = cv.width, H = cv.height;
+  const top = Math.max(...h.map((c) => Math.max(...c)), 1);
+  g.clearRect(0, 0, W, H); g.fillStyle = "rgba(0,0,0,.55)"; g.fillRect(0, 0, W, H);
+  g.fillStyle = "rgba(220,220,220,.45)";
+  h[3].forEach((v, i) => { const y = H * v / top; g.fillRect(i * W / B, H - y, W / B, y); });
+  ["#f44", "#4f4", "#48f"].forEach((col, c) => {
+    g.strokeStyle = col; g.lineWidth = 1; g.beginPath();
+    h[c].forEach((v, i) => { const x = (i + 0.5) * W / B, y = H - H * v / top; i ? g.lineTo(x, y) : g.moveTo(x, y); });
+    g.stroke();
+  });
+  const clipped = h[3][B - 1] / (histSrc.width * histSrc.height);
+  state.histogram = h; state.clipped = clipped;
+  if (clipped > 0.01) { g.fillStyle = "#f80"; g.font = "bold 11px sans-serif"; g.fillText(`${(clipped * 100).toFixed(0)}% clipped`, 4, 12); }
+}
+$("show-hist").addEventListener("change", (e) => { $("histogram").hidden = !e.target.checked; drawHistogram(); });
+setInterval(drawHistogram, 500);
+
+// --- focus score of the newest frame (the server's focus measure), with the best seen as the bar's end -----
+async function pollFocus() {
+  if ($("focus-meter").hidden) return;
+  try {
+    const f = await api("GET", "/camera/focus");
+    state.focusScore = f.score; state.focusMax = Math.max(state.focusMax, f.score);
+    $("focus-score").textContent = f.score.toPrecision(3);
+    $("focus-bar").firstElementChild.style.width = (100 * f.score / (state.focusMax || 1)).toFixed(0) + "%";
+  } catch (e) {}
+}
+$("show-focus").addEventListener("change", (e) => { $("focus-meter").hidden = !e.target.checked; state.focusMax = 0; pollFocus(); });
+$("focus-meter").addEventListener("click", () => { state.focusMax = 0; });
+setInterval(pollFocus, 500);
 
 // tap / click: bring that point to the centre
 $("live").addEventListener("click", async (ev) => {
@@ -116,7 +201,7 @@ function connectEvents() {
     if (ev.type === "hello") showStatus(ev.status);
     else if (ev.type === "position") showStage(ev.stage);
     else if (ev.type === "job") showJob(ev);
-    else if (ev.type === "capture_added") loadGallery();
+    else if (ev.type === "capture_added" || ev.type === "capture_updated") loadGallery();
     else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing"));
     else if (ev.type === "log") log(ev.message);
     else if (ev.type === "error") log("error: " + ev.detail);
@@ -147,6 +232,8 @@ function showJob(ev) {
   if (["completed", "failed", "cancelled"].includes(ev.state)) el.querySelector(".cancel").disabled = true;
   state.jobs[ev.id] = ev;
   if (ev.kind === "autofocus") showFocus(ev);
+  if (ev.kind === "record") showRecording(ev);
+  state.jobListeners.forEach((fn) => { try { fn(ev); } catch (e) { console.error(e); } });
 }
 
 // --- autofocus: the focus curve while it runs (each progress event carries the samples so far) -------------
@@ -188,34 +275,12 @@ function showFocus(ev) {
   (state.afHistory = state.afHistory || []).push({ id: ev.id, state: ev.state, progress: ev.progress, n: pts.length });
 }
 
-// --- measure: distance between two taps, in image pixels × calibrated µm/px (never screen pixels) -----------
-class Measure {
-  constructor(result, umPerPx) { this.result = result; this.umPerPx = umPerPx; this.active = false; this.points = []; this.um = null; }
-  toggle(on) { this.active = on === undefined ? !this.active : on; this.points = []; this.um = null;
-               this.result.textContent = this.active ? "tap two points" : ""; }
-  add(x, y) {
-    if (this.points.length >= 2) this.points = [];
-    this.points.push([x, y]);
-    if (this.points.length === 2) {
-      const [[x0, y0], [x1, y1]] = this.points, upp = this.umPerPx();
-      const px = Math.hypot(x1 - x0, y1 - y0);
-      this.um = upp ? px * upp : null;
-      this.result.textContent = upp ? `${this.um.toFixed(1)} µm (${px.toFixed(0)} px)` : `${px.toFixed(0)} px (no µm/px calibration)`;
-    } else { this.um = null; this.result.textContent = "tap the second point"; }
-    this.redraw && this.redraw();
-  }
-  draw(g, scale) {
-    if (!this.active || !this.points.length) return;
-    g.strokeStyle = "#ff0"; g.fillStyle = "#ff0"; g.lineWidth = 2;
-    const pts = this.points.map(([x, y]) => [x * scale, y * scale]);
-    g.beginPath(); pts.forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y))); g.stroke();
-    for (const [x, y] of pts) { g.beginPath(); g.arc(x, y, 4, 0, 7); g.fill(); }
-    if (this.um !== null) { g.font = "bold 14px sans-serif"; g.fillText(this.result.textContent, pts[1][0] + 8, pts[1][1] - 8); }
-  }
-}
+// --- measure on the live view: distance, angle, area (measure.js) ----------------------------------------
 const liveMeasure = new Measure($("measure-result"), () => state.camera && state.camera.um_per_px);
 state.liveMeasure = liveMeasure;
+liveMeasure.redraw = drawOverlay;
 $("measure-btn").addEventListener("click", () => { liveMeasure.toggle(); $("measure-btn").classList.toggle("active", liveMeasure.active); });
+$("measure-mode").addEventListener("change", (e) => liveMeasure.setMode(e.target.value));
 
 
 // --- jog: held buttons and arrow keys; renewed every 200 ms (the server's dead-man expires after 0.5 s) ------
@@ -246,6 +311,9 @@ document.querySelectorAll(".jog").forEach((b) => {
 const KEYS = { ArrowUp: [0, -1, 0], ArrowDown: [0, 1, 0], ArrowLeft: [-1, 0, 0], ArrowRight: [1, 0, 0], PageUp: [0, 0, 1], PageDown: [0, 0, -1] };
 document.addEventListener("keydown", (e) => {
   if (e.key === "Escape") { estop(); return; }
+  if (["INPUT", "TEXTAREA", "SELECT"].includes(document.activeElement && document.activeElement.tagName)) return;
+  if (e.key === "+" || e.key === "=") { stepZoom(1); return; }
+  if (e.key === "-") { stepZoom(-1); return; }
   if (KEYS[e.key] && !e.repeat) { e.preventDefault(); startJog(KEYS[e.key]); }
 });
 document.addEventListener("keyup", (e) => { if (KEYS[e.key]) stopJog(); });
@@ -273,6 +341,21 @@ document.querySelectorAll(".jobs button").forEach((b) => b.addEventListener("cli
         showJob({ id: r.id, kind: b.dataset.kind, state: r.state, progress: 0, message: "" }); } catch (e) {}
 }));
 
+// --- record: a video of the live view; the button stops it early (the video is kept) ------------------------
+function showRecording(ev) {
+  const running = !["completed", "failed", "cancelled"].includes(ev.state);
+  state.recordJob = running ? ev.id : null;
+  $("record-btn").textContent = running ? `■ Stop (${Math.round(100 * (ev.progress || 0))} %)` : "● Record";
+  $("record-btn").classList.toggle("recording", running);
+}
+$("record-btn").addEventListener("click", async () => {
+  if (state.recordJob) { try { await api("POST", `/jobs/${state.recordJob}/finish`); } catch (e) {} return; }
+  try {
+    const r = await api("POST", "/jobs", { kind: "record", params: { duration_s: parseFloat($("record-duration").value), fps: 10 } });
+    showJob({ id: r.id, kind: "record", state: r.state, progress: 0, message: "" });
+  } catch (e) {}
+});
+
 async function estop() {
   stopJog();
   try { const r = await api("POST", "/stage/stop"); log(`stopped in ${r.elapsed_ms} ms`); } catch (e) {}
@@ -290,64 +373,6 @@ $("objective").addEventListener("change", async (e) => {
   try { await api("POST", "/objectives/active", { name: e.target.value }); await loadCamera(); } catch (err) { loadObjectives(); }
 });
 async function loadCamera() { state.camera = await api("GET", "/camera/settings"); }
-async function loadGallery() {
-  const r = await api("GET", "/captures?page_size=12");
-  const g = $("gallery"); g.innerHTML = "";
-  for (const c of r.items) {
-    const a = document.createElement("a"); a.href = `${API}/captures/${c.id}/file`; a.title = `${c.type} ${c.name || ""}`;
-    a.className = "capture"; a.dataset.id = c.id; a.dataset.type = c.type;
-    const im = document.createElement("img"); im.loading = "lazy"; im.src = `${API}/captures/${c.id}/preview.jpg?size=160`;
-    const lab = document.createElement("span"); lab.textContent = c.type;
-    a.append(im, lab); g.append(a);
-    a.addEventListener("click", (e) => { e.preventDefault(); openViewer(c.id); });
-  }
-}
-
-// --- the capture viewer: a stored image, its numbers, go to its position, measure on it ---------------------
-const viewer = { cap: null };
-const viewerMeasure = new Measure($("viewer-measure-result"), () => viewer.cap && viewer.cap.um_per_px &&
-  viewer.cap.um_per_px * viewer.cap.width / ($("viewer-img").naturalWidth || viewer.cap.width));
-state.viewerMeasure = viewerMeasure; state.viewer = viewer;
-async function openViewer(id) {
-  const c = await api("GET", "/captures/" + id);
-  viewer.cap = c; viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active");
-  const img = $("viewer-img");
-  img.onload = drawViewer;
-  img.src = `${API}/captures/${id}/preview.jpg?size=1024`;
-  const f = (v, d = 1) => (v === null || v === undefined ? "—" : v.toFixed(d));
-  $("viewer-info").innerHTML = "";
-  for (const line of [`${c.type} · ${c.name}`, `${c.width} × ${c.height} px${c.planes > 1 ? ` × ${c.planes} planes` : ""}`,
-                      `${c.objective || "?"} · ${f(c.um_per_px, 3)} µm/px`, `x ${f(c.x_um)}  y ${f(c.y_um)}  z ${f(c.z_um, 2)} µm`,
-                      new Date(c.created).toLocaleString()]) {
-    const d = document.createElement("div"); d.textContent = line; $("viewer-info").append(d);
-  }
-  $("viewer-goto").disabled = c.x_um === null || c.y_um === null;
-  $("viewer-download").href = `${API}/captures/${id}/file`;
-  $("viewer").hidden = false;
-}
-function drawViewer() {
-  const img = $("viewer-img"), cv = $("viewer-overlay");
-  if (!img.naturalWidth) return;
-  cv.width = img.clientWidth; cv.height = img.clientHeight;
-  cv.style.left = img.offsetLeft + "px"; cv.style.top = img.offsetTop + "px";
-  const g = cv.getContext("2d"); g.clearRect(0, 0, cv.width, cv.height);
-  viewerMeasure.draw(g, cv.width / img.naturalWidth);
-}
-viewerMeasure.redraw = drawViewer;
-$("viewer-img").addEventListener("click", (ev) => {
-  if (!viewerMeasure.active) return;
-  const img = ev.currentTarget, rect = img.getBoundingClientRect();
-  viewerMeasure.add((ev.clientX - rect.left) * img.naturalWidth / rect.width, (ev.clientY - rect.top) * img.naturalHeight / rect.height);
-});
-$("viewer-measure").addEventListener("click", () => { viewerMeasure.toggle(); $("viewer-measure").classList.toggle("active", viewerMeasure.active); drawViewer(); });
-$("viewer-close").addEventListener("click", () => { $("viewer").hidden = true; });
-$("viewer-goto").addEventListener("click", async () => {
-  const c = viewer.cap; if (!c) return;
-  const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
-  if (c.z_um !== null && c.z_um !== undefined) body.z_um = c.z_um;
-  try { await api("POST", "/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); $("viewer").hidden = true; } catch (e) {}
-});
-
 setInterval(drawOverlay, 250);
 // events may be lost (a socket that reconnects, a loaded Pi): jobs the page shows as unfinished are re-read
 setInterval(async () => {

@@ -1,0 +1,125 @@
+// Gallery: thumbnails filtered by text (name, slide, specimen, stain, notes), type and tag; the capture viewer
+// (a zoomable tile view, or the video player) with its numbers, go to position, measure, download, delete,
+// and the slide metadata and tags (PATCH /captures/{id}).
+"use strict";
+
+const gallery = { page: 1, pageSize: 24, total: 0 };
+
+function galleryQuery() {
+  const q = new URLSearchParams({ page_size: String(gallery.pageSize * gallery.page) });
+  const text = $("gallery-text").value.trim(), type = $("gallery-type").value, tag = $("gallery-tag").value.trim();
+  if (text) q.set("text", text);
+  if (type) q.set("type", type);
+  if (tag) q.set("tag", tag);
+  return q.toString();
+}
+
+async function loadGallery() {
+  const r = await api("GET", "/captures?" + galleryQuery());
+  gallery.total = r.total;
+  const g = $("gallery"); g.innerHTML = "";
+  for (const c of r.items) {
+    const a = document.createElement("a"); a.href = `${API}/captures/${c.id}/file`;
+    a.title = [c.type, c.name, c.slide && c.slide.slide_id, c.slide && c.slide.specimen].filter(Boolean).join(" · ");
+    a.className = "capture"; a.dataset.id = c.id; a.dataset.type = c.type;
+    const im = document.createElement("img"); im.loading = "lazy"; im.src = `${API}/captures/${c.id}/preview.jpg?size=160`;
+    const lab = document.createElement("span");
+    lab.textContent = (c.type === "video" ? "▶ " : "") + (c.slide && c.slide.slide_id ? c.slide.slide_id : c.type);
+    a.append(im, lab); g.append(a);
+    a.addEventListener("click", (e) => { e.preventDefault(); openViewer(c.id); });
+  }
+  $("gallery-count").textContent = `${r.items.length} of ${r.total}`;
+  $("gallery-more").hidden = r.items.length >= r.total;
+}
+let galleryTimer = null;
+["gallery-text", "gallery-tag"].forEach((id) => $(id).addEventListener("input", () => {
+  clearTimeout(galleryTimer); gallery.page = 1; galleryTimer = setTimeout(() => loadGallery().catch(() => {}), 300);
+}));
+$("gallery-type").addEventListener("change", () => { gallery.page = 1; loadGallery().catch(() => {}); });
+$("gallery-more").addEventListener("click", () => { gallery.page++; loadGallery().catch(() => {}); });
+onTab("gallery", () => loadGallery().catch(() => {}));
+
+// --- the capture viewer ---------------------------------------------------------------------------------
+const viewer = { cap: null };
+const tileViewer = new TileViewer($("viewer-canvas"));
+// the tile view works in the capture's own (level-0) pixels: µm = image px × the capture's µm/px
+const viewerMeasure = new Measure($("viewer-measure-result"), () => viewer.cap && viewer.cap.um_per_px);
+state.viewerMeasure = viewerMeasure; state.viewer = viewer; state.tileViewer = tileViewer;
+viewerMeasure.redraw = () => tileViewer.requestDraw();
+tileViewer.onDraw = (g) => {
+  viewerMeasure.draw(g, (x, y) => tileViewer.toScreen(x, y));
+  const L = tileViewer.info.levels[tileViewer.level];
+  $("viewer-level").textContent = `${(tileViewer.scale * 100).toPrecision(3)} % · level ${tileViewer.level} (1/${L.downsample})`;
+};
+tileViewer.onTap = (x, y) => { if (viewerMeasure.active) viewerMeasure.add(x, y); };
+
+async function openViewer(id) {
+  const c = await api("GET", "/captures/" + id);
+  viewer.cap = c; viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active");
+  $("viewer").hidden = false;
+  const video = c.type === "video";
+  $("viewer-canvas").hidden = video; $("viewer-zoom").hidden = video; $("viewer-video").hidden = !video;
+  $("viewer-measure").disabled = video;
+  showViewerInfo(c);
+  $("viewer-goto").disabled = c.x_um === null || c.y_um === null;
+  $("viewer-download").href = `${API}/captures/${id}/file`;
+  fillMeta(c);
+  if (video) {
+    tileViewer.close();
+    $("viewer-video").poster = `${API}/captures/${id}/preview.jpg?size=1024`;
+    $("viewer-video").src = `${API}/captures/${id}/file`;
+  } else {
+    $("viewer-video").removeAttribute("src"); $("viewer-video").load();
+    await tileViewer.open(id);
+  }
+}
+function showViewerInfo(c) {
+  const f = (v, d = 1) => (v === null || v === undefined ? "—" : v.toFixed(d));
+  const lines = [`${c.type} · ${c.name}`, `${c.width} × ${c.height} px${c.planes > 1 ? ` × ${c.planes} planes` : ""}`,
+                 `${c.objective || "?"} · ${f(c.um_per_px, 3)} µm/px`, `x ${f(c.x_um)}  y ${f(c.y_um)}  z ${f(c.z_um, 2)} µm`,
+                 new Date(c.created).toLocaleString()];
+  if (c.type === "video" && c.params) lines.splice(2, 0, `${c.params.frames} frames · ${f(c.params.duration_s)} s`);
+  $("viewer-info").innerHTML = "";
+  for (const line of lines) { const d = document.createElement("div"); d.textContent = line; $("viewer-info").append(d); }
+}
+function fillMeta(c) {
+  const f = $("viewer-meta").elements, s = c.slide || {};
+  f.name.value = c.name || ""; f.tags.value = (c.tags || []).join(", ");
+  for (const k of ["slide_id", "specimen", "stain", "operator", "notes"]) f[k].value = s[k] || "";
+  $("viewer-meta").querySelector(".msg").textContent = "";
+}
+$("viewer-meta").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const f = e.target.elements, c = viewer.cap, msg = e.target.querySelector(".msg");
+  const body = { tags: f.tags.value.split(",").map((t) => t.trim()).filter(Boolean), slide: {} };
+  if (f.name.value.trim()) body.name = f.name.value.trim();
+  for (const k of ["slide_id", "specimen", "stain", "operator", "notes"]) body.slide[k] = f[k].value;
+  try {
+    viewer.cap = await api("PATCH", `/captures/${c.id}`, body);
+    fillMeta(viewer.cap); showViewerInfo(viewer.cap);
+    msg.textContent = "saved"; msg.className = "msg ok";
+    loadGallery().catch(() => {});
+  } catch (err) { msg.textContent = err.message; msg.className = "msg bad"; }
+});
+$("viewer-measure").addEventListener("click", () => {
+  viewerMeasure.mode = $("viewer-measure-mode").value;
+  viewerMeasure.toggle();
+  $("viewer-measure").classList.toggle("active", viewerMeasure.active);
+});
+$("viewer-measure-mode").addEventListener("change", (e) => viewerMeasure.setMode(e.target.value));
+$("viewer-zoom-in").addEventListener("click", () => tileViewer.zoomBy(2));
+$("viewer-zoom-out").addEventListener("click", () => tileViewer.zoomBy(0.5));
+$("viewer-fit").addEventListener("click", () => tileViewer.fit());
+function closeViewer() { $("viewer").hidden = true; $("viewer-video").pause(); tileViewer.close(); }
+$("viewer-close").addEventListener("click", closeViewer);
+$("viewer-delete").addEventListener("click", async () => {
+  const c = viewer.cap; if (!c) return;
+  if (!confirm(`Delete ${c.type} "${c.name}" and its files?`)) return;
+  try { await api("DELETE", `/captures/${c.id}`); closeViewer(); loadGallery().catch(() => {}); log(`deleted ${c.name}`); } catch (e) {}
+});
+$("viewer-goto").addEventListener("click", async () => {
+  const c = viewer.cap; if (!c) return;
+  const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
+  if (c.z_um !== null && c.z_um !== undefined) body.z_um = c.z_um;
+  try { await api("POST", "/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); closeViewer(); } catch (e) {}
+});
