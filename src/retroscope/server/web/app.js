@@ -49,7 +49,7 @@ function askToken() {
 function switchTab(name) {
   document.querySelectorAll("#tabs button").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
   document.querySelectorAll("#side .tab").forEach((t) => { t.hidden = t.id !== "tab-" + name; });
-  state.tab = name;
+  state.tab = name; $("side").dataset.tab = name;
   (state.tabListeners[name] || []).forEach((fn) => fn());
 }
 function onTab(name, fn) { (state.tabListeners[name] = state.tabListeners[name] || []).push(fn); }

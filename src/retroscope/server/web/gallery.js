@@ -56,7 +56,7 @@ tileViewer.onTap = (x, y) => { if (viewerMeasure.active) viewerMeasure.add(x, y)
 async function openViewer(id) {
   const c = await api("GET", "/captures/" + id);
   viewer.cap = c; viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active");
-  $("viewer").hidden = false;
+  $("viewer").hidden = false; $("viewer-side").scrollTop = 0;
   const video = c.type === "video";
   $("viewer-canvas").hidden = video; $("viewer-zoom").hidden = video; $("viewer-video").hidden = !video;
   $("viewer-measure").disabled = video;
