@@ -496,3 +496,30 @@ def test_live_focus_score_is_higher_in_focus(client, rt):
     client.post("/api/v1/stage/move", json={"z_um": -150, "relative": True})
     wait_idle(client)
     assert inf > 1.5 * off, (inf, off)
+
+
+def test_stitch_job_catalogs_a_zoomable_mosaic_of_a_scan(client, rt):
+    r = client.post("/api/v1/jobs", json={"kind": "scan", "params": {
+        "plan": {"kind": "grid", "rows": 2, "cols": 2, "overlap_pct": 20}, "focus": {"mode": "none"}}})
+    assert r.status_code == 201, r.text
+    scan = wait_job(client, r.json()["id"], 120)
+    assert scan["state"] == "completed", scan
+    overview = scan["result"]["capture_id"]
+    r = client.post("/api/v1/jobs", json={"kind": "stitch", "params": {"capture_id": overview}})
+    assert r.status_code == 201, r.text
+    j = wait_job(client, r.json()["id"], 120)
+    assert j["state"] == "completed", j
+    res = j["result"]
+    cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
+    assert cap["type"] == "scan" and cap["parent_id"] == overview and (cap["width"], cap["height"]) == (
+        res["width"], res["height"])
+    assert cap["um_per_px"] == pytest.approx(client.get(f"/api/v1/captures/{overview}").json()["um_per_px"]
+                                             / client.get(f"/api/v1/captures/{overview}").json()["params"]["params"]
+                                             ["downsample"], rel=1e-6)
+    tiles = client.get(f"/api/v1/captures/{res['capture_id']}/tiles").json()
+    assert tiles["width"] == res["width"] and len(tiles["levels"]) >= 2 and tiles["tile_size"] == 512
+    assert client.get(f"/api/v1/captures/{res['capture_id']}/tiles/0/0_0.jpg").status_code == 200
+    for params, field in [({"capture_id": "nope"}, "params.capture_id"), ({}, "params.folder"),
+                          ({"capture_id": 3}, "params.capture_id")]:
+        r = client.post("/api/v1/jobs", json={"kind": "stitch", "params": params})
+        assert r.status_code == 422 and r.json()["field"] == field, (params, r.text)

@@ -111,6 +111,7 @@ class ServerRuntime:
         from retroscope.acquisition import scan as _scan  # noqa: F401  (registers "scan")
         from retroscope.acquisition import timelapse as _timelapse  # noqa: F401  (registers "timelapse")
         from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
+        from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
         from retroscope.motion.jog import Jogger
@@ -615,7 +616,23 @@ class ServerRuntime:
     def prepare_params(self, kind: str, params: dict) -> dict:
         """Fill what the client need not know from the server's profiles and folders (never a workflow)."""
         p = dict(params or {})
-        if kind == "record":
+        if kind == "stitch":
+            cid = p.pop("capture_id", None)
+            if cid is not None:  # a scan's overview in the gallery: stitch its folder
+                if not isinstance(cid, str):
+                    raise ServerError(422, "params.capture_id: must be a capture id (a string)", "params.capture_id")
+                try:
+                    rec = self.library.get(cid)
+                except KeyError:
+                    raise ServerError(422, f"params.capture_id: no capture {cid!r}", "params.capture_id") from None
+                folder = (rec.params.get("params") or {}).get("folder") if rec.type == "scan" else None
+                if not folder:
+                    raise ServerError(422, f"params.capture_id: capture {cid} is not a scan overview (it has no scan "
+                                           "folder)", "params.capture_id")
+                p.setdefault("folder", folder)
+                p.setdefault("parent_id", cid)
+            p.setdefault("library", str(self.library_root))
+        elif kind == "record":
             if p.get("store", {}) is not None:
                 p["store"] = self._store_defaults(p.get("store"))
         elif kind in ("snapshot", "stack"):

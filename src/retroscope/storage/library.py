@@ -310,6 +310,32 @@ class CaptureLibrary:
             raise
         return rec
 
+    def add_existing(self, capture_type: str, path: Path, *, name: str, um_per_px: float,
+                     position: StagePosition | None = None, objective: ObjectiveInfo | None = None,
+                     slide: SlideInfo | None = None, tags: Sequence[str] = (), job_id: str | None = None,
+                     parent_id: str | None = None, params: dict[str, Any] | None = None) -> CaptureRecord:
+        """Catalog an OME-TIFF that was written elsewhere, complete and in place (a stitched mosaic in its scan
+        folder): its size is read from the file, its path kept (absolute when outside the library)."""
+        import tifffile
+
+        if capture_type not in CAPTURE_TYPES:
+            raise ValueError(f"type: {capture_type!r} is not one of {', '.join(CAPTURE_TYPES)}")
+        path = Path(path).absolute()
+        with tifffile.TiffFile(path) as tif:
+            lv = tif.series[0].levels[0]
+            dims = dict(zip(lv.axes, lv.shape))
+        rec = CaptureRecord(
+            id=_new_id(), type=capture_type, created=utc_now(), name=name, path=self.rel(path),
+            file_bytes=path.stat().st_size, width=int(dims["X"]), height=int(dims["Y"]), planes=int(dims.get("Z", 1)),
+            objective=objective.name if objective else None,
+            magnification=objective.magnification if objective else None, na=objective.na if objective else None,
+            um_per_px=um_per_px, x_um=position.x_um if position else None, y_um=position.y_um if position else None,
+            z_um=position.z_um if position else None, slide=slide or SlideInfo(), tags=list(tags), job_id=job_id,
+            parent_id=parent_id, params=dict(params or {}),
+            files=[CaptureFile(role="main", path=self.rel(path), bytes=path.stat().st_size)])
+        self.catalog.add(rec, hook=self.hook)
+        return rec
+
     # -- reading --------------------------------------------------------------------------------------
 
     def get(self, capture_id: str) -> CaptureRecord:

@@ -1,0 +1,73 @@
+"""The `stitch` job: a scan folder stitched into a full-resolution pyramidal OME-TIFF mosaic, then cataloged.
+
+The work is `retroscope.acquisition.scan.stitch_scan_folder` (registration, global solve, blending, the pyramid);
+this job only runs it as a job (progress, cancel between phases) and puts the mosaic in the capture library
+(type "scan", child of the scan's overview), so the gallery shows it and its tiles zoom. It reads files only:
+it releases the hardware at once, so the stage and other jobs are free while it stitches.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, Field, field_validator
+
+from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+
+
+class StitchParams(JobParams):
+    folder: Path = Field(..., description="the scan folder (the scan job's out)")
+    grid: bool = Field(False, description="place the tiles at their stage positions only (no registration)")
+    library: Path | None = None  # the capture library (the server fills it); None: the user data dir
+    parent_id: str | None = Field(None, max_length=64, description="the scan's overview capture")
+    tags: list[str] = Field(default_factory=list, max_length=100)
+
+    @field_validator("folder", "library")
+    @classmethod
+    def _abs(cls, v):
+        return None if v is None else Path(v).expanduser().absolute()
+
+
+class StitchResult(BaseModel):
+    capture_id: str
+    mosaic: Path
+    width: int
+    height: int
+    tiles: int
+    unregistered: list[int]
+    stitch_s: float
+    mosaic_s: float
+
+
+@register_job
+class StitchJob(Job):
+    kind = "stitch"
+    Params = StitchParams
+    Result = StitchResult
+
+    def run(self, ctx: JobContext, params: StitchParams) -> StitchResult:
+        from retroscope.acquisition.scan import load_scan, stitch_scan_folder
+        from retroscope.storage import CaptureLibrary, ObjectiveInfo, StagePosition
+
+        ctx.release_hardware()  # files only
+        meta, recs = load_scan(params.folder)  # ScanError naming the folder when it is none
+        ctx.progress(0.0, f"stitching {params.folder.name}")
+        res = stitch_scan_folder(params.folder, grid=params.grid,
+                                 progress=lambda f, m: ctx.progress(0.97 * f, m))  # a cancel lands here
+        kept = [r for r in recs if r.kept]
+        x, y, z = (float(v) for v in np.mean([r.measured_um for r in kept], axis=0))
+        library = CaptureLibrary(params.library, reconcile=False)
+        try:
+            obj = meta.get("objective")
+            rec = library.add_existing(
+                "scan", Path(res["mosaic"]), name=f"mosaic {params.folder.name}", um_per_px=float(meta["um_per_px"]),
+                position=StagePosition(x_um=x, y_um=y, z_um=z), objective=ObjectiveInfo.from_name(obj) if obj else None,
+                tags=params.tags, job_id=ctx.job_id, parent_id=params.parent_id,
+                params={"workflow": "stitch", "params": {"folder": str(params.folder), "grid": params.grid}})
+        finally:
+            library.close()
+        ctx.progress(1.0, f"mosaic {res['width']}×{res['height']} px")
+        return StitchResult(capture_id=rec.id, mosaic=Path(res["mosaic"]), width=res["width"], height=res["height"],
+                            tiles=res["tiles"], unregistered=res["unregistered"], stitch_s=res["stitch_s"],
+                            mosaic_s=res["mosaic_s"])
