@@ -166,7 +166,7 @@ def test_autofocus_shows_progress_and_the_focus_curve(page, server):
     page.wait_for_function(f"['completed', 'failed', 'cancelled'].includes((window.retroscope.jobs['{job}'] || {{}})"
                            ".state)", timeout=90_000)
     final = httpx.get(f"{server}/api/v1/jobs/{job}", timeout=10).json()
-    assert final["state"] == "completed", final
+    assert final["state"] == "completed", final["error"]
     page.wait_for_function("document.getElementById('af-info').textContent.startsWith('focus at z')",
                            timeout=TIMEOUT_MS)
     hist = page.evaluate("window.retroscope.afHistory")
@@ -289,8 +289,15 @@ def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
                            "[...document.querySelectorAll('#gallery a.capture')].every(a => a.dataset.type === 'scan')")
     page.locator("#gallery a.capture").first.click()
     page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0", timeout=TIMEOUT_MS)
+    overview = page.evaluate("window.retroscope.viewer.cap")
+    # the overview (tiles at their stage positions, downsampled) → the stitched full-resolution mosaic
+    page.click("#viewer-stitch")
+    page.wait_for_function(f"window.retroscope.viewer.cap.parent_id === '{overview['id']}' && "
+                           "window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0",
+                           timeout=120_000)
     info = page.evaluate("window.retroscope.tileViewer.info")
-    assert len(info["levels"]) >= 2  # a pyramid
+    assert info["width"] > overview["width"] and len(info["levels"]) >= 3  # full resolution, a pyramid
+    page.screenshot(path=str(ARTIFACTS / "ui-mosaic-stitched.png"))
     top = len(info["levels"]) - 1
     fit = page.evaluate("window.retroscope.tileViewer.scale")
     box = page.locator("#viewer-canvas").bounding_box()

@@ -64,6 +64,8 @@ async function openViewer(id) {
   $("viewer-goto").disabled = c.x_um === null || c.y_um === null;
   $("viewer-download").href = `${API}/captures/${id}/file`;
   fillMeta(c);
+  const folder = c.type === "scan" && c.params && c.params.workflow === "scan" && (c.params.params || {}).folder;
+  $("viewer-stitch").hidden = !folder; $("viewer-stitch").disabled = false; $("viewer-stitch-msg").textContent = "";
   if (video) {
     tileViewer.close();
     $("viewer-video").poster = `${API}/captures/${id}/preview.jpg?size=1024`;
@@ -122,4 +124,24 @@ $("viewer-goto").addEventListener("click", async () => {
   const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
   if (c.z_um !== null && c.z_um !== undefined) body.z_um = c.z_um;
   try { await api("POST", "/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); closeViewer(); } catch (e) {}
+});
+
+// --- stitch: a scan overview → the full-resolution mosaic (a job; the viewer opens the result) --------------
+$("viewer-stitch").addEventListener("click", async () => {
+  const c = viewer.cap; if (!c) return;
+  try {
+    const r = await api("POST", "/jobs", { kind: "stitch", params: { capture_id: c.id } });
+    viewer.stitchJob = r.id; $("viewer-stitch").disabled = true;
+    showJob({ id: r.id, kind: "stitch", state: r.state, progress: 0, message: "" });
+  } catch (e) { $("viewer-stitch-msg").textContent = e.message; }
+});
+state.jobListeners.push(async (ev) => {
+  if (ev.id !== viewer.stitchJob) return;
+  const msg = $("viewer-stitch-msg");
+  msg.className = "msg"; msg.textContent = `stitching · ${Math.round(100 * (ev.progress || 0))} % · ${ev.message || ""}`;
+  if (!["completed", "failed", "cancelled"].includes(ev.state)) return;
+  viewer.stitchJob = null;
+  const j = await api("GET", "/jobs/" + ev.id);
+  if (j.state === "completed") { loadGallery().catch(() => {}); if (!$("viewer").hidden) openViewer(j.result.capture_id); }
+  else { msg.className = "msg bad"; msg.textContent = j.error || j.state; $("viewer-stitch").disabled = false; }
 });
