@@ -126,3 +126,20 @@ def test_example_remote_scan(server, tmp_path, capsys):
     assert "4 tiles" in text and "focus at z" in text
     assert out.stat().st_size > 1000
     assert rt.lease is None  # released
+
+
+def test_server_info_shows_the_token_only_to_local_clients(server):
+    import httpx
+    from fastapi.testclient import TestClient
+
+    url, rt = server
+    auth = {"Authorization": f"Bearer {rt.token}"}
+    local = httpx.get(url + "/api/v1/server", headers=auth, timeout=10).json()  # 127.0.0.1: the touchscreen
+    assert local["token_required"] is True and local["client_is_local"] is True and local["token"] == rt.token
+    with TestClient(create_app(rt)) as remote:  # its client address is not loopback
+        info = remote.get("/api/v1/server", headers=auth).json()
+        assert info["token_required"] is True and info["client_is_local"] is False and info["token"] is None
+        assert rt.token not in remote.get("/api/v1/server", headers=auth).text
+    assert httpx.get(url + "/api/v1/server", timeout=10).status_code == 401
+    # the page's cookie is accepted like the bearer header
+    assert httpx.get(url + "/api/v1/storage", cookies={"retroscope_token": rt.token}, timeout=10).status_code == 200
