@@ -273,3 +273,253 @@ def test_mjpeg_stream_over_real_uvicorn_carries_timestamps(rt):
     finally:
         server.should_exit = True
         th.join(10)
+
+
+def test_record_job_stores_an_h264_video_while_the_stage_stays_free(client, rt, tmp_path):
+    from retroscope.storage.video import probe_mp4
+
+    r = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 1.5, "fps": 10,
+                                                                        "max_width": 640}})
+    assert r.status_code == 201, r.text
+    jid = r.json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{jid}").json()["progress"] <= 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    # recording only reads the camera: a manual move goes through meanwhile
+    mv = client.post("/api/v1/stage/move", json={"x_um": 50, "relative": True})
+    assert mv.status_code == 200, mv.text
+    j = wait_job(client, jid, 30)
+    assert j["state"] == "completed", j
+    res = j["result"]
+    assert res["frames"] == 15 and res["capture_ids"] == [res["capture_id"]]
+    cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
+    assert cap["type"] == "video" and cap["params"]["frames"] == 15
+    body = client.get(f"/api/v1/captures/{res['capture_id']}/file")
+    assert body.status_code == 200 and body.headers["content-type"] == "video/mp4"
+    f = tmp_path / "v.mp4"
+    f.write_bytes(body.content)
+    info = probe_mp4(f)
+    w, h = rt.inst.camera.resolution
+    assert info["codec"] == "h264" and info["frames"] == 15 and info["fps"] == 10
+    assert (info["width"], info["height"]) == (640, round(h * 640 / w) // 2 * 2)
+    prev = client.get(f"/api/v1/captures/{res['capture_id']}/preview.jpg?size=160")
+    assert prev.status_code == 200 and prev.headers["content-type"] == "image/jpeg"
+
+
+def test_cancelled_recording_keeps_nothing(client, rt):
+    before = client.get("/api/v1/captures?type=video").json()["total"]
+    jid = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 30}}).json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{jid}").json()["progress"] <= 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    client.delete(f"/api/v1/jobs/{jid}")
+    assert wait_job(client, jid, 10)["state"] == "cancelled"
+    assert client.get("/api/v1/captures?type=video").json()["total"] == before
+    assert not list((rt.library_root / "captures").glob(".recording*"))
+
+
+@pytest.mark.parametrize("params,field", [({"duration_s": 0}, "params.duration_s"),
+                                          ({"duration_s": 5000}, "params.duration_s"),
+                                          ({"fps": 100}, "params.fps")])
+def test_bad_record_params_name_the_field(client, params, field):
+    r = client.post("/api/v1/jobs", json={"kind": "record", "params": params})
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+def _decode_jpeg(content: bytes):
+    import cv2
+    import numpy as np
+
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+@pytest.mark.parametrize("pyramid", [True, False])
+def test_tiles_of_a_capture_come_from_its_levels(client, rt, pyramid):
+    import numpy as np
+
+    yy, xx = np.mgrid[0:1500, 0:2100]
+    img = np.stack([(xx // 7) % 256, (yy // 5) % 256, ((xx + yy) // 11) % 256], axis=-1).astype(np.uint8)
+    rec = rt.library.save_snapshot(img, um_per_px=1.5, capture_type="scan", pyramid=pyramid)
+    info = client.get(f"/api/v1/captures/{rec.id}/tiles").json()
+    t = info["tile_size"]
+    assert t == (512 if pyramid else 256) and info["um_per_px"] == 1.5
+    lv = info["levels"]
+    assert (lv[0]["width"], lv[0]["height"]) == (2100, 1500) and lv[1]["width"] == 1050
+    assert max(lv[-1]["width"], lv[-1]["height"]) <= t
+    # a full-resolution tile equals the image there (JPEG: within its loss); the edge tile is cropped
+    r = client.get(f"/api/v1/captures/{rec.id}/tiles/0/1_2.jpg")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+    tile = _decode_jpeg(r.content)
+    want = img[2 * t:3 * t, t:2 * t]
+    assert tile.shape == want.shape
+    assert np.abs(tile.astype(int) - want).mean() < 6
+    last = lv[0]["cols"] - 1, lv[0]["rows"] - 1
+    edge = _decode_jpeg(client.get(f"/api/v1/captures/{rec.id}/tiles/0/{last[0]}_{last[1]}.jpg").content)
+    assert edge.shape[:2] == (1500 - last[1] * t, 2100 - last[0] * t)
+    # level 1 is the image halved
+    half = _decode_jpeg(client.get(f"/api/v1/captures/{rec.id}/tiles/1/0_0.jpg").content)
+    assert half.shape[:2] == (min(t, 750), min(t, 1050))
+    for bad in (f"{len(lv)}/0_0", f"0/{lv[0]['cols']}_0", f"0/0_{lv[0]['rows']}"):
+        r = client.get(f"/api/v1/captures/{rec.id}/tiles/{bad}.jpg")
+        assert r.status_code == 404 and r.json()["field"] in ("level", "col_row"), (bad, r.text)
+    assert client.get(f"/api/v1/captures/{rec.id}/tiles/0/a_b.jpg").status_code == 422
+    assert client.get("/api/v1/captures/nope/tiles/0/0_0.jpg").status_code == 404
+
+
+def test_patch_slide_metadata_and_tags_then_filter_by_them(client, rt):
+    import numpy as np
+
+    a = rt.library.save_snapshot(np.zeros((32, 48, 3), np.uint8), um_per_px=1.0)
+    b = rt.library.save_snapshot(np.zeros((32, 48, 3), np.uint8), um_per_px=1.0)
+    r = client.patch(f"/api/v1/captures/{a.id}", json={
+        "tags": ["teaching", "liver"], "slide": {"slide_id": "PATH-2024-17 A1", "specimen": "liver",
+                                                  "stain": "H&E", "notes": "portal triad, centre"}})
+    assert r.status_code == 200, r.text
+    c = r.json()
+    assert c["tags"] == ["teaching", "liver"]
+    assert c["slide"] == {"slide_id": "PATH-2024-17 A1", "specimen": "liver", "stain": "H&E", "operator": None,
+                          "notes": "portal triad, centre"}
+    # only the slide fields given change; "" clears one
+    c = client.patch(f"/api/v1/captures/{a.id}", json={"slide": {"stain": "PAS", "notes": ""}}).json()
+    assert c["slide"]["stain"] == "PAS" and c["slide"]["notes"] is None and c["slide"]["specimen"] == "liver"
+    assert c["tags"] == ["teaching", "liver"]
+    client.patch(f"/api/v1/captures/{b.id}", json={"slide": {"specimen": "kidney", "stain": "PAS"}, "name": "glom"})
+    ids = lambda q: {i["id"] for i in client.get("/api/v1/captures?page_size=500&" + q).json()["items"]}  # noqa
+    assert ids("specimen=liver") == {a.id} and ids("stain=PAS") >= {a.id, b.id}
+    assert ids("tag=teaching&tag=liver") == {a.id} and ids("text=2024-17") == {a.id} and ids("text=kidney") == {b.id}
+    assert client.get(f"/api/v1/captures/{b.id}").json()["name"] == "glom"
+    for body, field in [({"slide": {"stain": "x" * 201}}, "slide.stain"), ({"slide": {"colour": "red"}}, "slide.colour"),
+                        ({"tags": [""]}, "tags"), ({}, "tags"), ({"name": ""}, "name")]:
+        r = client.patch(f"/api/v1/captures/{a.id}", json=body)
+        assert r.status_code == 422 and r.json()["field"] == field, (body, r.text)
+    assert client.patch("/api/v1/captures/nope", json={"tags": []}).status_code == 404
+
+
+def test_motion_settings_change_the_stage_profile(client, rt):
+    st = client.get("/api/v1/motion/settings").json()
+    assert st["compensation"] == "slack_state" and st["step_delay_settable"] is True
+    assert st["axes"]["x"]["um_per_step"] > 0 and st["limits"]["z_min_um"] is not None
+    old_limits = st["limits"]
+    try:
+        r = client.put("/api/v1/motion/settings", json={"compensation": "sign", "limits": {"x_um": [-500, 500]},
+                                                        "step_delay_us": 1500})
+        assert r.status_code == 200, r.text
+        got = r.json()
+        assert got["compensation"] == "sign" and got["limits"]["x_um"] == [-500, 500]
+        assert got["limits"]["y_um"] == old_limits["y_um"]  # untouched
+        assert got["step_delay_us"] == 1500  # as the board (emulator) reports it back
+        assert rt.store.load_stage().motion.compensation == "sign"  # saved in the profile
+        # the new soft limit is in force at once, refused not clamped
+        r = client.post("/api/v1/stage/move", json={"x_um": 800, "relative": False})
+        assert r.status_code == 422 and "soft limit" in r.json()["detail"]
+        for body, field in [({"limits": {"x_um": [5, -5]}}, "limits.x_um"), ({"compensation": "magic"}, "compensation"),
+                            ({"step_delay_us": 10}, "step_delay_us"), ({"tolerance_um": -1}, "tolerance_um"),
+                            ({"speed": 3}, "speed"), ({}, "body")]:
+            r = client.put("/api/v1/motion/settings", json=body)
+            assert r.status_code == 422 and r.json()["field"] == field, (body, r.text)
+    finally:
+        client.put("/api/v1/motion/settings", json={"compensation": "slack_state", "step_delay_us": 1000,
+                                                    "limits": {"x_um": old_limits["x_um"]}})
+
+
+def test_storage_and_server_info(client, rt):
+    s = client.get("/api/v1/storage").json()
+    assert s["data_dir"] == str(rt.data_dir) and 0 < s["free_bytes"] <= s["total_bytes"]
+    info = client.get("/api/v1/server").json()
+    assert info["token_required"] is False and info["token"] is None
+
+
+def test_calibration_job_result_numbers_and_report_plots(client, rt):
+    # stage scale measures with the camera↔stage matrix: store the one the server uses (the sim's nominal)
+    rt.store.save_objective(rt.objective_profile("4x"))
+    try:
+        _stage_scale_report(client)
+    finally:
+        rt.store.objective_path("4x").unlink()
+
+
+def _stage_scale_report(client):
+    r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
+                                          "params": {"n": 3, "steps": 120, "write_profile": False}})
+    assert r.status_code == 201, r.text
+    j = wait_job(client, r.json()["id"], 120)
+    assert j["state"] == "completed", j
+    res = j["result"]
+    assert set(res["x"]) == {"um_per_step", "sd", "n"} and res["x"]["n"] == 3 and res["y"]["um_per_step"] > 0
+    name = res["report_name"]
+    listed = client.get("/api/v1/calibration/reports?kind=stage_scale").json()["items"]
+    assert name in [i["name"] for i in listed]
+    rep = client.get(f"/api/v1/calibration/reports/{name}").json()
+    assert rep["kind"] == "stage_scale" and rep["plots"]
+    png = client.get(f"/api/v1/calibration/reports/{name}/{rep['plots'][0].removesuffix('.png')}.png")
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert client.get(f"/api/v1/calibration/reports/{name}/nope.png").json()["field"] == "plot"
+    assert client.get("/api/v1/calibration/reports/..%2Fcfg").status_code == 404
+    assert client.get("/api/v1/calibration/reports/nothere").status_code == 404
+
+
+def test_a_recording_stopped_early_is_kept(client):
+    from retroscope.storage.video import probe_mp4
+
+    jid = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 60, "fps": 10,
+                                                                          "max_width": 320}}).json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{jid}").json()["progress"] < 1 / 60 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    r = client.post(f"/api/v1/jobs/{jid}/finish")
+    assert r.status_code == 200, r.text
+    j = wait_job(client, jid, 20)
+    assert j["state"] == "completed", j
+    assert 10 <= j["result"]["frames"] < 60
+    cap = client.get(f"/api/v1/captures/{j['result']['capture_id']}").json()
+    assert cap["params"]["frames"] == j["result"]["frames"]
+    # a job that cannot finish early says so
+    sid = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 30}}).json()["id"]
+    r = client.post(f"/api/v1/jobs/{sid}/finish")
+    assert r.status_code == 409 and "cancel" in r.json()["detail"]
+    client.delete(f"/api/v1/jobs/{sid}")
+
+
+def test_live_focus_score_is_higher_in_focus(client, rt):
+    client.post("/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False})  # textured at the centre
+    wait_idle(client)
+    truth = client.get("/api/v1/sim/truth").json()
+    client.post("/api/v1/stage/move", json={"z_um": truth["focus_z_um"] - truth["stage_um"]["z"], "relative": True})
+    wait_idle(client)
+    time.sleep(0.2)
+    inf = client.get("/api/v1/camera/focus").json()["score"]
+    client.post("/api/v1/stage/move", json={"z_um": 150, "relative": True})
+    wait_idle(client)
+    time.sleep(0.2)
+    off = client.get("/api/v1/camera/focus").json()["score"]
+    client.post("/api/v1/stage/move", json={"z_um": -150, "relative": True})
+    wait_idle(client)
+    assert inf > 1.5 * off, (inf, off)
+
+
+def test_stitch_job_catalogs_a_zoomable_mosaic_of_a_scan(client, rt):
+    r = client.post("/api/v1/jobs", json={"kind": "scan", "params": {
+        "plan": {"kind": "grid", "rows": 2, "cols": 2, "overlap_pct": 20}, "focus": {"mode": "none"}}})
+    assert r.status_code == 201, r.text
+    scan = wait_job(client, r.json()["id"], 120)
+    assert scan["state"] == "completed", scan
+    overview = scan["result"]["capture_id"]
+    r = client.post("/api/v1/jobs", json={"kind": "stitch", "params": {"capture_id": overview}})
+    assert r.status_code == 201, r.text
+    j = wait_job(client, r.json()["id"], 120)
+    assert j["state"] == "completed", j
+    res = j["result"]
+    cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
+    assert cap["type"] == "scan" and cap["parent_id"] == overview and (cap["width"], cap["height"]) == (
+        res["width"], res["height"])
+    assert cap["um_per_px"] == pytest.approx(client.get(f"/api/v1/captures/{overview}").json()["um_per_px"]
+                                             / client.get(f"/api/v1/captures/{overview}").json()["params"]["params"]
+                                             ["downsample"], rel=1e-6)
+    tiles = client.get(f"/api/v1/captures/{res['capture_id']}/tiles").json()
+    assert tiles["width"] == res["width"] and len(tiles["levels"]) >= 2 and tiles["tile_size"] == 512
+    assert client.get(f"/api/v1/captures/{res['capture_id']}/tiles/0/0_0.jpg").status_code == 200
+    for params, field in [({"capture_id": "nope"}, "params.capture_id"), ({}, "params.folder"),
+                          ({"capture_id": 3}, "params.capture_id")]:
+        r = client.post("/api/v1/jobs", json={"kind": "stitch", "params": params})
+        assert r.status_code == 422 and r.json()["field"] == field, (params, r.text)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal, Optional
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import Path as Path_
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
@@ -85,13 +86,50 @@ class CameraSettingsBody(_Body):
     _f = field_validator("exposure_ms", "gain")(lambda cls, v: _finite(v))
 
 
+class LimitsBody(_Body):
+    x_um: Optional[tuple[float, float]] = Field(None, description="[low, high] µm")
+    y_um: Optional[tuple[float, float]] = Field(None, description="[low, high] µm")
+    z_min_um: Optional[float] = Field(None, ge=-1e6, le=1e6, description="collision side: the lowest z (µm)")
+
+    _f = field_validator("z_min_um")(lambda cls, v: _finite(v))
+
+    @field_validator("x_um", "y_um")
+    @classmethod
+    def _finite_pair(cls, v):
+        if v is not None and not all(math.isfinite(c) and abs(c) <= 1e6 for c in v):
+            raise ValueError("must be two finite numbers within ±1e6 µm")
+        return v
+
+
+class MotionSettingsBody(_Body):
+    compensation: Optional[Literal["raw", "sign", "overshoot", "slack_state"]] = None
+    closed_loop: Optional[bool] = None
+    tolerance_um: Optional[float] = Field(None, gt=0, le=1000)
+    limits: Optional[LimitsBody] = None
+    step_delay_us: Optional[int] = Field(None, ge=500, le=100_000, description="µs per motor step (speed)")
+
+    _f = field_validator("tolerance_um")(lambda cls, v: _finite(v))
+
+
 class LeaseBody(_Body):
     name: Optional[str] = Field(None, min_length=1, max_length=100)
     take_over: bool = False
 
 
+class SlidePatch(_Body):
+    """Slide metadata for a teaching or pathology collection; a field given as null is cleared."""
+
+    slide_id: Optional[str] = Field(None, max_length=200, description="label on the slide: case, block, level")
+    specimen: Optional[str] = Field(None, max_length=200, description="tissue, organ or organism")
+    stain: Optional[str] = Field(None, max_length=200, description="e.g. H&E, PAS, Gram")
+    operator: Optional[str] = Field(None, max_length=200, description="who took it")
+    notes: Optional[str] = Field(None, max_length=10_000, description="free text: findings, teaching points")
+
+
 class CapturePatchBody(_Body):
-    tags: list[str] = Field(..., max_length=100)
+    tags: Optional[list[str]] = Field(None, max_length=100)
+    slide: Optional[SlidePatch] = None  # only the fields given change
+    name: Optional[str] = Field(None, min_length=1, max_length=500)
 
 
 def client_id(request: Request) -> str:
@@ -224,6 +262,10 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
                         headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),
                                  "Cache-Control": "no-store"})
 
+    @api.get("/camera/focus")
+    def camera_focus():
+        return rt.live_focus()
+
     @api.get("/camera/settings")
     def camera_settings():
         return rt.camera_settings()
@@ -231,6 +273,43 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @api.put("/camera/settings")
     def camera_settings_put(body: CameraSettingsBody, client: str = Depends(client_id)):
         return rt.set_camera_settings(client, body.model_dump(exclude_none=True))
+
+    # --- motion settings, storage, network, calibration reports ---------------------------------------------
+    @api.get("/motion/settings")
+    def motion_settings():
+        return rt.motion_settings()
+
+    @api.put("/motion/settings")
+    def motion_settings_put(body: MotionSettingsBody, client: str = Depends(client_id)):
+        changes = body.model_dump(exclude_unset=True, exclude_none=True)
+        if body.limits is not None:
+            changes["limits"] = body.limits.model_dump(exclude_unset=True)  # z_min_um: null removes the bound
+        if not changes:
+            raise ServerError(422, "body: give at least one of compensation, closed_loop, tolerance_um, limits, "
+                                   "step_delay_us", "body")
+        return rt.set_motion_settings(client, changes)
+
+    @api.get("/storage")
+    def storage():
+        return rt.storage_info()
+
+    @api.get("/server")
+    def server_info(request: Request):
+        return rt.server_info(request.client.host if request.client else None)
+
+    @api.get("/calibration/reports")
+    def calibration_reports(kind: Optional[str] = Query(None, max_length=100),
+                            objective: Optional[str] = Query(None, max_length=100),
+                            limit: int = Query(50, ge=1, le=500)):
+        return rt.calibration_reports(kind, objective, limit)
+
+    @api.get("/calibration/reports/{name}")
+    def calibration_report(name: str):
+        return rt.calibration_report(name)
+
+    @api.get("/calibration/reports/{name}/{plot}.png")
+    def calibration_plot(name: str, plot: str):
+        return FileResponse(rt.calibration_plot(name, plot), media_type="image/png")
 
     # --- objectives ---------------------------------------------------------------------------------------
     @api.get("/objectives")
@@ -260,6 +339,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     def jobs_get(job_id: str):
         return rt.job_json(rt.runner.info(job_id))
 
+    @api.post("/jobs/{job_id}/finish")
+    def jobs_finish(job_id: str, client: str = Depends(client_id)):
+        """End a finishable job early and keep its result (a recording); others: 409 (cancel them)."""
+        return rt.finish_job(client, job_id)
+
     @api.delete("/jobs/{job_id}")
     def jobs_delete(job_id: str, client: str = Depends(client_id)):
         rt.check_control(client)
@@ -268,10 +352,12 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     # --- captures -----------------------------------------------------------------------------------------
     @api.get("/captures")
     def captures(type: Optional[str] = None, tag: list[str] = Query([]), slide_id: Optional[str] = None,
+                 specimen: Optional[str] = Query(None, max_length=200), stain: Optional[str] = Query(None, max_length=200),
                  objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
                  sort: str = "-created", page: int = Query(1, ge=1, le=100000),
                  page_size: int = Query(50, ge=1, le=500)):
-        return rt.captures(type=type, tags=tag, slide_id=slide_id, objective=objective, text=text, sort=sort,
+        return rt.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
+                           objective=objective, text=text, sort=sort,
                            page=page, page_size=page_size)
 
     @api.get("/captures/{capture_id}")
@@ -287,9 +373,22 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
         return Response(rt.preview_jpeg(capture_id, size), media_type="image/jpeg")
 
+    @api.get("/captures/{capture_id}/tiles")
+    def capture_tiles(capture_id: str):
+        return rt.capture_tiles(capture_id)
+
+    @api.get("/captures/{capture_id}/tiles/{level}/{col}_{row}.jpg")
+    def capture_tile(capture_id: str, level: int = Path_(..., ge=0, le=64), col: int = Path_(..., ge=0, le=10**6),
+                     row: int = Path_(..., ge=0, le=10**6)):
+        return Response(rt.capture_tile_jpeg(capture_id, level, col, row), media_type="image/jpeg",
+                        headers={"Cache-Control": "max-age=3600"})
+
     @api.patch("/captures/{capture_id}")
     def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):
-        return rt.set_capture_tags(client, capture_id, body.tags)
+        if body.tags is None and body.slide is None and body.name is None:
+            raise ServerError(422, "tags, slide, name: give at least one", "tags")
+        return rt.update_capture(client, capture_id, tags=body.tags, name=body.name,
+                                 slide=None if body.slide is None else body.slide.model_dump(exclude_unset=True))
 
     @api.delete("/captures/{capture_id}", status_code=204)
     def capture_delete(capture_id: str, client: str = Depends(client_id)):

@@ -110,6 +110,8 @@ class ServerRuntime:
                  token: str | None = None) -> None:
         from retroscope.acquisition import scan as _scan  # noqa: F401  (registers "scan")
         from retroscope.acquisition import timelapse as _timelapse  # noqa: F401  (registers "timelapse")
+        from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
+        from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
         from retroscope.motion.jog import Jogger
@@ -140,7 +142,6 @@ class ServerRuntime:
         self.runner.subscribe(self._on_job_event)
         self.stream = FrameBroadcaster(inst.camera, inst.clock, fps=stream_fps)
         self._lease: dict | None = None
-        self._released: set[str] = set()  # running jobs that let go of the hardware for now (a time-lapse between points)
         self._lease_lock = threading.Lock()
         self._closed = threading.Event()
         self._log_handler = _EventLogHandler(self.hub)
@@ -149,6 +150,7 @@ class ServerRuntime:
                          threading.Thread(target=self._position_loop, name="retroscope-position", daemon=True)]
         for t in self._threads:
             t.start()
+        self._apply_stored_step_delay()
 
     # --- lifecycle --------------------------------------------------------------------------------------
     def close(self) -> None:
@@ -227,21 +229,20 @@ class ServerRuntime:
 
     # --- status -----------------------------------------------------------------------------------------
     def running_job(self):
-        for info in self.runner.list():
-            if info.state is JobState.running:
-                return info
-        return None
+        """The running job that holds the hardware, else any running one (a time-lapse between points, a recording)."""
+        running = [i for i in self.runner.list() if i.state is JobState.running]
+        return next((i for i in running if i.holding), running[0] if running else None)
 
     def _job_active(self):
         """The job that drives the hardware now, or will: a pending job, or a running one that holds it."""
         for info in self.runner.list():
-            if info.state is JobState.pending or (info.state is JobState.running and info.id not in self._released):
+            if info.state is JobState.pending or (info.state is JobState.running and info.holding):
                 return info
         return None
 
     def _job_holds_hardware(self) -> bool:
         job = self.running_job()
-        return job is not None and job.id not in self._released
+        return job is not None and job.holding
 
     def stage_status(self) -> dict:
         stage = self.inst.stage
@@ -428,7 +429,144 @@ class ServerRuntime:
         self.hub.publish({"type": "objective", "objective": name})
         return {"active": name}
 
+    # --- motion settings ----------------------------------------------------------------------------------
+    def motion_settings(self) -> dict:
+        """The stage profile's motion defaults and soft limits (editable), its calibrated mechanics (read-only),
+        and the controller's step delay."""
+        prof = self.stage_profile
+        lim = prof.limits
+        return {"compensation": prof.motion.compensation, "closed_loop": prof.motion.closed_loop,
+                "tolerance_um": prof.motion.tolerance_um,
+                "limits": {"x_um": list(lim.x_um), "y_um": list(lim.y_um), "z_min_um": lim.z_min_um},
+                "step_delay_us": getattr(self.inst.stage, "step_delay_us", None),
+                "step_delay_settable": hasattr(self.inst.stage, "set_step_delay_us"),
+                "axes": {a: {"um_per_step": prof.axis(a).um_per_step, "backlash_steps": prof.axis(a).backlash_steps,
+                             "calibrated": sorted(prof.axis(a).calibration)} for a in AXES},
+                "compensations": ["raw", "sign", "overshoot", "slack_state"]}
+
+    def set_motion_settings(self, client: str, changes: dict) -> dict:
+        """Change the stage profile's motion defaults, soft limits and the step delay; validated as a whole
+        (422 naming the field), saved, and in use at once. Refused while a job drives the hardware."""
+        from pydantic import ValidationError
+
+        from retroscope.motion.profiles import ProfileError, StageProfile
+
+        self._check_idle_for_manual(client)
+        changes = dict(changes)
+        delay = changes.pop("step_delay_us", None)
+        limits = changes.pop("limits", None) or {}
+        if delay is not None and not hasattr(self.inst.stage, "set_step_delay_us"):
+            raise ServerError(422, "step_delay_us: this stage controller has no settable step delay",
+                              "step_delay_us")
+        cur = self.stage_profile.model_dump(mode="json")
+        motion = {**cur["motion"], **changes}
+        if delay is not None:
+            motion["step_delay_us"] = delay
+        try:
+            prof = StageProfile.model_validate({**cur, "motion": motion, "limits": {**cur["limits"], **limits}})
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            loc = [str(x) for x in e["loc"]]
+            field = ".".join(loc[1:] if loc[0] == "motion" else loc)
+            raise ServerError(422, f"{field}: {e['msg'].removeprefix('Value error, ')}", field) from None
+        with self._mlock:
+            if self.inst.stage.is_moving():
+                raise ServerError(409, "the stage is moving; change the settings when it stands still")
+            try:
+                self.store.save_stage(prof)
+            except ProfileError as exc:
+                raise ServerError(409, str(exc)) from None
+            self.stage_profile = prof
+            self.motion.set_profile(prof)
+            if delay is not None:
+                self._motion_call(lambda: self.inst.stage.set_step_delay_us(delay))
+        self.hub.publish({"type": "settings", "what": "motion"})
+        return self.motion_settings()
+
+    def _apply_stored_step_delay(self) -> None:
+        delay = self.stage_profile.motion.step_delay_us
+        if delay is not None and hasattr(self.inst.stage, "set_step_delay_us"):
+            try:
+                self.inst.stage.set_step_delay_us(delay)
+            except Exception as exc:  # noqa: BLE001  (the board's own delay stays; say so)
+                log.warning("step delay %s µs from the stage profile not applied: %s", delay, exc)
+
+    # --- storage, network ---------------------------------------------------------------------------------
+    def storage_info(self) -> dict:
+        import shutil
+
+        du = shutil.disk_usage(self.library_root)
+        return {"data_dir": str(self.data_dir), "library": str(self.library_root), "config_dir": str(self.config_dir),
+                "free_bytes": du.free, "total_bytes": du.total, "captures": self.library.catalog.count()}
+
+    def server_info(self, client_host: str | None) -> dict:
+        """Whether a token is required; the token itself only to a client on this machine (the touchscreen)."""
+        local = client_host is not None and is_loopback(client_host)
+        return {"host": self.host, "token_required": self.token is not None, "client_is_local": local,
+                "token": self.token if (local and self.token is not None) else None}
+
+    # --- calibration reports ------------------------------------------------------------------------------
+    def _report_dir(self, name: str) -> Path:
+        import re
+
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,200}", name):
+            raise ServerError(404, f"name: no calibration report {name!r}", "name")
+        folder = self.store.reports_dir / name
+        if not (folder / "report.json").is_file():
+            raise ServerError(404, f"name: no calibration report {name!r}", "name")
+        return folder
+
+    def calibration_reports(self, kind: str | None = None, objective: str | None = None, limit: int = 50) -> dict:
+        import json
+
+        items = []
+        root = self.store.reports_dir
+        folders = sorted((d for d in root.iterdir() if (d / "report.json").is_file()), reverse=True,
+                         key=lambda d: d.stat().st_mtime) if root.is_dir() else []
+        for d in folders:
+            try:
+                rep = json.loads((d / "report.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if (kind and rep.get("kind") != kind) or (objective and rep.get("objective") != objective):
+                continue
+            items.append({"name": d.name, "kind": rep.get("kind"), "objective": rep.get("objective"),
+                          "when": rep.get("when"), "plots": rep.get("plots", [])})
+            if len(items) >= limit:
+                break
+        return {"items": items}
+
+    def calibration_report(self, name: str) -> dict:
+        import json
+
+        folder = self._report_dir(name)
+        rep = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+        return {"name": name, **rep}
+
+    def calibration_plot(self, name: str, plot: str) -> Path:
+        folder = self._report_dir(name)
+        rep = self.calibration_report(name)
+        if f"{plot}.png" not in rep.get("plots", []):
+            raise ServerError(404, f"plot: report {name!r} has no plot {plot!r} (has: "
+                                   f"{', '.join(p.removesuffix('.png') for p in rep.get('plots', [])) or 'none'})",
+                              "plot")
+        return folder / f"{plot}.png"
+
+    def finish_job(self, client: str, job_id: str) -> dict:
+        self.check_control(client)
+        try:
+            return self.job_json(self.runner.finish(job_id))
+        except ValueError as exc:
+            raise ServerError(409, str(exc), "id") from None
+
     # --- camera -----------------------------------------------------------------------------------------
+    def live_focus(self) -> dict:
+        """The focus score (`retroscope.imaging.focus.focus_score`, centre region) of the newest camera frame."""
+        from retroscope.imaging.focus import focus_score
+
+        f = self.inst.camera.latest_frame()
+        return {"score": float(focus_score(f.image)), "frame_index": f.index}
+
     def camera_settings(self) -> dict:
         cam = self.inst.camera
         s = cam.settings
@@ -478,7 +616,26 @@ class ServerRuntime:
     def prepare_params(self, kind: str, params: dict) -> dict:
         """Fill what the client need not know from the server's profiles and folders (never a workflow)."""
         p = dict(params or {})
-        if kind in ("snapshot", "stack"):
+        if kind == "stitch":
+            cid = p.pop("capture_id", None)
+            if cid is not None:  # a scan's overview in the gallery: stitch its folder
+                if not isinstance(cid, str):
+                    raise ServerError(422, "params.capture_id: must be a capture id (a string)", "params.capture_id")
+                try:
+                    rec = self.library.get(cid)
+                except KeyError:
+                    raise ServerError(422, f"params.capture_id: no capture {cid!r}", "params.capture_id") from None
+                folder = (rec.params.get("params") or {}).get("folder") if rec.type == "scan" else None
+                if not folder:
+                    raise ServerError(422, f"params.capture_id: capture {cid} is not a scan overview (it has no scan "
+                                           "folder)", "params.capture_id")
+                p.setdefault("folder", folder)
+                p.setdefault("parent_id", cid)
+            p.setdefault("library", str(self.library_root))
+        elif kind == "record":
+            if p.get("store", {}) is not None:
+                p["store"] = self._store_defaults(p.get("store"))
+        elif kind in ("snapshot", "stack"):
             if kind == "stack" or p.get("out") is None or "store" in p:
                 if p.get("store", {}) is not None:
                     p["store"] = self._store_defaults(p.get("store"))
@@ -535,7 +692,9 @@ class ServerRuntime:
         d = info.model_dump(mode="json")
         res = d.get("result")
         if isinstance(res, dict) and res.get("capture_id") and "capture_ids" not in res:
-            d["result"] = {**res, "capture_ids": [res["capture_id"]]}
+            d["result"] = res = {**res, "capture_ids": [res["capture_id"]]}
+        if isinstance(res, dict) and isinstance(res.get("report"), str) and info.kind.startswith("calibrate."):
+            d["result"] = {**res, "report_name": Path(res["report"]).parent.name}  # GET /calibration/reports/{name}
         return d
 
     def _on_job_event(self, ev: JobEvent) -> None:
@@ -543,12 +702,6 @@ class ServerRuntime:
                "progress": ev.progress, "message": ev.message}
         if ev.data is not None and ev.event == "progress":
             out["data"] = ev.data
-            if ev.data.get("holding") is False:
-                self._released.add(ev.job_id)
-            elif ev.data.get("holding") is True:
-                self._released.discard(ev.job_id)
-        if ev.event == "state" and ev.state.finished:
-            self._released.discard(ev.job_id)
         self.hub.publish(out)
         if ev.event == "state" and ev.state is JobState.completed:
             data = ev.data or {}
@@ -590,8 +743,8 @@ class ServerRuntime:
         import cv2
         import numpy as np
 
-        self._capture(capture_id)
-        img = self.library.read(capture_id)
+        rec = self._capture(capture_id)
+        img = self.library.read(capture_id, "poster" if rec.type == "video" else "main")
         if img.ndim == 4:  # a stack: the middle plane
             img = img[img.shape[0] // 2]
         if img.ndim == 3 and img.shape[0] in (1, 3) and img.shape[-1] not in (1, 3):
@@ -607,6 +760,27 @@ class ServerRuntime:
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
         return buf.tobytes()
 
+    def _tiles(self, capture_id: str):
+        from retroscope.storage.tiles import image_tiles
+
+        rec = self._capture(capture_id)
+        return image_tiles(self.capture_file(capture_id, "poster" if rec.type == "video" else "main"))
+
+    def capture_tiles(self, capture_id: str) -> dict:
+        """The tile pyramid of a capture: tile size and levels (0 = full resolution, each next one halved)."""
+        rec = self._capture(capture_id)
+        info = self._tiles(capture_id).info()
+        return {**info, "um_per_px": rec.um_per_px}
+
+    def capture_tile_jpeg(self, capture_id: str, level: int, col: int, row: int) -> bytes:
+        from retroscope.storage.tiles import TileOutOfRange, encode_jpeg
+
+        tiles = self._tiles(capture_id)
+        try:
+            return encode_jpeg(tiles.tile(level, col, row))
+        except TileOutOfRange as exc:
+            raise ServerError(404, str(exc), str(exc).split(":")[0]) from None
+
     def captures(self, **filters) -> dict:
         try:
             page = self.library.query(**filters)
@@ -615,14 +789,40 @@ class ServerRuntime:
         return {"total": page.total, "page": page.page, "page_size": page.page_size,
                 "items": [r.model_dump(mode="json") for r in page.items]}
 
-    def set_capture_tags(self, client: str, capture_id: str, tags: list[str]) -> dict:
+    def update_capture(self, client: str, capture_id: str, *, tags: list[str] | None = None,
+                       slide: dict | None = None, name: str | None = None) -> dict:
+        """Tags, name and slide metadata (only the slide fields given change) of a capture, in the catalog."""
+        from pydantic import ValidationError
+
+        from retroscope.storage.metadata import SlideInfo
+
         self.check_control(client)
-        self._capture(capture_id)
-        try:
-            self.library.catalog.set_tags(capture_id, tags)
-        except ValueError as exc:
-            raise ServerError(422, f"tags: {exc}", "tags") from None
-        return self.capture(capture_id)
+        rec = self._capture(capture_id)
+        cat = self.library.catalog
+        new_slide = None
+        if slide is not None:
+            try:
+                given = {k: (v.strip() or None) if isinstance(v, str) else v for k, v in slide.items()}  # "" clears
+                new_slide = SlideInfo.model_validate({**rec.slide.model_dump(), **given})
+            except ValidationError as exc:
+                e = exc.errors()[0]
+                field = "slide." + ".".join(str(p) for p in e["loc"])
+                raise ServerError(422, f"{field}: {e['msg']}", field) from None
+        if tags is not None:
+            try:
+                cat.set_tags(capture_id, tags)
+            except ValueError as exc:
+                raise ServerError(422, f"tags: {exc}", "tags") from None
+        if name is not None:
+            try:
+                cat.set_name(capture_id, name)
+            except ValueError as exc:
+                raise ServerError(422, str(exc), "name") from None
+        if new_slide is not None:
+            cat.set_slide(capture_id, new_slide)
+        out = self.capture(capture_id)
+        self.hub.publish({"type": "capture_updated", "id": capture_id})
+        return out
 
     def delete_capture(self, client: str, capture_id: str) -> None:
         self.check_control(client)
