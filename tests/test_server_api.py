@@ -19,6 +19,7 @@ from retroscope.server import build_runtime, create_app
 
 STATUS_KEYS = {"mode", "stage", "objective", "job", "lease"}
 STAGE_KEYS = {"x_um", "y_um", "z_um", "x_steps", "y_steps", "z_steps", "moving", "position_verified"}
+STAGE_ADDED = {"unverified_reason", "motors_released", "watch"}  # fields added to the contract's
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,7 @@ def wait_idle(client, timeout_s=10):
 def test_status_has_exactly_the_contract_shape(client):
     st = client.get("/api/v1/status").json()
     assert set(st) == STATUS_KEYS
-    assert set(st["stage"]) == STAGE_KEYS
+    assert set(st["stage"]) == STAGE_KEYS | STAGE_ADDED
     assert st["mode"] == "sim" and st["objective"] == "4x" and st["job"] is None and st["lease"] is None
     assert st["stage"]["position_verified"] is True
     assert client.get("/openapi.json").status_code == 200
@@ -523,3 +524,43 @@ def test_stitch_job_catalogs_a_zoomable_mosaic_of_a_scan(client, rt):
                           ({"capture_id": 3}, "params.capture_id")]:
         r = client.post("/api/v1/jobs", json={"kind": "stitch", "params": params})
         assert r.status_code == 422 and r.json()["field"] == field, (params, r.text)
+
+
+def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(client, rt):
+    centre = wait_idle(client)
+    j = client.post("/api/v1/jobs", json={"kind": "scan", "params": {"plan": {"rows": 3, "cols": 3}}})
+    assert j.status_code == 201, j.text
+    assert wait_job(client, j.json()["id"], 180)["state"] == "completed"  # the overview, around here
+    r = client.post("/api/v1/stage/move", json={"x_um": centre["x_um"], "y_um": centre["y_um"], "relative": False})
+    assert r.status_code == 200, r.text
+    wait_idle(client)
+    t_end = time.monotonic() + 10
+    while client.get("/api/v1/status").json()["stage"]["watch"] != "watching":
+        assert time.monotonic() < t_end, "the watcher never took its reference"
+        time.sleep(0.05)
+    # located on the overview once here (the uncalibrated sim profile's estimate is off by its backlash error)
+    j = client.post("/api/v1/jobs", json={"kind": "relocalize", "params": {}})
+    assert wait_job(client, j.json()["id"], 60)["state"] == "completed"
+    t_end = time.monotonic() + 10
+    while client.get("/api/v1/status").json()["stage"]["watch"] != "watching":
+        assert time.monotonic() < t_end, "the watcher never took its reference again"
+        time.sleep(0.05)
+    before = client.get("/api/v1/status").json()["stage"]
+    rt.inst.sim.stage.move_by_hand(400.0, -300.0)  # someone turns the knobs
+    t_end = time.monotonic() + 10
+    while (st := client.get("/api/v1/status").json()["stage"])["position_verified"]:
+        assert time.monotonic() < t_end, "the hand move was not noticed"
+        time.sleep(0.05)
+    assert "by hand" in st["unverified_reason"] or "idle" in st["unverified_reason"]
+    r = client.post("/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False})
+    assert r.status_code == 409 and "unverified" in r.json()["detail"]
+    j = client.post("/api/v1/jobs", json={"kind": "relocalize", "params": {}})
+    assert j.status_code == 201, j.text
+    done = wait_job(client, j.json()["id"], 60)
+    assert done["state"] == "completed", done["error"]
+    st = client.get("/api/v1/status").json()["stage"]
+    assert st["position_verified"] and st["unverified_reason"] == ""
+    assert st["x_um"] - before["x_um"] == pytest.approx(400.0, abs=2.0)
+    assert st["y_um"] - before["y_um"] == pytest.approx(-300.0, abs=2.0)
+    r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"], "y_um": st["y_um"], "relative": False})
+    assert r.status_code == 200, r.text

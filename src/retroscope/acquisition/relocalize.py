@@ -140,6 +140,11 @@ class RelocalizeParams(JobParams):
     overview: Path  # a scan folder (its tiles and stitch)
     objective: str | None = None  # the objective in use (default: the active one)
     config_dir: Path | None = None
+    # the profiles' values, when the caller has them (the server's, e.g. the simulator's nominal profiles);
+    # otherwise read from the profile store
+    matrix: list[list[float]] | None = None  # A of the objective in use, for the camera mode in use
+    parcentric_um: tuple[float, float] | None = None
+    overview_parcentric_um: tuple[float, float] | None = None
 
 
 @register_job
@@ -162,18 +167,19 @@ class RelocalizeJob(Job):
             raise RelocalizeError(f"overview {params.overview}: {exc}") from None
         store = ProfileStore(params.config_dir)
         name = params.objective or inst.nosepiece.active
-        obj = store.load_objective(name)
-        modes = {m.name: (m.width, m.height) for m in inst.camera.modes}
-        a_view = matrix_for_mode(obj, inst.camera.mode.name, modes)
+        obj = store.load_objective(name) if (params.matrix is None or params.parcentric_um is None) else None
+        a_view = np.asarray(params.matrix, float) if params.matrix is not None else \
+            matrix_for_mode(obj, inst.camera.mode.name, {m.name: (m.width, m.height) for m in inst.camera.modes})
         if a_view is None:
             raise RelocalizeError(f"objective {name!r}: no camera↔stage matrix (run 'retroscope calibrate "
                                   f"camera-stage --objective {name}' first)")
+        parc = params.parcentric_um if params.parcentric_um is not None else obj.parcentric_um
         # both offsets are relative to the same reference objective (which has none)
-        ov_parc = store.load_objective(overview.objective).parcentric_um if overview.objective else (0.0, 0.0)
+        ov_parc = params.overview_parcentric_um if params.overview_parcentric_um is not None else \
+            (store.load_objective(overview.objective).parcentric_um if overview.objective else (0.0, 0.0))
         ctx.check_cancelled()
         ctx.progress(0.3, "searching the view on the overview")
-        res, _ = relocalize(motion, inst.camera, overview, a_view, parcentric_um=obj.parcentric_um,
-                            overview_parcentric_um=ov_parc)
+        res, _ = relocalize(motion, inst.camera, overview, a_view, parcentric_um=parc, overview_parcentric_um=ov_parc)
         if not res.found:
             raise RelocalizeError(f"not found on the overview: {res.reason} (best NCC {res.score:.2f}); the "
                                   "position stays unverified")

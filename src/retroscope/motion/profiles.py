@@ -81,6 +81,7 @@ class MotionDefaults(_Model):
     max_iterations: int = Field(8, ge=1, le=50)  # closed loop: correction rounds at most
     hop_fraction: float = Field(0.35, gt=0.05, le=0.6)  # closed loop: longest hop as a share of the field
     step_delay_us: int | None = Field(None, ge=500, le=100_000)  # controller's µs per step (speed); None: its own
+    release_after_s: float = Field(120.0, ge=0, le=86_400)  # idle time before the coils are released (0: never)
 
 
 class StageProfile(_Model):

@@ -107,8 +107,10 @@ class MotionSettingsBody(_Body):
     tolerance_um: Optional[float] = Field(None, gt=0, le=1000)
     limits: Optional[LimitsBody] = None
     step_delay_us: Optional[int] = Field(None, ge=500, le=100_000, description="µs per motor step (speed)")
+    release_after_s: Optional[float] = Field(None, ge=0, le=86_400,
+                                             description="idle time before the motor coils are released (0: never)")
 
-    _f = field_validator("tolerance_um")(lambda cls, v: _finite(v))
+    _f = field_validator("tolerance_um", "release_after_s")(lambda cls, v: _finite(v))
 
 
 class LeaseBody(_Body):
@@ -221,6 +223,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     def stage_jog(body: JogBody, client: str = Depends(client_id)):
         return rt.jog(client, body.vx_um_s, body.vy_um_s, body.vz_um_s)
 
+    @api.post("/stage/confirm_position")
+    def stage_confirm_position(client: str = Depends(client_id)):
+        """The operator vouches for the position (after a hand move was put back): absolute moves work again."""
+        return rt.confirm_position(client)
+
     @api.post("/stage/stop")
     async def stage_stop():
         # async: runs on the event loop at once, never behind the thread pool that blocking routes use
@@ -286,7 +293,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
             changes["limits"] = body.limits.model_dump(exclude_unset=True)  # z_min_um: null removes the bound
         if not changes:
             raise ServerError(422, "body: give at least one of compensation, closed_loop, tolerance_um, limits, "
-                                   "step_delay_us", "body")
+                                   "step_delay_us, release_after_s", "body")
         return rt.set_motion_settings(client, changes)
 
     @api.get("/storage")

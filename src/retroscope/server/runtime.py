@@ -8,6 +8,7 @@ longer is a job. Missing hardware fails with a `ServerError` naming the device, 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import secrets
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 
 JOG_DEADMAN_S = 0.5  # a jog expires this long after its last renewal
 JOG_CHUNK_S = 0.1  # one coalesced jog move covers this much time
+WATCH_PERIOD_S = 0.25  # the manual-motion watcher looks at the live view this often
 POSITION_PERIOD_S = 0.25  # position events at most this often (and at least every 2 s)
 
 
@@ -112,6 +114,8 @@ class ServerRuntime:
         from retroscope.acquisition import timelapse as _timelapse  # noqa: F401  (registers "timelapse")
         from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
         from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
+        from retroscope.acquisition import relocalize as _relocalize  # noqa: F401  (registers "relocalize")
+        from retroscope.acquisition.watch import MotionWatcher
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
         from retroscope.motion.jog import Jogger
@@ -147,9 +151,19 @@ class ServerRuntime:
         self._log_handler = _EventLogHandler(self.hub)
         logging.getLogger("retroscope").addHandler(self._log_handler)
         self._threads = [threading.Thread(target=self._jog_loop, name="retroscope-jog", daemon=True),
-                         threading.Thread(target=self._position_loop, name="retroscope-position", daemon=True)]
+                         threading.Thread(target=self._position_loop, name="retroscope-position", daemon=True),
+                         threading.Thread(target=self._idle_release_loop, name="retroscope-release", daemon=True)]
         for t in self._threads:
             t.start()
+        # the camera as a position sensor while the motors are idle: a hand move makes the position unverified
+        cam = inst.camera
+        self.watcher = MotionWatcher(
+            cam, inst.stage, inst.clock, self._on_manual_motion,
+            context=lambda: (self.inst.nosepiece.active, cam.mode.name, cam.settings.exposure_ms, cam.settings.gain),
+            busy=lambda: self._job_holds_hardware() or self.jogger.velocity_um_s != (0.0, 0.0, 0.0))
+        self.watcher.start(WATCH_PERIOD_S)
+        self.motors_released = False
+        self._last_activity = time.monotonic()
         self._apply_stored_step_delay()
 
     # --- lifecycle --------------------------------------------------------------------------------------
@@ -157,6 +171,7 @@ class ServerRuntime:
         if self._closed.is_set():
             return
         self._closed.set()
+        self.watcher.stop()
         logging.getLogger("retroscope").removeHandler(self._log_handler)
         try:
             self.runner.shutdown(5.0)
@@ -259,9 +274,13 @@ class ServerRuntime:
                 self._mlock.release()
         if pos is None:  # while anything moves, the estimate as last accounted (a sync now would miscount)
             pos = tuple(m._q[a] * m._ups(a) for a in AXES)  # noqa: SLF001
+        reasons = [r for r in (getattr(stage, "unverified_reason", "") if not getattr(stage, "position_verified", True)
+                               else "", "" if m.position_verified else m.unverified_reason) if r]
         return {"x_um": round(pos[0], 3), "y_um": round(pos[1], 3), "z_um": round(pos[2], 4),
                 "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": moving,
-                "position_verified": bool(getattr(stage, "position_verified", True))}
+                "position_verified": bool(getattr(stage, "position_verified", True)) and m.position_verified,
+                "unverified_reason": "; ".join(reasons), "motors_released": self.motors_released,
+                "watch": self.watcher.state}
 
     def status(self) -> dict:
         job = self.running_job()
@@ -365,6 +384,40 @@ class ServerRuntime:
         self.hub.publish({"type": "estop", "cancelled": pending, "elapsed_ms": ms})
         return {"stopped": True, "cancelled": pending, "elapsed_ms": round(ms, 2)}
 
+    # --- position integrity ------------------------------------------------------------------------------
+    def _on_manual_motion(self, ev) -> None:
+        with self._mlock:
+            self.motion.manual_motion(ev.reason)
+        self.hub.publish({"type": "position_unverified", "reason": ev.reason})
+
+    def confirm_position(self, client: str) -> dict:
+        """The operator vouches for the position as it stands (e.g. the hand move was put back)."""
+        self._check_idle_for_manual(client)
+        with self._mlock:
+            self.motion.confirm_position()
+        self.watcher.reset()
+        return self.stage_status()
+
+    def _idle_release_loop(self) -> None:
+        """28BYJ-48s get hot holding: release the coils after `motion.release_after_s` of idleness (position and
+        slack are kept; the next move re-energises them)."""
+        while not self._closed.wait(1.0):
+            try:
+                after = float(getattr(self.stage_profile.motion, "release_after_s", 0.0) or 0.0)
+                busy = self.inst.stage.is_moving() or self._job_active() is not None or \
+                    self.jogger.velocity_um_s != (0.0, 0.0, 0.0)
+                now = time.monotonic()
+                if busy:
+                    self._last_activity = now
+                    self.motors_released = False
+                elif after > 0 and not self.motors_released and now - self._last_activity >= after:
+                    with self._mlock:
+                        self.motion.release()
+                    self.motors_released = True
+                    log.info("motors released after %.0f s idle (position and slack kept)", after)
+            except Exception:
+                log.exception("idle release")
+
     def _position_loop(self) -> None:
         last: dict | None = None
         last_t = 0.0
@@ -436,7 +489,7 @@ class ServerRuntime:
         prof = self.stage_profile
         lim = prof.limits
         return {"compensation": prof.motion.compensation, "closed_loop": prof.motion.closed_loop,
-                "tolerance_um": prof.motion.tolerance_um,
+                "tolerance_um": prof.motion.tolerance_um, "release_after_s": prof.motion.release_after_s,
                 "limits": {"x_um": list(lim.x_um), "y_um": list(lim.y_um), "z_min_um": lim.z_min_um},
                 "step_delay_us": getattr(self.inst.stage, "step_delay_us", None),
                 "step_delay_settable": hasattr(self.inst.stage, "set_step_delay_us"),
@@ -661,6 +714,8 @@ class ServerRuntime:
                 p.setdefault("um_per_step", [self.stage_profile.axis(a).um_per_step for a in AXES])
         elif kind.startswith("calibrate."):
             p.setdefault("config_dir", str(self.config_dir))
+        elif kind == "relocalize":
+            self._relocalize_defaults(p)
         elif kind == "timelapse":
             action = p.get("action", "snapshot")
             if isinstance(action, str) and action in ("snapshot", "stack", "scan"):
@@ -697,6 +752,37 @@ class ServerRuntime:
             d["result"] = {**res, "report_name": Path(res["report"]).parent.name}  # GET /calibration/reports/{name}
         return d
 
+    def _relocalize_defaults(self, p: dict) -> None:
+        """The overview: a scan capture's folder (`capture_id`), or the newest scan whose folder still exists;
+        the profiles of the objective in use and the overview's, as the server knows them."""
+        cid = p.pop("capture_id", None)
+        if "overview" not in p:
+            recs = [self._capture(cid)] if isinstance(cid, str) else \
+                self.library.query(type="scan", sort="-created", page_size=200).items
+            for rec in recs:
+                folder = (rec.params.get("params") or {}).get("folder") or (rec.params.get("params") or {}).get("out")
+                if folder and (Path(folder) / "scan.json").exists():
+                    p["overview"] = folder
+                    break
+            else:
+                raise ServerError(422, "params.overview: no scan to re-localize against (scan an overview of the "
+                                       "slide first, at a low magnification)", "params.overview")
+        obj = self.objective_profile(p.setdefault("objective", self.inst.nosepiece.active))
+        from retroscope.motion.controller import matrix_for_mode
+
+        modes = {m.name: (m.width, m.height) for m in self.inst.camera.modes}
+        m = matrix_for_mode(obj, self.inst.camera.mode.name, modes)
+        if m is not None:
+            p.setdefault("matrix", m.tolist())
+        p.setdefault("parcentric_um", list(obj.parcentric_um))
+        try:
+            ov_name = json.loads((Path(p["overview"]) / "scan.json").read_text(encoding="utf-8")).get("objective")
+        except (OSError, ValueError, TypeError):
+            ov_name = None
+        if ov_name in self.inst.nosepiece.names:
+            p.setdefault("overview_parcentric_um", list(self.objective_profile(ov_name).parcentric_um))
+        p.setdefault("config_dir", str(self.config_dir))
+
     def _on_job_event(self, ev: JobEvent) -> None:
         out = {"type": "job", "id": ev.job_id, "kind": ev.kind, "event": ev.event, "state": ev.state.value,
                "progress": ev.progress, "message": ev.message}
@@ -708,6 +794,9 @@ class ServerRuntime:
             ids = list(data.get("capture_ids") or []) or ([data["capture_id"]] if data.get("capture_id") else [])
             for cid in ids:  # a time-lapse makes several
                 self.hub.publish({"type": "capture_added", "id": cid, "job_id": ev.job_id})
+            if ev.kind == "relocalize":  # the position was set from the view: watch again from here
+                self.watcher.reset()
+                self.hub.publish({"type": "position_verified", "job_id": ev.job_id})
             if ev.kind.startswith("calibrate."):  # the profiles may have changed under the motion layer
                 try:
                     self.stage_profile = self.store.load_stage()
