@@ -162,3 +162,22 @@ def test_relocalize_job_recovers_a_hand_move_and_refuses_nowhere(rig, tmp_path):
         info = r.wait(r.submit("relocalize", {"overview": str(ov.folder), "config_dir": str(tmp_path)}))
     assert info.state == JobState.failed and "not found" in info.error and "NCC" in info.error
     assert not motion.position_verified
+
+
+def test_watcher_sees_a_move_from_glass_onto_tissue(rig):
+    from retroscope.acquisition.watch import MotionWatcher
+
+    inst, motion, objs, ov, offset, centre = rig
+    vm, clock = inst.sim, inst.clock
+    events = []
+    w = MotionWatcher(inst.camera, inst.stage, clock, events.append)
+    vm.stage.place_um(11500.0, 8500.0, vm.truth_focus_z_um(11500.0, 8500.0))  # empty glass beyond the specimen
+    for _ in range(8):
+        clock.sleep(0.25)
+        w.step()
+    assert events == []  # glass (a little dust to see)
+    vm.stage.move_by_hand(centre[0] - 11500.0, centre[1] - 8500.0)
+    for _ in range(4):
+        clock.sleep(0.25)
+        w.step()
+    assert len(events) == 1

@@ -12,7 +12,8 @@ drops the reference; a new one is taken after the settling time — focus moves 
 objective, camera mode or camera settings (drops the reference too: `context()` is compared at each check),
 lamp flicker and exposure changes (the comparison is on band-passed, normalised frames), slow focus drift
 (the reference is renewed while the picture stays where it was, carrying any sub-threshold shift forward so
-a slow hand drift still adds up), and blank glass (no texture: nothing is concluded).
+a slow hand drift still adds up), and blank glass (no texture on either side: nothing is concluded; glass
+on one side and tissue on the other is a move).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import threading
 from dataclasses import dataclass
 from typing import Callable
 
-from retroscope.imaging.localize import FrameShift, frame_shift, prepare_watch_frame
+from retroscope.imaging.localize import MIN_TEXTURE_SD, FrameShift, frame_shift, prepare_watch_frame
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,7 @@ DEFAULT_THRESHOLD_PX = 4.0  # full-resolution px of consistent shift
 MIN_RESPONSE = 0.08  # phase-correlation peak below this: the shift is not trusted
 LOST_SIMILARITY = 0.25  # NCC at the best shift below this: the picture is another one
 RENEW_SIMILARITY = 0.6  # the reference is renewed (drift) only while the picture is this similar
+TEXTURE_CHANGE = 4.0  # band-passed texture grown or shrunk this many times: other content (glass ↔ tissue)
 
 
 @dataclass
@@ -98,13 +100,17 @@ class MotionWatcher:
             return self.state
         sh = frame_shift(self._ref, cur)
         self.last = sh
-        if not sh.texture:
+        lo, hi = sorted((self._ref.texture_sd, cur.texture_sd))
+        # glass on one side, tissue on the other: the view has moved (exposure and gain changes re-reference,
+        # flicker changes the texture by a fifth at most)
+        appeared = hi >= 2 * MIN_TEXTURE_SD and hi > TEXTURE_CHANGE * max(lo, 0.25)
+        if not sh.texture and not appeared:
             self.state, self._hits = "blind", 0
             return self.state
         total = (sh.dx_px + self._carry[0], sh.dy_px + self._carry[1])
-        shifted = sh.response >= MIN_RESPONSE and sh.similarity >= LOST_SIMILARITY and \
+        shifted = sh.texture and sh.response >= MIN_RESPONSE and sh.similarity >= LOST_SIMILARITY and \
             math.hypot(*total) > self.threshold_px
-        lost = sh.similarity < LOST_SIMILARITY
+        lost = appeared or sh.similarity < LOST_SIMILARITY
         if shifted or lost:
             self._hits += 1
             if self._hits >= self.confirm and self.state != "alarm":
