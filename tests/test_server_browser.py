@@ -511,3 +511,33 @@ def test_desktop_layout_screenshots(server, browser):
         pg.screenshot(path=str(ARTIFACTS / "ui-desktop-settings.png"))
     finally:
         ctx.close()
+
+
+def test_hand_move_shows_unverified_and_relocalize_clears_it(page, server):
+    _tab(page, "control")
+    _wait_idle(server)
+    h = _client_headers(page)
+    centre = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    j = httpx.post(server + "/api/v1/jobs", json={"kind": "scan", "params": {"plan": {"rows": 3, "cols": 3}}},
+                   headers=h, timeout=10)
+    assert j.status_code == 201, j.text
+    jid = j.json()["id"]
+    page.wait_for_function(f"(window.retroscope.jobs['{jid}'] || {{}}).state === 'completed'", timeout=180_000)
+    r = httpx.post(server + "/api/v1/stage/move", json={"x_um": centre["x_um"], "y_um": centre["y_um"],
+                                                       "relative": False}, headers=h, timeout=10)
+    assert r.status_code == 200, r.text
+    _wait_idle(server)
+    t_end = time.monotonic() + 20
+    while httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["watch"] != "watching":
+        assert time.monotonic() < t_end, "the watcher never took its reference"
+        time.sleep(0.1)
+    r = httpx.post(server + "/api/v1/sim/hand_move", json={"dx_um": 250.0, "dy_um": -150.0}, headers=h, timeout=10)
+    assert r.status_code == 200, r.text
+    page.wait_for_selector("#unverified-banner:not([hidden])", timeout=TIMEOUT_MS)
+    assert "idle" in page.locator("#unverified-reason").text_content()
+    page.screenshot(path=str(ARTIFACTS / "ui-position-unverified.png"))
+    page.click("#relocalize")
+    page.wait_for_selector("#unverified-banner", state="hidden", timeout=60_000)
+    st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    assert st["position_verified"]
+    page.screenshot(path=str(ARTIFACTS / "ui-position-relocalized.png"))

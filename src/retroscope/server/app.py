@@ -113,6 +113,14 @@ class MotionSettingsBody(_Body):
     _f = field_validator("tolerance_um", "release_after_s")(lambda cls, v: _finite(v))
 
 
+class HandMoveBody(_Body):
+    dx_um: float = Field(0.0, ge=-30000, le=30000)
+    dy_um: float = Field(0.0, ge=-30000, le=30000)
+    dz_um: float = Field(0.0, ge=-2000, le=2000)
+
+    _f = field_validator("dx_um", "dy_um", "dz_um")(lambda cls, v: _finite(v))
+
+
 class LeaseBody(_Body):
     name: Optional[str] = Field(None, min_length=1, max_length=100)
     take_over: bool = False
@@ -421,6 +429,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @api.get("/sim/truth")
     def sim_truth():
         return rt.sim_truth()
+
+    @api.post("/sim/hand_move")
+    def sim_hand_move(body: HandMoveBody, client: str = Depends(client_id)):
+        """Sim only: someone turns the knobs (the stage moves without motor commands)."""
+        return rt.sim_hand_move(client, body.dx_um, body.dy_um, body.dz_um)
 
     # --- events -------------------------------------------------------------------------------------------
     @api.websocket("/events")

@@ -933,6 +933,15 @@ class ServerRuntime:
         return {"stage_um": {"x": x, "y": y, "z": z}, "slack_steps": {"x": sx, "y": sy, "z": sz},
                 "focus_z_um": vm.truth_focus_z_um(x, y), "config": vm.cfg.model_dump(mode="json")}
 
+    def sim_hand_move(self, client: str, dx_um: float, dy_um: float, dz_um: float) -> dict:
+        """The virtual microscope's knobs turned by hand: the stage moves, the motors and counters do not."""
+        vm = self.inst.sim
+        if vm is None:
+            raise ServerError(404, "/sim/hand_move exists only on the virtual microscope")
+        self.check_control(client)
+        vm.stage.move_by_hand(dx_um, dy_um, dz_um)
+        return self.sim_truth()["stage_um"]
+
 
 def _report(rep) -> dict:
     return {"requested_um": list(rep.requested_um), "mode": rep.mode, "closed_loop": rep.closed_loop,

@@ -202,6 +202,8 @@ function connectEvents() {
     else if (ev.type === "position") showStage(ev.stage);
     else if (ev.type === "job") showJob(ev);
     else if (ev.type === "capture_added" || ev.type === "capture_updated") loadGallery();
+    else if (ev.type === "position_unverified") { log("position unverified: " + ev.reason); refreshStatus(); }
+    else if (ev.type === "position_verified") refreshStatus();
     else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing"));
     else if (ev.type === "log") log(ev.message);
     else if (ev.type === "error") log("error: " + ev.detail);
@@ -213,6 +215,8 @@ function showStage(s) {
   if (!s || s.error) return;
   $("position").textContent = `x ${s.x_um.toFixed(1)}  y ${s.y_um.toFixed(1)}  z ${s.z_um.toFixed(2)} µm` + (s.moving ? " ·moving" : "");
   $("unverified").hidden = !!s.position_verified;
+  $("unverified-banner").hidden = !!s.position_verified;
+  $("unverified-reason").textContent = s.unverified_reason || "unknown reason";
 }
 function showStatus(st) { state.status = st; $("mode").textContent = st.mode; showStage(st.stage); if (st.objective) $("objective").value = st.objective; }
 
@@ -391,3 +395,9 @@ setInterval(async () => {
   liveLoop();
   try { await loadObjectives(); await loadCamera(); showStatus(await api("GET", "/status")); await loadGallery(); } catch (e) { log(String(e)); }
 })();
+
+// position integrity: a hand move seen by the camera makes the position unverified; find it again or keep it
+function refreshStatus() { api("GET", "/status").then(showStatus).catch(() => {}); }
+$("relocalize").onclick = () => api("POST", "/jobs", { kind: "relocalize", params: {} })
+  .then((j) => log("re-localizing (job " + j.id + ")")).catch(() => {});
+$("confirm-position").onclick = () => api("POST", "/stage/confirm_position").then(showStage).catch(() => {});
