@@ -12,7 +12,7 @@ from retroscope.sim.config import load_sim_config
 REF = load_sim_config(None).stage
 
 
-def _check(tmp_path, overrides=None):
+def _rig(tmp_path, overrides=None):
     """The profiles say the reference mechanics; the simulator runs `overrides` of them."""
     inst = build_sim_instrument(load_sim_config(None, overrides or {}), clock=VirtualClock(), objective="4x")
     inst.camera.set_mode("half")
@@ -27,6 +27,11 @@ def _check(tmp_path, overrides=None):
         p.axis(a).um_per_step = getattr(REF, a).um_per_step
         p.axis(a).backlash_steps = getattr(REF, a).backlash_steps
     store.save_stage(p)
+    return inst, store
+
+
+def _check(tmp_path, overrides=None):
+    inst, store = _rig(tmp_path, overrides)
     before = store.stage_path.read_text()
     t0 = inst.clock.now()
     with JobRunner(inst) as r:
@@ -55,3 +60,16 @@ def test_a_backlash_change_of_twenty_steps_is_flagged(tmp_path):
     assert not res["ok"] and "calibrate.backlash" in res["recalibrate"], res["message"]
     assert not res["axes"]["y"]["backlash_ok"] and res["axes"]["x"]["backlash_ok"]
     assert res["axes"]["y"]["backlash_drift_steps"] == pytest.approx(20, abs=7)
+
+
+def test_a_scan_with_the_health_check_stops_before_its_tiles_when_the_stage_drifted(tmp_path):
+    import retroscope.acquisition.scan  # noqa: F401  (registers "scan")
+
+    inst, store = _rig(tmp_path, {"stage": {"x": {"um_per_step": REF.x.um_per_step * 1.03}}})
+    out = tmp_path / "scan"
+    with JobRunner(inst) as r:
+        info = r.wait(r.submit("scan", {"plan": {"rows": 2, "cols": 2}, "out": str(out), "objective": "4x",
+                                        "config_dir": str(tmp_path), "health_check": True,
+                                        "focus": {"mode": "none"}}))
+    assert info.state == JobState.failed and "health check" in info.error and "calibrate.stage_scale" in info.error
+    assert not list(out.glob("tiles/*.tif"))

@@ -564,3 +564,24 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
     assert st["y_um"] - before["y_um"] == pytest.approx(-300.0, abs=2.0)
     r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"], "y_um": st["y_um"], "relative": False})
     assert r.status_code == 200, r.text
+
+
+def test_idle_motors_are_released_keeping_the_position(client):
+    wait_idle(client)
+    r = client.put("/api/v1/motion/settings", json={"release_after_s": 1})
+    assert r.status_code == 200, r.text
+    try:
+        before = client.get("/api/v1/status").json()["stage"]
+        t_end = time.monotonic() + 10
+        while not (st := client.get("/api/v1/status").json()["stage"])["motors_released"]:
+            assert time.monotonic() < t_end, "the motors were never released"
+            time.sleep(0.1)
+        assert (st["x_um"], st["y_um"], st["position_verified"]) == (before["x_um"], before["y_um"], True)
+        assert client.post("/api/v1/stage/move", json={"x_um": 50, "relative": True}).status_code == 200
+        t_end = time.monotonic() + 10
+        while client.get("/api/v1/status").json()["stage"]["motors_released"]:
+            assert time.monotonic() < t_end, "a move did not re-engage the motors"
+            time.sleep(0.05)
+    finally:
+        assert client.put("/api/v1/motion/settings", json={"release_after_s": 120}).status_code == 200
+    assert client.put("/api/v1/motion/settings", json={"release_after_s": -1}).status_code == 422

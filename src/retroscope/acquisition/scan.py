@@ -92,6 +92,9 @@ class ScanParams(JobParams):
     # register overlapping tile pairs on a worker thread while the stage moves on (journal: pairs.jsonl);
     # `retroscope stitch` then only solves the positions (and registers any pair the journal lacks)
     register_while_scanning: bool = True
+    # first check the calibration (calibrate.check at the current position); out of tolerance, the scan stops
+    # before its first tile and says what to recalibrate
+    health_check: bool = False
     # calibration, given by the caller from the profiles (ScanJob reads them from the ProfileStore if None)
     um_per_step: tuple[float, float, float] | None = None
     matrix: list[list[float]] | None = None  # A (px per µm) for the camera mode in use
@@ -566,11 +569,22 @@ class ScanJob(Job):
             m = matrix_for_mode(obj, inst.camera.mode.name, modes)
             matrix = None if m is None else m.tolist()
         params = params.model_copy(update={"matrix": matrix})
+        share = 0.0
+        if params.health_check:
+            from retroscope.calibration.check import CheckParams, run_check
+
+            share = 0.1
+            chk = run_check(ctx, CheckParams(objective=params.objective, config_dir=params.config_dir,
+                                             write_profile=False),
+                            progress=lambda f, m: ctx.progress(share * f, f"health check: {m}"))
+            if not chk.ok:
+                raise ScanError(f"health check before the scan: {chk.message}; no tile was taken")
         ctx.lock_camera()
         motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=obj, wait=ctx.wait_stage,
                         check_cancelled=ctx.check_cancelled)
         res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
-                       progress=lambda f, m, d=None: ctx.progress(f, m, d), check_cancelled=ctx.check_cancelled,
+                       progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
+                       check_cancelled=ctx.check_cancelled,
                        dof_um=obj.dof_um)
         if params.store is not None and params.matrix is not None:
             res.capture_id = store_overview(Path(params.out), params, obj, ctx.job_id).id

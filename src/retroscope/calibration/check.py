@@ -76,89 +76,95 @@ class CheckJob(Job):
     Result = CheckResult
 
     def run(self, ctx: JobContext, params: CheckParams) -> CheckResult:
-        t0 = time.perf_counter()
-        for a in params.axes:
-            if a not in ("x", "y"):
-                raise CalibrationError(f"calibrate.check: axis {a!r} must be x or y (z has no image shift)")
-        ses = Session(ctx, params)
-        A = ses.matrix()
-        if A is None:
-            raise CalibrationError(f"calibrate.check: objective {ses.objective_name!r} has no camera↔stage matrix: "
-                                   "run 'retroscope calibrate camera-stage' first")
-        A_inv = np.linalg.inv(A)
-        w, h = ses.camera.resolution
-        m = ses.motion
-        out: dict[str, AxisCheck] = {}
-        for ai, axis in enumerate(params.axes):
-            prof = ses.stage_profile.axis(axis)
-            i = "xy".index(axis)
-            px_per_step = float(np.hypot(*(A @ (np.eye(2)[i] * prof.um_per_step))))
-            field_px = w if abs((A @ np.eye(2)[i])[0]) >= abs((A @ np.eye(2)[i])[1]) else h
-            steps = params.steps or max(1, int(0.15 * field_px / max(px_per_step, 1e-9)))
-            rev = params.reversal_steps or int(prof.backlash_steps + 60)
-            if steps * px_per_step > 0.3 * field_px:
-                raise CalibrationError(f"calibrate.check: {steps} steps move the image about "
-                                       f"{steps * px_per_step:.0f} px, more than 30% of the field; use fewer steps")
-            if rev <= prof.backlash_steps or (rev - prof.backlash_steps) * px_per_step > 0.3 * field_px:
-                raise CalibrationError(f"calibrate.check: reversal_steps {rev} must exceed the {axis} backlash "
-                                       f"({prof.backlash_steps} steps) and move the image less than 30% of the field")
+        return run_check(ctx, params)
 
-            def shift_steps(ref, img, d_steps: int) -> float | None:
-                prior = A @ (np.eye(2)[i] * d_steps * prof.um_per_step)
-                r = measure(ref, img, prior=(float(prior[0]), float(prior[1])))
-                return None if r is None else float((A_inv @ r.vector)[i])
 
-            take = int(prof.backlash_steps + 50)
-            m.move_raw_steps(**{"d" + axis: -take})
-            m.move_raw_steps(**{"d" + axis: take})  # slack taken up forwards
-            # blocks of BLOCK moves, alternating direction so the stage stays near where it started; the first
-            # move of each block after the first is a reversal (it loses the backlash), the others measure scale
-            scale, reversal_um = [], []
-            ref = ses.snap()
-            direction, k = 1, 0
-            while len(scale) < params.n and k < 2 * params.n + 20:
-                for j in range(BLOCK + (1 if k else 0)):
-                    reversal = k > 0 and j == 0
-                    d = direction * (rev if reversal else steps)
-                    m.move_raw_steps(**{"d" + axis: d})
-                    img = ses.snap()
-                    um = shift_steps(ref, img, d - direction * prof.backlash_steps if reversal else d)
-                    if um is not None:
-                        (reversal_um if reversal else scale).append(abs(um) if reversal else um / d)
-                    ref = img
-                    k += 1
-                    ctx.progress((ai + min(1.0, len(scale) / params.n)) / len(params.axes),
-                                 f"{axis}: {len(scale)}/{params.n} moves, {len(reversal_um)} reversals")
-                direction = -direction
-            if len(scale) < 2:
-                raise CalibrationError(f"calibrate.check: the {axis} moves could not be measured (blank field or no "
-                                       "features?); move to a textured area")
-            ups = _robust_mean(scale)
-            lost = [rev - um / ups for um in reversal_um]
-            if not lost:
-                raise CalibrationError(f"calibrate.check: no {axis} reversal could be measured")
-            b = statistics.median(lost)
-            drift = 100.0 * (ups / prof.um_per_step - 1.0)
-            out[axis] = AxisCheck(axis=axis, steps=steps, reversal_steps=rev, um_per_step=ups, profile_um_per_step=prof.um_per_step,
-                                  scale_drift_pct=drift, backlash_steps=b, profile_backlash_steps=prof.backlash_steps,
-                                  backlash_drift_steps=b - prof.backlash_steps,
-                                  scale_ok=abs(drift) <= params.scale_tolerance_pct,
-                                  backlash_ok=abs(b - prof.backlash_steps) <= params.backlash_tolerance_steps,
-                                  samples_um_per_step=scale, samples_backlash_steps=lost)
-        recal = []
-        if not all(a.scale_ok for a in out.values()):
-            recal.append("calibrate.stage_scale")
-        if not all(a.backlash_ok for a in out.values()):
-            recal.append("calibrate.backlash")
-        notes = []
-        for a in out.values():
-            notes.append(f"{a.axis}: scale {a.scale_drift_pct:+.2f}% (tolerance ±{params.scale_tolerance_pct:g}%), "
-                         f"backlash {a.backlash_steps:.1f} vs {a.profile_backlash_steps:g} steps "
-                         f"(tolerance ±{params.backlash_tolerance_steps:g})")
-        message = ("calibration healthy; " if not recal else f"recalibrate ({', '.join(recal)}); ") + "; ".join(notes)
-        report = write_report(ses.store, "check", ses.objective_name,
-                              {"camera_mode": ses.mode, "axes": {k: v.model_dump() for k, v in out.items()},
-                               "recalibrate": recal, "message": message})
-        ctx.progress(1.0, message)
-        return CheckResult(ok=not recal, axes=out, recalibrate=recal, message=message, report=str(report),
-                           time_s=time.perf_counter() - t0)
+def run_check(ctx: JobContext, params: CheckParams, progress=None) -> CheckResult:
+    """The check itself (also run by a scan before its tiles when asked: `ScanParams.health_check`)."""
+    report_progress = progress or ctx.progress
+    t0 = time.perf_counter()
+    for a in params.axes:
+        if a not in ("x", "y"):
+            raise CalibrationError(f"calibrate.check: axis {a!r} must be x or y (z has no image shift)")
+    ses = Session(ctx, params)
+    A = ses.matrix()
+    if A is None:
+        raise CalibrationError(f"calibrate.check: objective {ses.objective_name!r} has no camera↔stage matrix: "
+                               "run 'retroscope calibrate camera-stage' first")
+    A_inv = np.linalg.inv(A)
+    w, h = ses.camera.resolution
+    m = ses.motion
+    out: dict[str, AxisCheck] = {}
+    for ai, axis in enumerate(params.axes):
+        prof = ses.stage_profile.axis(axis)
+        i = "xy".index(axis)
+        px_per_step = float(np.hypot(*(A @ (np.eye(2)[i] * prof.um_per_step))))
+        field_px = w if abs((A @ np.eye(2)[i])[0]) >= abs((A @ np.eye(2)[i])[1]) else h
+        steps = params.steps or max(1, int(0.15 * field_px / max(px_per_step, 1e-9)))
+        rev = params.reversal_steps or int(prof.backlash_steps + 60)
+        if steps * px_per_step > 0.3 * field_px:
+            raise CalibrationError(f"calibrate.check: {steps} steps move the image about "
+                                   f"{steps * px_per_step:.0f} px, more than 30% of the field; use fewer steps")
+        if rev <= prof.backlash_steps or (rev - prof.backlash_steps) * px_per_step > 0.3 * field_px:
+            raise CalibrationError(f"calibrate.check: reversal_steps {rev} must exceed the {axis} backlash "
+                                   f"({prof.backlash_steps} steps) and move the image less than 30% of the field")
+
+        def shift_steps(ref, img, d_steps: int) -> float | None:
+            prior = A @ (np.eye(2)[i] * d_steps * prof.um_per_step)
+            r = measure(ref, img, prior=(float(prior[0]), float(prior[1])))
+            return None if r is None else float((A_inv @ r.vector)[i])
+
+        take = int(prof.backlash_steps + 50)
+        m.move_raw_steps(**{"d" + axis: -take})
+        m.move_raw_steps(**{"d" + axis: take})  # slack taken up forwards
+        # blocks of BLOCK moves, alternating direction so the stage stays near where it started; the first
+        # move of each block after the first is a reversal (it loses the backlash), the others measure scale
+        scale, reversal_um = [], []
+        ref = ses.snap()
+        direction, k = 1, 0
+        while len(scale) < params.n and k < 2 * params.n + 20:
+            for j in range(BLOCK + (1 if k else 0)):
+                reversal = k > 0 and j == 0
+                d = direction * (rev if reversal else steps)
+                m.move_raw_steps(**{"d" + axis: d})
+                img = ses.snap()
+                um = shift_steps(ref, img, d - direction * prof.backlash_steps if reversal else d)
+                if um is not None:
+                    (reversal_um if reversal else scale).append(abs(um) if reversal else um / d)
+                ref = img
+                k += 1
+                report_progress((ai + min(1.0, len(scale) / params.n)) / len(params.axes),
+                             f"{axis}: {len(scale)}/{params.n} moves, {len(reversal_um)} reversals")
+            direction = -direction
+        if len(scale) < 2:
+            raise CalibrationError(f"calibrate.check: the {axis} moves could not be measured (blank field or no "
+                                   "features?); move to a textured area")
+        ups = _robust_mean(scale)
+        lost = [rev - um / ups for um in reversal_um]
+        if not lost:
+            raise CalibrationError(f"calibrate.check: no {axis} reversal could be measured")
+        b = statistics.median(lost)
+        drift = 100.0 * (ups / prof.um_per_step - 1.0)
+        out[axis] = AxisCheck(axis=axis, steps=steps, reversal_steps=rev, um_per_step=ups, profile_um_per_step=prof.um_per_step,
+                              scale_drift_pct=drift, backlash_steps=b, profile_backlash_steps=prof.backlash_steps,
+                              backlash_drift_steps=b - prof.backlash_steps,
+                              scale_ok=abs(drift) <= params.scale_tolerance_pct,
+                              backlash_ok=abs(b - prof.backlash_steps) <= params.backlash_tolerance_steps,
+                              samples_um_per_step=scale, samples_backlash_steps=lost)
+    recal = []
+    if not all(a.scale_ok for a in out.values()):
+        recal.append("calibrate.stage_scale")
+    if not all(a.backlash_ok for a in out.values()):
+        recal.append("calibrate.backlash")
+    notes = []
+    for a in out.values():
+        notes.append(f"{a.axis}: scale {a.scale_drift_pct:+.2f}% (tolerance ±{params.scale_tolerance_pct:g}%), "
+                     f"backlash {a.backlash_steps:.1f} vs {a.profile_backlash_steps:g} steps "
+                     f"(tolerance ±{params.backlash_tolerance_steps:g})")
+    message = ("calibration healthy; " if not recal else f"recalibrate ({', '.join(recal)}); ") + "; ".join(notes)
+    report = write_report(ses.store, "check", ses.objective_name,
+                          {"camera_mode": ses.mode, "axes": {k: v.model_dump() for k, v in out.items()},
+                           "recalibrate": recal, "message": message})
+    report_progress(1.0, message)
+    return CheckResult(ok=not recal, axes=out, recalibrate=recal, message=message, report=str(report),
+                       time_s=time.perf_counter() - t0)

@@ -401,11 +401,14 @@ class ServerRuntime:
     def _idle_release_loop(self) -> None:
         """28BYJ-48s get hot holding: release the coils after `motion.release_after_s` of idleness (position and
         slack are kept; the next move re-energises them)."""
-        while not self._closed.wait(1.0):
+        counters = None
+        while not self._closed.wait(0.5):
             try:
                 after = float(getattr(self.stage_profile.motion, "release_after_s", 0.0) or 0.0)
+                now_counters = self.inst.stage.position_steps()
                 busy = self.inst.stage.is_moving() or self._job_active() is not None or \
-                    self.jogger.velocity_um_s != (0.0, 0.0, 0.0)
+                    self.jogger.velocity_um_s != (0.0, 0.0, 0.0) or now_counters != counters  # moved since
+                counters = now_counters
                 now = time.monotonic()
                 if busy:
                     self._last_activity = now
