@@ -33,25 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
+from retroscope.bench.truth import TruthCamera, truth_profiles
+
 OVERVIEW_OBJECTIVE = "4x"
 
 
 def _profiles(cfg, vm):
-    from retroscope.motion import AxisProfile, Limits, ObjectiveProfile, StageProfile
-
-    st = cfg.stage
-    axes = {a: AxisProfile(um_per_step=getattr(st, a).um_per_step, backlash_steps=getattr(st, a).backlash_steps,
-                           backlash_sd_steps=getattr(st, a).backlash_jitter_steps) for a in "xyz"}
-    limits = Limits(x_um=tuple(st.x.travel_um), y_um=tuple(st.y.travel_um), z_min_um=st.z.travel_um[0] + 10)
-    stage = StageProfile(x=axes["x"], y=axes["y"], z=axes["z"], limits=limits)
-    objs = {}
-    for name, o in cfg.optics.objectives.items():
-        objs[name] = ObjectiveProfile(name=name, magnification=float(name.rstrip("x")), na=o.na,
-                                      um_per_px={"full": o.um_per_px},
-                                      matrix={"full": vm.truth_matrix(name, "full").tolist()},
-                                      parfocal_um=o.parfocal_um, parcentric_um=tuple(o.parcentric_um),
-                                      offsets_reference=OVERVIEW_OBJECTIVE)
-    return stage, objs
+    return truth_profiles(cfg, vm, OVERVIEW_OBJECTIVE)
 
 
 def _tissue_centre(vm, extent_um: tuple[float, float]) -> tuple[float, float]:
@@ -69,30 +57,13 @@ def _tissue_centre(vm, extent_um: tuple[float, float]) -> tuple[float, float]:
     return best
 
 
-class _Truth:
-    """The camera, recording the true stage position of every snapped frame (benchmark only)."""
-
-    def __init__(self, camera, vm) -> None:
-        self._c, self._vm = camera, vm
-        self.truth: list[tuple[float, float]] = []
-
-    def __getattr__(self, name):
-        return getattr(self._c, name)
-
-    def snap(self):
-        f = self._c.snap()
-        x, y, _ = self._vm.stage.true_position_um(f.timestamp_s - self._c.settings.exposure_ms / 2000.0)
-        self.truth.append((x, y))
-        return f
-
-
 def overview_scan(inst, motion, objs, out: Path, rows: int, cols: int, centre: tuple[float, float],
                   mode: str = "full"):
     """The overview at 4x; returns the Overview and its frame offset (mean true − measured, µm)."""
     from retroscope.acquisition.relocalize import Overview
     from retroscope.acquisition.scan import FocusPlan, ScanParams, ScanPlan, load_scan, run_scan
 
-    cam = _Truth(inst.camera, inst.sim)
+    cam = TruthCamera(inst.camera, inst.sim)
     a = np.array(objs[OVERVIEW_OBJECTIVE].matrix[mode])
     params = ScanParams(plan=ScanPlan(rows=rows, cols=cols, center_um=centre, overlap_pct=15.0), out=out,
                         objective=OVERVIEW_OBJECTIVE, matrix=a.tolist(), focus=FocusPlan(mode="map"))

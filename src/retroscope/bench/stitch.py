@@ -28,23 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
+from retroscope.bench.truth import TruthCamera, truth_profiles
+
 OBJECTIVE = "10x"
 
 
 # --- the scan ---------------------------------------------------------------------------------------------
 
 def _profiles(cfg, vm):
-    from retroscope.motion import AxisProfile, Limits, ObjectiveProfile, StageProfile
-
-    st = cfg.stage
-    axes = {a: AxisProfile(um_per_step=getattr(st, a).um_per_step, backlash_steps=getattr(st, a).backlash_steps,
-                           backlash_sd_steps=getattr(st, a).backlash_jitter_steps) for a in "xyz"}
-    limits = Limits(x_um=tuple(st.x.travel_um), y_um=tuple(st.y.travel_um), z_min_um=st.z.travel_um[0] + 10)
-    profile = StageProfile(x=axes["x"], y=axes["y"], z=axes["z"], limits=limits)
-    o = cfg.optics.objectives[OBJECTIVE]
-    obj = ObjectiveProfile(name=OBJECTIVE, magnification=10, na=o.na, um_per_px={"full": o.um_per_px},
-                           matrix={"full": vm.truth_matrix(OBJECTIVE, "full").tolist()})
-    return profile, obj
+    stage, objs = truth_profiles(cfg, vm)
+    return stage, objs[OBJECTIVE]
 
 
 def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float = 5.0):
@@ -63,24 +56,6 @@ def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float 
             if best_score is None or score > best_score:
                 best, best_score = (float(cx), float(cy), frac), score
     return best
-
-
-class TruthCamera:
-    """The camera, recording the true stage position of every frame (benchmarks only)."""
-
-    def __init__(self, camera, vm) -> None:
-        self._c, self._vm = camera, vm
-        self.truth: list[tuple[float, float]] = []
-
-    def __getattr__(self, name):
-        return getattr(self._c, name)
-
-    def snap(self):
-        f = self._c.snap()
-        t0 = f.timestamp_s - self._c.settings.exposure_ms / 2000.0
-        x, y, _ = self._vm.stage.true_position_um(t0)
-        self.truth.append((x, y))
-        return f
 
 
 def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map") -> dict:

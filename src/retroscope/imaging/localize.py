@@ -106,15 +106,16 @@ class Location:
 
     x_px: float
     y_px: float
-    score: float  # NCC of the best match (band-passed), at the finest scale
-    second_score: float  # best NCC elsewhere (beyond a view's size from the hit), at the coarse scale
-    coarse_score: float
+    score: float  # NCC of the best match (band-passed), at full resolution
+    second_score: float  # best full-resolution NCC of another candidate place (-1: none)
+    coarse_score: float  # the coarse NCC of the place chosen
     found: bool
     reason: str = ""
 
 
 MIN_SCORE = 0.35
-MIN_MARGIN = 0.12  # the best match must beat the best elsewhere by this much (coarse NCC)
+MIN_MARGIN = 0.12  # the best match must beat the best elsewhere by this much (NCC at full resolution)
+CANDIDATES = 5  # coarse peaks verified at full resolution
 
 
 def view_in_overview_frame(view_rgb: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -194,31 +195,40 @@ def locate(view_rgb: np.ndarray, m: np.ndarray, coarse: np.ndarray, coarse_facto
     if tsd < MIN_TEXTURE_SD:
         return Location(0.0, 0.0, 0.0, 0.0, 0.0, False, f"the view has nothing to match (texture sd {tsd:.2f})")
     cc = _match(band_pass(coarse, sig, 6 * sig), tbp)
-    iy, ix = np.unravel_index(int(np.argmax(cc)), cc.shape)
-    best = float(cc[iy, ix])
-    # best elsewhere: beyond the template's size from the hit
-    ex = cc.copy()
+    # the best few coarse peaks (each suppressing a template-sized neighbourhood) are each verified at full
+    # resolution: a weakly textured view can rank the right place second at the coarse scale
     ry, rx = max(2, tc.shape[0] // 2), max(2, tc.shape[1] // 2)
-    ex[max(0, iy - ry):iy + ry + 1, max(0, ix - rx):ix + rx + 1] = -1.0
-    second = float(ex.max()) if ex.size else -1.0
+    peaks = []
+    ex = cc.copy()
+    for _ in range(CANDIDATES):
+        iy, ix = np.unravel_index(int(np.argmax(ex)), ex.shape)
+        if peaks and ex[iy, ix] < max(0.0, peaks[0][0] - 0.3):
+            break
+        peaks.append((float(ex[iy, ix]), int(ix), int(iy)))
+        ex[max(0, iy - ry):iy + ry + 1, max(0, ix - rx):ix + rx + 1] = -1.0
+    best_coarse = peaks[0][0]
 
-    # fine: a window around the hit at full resolution, searched a few coarse pixels around it
+    # fine: a window around each candidate at full resolution, searched a few coarse pixels around it
     margin = int(math.ceil(3 * k)) + 4
-    x0 = int(round(ix * k)) - margin
-    y0 = int(round(iy * k)) - margin
-    region = window(x0, y0, tw + 2 * margin, th + 2 * margin).astype(np.float32)
-    sig_f = 1.0
-    tf, _ = _normalise(band_pass(templ_full, sig_f, 8.0))
-    cf = _match(band_pass(region, sig_f, 8.0), tf)
-    fy, fx = np.unravel_index(int(np.argmax(cf)), cf.shape)
-    score = float(cf[fy, fx])
-    sx, sy = _subpixel_peak(cf, int(fx), int(fy))
-    x = x0 + sx + cx
-    y = y0 + sy + cy
+    tf, _ = _normalise(band_pass(templ_full, 1.0, 8.0))
+    found = []
+    for c_score, ix, iy in peaks:
+        x0 = int(round(ix * k)) - margin
+        y0 = int(round(iy * k)) - margin
+        region = window(x0, y0, tw + 2 * margin, th + 2 * margin).astype(np.float32)
+        cf = _match(band_pass(region, 1.0, 8.0), tf)
+        fy, fx = np.unravel_index(int(np.argmax(cf)), cf.shape)
+        sx, sy = _subpixel_peak(cf, int(fx), int(fy))
+        found.append((float(cf[fy, fx]), x0 + sx + cx, y0 + sy + cy, c_score))
+    found.sort(key=lambda f: -f[0])
+    score, x, y, coarse_score = found[0]
+    # the best elsewhere: another candidate that did not converge onto the same place
+    others = [f[0] for f in found[1:] if math.hypot(f[1] - x, f[2] - y) > 0.25 * min(tw, th)]
+    second = max(others) if others else -1.0
     reason = ""
     if score < min_score:
         reason = f"best match too weak (NCC {score:.2f} < {min_score})"
-    elif best - second < min_margin:
-        reason = (f"ambiguous: the best match (coarse NCC {best:.2f}) is not clearly better than another place "
+    elif score - second < min_margin:
+        reason = (f"ambiguous: the best match (NCC {score:.2f}) is not clearly better than another place "
                   f"({second:.2f})")
-    return Location(float(x), float(y), score, second, best, not reason, reason)
+    return Location(float(x), float(y), score, second, coarse_score, not reason, reason)
