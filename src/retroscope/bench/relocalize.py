@@ -184,6 +184,8 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
     out["overview"] = {"rows": rows, "cols": cols, "objective": OVERVIEW_OBJECTIVE,
                        "frame_offset_um": [round(float(v), 2) for v in offset], "scan_wall_s": round(overview_s, 1),
                        "size_px": [overview.width, overview.height]}
+    progress(0.95, "calibration health check: healthy, +2% x scale, +20 steps y backlash")
+    out["health_check"] = health_check_trials(work / "health")
     (work / "trials.json").write_text(json.dumps(all_rows, indent=1), encoding="utf-8")
     out["trials_file"] = str(work / "trials.json")
     progress(1.0, "done")
@@ -261,3 +263,44 @@ def ordinary_session(inst, motion, objs, watcher, alarms, centre, duration_s: fl
         idle(float(rng.uniform(1.0, 8.0)))
     cam.set_settings(exposure_ms=base_exposure)
     return len(alarms) - n0, {"simulated_s": round(duration_s), "actions": counts}
+
+
+def health_check_trials(work: Path) -> dict:
+    """`calibrate.check` with profiles equal to the reference mechanics, on the reference simulator and on
+    two that drifted: x µm/step +2%, y backlash +20 steps. Per case: flagged or not, the drifts, times."""
+    import retroscope.calibration  # noqa: F401  (registers the jobs)
+    from retroscope.acquisition import JobRunner, JobState
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import ProfileStore
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    ref = load_sim_config(None)
+    cases = {"healthy": {}, "x_scale_plus_2pct": {"stage": {"x": {"um_per_step": ref.stage.x.um_per_step * 1.02}}},
+             "y_backlash_plus_20_steps": {"stage": {"y": {"backlash_steps": ref.stage.y.backlash_steps + 20}}}}
+    out = {}
+    for name, overrides in cases.items():
+        cfg = load_sim_config(None, overrides)
+        inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=OVERVIEW_OBJECTIVE)
+        vm = inst.sim
+        centre = _tissue_centre(vm, (3000.0, 2000.0))
+        vm.stage.place_um(centre[0], centre[1], vm.truth_focus_z_um(*centre))
+        stage, objs = truth_profiles(ref, vm, OVERVIEW_OBJECTIVE)  # the profiles know the reference mechanics
+        store = ProfileStore(work / name)
+        store.save_stage(stage)
+        store.save_objective(objs[OVERVIEW_OBJECTIVE])
+        t_sim, t_wall = inst.clock.now(), time.perf_counter()
+        with JobRunner(inst) as r:
+            info = r.wait(r.submit("calibrate.check", {"config_dir": str(work / name)}))
+        if info.state != JobState.completed:
+            out[name] = {"error": info.error}
+            continue
+        res = info.result
+        out[name] = {"flagged": not res["ok"], "recalibrate": res["recalibrate"],
+                     "x_scale_drift_pct": round(res["axes"]["x"]["scale_drift_pct"], 2),
+                     "y_scale_drift_pct": round(res["axes"]["y"]["scale_drift_pct"], 2),
+                     "x_backlash_drift_steps": round(res["axes"]["x"]["backlash_drift_steps"], 1),
+                     "y_backlash_drift_steps": round(res["axes"]["y"]["backlash_drift_steps"], 1),
+                     "instrument_s": round(inst.clock.now() - t_sim, 1),
+                     "wall_s": round(time.perf_counter() - t_wall, 1)}
+    return out
