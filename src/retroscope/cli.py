@@ -14,6 +14,8 @@ sim_app = typer.Typer(help="The virtual microscope.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks; each prints JSON with --json.", no_args_is_help=True)
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
+from retroscope.cad.cli import cad_app  # noqa: E402  (imports no CAD library until a verb runs)
+app.add_typer(cad_app, name="cad")
 
 
 def fail(message: str) -> None:
