@@ -417,26 +417,25 @@ def feet_bracket(sheet: Sheet, der: Derived) -> Part:
     p = sheet.print
     w = p.wall_thickness_mm
     t = der.feet_bracket_mm
-    pts: list[tuple[float, float]] = []
+    x0 = der.focus_plate_x
+    x1 = x0 + FOCUS_PLATE_MM + 30.0
+    y0, y1 = der.focus_plate_y
+    pad = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
     cuts: list[bd.Part] = []
     bores, walls = [], []
-    for i in der.feet_bracket_feet:
+    solid = box(x0, x1, y0, y1, 0, der.feet_pad_mm)
+    for i in der.feet_bracket_feet:  # one tapered arm from each ring to the pad
         f = sheet.feet[i]
         bore = f.diameter_mm + p.sliding_clearance_mm
-        pts += circle_pts(f.x_mm, f.y_mm, bore / 2 + w)
+        solid = solid + hull_plate(circle_pts(f.x_mm, f.y_mm, bore / 2 + w) + pad, 0, t)
         cuts.append(zcyl(bore / 2, -1, t + 1, f.x_mm, f.y_mm))
         c = (f.x_mm, f.y_mm, t / 2)
         bores.append(Bore(f"foot {i} ring", c, Z, f.diameter_mm, p.sliding_clearance_mm, "print.sliding_clearance_mm"))
         walls.append(WallProbe(f"foot {i} ring", c, Z, bore / 2, w))
-    x0 = der.focus_plate_x
-    x1 = x0 + FOCUS_PLATE_MM + 30.0
-    y0, y1 = der.focus_plate_y
-    pts += [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
-    solid = hull_plate(pts, 0, t) + box(x0, x1, y0, y1, 0, der.feet_pad_mm)
     # The two tower screws come down through the pad into nuts set in the underside.
     for fy in flange_hole_y(der):
         hx = x1 - 8
-        cuts.append(zcyl(M3_CLEAR_MM / 2, -1, t + 1, hx, fy))
+        cuts.append(zcyl(M3_CLEAR_MM / 2, -1, der.feet_pad_mm + 1, hx, fy))
         nut = bd.extrude(bd.RegularPolygon((5.5 + 0.3) / math.sqrt(3), 6), NUT_POCKET_MM)
         cuts.append(nut.moved(bd.Location((hx, fy, -0.01))))  # leaves pad - pocket >= the wall above the nut
     for c in cuts:
