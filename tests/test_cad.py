@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from shapely.geometry import Polygon
 from typer.testing import CliRunner
 
 from retroscope.cad import checks as ck
@@ -77,6 +76,18 @@ def test_cli_builds_the_nikon_example(nikon_cli):
         assert words in md
 
 
+def _read_3mf(path: Path) -> trimesh.Trimesh:
+    """The mesh of a 3MF file, read with the standard library's XML parser (3MF core spec, one object)."""
+    import xml.etree.ElementTree as ET
+
+    ns = {"m": "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"}
+    with zipfile.ZipFile(path) as z:
+        root = ET.fromstring(z.read("3D/3dmodel.model"))
+    v = [(float(e.get("x")), float(e.get("y")), float(e.get("z"))) for e in root.iterfind(".//m:vertex", ns)]
+    t = [(int(e.get("v1")), int(e.get("v2")), int(e.get("v3"))) for e in root.iterfind(".//m:triangle", ns)]
+    return trimesh.Trimesh(np.array(v), np.array(t))
+
+
 def test_written_files_are_what_slicers_and_cad_read(nikon_cli):
     _, out = nikon_cli
     from build123d import import_step
@@ -87,8 +98,8 @@ def test_written_files_are_what_slicers_and_cad_read(nikon_cli):
         with zipfile.ZipFile(out / f"{key}.3mf") as z:
             model = z.read("3D/3dmodel.model").decode()
         assert 'unit="millimeter"' in model and "<triangle " in model
-        three = trimesh.load(str(out / f"{key}.3mf"), force="mesh")
-        assert three.volume == pytest.approx(mesh.volume, rel=0.01)
+        three = _read_3mf(out / f"{key}.3mf")
+        assert three.is_watertight and three.volume == pytest.approx(mesh.volume, rel=0.01)
         solid = import_step(str(out / f"{key}.step"))
         assert solid.is_valid and len(solid.solids()) == 1
         assert solid.volume == pytest.approx(mesh.volume, rel=0.01)
@@ -127,16 +138,22 @@ def test_second_body_builds_and_passes_its_checks(ch2):
     assert ch2.report["derived"]["camera"]["flange_focal_distance_mm"] == 55.0
 
 
-def _hole_diameters(stl: Path, axis: int, at: float) -> list[float]:
-    """Diameters (from area) of the holes in the section of the mesh at `at` along `axis`."""
+def _loop_diameters(stl: Path, axis: int, at: float) -> list[float]:
+    """Diameters of the closed loops where a plane across `axis` at `at` cuts the mesh (a least-squares
+    circle through each loop's points), smallest first: the bore. The mesh's facets cut chords at most the
+    STL tolerance (0.01 mm) inside the true surface."""
     mesh = trimesh.load_mesh(str(stl))
     normal = np.zeros(3)
     normal[axis] = 1
     origin = np.zeros(3)
     origin[axis] = at
-    sec = mesh.section(plane_origin=origin, plane_normal=normal)
-    planar, _ = sec.to_2D()
-    return sorted(2 * math.sqrt(Polygon(h).area / math.pi) for poly in planar.polygons_full for h in poly.interiors)
+    planar, _ = mesh.section(plane_origin=origin, plane_normal=normal).to_2D()
+    out = []
+    for p in planar.discrete:
+        a = np.column_stack([2 * p[:, 0], 2 * p[:, 1], np.ones(len(p))])
+        cx, cy, c = np.linalg.lstsq(a, (p**2).sum(axis=1), rcond=None)[0]
+        out.append(2 * math.sqrt(c + cx**2 + cy**2))
+    return sorted(out)
 
 
 def _tip_diameter(stl: Path) -> float:
@@ -149,20 +166,19 @@ def test_a_bigger_knob_changes_the_parts_measured_on_the_files(nikon_cli, nikon_
     big_out = nikon_bigger_knobs.out_dir
     sleeve = "x-knob-sleeve-gear.stl"
     h0 = trimesh.load_mesh(str(base_out / sleeve)).bounds[1][2]
-    holes_before = _hole_diameters(base_out / sleeve, 2, h0 / 2)
-    holes_after = _hole_diameters(big_out / sleeve, 2, h0 / 2)
-    # The area-equivalent diameter of the faceted hole is within the STL tolerance of the true one.
-    assert holes_before[-1] == pytest.approx(22 + 0.15, abs=0.02)
-    assert holes_after[-1] == pytest.approx(26 + 0.15, abs=0.02)
+    holes_before = _loop_diameters(base_out / sleeve, 2, h0 / 2)
+    holes_after = _loop_diameters(big_out / sleeve, 2, h0 / 2)
+    assert holes_before[0] == pytest.approx(22 + 0.15, abs=0.02)
+    assert holes_after[0] == pytest.approx(26 + 0.15, abs=0.02)
     # A 26 mm knob needs module 1.5 under 24 teeth: the teeth grow (tip diameter 26 x 1.5 = 39 mm).
     assert _tip_diameter(base_out / sleeve) == pytest.approx(32.5, abs=0.2)
     assert _tip_diameter(big_out / sleeve) == pytest.approx(39.0, abs=0.2)
     # The coupler prints standing on its shaft end, so its knob bore is a hole in a horizontal section.
     c = "focus-shaft-coupler.stl"
     top = trimesh.load_mesh(str(big_out / c)).bounds[1][2]
-    assert _hole_diameters(base_out / c, 2, trimesh.load_mesh(str(base_out / c)).bounds[1][2] - 4)[-1] == \
+    assert _loop_diameters(base_out / c, 2, trimesh.load_mesh(str(base_out / c)).bounds[1][2] - 4)[0] == \
         pytest.approx(28 + 0.4, abs=0.02)
-    assert _hole_diameters(big_out / c, 2, top - 4)[-1] == pytest.approx(31 + 0.4, abs=0.02)
+    assert _loop_diameters(big_out / c, 2, top - 4)[0] == pytest.approx(31 + 0.4, abs=0.02)
     # The pinion meshing with the bigger gear sits further out: measured on the STEP of the gearbox bracket.
     big = nikon_bigger_knobs.report["derived"]["axes"]["x"]
     assert big["centre_distance_mm"] == pytest.approx(18 * 1.5 + 0.15 / (2 * math.tan(math.radians(20))), abs=1e-4)
@@ -185,7 +201,7 @@ def test_measurements_read_the_solids_not_the_sheet(nikon_bigger_knobs):
     # Wall under the tooth roots: root radius (1.5 x 21.5 / 2) less the bore radius.
     walls = ck.check_walls(part, solid)
     assert walls[0].figures["measured_mm"] == pytest.approx(1.5 * 21.5 / 2 - 26.15 / 2, abs=1e-3)
-    thick = replace(part, walls=[replace(w, min_mm=3.0) for w in part.walls])
+    thick = replace(part, walls=[replace(w, min_mm=3.5) for w in part.walls])
     assert not ck.check_walls(thick, solid)[0].passed
 
 

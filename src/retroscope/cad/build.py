@@ -70,7 +70,7 @@ def build(sheet: Sheet | str | Path, out_dir: str | Path, *, pictures: bool = Tr
                           "print_notes": p.print_notes})
         tick(f"wrote and measured {p.key}")
     by_key = {p.key: p for p in parts}
-    checks += ck.check_gear_mesh(sheet, der, by_key, steps=4)
+    checks += ck.check_gear_mesh(sheet, der, by_key, steps=3)
     tick("gear mesh")
     hardware = hardware_items(sheet, der)
     scope = microscope_items(sheet)

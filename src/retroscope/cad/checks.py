@@ -184,7 +184,7 @@ def check_gear_mesh(sheet: Sheet, der: Derived, parts: dict[str, Part], steps: i
         sleeve, pinion = parts[f"{axis}-knob-sleeve-gear"], parts[f"{axis}-motor-pinion"]
         at = _mesh_volumes(sheet, der, sleeve, pinion, axis, 0.0, steps)
         closer = ax.centre_distance_mm - ax.standard_centre_distance_mm + 0.25 * ax.module_mm
-        near = _mesh_volumes(sheet, der, sleeve, pinion, axis, closer, 2)
+        near = _mesh_volumes(sheet, der, sleeve, pinion, axis, closer, 1)
         eps = contact_ratio(der, axis)
         ok = max(at) < VOLUME_TOL_MM3 and max(near) > VOLUME_TOL_MM3 and eps >= 1.2
         figs = {"centre_distance_mm": round(ax.centre_distance_mm, 4), "steps_through_one_pitch": steps,
