@@ -225,18 +225,19 @@ def test_manifold_check_rejects_an_open_or_split_mesh(tmp_path, nikon_bigger_kno
 
 def test_gear_check_sees_interference_when_pushed_closer(nikon_bigger_knobs):
     r = nikon_bigger_knobs
+    mesh = [c for c in r.report["checks"] if c["name"] == "gear mesh without interference"]
+    assert len(mesh) == 2 and all(c["passed"] for c in mesh)
+    for c in mesh:  # free at the centre distance through a pitch; cutting into each other 0.25 module closer
+        assert c["figures"]["max_overlap_mm3"] < ck.VOLUME_TOL_MM3 < 1.0 < c["figures"]["overlap_0.25_module_closer_mm3"]
+        assert 1.2 < c["figures"]["contact_ratio"] < 2
+    # Pushed in by the backlash stretch alone (to the standard centre distance) the flanks only touch.
     parts = {p.key: p for p in r.parts}
     sheet = parse_sheet(r.report["sheet_values"])
     ax = r.derived.axes["x"]
-    at = ck._mesh_volumes(sheet, r.derived, parts["x-knob-sleeve-gear"], parts["x-motor-pinion"], "x", 0.0, 3)
-    assert max(at) < ck.VOLUME_TOL_MM3
-    # Only the backlash stretch closer: teeth touch but must not cut into each other much.
     stretch = ax.centre_distance_mm - ax.standard_centre_distance_mm
-    closer = ck._mesh_volumes(sheet, r.derived, parts["x-knob-sleeve-gear"], parts["x-motor-pinion"], "x",
-                              stretch + 0.3 * ax.module_mm, 2)
-    assert max(closer) > 1.0
-    checks = ck.check_gear_mesh(sheet, r.derived, parts, steps=2)
-    assert all(c.passed for c in checks) and 1.2 < checks[0].figures["contact_ratio"] < 2
+    at_standard = ck._mesh_volumes(sheet, r.derived, parts["x-knob-sleeve-gear"], parts["x-motor-pinion"], "x",
+                                   stretch, 1)
+    assert at_standard[0] < 1.0 < mesh[0]["figures"]["overlap_0.25_module_closer_mm3"]
 
 
 def test_interference_found_only_where_the_stage_travel_takes_the_gearbox():
@@ -263,11 +264,10 @@ def test_a_switch_above_the_stage_underside_is_caught():
     d["z_endstop"]["trigger_z_mm"] = 155.0  # above the stage's underside (150)
     sheet = parse_sheet(d)
     der = derive(sheet)
-    parts = build_parts(sheet, der)
-    checks, _ = ck.check_interference(sheet, ck.bodies_for_checks(parts, hardware_items(sheet, der),
+    checks, _ = ck.check_interference(sheet, ck.bodies_for_checks([], hardware_items(sheet, der),
                                                                   microscope_items(sheet)))
     failed = [c.subject for c in checks if not c.passed]
-    assert "z-endstop-switch / stage" in failed
+    assert failed == ["z-endstop-switch / stage"]
 
 
 def test_shipped_examples_are_package_data():

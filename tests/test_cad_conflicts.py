@@ -177,3 +177,15 @@ def test_cli_refuses_an_impossible_sheet(tmp_path):
     assert not (tmp_path / "out").exists()
     res = CliRunner().invoke(app, ["cad", "build", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "no such file" in res.output
+
+
+def test_endstop_arm_below_the_table():
+    d = nikon()
+    d["z_endstop"]["trigger_z_mm"] = 15.0
+    one(d, "z_endstop.trigger_z_mm 15", "below the table")
+
+
+def test_no_standard_module_large_enough():
+    d = nikon()
+    d["stage_knobs"]["x"].update(diameter_mm=200.0, clearance_radius_mm=1000.0)
+    one(d, "no standard module is large enough", "stage_knobs.x.diameter_mm 200")

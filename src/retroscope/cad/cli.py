@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
-
 import typer
 
 cad_app = typer.Typer(help="Printable adapter parts from a microscope's measurement sheet (needs the [cad] extra).",
@@ -71,5 +69,3 @@ def cad_examples_cmd() -> None:
     for name, path in sorted(example_sheets().items()):
         typer.echo(f"{name}: {path}")
 
-
-__all__ = ["cad_app", "Optional"]

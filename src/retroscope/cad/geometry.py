@@ -29,7 +29,6 @@ FEET_BRACKET_MAX_MM = 4.0  # feet bracket plate thickness when the feet leave ro
 NUT_POCKET_MM = 2.6  # M3 nut trap depth (nut 2.4 thick)
 SWITCH_BODY_MM = (20.0, 6.4, 10.2)  # KW10-type microswitch: length (x), width (y), height (z)
 SWITCH_HOLE_SPACING_MM = 9.5
-SWITCH_HOLE_MM = 2.3
 SWITCH_LEVER_MM = 3.0  # lever travel above the body at rest (the switch clicks about halfway)
 CAMERA_MOUNTS = {  # kind: (thread major diameter, pitch, engaged length, flange focal distance), mm
     "c-mount": (25.4, 25.4 / 32, 4.0, 17.526),
@@ -192,9 +191,11 @@ def stacked_knobs(sheet: Sheet) -> tuple[tuple[str, Knob], tuple[str, Knob]]:
 
 
 def stage_positions(sheet: Sheet) -> list[tuple[float, float]]:
-    """Offsets (dx, dy) of the stage from mid-travel that the interference checks visit: centre and corners."""
+    """Offsets (dx, dy) of the stage from mid-travel that the interference checks visit: the centre, the
+    middles of the edges and the corners of the travel."""
     hx, hy = sheet.stage.travel_x_mm / 2, sheet.stage.travel_y_mm / 2
-    return [(0.0, 0.0), (-hx, -hy), (hx, -hy), (-hx, hy), (hx, hy)]
+    grid = [(0.0, 0.0)] + [(sx * hx, sy * hy) for sx in (-1, 0, 1) for sy in (-1, 0, 1) if (sx, sy) != (0, 0)]
+    return list(dict.fromkeys(grid))  # a zero travel collapses positions
 
 
 def knob_offset(sheet: Sheet, dx: float, dy: float) -> tuple[float, float]:
@@ -381,7 +382,7 @@ def derive(sheet: Sheet) -> Derived:
                          f"{_f(pad_t + clr - motor_low)} mm short")
     # The plate spans the motor ears and the endstop bracket's tab.
     ze = sheet.z_endstop
-    half = mot.ear_spacing_mm / 2 + M3_CLEAR_MM / 2 + w + 1.0
+    half = mot.ear_spacing_mm / 2 + mot.screw_clearance_mm / 2 + w + 1.0
     lo_y, hi_y = ff.axle_y_mm - half, ff.axle_y_mm + half
     lo_y, hi_y = min(lo_y, ze.switch_y_mm - 8), max(hi_y, ze.switch_y_mm + 8)
     focus_top = ff.axle_height_mm + max(mot.body_diameter_mm / 2 - mot.shaft_offset_mm, mot.boss_diameter_mm / 2) + w + 2

@@ -22,12 +22,10 @@ from retroscope.cad.geometry import (
     RUNNING_GAP_MM,
     SET_SCREW_BOSS_MM,
     SWITCH_BODY_MM,
-    SWITCH_HOLE_MM,
     SWITCH_HOLE_SPACING_MM,
     FOCUS_PLATE_MM,
     AxisDrive,
     Derived,
-    stacked_knobs,
 )
 from retroscope.cad.sheet import Sheet
 
@@ -100,10 +98,6 @@ def zcyl(r, z0, z1, x=0.0, y=0.0) -> bd.Part:
 def xcyl(r, x0, x1, y=0.0, z=0.0) -> bd.Part:
     """A cylinder along +x from x0 to x1."""
     return bd.Cylinder(r, x1 - x0, align=CCM).moved(bd.Location((x0, y, z), (0, 90, 0)))
-
-
-def ycyl(r, y0, y1, x=0.0, z=0.0) -> bd.Part:
-    return bd.Cylinder(r, y1 - y0, align=CCM).moved(bd.Location((x, y0, z), (-90, 0, 0)))
 
 
 def hull_plate(points: list[tuple[float, float]], z0: float, z1: float) -> bd.Part:
@@ -244,10 +238,10 @@ def xy_gearbox_bracket(sheet: Sheet, der: Derived) -> Part:
         pts += circle_pts(*can, mot.body_diameter_mm / 2)
         for s in (-1, 1):
             e = can + s * mot.ear_spacing_mm / 2 * ear
-            pts += circle_pts(*e, M3_CLEAR_MM / 2 + w + 0.5)
-            holes.append(zcyl(M3_CLEAR_MM / 2, bot - 1, top + 1, *e))
+            pts += circle_pts(*e, mot.screw_clearance_mm / 2 + w + 0.5)
+            holes.append(zcyl(mot.screw_clearance_mm / 2, bot - 1, top + 1, *e))
             walls.append(WallProbe(f"{ax.axis} motor screw hole", (float(e[0]), float(e[1]), (top + bot) / 2), Z,
-                                   M3_CLEAR_MM / 2, w))
+                                   mot.screw_clearance_mm / 2, w))
         holes.append(zcyl(boss_hole / 2, bot - 1, top + 1, *shaft))
         c = (float(shaft[0]), float(shaft[1]), (top + bot) / 2)
         bores.append(Bore(f"{ax.axis} motor boss hole", c, Z, mot.boss_diameter_mm, p.sliding_clearance_mm,
@@ -358,8 +352,8 @@ def focus_motor_bracket(sheet: Sheet, der: Derived) -> Part:
                        boss_hole / 2, w)]
     for s in (-1, 1):
         ey = ff.axle_y_mm + s * mot.ear_spacing_mm / 2
-        solid = solid - xcyl(M3_CLEAR_MM / 2, x0 - 1, x1 + 1, ey, can_z)
-        walls.append(WallProbe("motor screw hole", ((x0 + x1) / 2, ey, can_z), X, M3_CLEAR_MM / 2, w))
+        solid = solid - xcyl(mot.screw_clearance_mm / 2, x0 - 1, x1 + 1, ey, can_z)
+        walls.append(WallProbe("motor screw hole", ((x0 + x1) / 2, ey, can_z), X, mot.screw_clearance_mm / 2, w))
     for hz in endstop_hole_z(der):
         solid = solid - xcyl(M3_CLEAR_MM / 2, x0 - 1, x1 + 1, sheet.z_endstop.switch_y_mm, hz)
     for fy in flange_hole_y(der):
@@ -371,7 +365,7 @@ def focus_motor_bracket(sheet: Sheet, der: Derived) -> Part:
                             mot.boss_diameter_mm, p.sliding_clearance_mm, "print.sliding_clearance_mm")],
                 walls=walls,
                 print_notes="print standing on its flange; no supports (holes bridge). Motor on the outer face "
-                            "with 2 x M3x8 + nuts; 2 x M3x10 + nuts into the feet bracket.")
+                            "with 2 x M3x8 + nuts; 2 x M3x8 down into the nuts in the feet bracket.")
 
 
 def flange_hole_y(der: Derived) -> tuple[float, float]:
@@ -408,7 +402,7 @@ def z_endstop_bracket(sheet: Sheet, der: Derived) -> Part:
     return Part("z-endstop-bracket", "Z endstop bracket (microswitch under the focus-moving part)", solid, "stand",
                 to_bed(solid, (0, 90, 0)), walls=walls,
                 print_notes="print lying on the face that meets the focus bracket; no supports. Switch with 2 x "
-                            "M2x8 self-tapping screws; 2 x M3x10 + nuts to the focus bracket.")
+                            "M2x8 self-tapping screws; 2 x M3x12 + nuts to the focus bracket.")
 
 
 # --- feet and camera -------------------------------------------------------------------------------------
@@ -494,7 +488,3 @@ def build_parts(sheet: Sheet, der: Derived, progress=None) -> list[Part]:
         if progress:
             progress(parts[-1].key)
     return parts
-
-
-__all__ = ["Bore", "Part", "WallProbe", "build_parts", "motor_xy", "knob_axis", "stacked_knobs", "box", "zcyl",
-           "xcyl", "ycyl", "double_d"]

@@ -17,9 +17,9 @@ def bill_of_materials(sheet: Sheet) -> list[dict]:
          "for": "driving the three motors"},
         {"qty": 1, "item": "KW10-type microswitch with lever (20 x 6.4 x 10.2 mm, 9.5 mm hole spacing)",
          "for": "Z endstop"},
-        {"qty": 6, "item": "M3x8 screw + M3 nut", "for": "motor ears (2 per motor)"},
-        {"qty": 2, "item": "M3x12 screw + M3 nut", "for": "focus motor bracket to the feet bracket (nut traps)"},
-        {"qty": 2, "item": "M3x10 screw + M3 nut", "for": "Z endstop bracket to the focus motor bracket"},
+        {"qty": 8, "item": "M3x8 screw + M3 nut", "for": "motor ears (2 per motor); focus motor bracket to the "
+                                                          "feet bracket (2, nuts in its traps)"},
+        {"qty": 2, "item": "M3x12 screw + M3 nut", "for": "Z endstop bracket to the focus motor bracket"},
         {"qty": 1, "item": "M3x16 screw + M3 nut", "for": "XY gearbox clamp ring"},
         {"qty": 2, "item": "M3x6 grub screw", "for": "focus coupler on the knob, camera tube on the phototube"},
         {"qty": 2, "item": "M2x8 self-tapping screw", "for": "microswitch"},
