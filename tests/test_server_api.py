@@ -440,6 +440,13 @@ def test_calibration_job_result_numbers_and_report_plots(client, rt):
 
 
 def _stage_scale_report(client):
+    # on tissue (where earlier tests left the stage there may be only glass to measure on)
+    truth = client.get("/api/v1/sim/truth").json()["stage_um"]
+    st = wait_idle(client)
+    r = client.post("/api/v1/stage/move", json={"x_um": -2600 - truth["x"] + st["x_um"],
+                                               "y_um": 700 - truth["y"] + st["y_um"], "relative": False})
+    assert r.status_code == 200, r.text
+    wait_idle(client)
     r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
                                           "params": {"n": 3, "steps": 120, "write_profile": False}})
     assert r.status_code == 201, r.text
