@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from retroscope.devices.protocols import (
-    AXES, Camera, CameraLockedError, Endstop, Frame, Stage, StageTimeout, StepLimitError,
+    AXES, Camera, CameraHealth, CameraLockedError, Endstop, Frame, Stage, StageTimeout, StepLimitError,
 )
 
 
@@ -142,6 +142,13 @@ class CameraConformance:
         device.unlock("job-1")
         assert device.locked_by is None
         device.set_settings(exposure_ms=3.0)
+
+    def test_health_says_frames_are_coming(self, device):
+        device.snap()
+        h = device.health
+        assert isinstance(h, CameraHealth)
+        assert h.state == "ok"
+        assert isinstance(h.message, str)
 
 
 class EndstopConformance:

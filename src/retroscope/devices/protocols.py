@@ -52,6 +52,21 @@ class CameraMode:
     fps: float
 
 
+CameraState = Literal["starting", "ok", "lost", "closed"]
+
+
+@dataclass(frozen=True)
+class CameraHealth:
+    """Whether frames are coming. `lost`: none for a while (unplugged, the HDMI source off, a read error); the
+    camera keeps trying to reconnect and `message` says why it is lost and what it tries."""
+
+    state: CameraState
+    message: str = ""
+    since_s: float = 0.0  # when this state began (time.time())
+    reconnects: int = 0  # times the stream came back after being lost
+    frames: int = 0  # frames received since the camera was created
+
+
 @dataclass
 class CameraSettings:
     exposure_ms: float
@@ -123,6 +138,10 @@ class Camera(Protocol):
 
     @property
     def locked_by(self) -> str | None: ...
+
+    @property
+    def health(self) -> CameraHealth:
+        """Whether frames are coming now; `latest_frame()` of a lost camera is the last one it had."""
 
 
 @runtime_checkable

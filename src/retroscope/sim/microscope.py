@@ -7,11 +7,12 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import cv2
 import numpy as np
 
-from retroscope.devices.protocols import CameraLockedError, CameraMode, CameraSettings, Frame
+from retroscope.devices.protocols import CameraHealth, CameraLockedError, CameraMode, CameraSettings, Frame
 from retroscope.sim.clock import Clock, RealClock
 from retroscope.sim.config import SimConfig
 from retroscope.sim.mechanics import SimEndstop, SimStage
@@ -57,6 +58,7 @@ class SimCamera:
         self._last: Frame | None = None
         self._last_key: tuple | None = None
         self.jpeg_quality = cam.jpeg_quality  # 0: no JPEG round trip
+        self._health = CameraHealth("ok", "virtual camera", time.time())
 
     # --- protocol -----------------------------------------------------------------------------------
     @property
@@ -123,6 +125,10 @@ class SimCamera:
     @property
     def locked_by(self) -> str | None:
         return self._owner
+
+    @property
+    def health(self) -> CameraHealth:
+        return self._health  # a rendered camera is never lost
 
     def latest_frame(self) -> Frame:
         with self._lock:
