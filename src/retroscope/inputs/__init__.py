@@ -1,0 +1,1 @@
+"""The instrument's own controls and sensors above the devices: joystick, focus encoder, buttons, motor power."""
