@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from retroscope.devices.protocols import Camera, Endstop, Illumination, Stage
 
 if TYPE_CHECKING:
+    from retroscope.instrument_config import HardwareConfig
     from retroscope.sim.clock import Clock
     from retroscope.sim.config import SimConfig
     from retroscope.sim.microscope import VirtualMicroscope
@@ -59,6 +60,12 @@ class Instrument:
     sim: "VirtualMicroscope | None" = None
     clock: Any = None  # what frame timestamps and stage times are on (`now()`); the virtual clock in sim
     motion: Any = None  # retroscope.motion.Motion over `stage`, when a stage profile is configured
+    stills: Camera | None = None  # full-resolution stills (a DSLR over gphoto2) beside the live `camera`
+    joystick: Any = None  # retroscope.inputs.joystick.AdcJoystick (volts of both axes)
+    encoder: Any = None  # retroscope.devices.gpio.FocusEncoder
+    buttons: Any = None  # retroscope.devices.gpio.ButtonPanel
+    power_sensor: Any = None  # retroscope.devices.ina219.INA219 on the motor supply
+    hardware: "HardwareConfig | None" = None  # the configuration the hardware was built from
     closers: list = field(default_factory=list)  # called in order by close(): drivers, then emulators
 
     def close(self) -> None:
@@ -102,4 +109,102 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
             raise
         inst.stage = driver
         inst.closers = [driver.close, emulator.close]
+    return inst
+
+
+def build_hardware_instrument(cfg: "HardwareConfig", *, objective_na: dict[str, float] | None = None,
+                              open_i2c=None, pin_factory=None) -> Instrument:
+    """The real microscope from its hardware configuration. A device that is configured but missing raises
+    `DeviceError` naming it (everything opened so far is closed again); nothing is ever simulated instead.
+
+    `open_i2c(bus)` and `pin_factory` default to smbus2's `/dev/i2c-N` and gpiozero's own choice (tests
+    pass a fake bus and `MockFactory`)."""
+    from retroscope.devices.cameras.base import StreamingCamera
+    from retroscope.devices.protocols import CameraMode, DeviceError
+    from retroscope.devices.sangaboard import SangaboardStage
+    from retroscope.sim.clock import RealClock
+
+    clock = RealClock()
+    closers: list = []
+
+    def opened(device, closer=None):
+        closers.insert(0, closer or device.close)  # closed in reverse order of opening
+        return device
+
+    try:
+        port = cfg.sangaboard.port
+        if not Path(port).exists():
+            raise DeviceError(f"Sangaboard: serial device {port} not found (is the board plugged in and powered? "
+                              "`ls /dev/ttyACM* /dev/serial*`)")
+        try:
+            stage = opened(SangaboardStage(cfg.sangaboard))
+        except DeviceError as exc:
+            raise DeviceError(f"Sangaboard on {port}: {exc}") from None
+
+        cam_cfg = cfg.camera
+        modes = [CameraMode(m.name, m.width, m.height, m.fps) for m in cam_cfg.all_modes()]
+        kw = dict(clock=clock.now, lost_after_s=cam_cfg.lost_after_s, reconnect_min_s=cam_cfg.reconnect_min_s,
+                  reconnect_max_s=cam_cfg.reconnect_max_s)
+        if cam_cfg.driver == "opencv":
+            from retroscope.devices.cameras.opencv import OpenCVCamera
+
+            camera: StreamingCamera = OpenCVCamera(cam_cfg.device, modes, fourcc=cam_cfg.fourcc, **kw)
+        else:
+            from retroscope.devices.cameras.pi_camera import PiCamera
+
+            camera = PiCamera(cam_cfg.camera_num, modes, **kw)
+        if cam_cfg.exposure_ms is not None or cam_cfg.gain is not None:
+            camera.set_settings(exposure_ms=cam_cfg.exposure_ms, gain=cam_cfg.gain)
+        opened(camera.start())
+        camera.wait_first_frame(cam_cfg.start_timeout_s)
+
+        inst = Instrument(mode="hardware", stage=stage, camera=camera, nosepiece=Nosepiece(
+            cfg.nosepiece.objectives, cfg.nosepiece.active or cfg.nosepiece.objectives[0], na=objective_na),
+            clock=clock, hardware=cfg)
+
+        if cfg.stills is not None:
+            from retroscope.devices.cameras.dslr import DslrCamera
+
+            st = cfg.stills
+            inst.stills = opened(DslrCamera(CameraMode(st.mode_name, st.width, st.height, 0.2), model=st.model,
+                                            keep_on_card=st.keep_on_card, clock=clock.now).open())
+
+        if cfg.joystick is not None or cfg.power is not None:
+            if open_i2c is None:
+                from retroscope.devices.i2c import open_bus as open_i2c
+            bus = opened(open_i2c(cfg.i2c.bus))
+            if cfg.joystick is not None:
+                from retroscope.devices.ads1115 import ADS1115
+                from retroscope.inputs.joystick import AdcJoystick
+
+                j = cfg.joystick
+                adc = ADS1115(bus, j.address, pga_v=j.pga_v, data_rate_sps=j.data_rate_sps)
+                adc.probe()
+                inst.joystick = AdcJoystick(adc, j)
+            if cfg.power is not None:
+                from retroscope.devices.ina219 import INA219
+
+                pw = cfg.power
+                inst.power_sensor = INA219(bus, pw.address, shunt_ohms=pw.shunt_ohms, max_current_a=pw.max_current_a,
+                                           bus_range_v=pw.bus_range_v)
+
+        from retroscope.devices.gpio import ButtonPanel, FocusEncoder, GpioEndstop
+
+        if cfg.endstop is not None:
+            inst.endstop = opened(GpioEndstop({"z": cfg.endstop.z_pin}, normally_closed=cfg.endstop.normally_closed,
+                                              pin_factory=pin_factory))
+        if cfg.encoder is not None:
+            inst.encoder = opened(FocusEncoder(cfg.encoder.pin_a, cfg.encoder.pin_b, invert=cfg.encoder.invert,
+                                               pin_factory=pin_factory))
+        if cfg.buttons is not None and cfg.buttons.mapping():
+            inst.buttons = opened(ButtonPanel(cfg.buttons.mapping(), bounce_ms=cfg.buttons.bounce_ms,
+                                              pin_factory=pin_factory))
+    except BaseException:
+        for close in closers:
+            try:
+                close()
+            except Exception:
+                pass
+        raise
+    inst.closers = closers
     return inst

@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 JOG_DEADMAN_S = 0.5  # a jog expires this long after its last renewal
 JOG_CHUNK_S = 0.1  # one coalesced jog move covers this much time
 POSITION_PERIOD_S = 0.25  # position events at most this often (and at least every 2 s)
+PANEL = "panel"  # the client id of the instrument's own joystick, focus knob and buttons
 
 
 class ServerError(Exception):
@@ -151,6 +152,57 @@ class ServerRuntime:
         for t in self._threads:
             t.start()
         self._apply_stored_step_delay()
+        self._camera_state = None
+        self.panel = None
+        self.power = None
+        self.objective_watch = None
+        try:
+            self._start_panel()
+        except BaseException:
+            self.close()
+            raise
+
+    def _start_panel(self) -> None:
+        """The instrument's own joystick, focus knob, buttons and power sensor (hardware only)."""
+        from retroscope.inputs.panel import build_panel, build_power_monitor
+
+        self.power = build_power_monitor(self.inst)
+        if self.power is not None:
+            self.power.poll()
+            self.power.start()
+        self.panel = build_panel(self.inst, self.config_dir, jog=self._panel_jog, move_z=self._panel_move_z,
+                                 field_of_view_um=self.field_of_view_um, dof_um=self._dof_um, actions={
+                                     "snapshot": lambda: self.submit_job(PANEL, "snapshot", {}),
+                                     "autofocus": lambda: self.submit_job(PANEL, "autofocus", {}),
+                                     "emergency_stop": self.emergency_stop,
+                                     "objective_next": self._next_objective})
+        if self.panel is not None:
+            self.panel.start()
+
+    # --- the control panel's calls ----------------------------------------------------------------------
+    def field_of_view_um(self) -> float | None:
+        """Width of the field of view in µm (µm/px × image width), None before a pixel-scale calibration."""
+        try:
+            return self.um_per_px() * self.inst.camera.resolution[0]
+        except ServerError:
+            return None
+
+    def _dof_um(self) -> float:
+        return self.objective_profile(self.inst.nosepiece.active).dof_um
+
+    def _panel_jog(self, vx: float, vy: float, vz: float) -> None:
+        self.jog(PANEL, vx, vy, vz)
+
+    def _panel_move_z(self, dz_um: float) -> bool:
+        if self.inst.stage.is_moving():
+            return False
+        self.move(PANEL, None, None, dz_um, relative=True, compensation=None, closed_loop=False)
+        return True
+
+    def _next_objective(self) -> dict:
+        names = self.inst.nosepiece.names
+        nxt = names[(names.index(self.inst.nosepiece.active) + 1) % len(names)]
+        return self.set_active_objective(PANEL, nxt)
 
     # --- lifecycle --------------------------------------------------------------------------------------
     def close(self) -> None:
@@ -158,6 +210,9 @@ class ServerRuntime:
             return
         self._closed.set()
         logging.getLogger("retroscope").removeHandler(self._log_handler)
+        for part in (self.__dict__.get("panel"), self.__dict__.get("power"), self.__dict__.get("objective_watch")):
+            if part is not None:
+                part.close()
         try:
             self.runner.shutdown(5.0)
         except Exception:
@@ -263,12 +318,27 @@ class ServerRuntime:
                 "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": moving,
                 "position_verified": bool(getattr(stage, "position_verified", True))}
 
+    def camera_health(self) -> dict:
+        h = self.inst.camera.health
+        return {"state": h.state, "message": h.message, "since_s": h.since_s, "reconnects": h.reconnects,
+                "frames": h.frames}
+
     def status(self) -> dict:
         job = self.running_job()
-        return {"mode": self.mode, "stage": self.stage_status(), "objective": self.inst.nosepiece.active,
-                "job": None if job is None else {"id": job.id, "kind": job.kind, "state": job.state.value,
-                                                 "progress": job.progress, "message": job.message},
-                "lease": self.lease}
+        out = {"mode": self.mode, "stage": self.stage_status(), "objective": self.inst.nosepiece.active,
+               "job": None if job is None else {"id": job.id, "kind": job.kind, "state": job.state.value,
+                                                "progress": job.progress, "message": job.message},
+               "lease": self.lease, "camera": self.camera_health()}
+        if self.inst.stills is not None:
+            h = self.inst.stills.health
+            out["stills"] = {"state": h.state, "message": h.message}
+        if self.power is not None:
+            out["power"] = self.power.status()
+        if self.panel is not None:
+            out["inputs"] = self.panel.status()
+        if self.objective_watch is not None:
+            out["objective_suggestion"] = self.objective_watch.suggestion
+        return out
 
     # --- manual motion ----------------------------------------------------------------------------------
     def _check_idle_for_manual(self, client: str) -> None:
@@ -370,6 +440,7 @@ class ServerRuntime:
         last_t = 0.0
         while not self._closed.wait(POSITION_PERIOD_S):
             if self.hub.clients == 0:
+                self._camera_state = None  # a client that connects later is told the camera's state
                 continue
             try:
                 st = self.stage_status()
@@ -379,6 +450,10 @@ class ServerRuntime:
             if st != last or now - last_t > 2.0:
                 self.hub.publish({"type": "position", "stage": st, "objective": self.inst.nosepiece.active})
                 last, last_t = st, now
+            cam = self.camera_health()
+            if cam["state"] != self._camera_state:  # the live view says "camera lost" instead of freezing
+                self._camera_state = cam["state"]
+                self.hub.publish({"type": "camera", **cam})
 
     # --- objectives -------------------------------------------------------------------------------------
     def objectives(self) -> dict:
@@ -945,38 +1020,40 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
 
 
 def _build_hardware(config_file: Path | None, config_dir, data_dir, stream_fps, host) -> ServerRuntime:
-    """Real hardware from a TOML file: `[sangaboard] port = "/dev/ttyACM0"`, `[camera] driver = "..."`."""
-    from pydantic import ValidationError
-
-    from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
-    from retroscope.motion.profiles import default_config_dir
+    """Real hardware from the TOML file (retroscope.instrument_config; docs/raspberry-pi.md). A device that is
+    configured but missing stops the start with a message naming it — never a fallback to the simulator."""
+    from retroscope.instrument import build_hardware_instrument
+    from retroscope.instrument_config import HardwareConfigError, load_hardware_config
+    from retroscope.motion.profiles import ProfileError, ProfileStore, default_config_dir
     from retroscope.storage import default_data_dir
 
     if config_file is None:
         raise ServerError(2, "--config: give the hardware configuration file (or use --sim)")
     try:
-        cfg = tomllib.loads(Path(config_file).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ServerError(2, f"--config: {config_file} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ServerError(2, f"--config: {config_file} is not valid TOML ({exc})") from None
-    sb = cfg.get("sangaboard")
-    if not isinstance(sb, dict) or not sb.get("port"):
-        raise ServerError(2, f"--config {config_file}: [sangaboard] port is missing (the stage controller's "
-                             "serial device, e.g. /dev/ttyACM0)")
-    cam = cfg.get("camera")
-    if not isinstance(cam, dict) or not cam.get("driver"):
-        raise ServerError(2, f"--config {config_file}: [camera] driver is missing")
-    if not Path(sb["port"]).exists():
-        raise ServerError(2, f"Sangaboard: serial device {sb['port']} not found (is the board plugged in?); "
-                             "not falling back to the virtual microscope")
+        cfg = load_hardware_config(config_file)
+    except HardwareConfigError as exc:
+        raise ServerError(2, f"--config {exc}") from None
+    config_dir = Path(config_dir) if config_dir else default_config_dir()
+    data_dir = Path(data_dir) if data_dir else default_data_dir()
+    store = ProfileStore(config_dir)
     try:
-        stage = SangaboardStage(SangaboardConfig(**sb))
-    except ValidationError as exc:
-        raise ServerError(2, f"--config [sangaboard]: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
-    except Exception as exc:
-        raise ServerError(2, f"Sangaboard on {sb['port']}: {exc}; not falling back to the virtual microscope") \
-            from None
-    stage.close()
-    raise ServerError(2, f"camera: no driver {cam['driver']!r} is available in this RetroScope (only the virtual "
-                         "microscope's camera exists so far); not falling back to the virtual microscope")
+        na = {name: store.load_objective(name).na for name in cfg.nosepiece.objectives}
+    except (ProfileError, ValueError) as exc:
+        raise ServerError(2, f"objective profiles: {exc}") from None
+    try:
+        inst = build_hardware_instrument(cfg, objective_na=na)
+    except DeviceError as exc:
+        raise ServerError(2, f"{exc}; not falling back to the virtual microscope (`retroscope doctor --config "
+                             f"{config_file}` checks every device)") from None
+    try:
+        token = None
+        if not is_loopback(host):
+            token, _ = load_or_create_token(config_dir)
+        return ServerRuntime(inst, config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps, host=host,
+                             token=token)
+    except DeviceError as exc:
+        inst.close()
+        raise ServerError(2, f"{exc}; not falling back to the virtual microscope") from None
+    except BaseException:
+        inst.close()
+        raise
