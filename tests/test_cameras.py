@@ -104,7 +104,7 @@ def test_opencv_missing_device_names_it(tmp_path, caplog):
         with pytest.raises(DeviceError, match="video7: not found"):
             cam.wait_first_frame(0.5)
         assert cam.health.state == "lost"
-        assert "retrying" in cam.health.message
+        assert "video7: not found" in cam.health.message
         with pytest.raises(DeviceError, match="no fresh frame"):
             cam.snap_timeout_s = 0.3
             cam.snap()

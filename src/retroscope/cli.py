@@ -1015,5 +1015,45 @@ def serve_cmd(
         rt.close()
 
 
+# --- the Raspberry Pi (issue 8) ----------------------------------------------------------------------------
+
+@app.command("doctor")
+def doctor_cmd(
+    config: Optional[Path] = typer.Option(None, "--config", help="Hardware configuration TOML (default: the "
+                                          "config dir's hardware.toml, then /etc/retroscope/hardware.toml)."),
+    config_dir: Optional[Path] = typer.Option(None, "--config-dir", help="Profiles folder."),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", envvar="RETROSCOPE_DATA_DIR", help="Data folder."),
+) -> None:
+    """Check every configured device (serial port and firmware, cameras, I2C chips, GPIO), the disk and the
+    config; print what was found and what to fix. Exit status 1 when anything is not found."""
+    from retroscope.doctor import format_report, run_checks
+    from retroscope.motion.profiles import default_config_dir
+    from retroscope.storage import default_data_dir
+
+    checks = run_checks(config, config_dir=config_dir or default_config_dir(), data_dir=data_dir or default_data_dir())
+    typer.echo(format_report(checks))
+    raise typer.Exit(0 if all(c.ok for c in checks) else 1)
+
+
+inputs_app = typer.Typer(help="The instrument's joystick, focus knob and buttons.", no_args_is_help=True)
+app.add_typer(inputs_app, name="inputs")
+
+
+@inputs_app.command("calibrate-joystick")
+def calibrate_joystick_cmd(
+    config: Path = typer.Option(..., "--config", help="Hardware configuration TOML with a [joystick] section."),
+    config_dir: Optional[Path] = typer.Option(None, "--config-dir", help="Where joystick.toml is saved."),
+) -> None:
+    """Measure the joystick's resting centre (leave the stick alone) and save it (stop the server first)."""
+    from retroscope.inputs.joystick import calibrate_from_config
+    from retroscope.motion.profiles import default_config_dir
+
+    try:
+        cal, path = calibrate_from_config(config, config_dir or default_config_dir())
+    except (ValueError, RuntimeError) as exc:
+        fail(str(exc))
+    typer.echo(f"joystick centre: x {cal.centre_x_v:.3f} V, y {cal.centre_y_v:.3f} V -> {path}")
+
+
 if __name__ == "__main__":
     app()

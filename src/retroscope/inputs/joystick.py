@@ -159,3 +159,23 @@ class AdcJoystick:
 
     def sample(self, n: int = 16) -> list[tuple[float, float]]:
         return [self.read_volts() for _ in range(n)]
+
+
+def calibrate_from_config(config_file: Path, config_dir: Path, open_i2c=None) -> tuple[JoystickCalibration, Path]:
+    """`retroscope inputs calibrate-joystick`: the ADS1115 of the config's [joystick], 32 readings at rest."""
+    from retroscope.devices.ads1115 import ADS1115
+    from retroscope.instrument_config import load_hardware_config
+
+    hw = load_hardware_config(config_file)
+    if hw.joystick is None:
+        raise JoystickError(f"{config_file}: no [joystick] section")
+    if open_i2c is None:
+        from retroscope.devices.i2c import open_bus as open_i2c
+    bus = open_i2c(hw.i2c.bus)
+    try:
+        j = hw.joystick
+        cal = calibrate_centre(AdcJoystick(ADS1115(bus, j.address, pga_v=j.pga_v, data_rate_sps=j.data_rate_sps),
+                                           j).sample(32), j)
+    finally:
+        bus.close()
+    return cal, save_calibration(config_dir, cal)

@@ -217,13 +217,14 @@ class StreamingCamera:
                                       f"({self._health.message})")
                 self._cond.wait(min(left, 0.1))
 
-    def _set_health(self, state: str, message: str, reconnected: bool = False) -> None:
+    def _set_health(self, state: str, message: str, reconnected: bool = False, retry_s: float | None = None) -> None:
         h = self._health
         if state != h.state or message != h.message:
             self._health = CameraHealth(state, message, time.time() if state != h.state else h.since_s,
                                         h.reconnects + int(reconnected), h.frames)
             if state == "lost":
-                log.warning("%s", message)
+                log.warning("%s; trying again every %g-%g s", message, retry_s or self.reconnect_min_s,
+                            self.reconnect_max_s)
             elif state == "ok" and reconnected:
                 log.info("camera %s: back (%s)", self.name, message)
 
@@ -236,7 +237,7 @@ class StreamingCamera:
                 self._open(mode)
             except Exception as exc:
                 self._close_quietly()
-                self._set_health("lost", f"camera {self.name}: {exc}; retrying in {backoff:g} s")
+                self._set_health("lost", f"camera {self.name}: {exc}", retry_s=backoff)
                 was_lost = True
                 if self._closed.wait(backoff):
                     break
@@ -249,7 +250,7 @@ class StreamingCamera:
             self._close_quietly()
             if reason is None:  # closed, or a mode change: reopen at once
                 continue
-            self._set_health("lost", f"camera {self.name}: {reason}; reconnecting in {backoff:g} s")
+            self._set_health("lost", f"camera {self.name}: {reason}", retry_s=backoff)
             was_lost = True
             if self._closed.wait(backoff):
                 break

@@ -39,7 +39,7 @@ class OpenCVCamera(StreamingCamera):
 
     def _open(self, mode: CameraMode) -> None:
         src = self.source
-        if isinstance(src, str) and not Path(src).exists():
+        if not Path(self.name).exists():  # /dev/videoN for an index
             raise DeviceError("not found (is the camera plugged in?)")
         api = cv2.CAP_V4L2 if is_device(src) else cv2.CAP_ANY
         cap = cv2.VideoCapture(src, api)
