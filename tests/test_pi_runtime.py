@@ -97,6 +97,7 @@ def test_hardware_runtime_with_every_device(tmp_path, bench, pins, i2c):  # noqa
         assert st["camera"]["state"] == "ok"
         assert st["power"]["state"] == "ok" and st["power"]["voltage_v"] == pytest.approx(5.05, abs=0.005)
         assert set(st["inputs"]) >= {"joystick", "encoder", "buttons"}
+        assert st["objective_suggestion"] is None and rt.objective_watch is not None
         assert (tmp_path / "cfg" / "joystick.toml").exists()  # centre measured at start and persisted
         assert rt.inst.endstop.triggered("z") is False
         # the joystick jogs the stage through the server's jog (the panel is client "panel")

@@ -244,6 +244,8 @@ class PowerConfig(_Section):
 class NosepieceConfig(_Section):
     objectives: list[str] = Field(min_length=1, description="the objectives on the nosepiece, in turret order")
     active: str | None = Field(None, description="the one in use at start (default: the first)")
+    detect_changes: bool = Field(True, description="watch the live image for a turned nosepiece (a brightness "
+                                                   "dip, then another scale) and offer to switch the profile")
 
     @model_validator(mode="after")
     def _check(self):

@@ -178,6 +178,23 @@ class ServerRuntime:
                                      "objective_next": self._next_objective})
         if self.panel is not None:
             self.panel.start()
+        hw = self.inst.hardware
+        if hw is not None and hw.nosepiece.detect_changes:
+            from retroscope.inputs.objective_watch import ObjectiveChangeWatcher
+
+            self.objective_watch = ObjectiveChangeWatcher(
+                self._objective_scales, lambda: self.inst.nosepiece.active,
+                on_suggest=lambda s: self.hub.publish({"type": "objective_suggestion", **s})).start(self.inst.camera)
+
+    def _objective_scales(self) -> dict[str, float]:
+        """µm/px in the current camera mode of every objective that has one (calibrated or nominal)."""
+        out = {}
+        mode = self.inst.camera.mode.name
+        for name in self.inst.nosepiece.names:
+            upp = self.objective_profile(name).um_per_px
+            if mode in upp:
+                out[name] = float(upp[mode])
+        return out
 
     # --- the control panel's calls ----------------------------------------------------------------------
     def field_of_view_um(self) -> float | None:
@@ -501,6 +518,8 @@ class ServerRuntime:
         with self._mlock:
             self.inst.nosepiece.set_active(name)
             self.motion.objective = self.objective_profile(name)
+        if self.objective_watch is not None:
+            self.objective_watch.clear()
         self.hub.publish({"type": "objective", "objective": name})
         return {"active": name}
 

@@ -205,7 +205,9 @@ function connectEvents() {
     else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing"));
     else if (ev.type === "log") log(ev.message);
     else if (ev.type === "error") log("error: " + ev.detail);
-    else if (ev.type === "objective") { $("objective").value = ev.objective; loadCamera(); }
+    else if (ev.type === "objective") { $("objective").value = ev.objective; loadCamera(); showOffer(null); }
+    else if (ev.type === "camera") showCamera(ev);
+    else if (ev.type === "objective_suggestion") showOffer(ev);
   };
 }
 
@@ -214,7 +216,22 @@ function showStage(s) {
   $("position").textContent = `x ${s.x_um.toFixed(1)}  y ${s.y_um.toFixed(1)}  z ${s.z_um.toFixed(2)} µm` + (s.moving ? " ·moving" : "");
   $("unverified").hidden = !!s.position_verified;
 }
-function showStatus(st) { state.status = st; $("mode").textContent = st.mode; showStage(st.stage); if (st.objective) $("objective").value = st.objective; }
+function showStatus(st) {
+  state.status = st; $("mode").textContent = st.mode; showStage(st.stage); if (st.objective) $("objective").value = st.objective;
+  if (st.camera) showCamera(st.camera);
+  showOffer(st.objective_suggestion || null);
+}
+// the live view says so when the camera is lost, instead of showing a frozen last frame
+function showCamera(c) { $("camera-lost").hidden = c.state === "ok" || c.state === "starting"; $("camera-lost-msg").textContent = c.message || c.state; }
+function showOffer(s) {
+  state.offer = s; $("objective-offer").hidden = !s;
+  if (s) $("offer-name").textContent = `${s.objective} (from ${s.from})`;
+}
+$("offer-yes").addEventListener("click", async () => {
+  const s = state.offer; showOffer(null);
+  if (s) { try { await api("POST", "/objectives/active", { name: s.objective }); await loadCamera(); } catch (e) { loadObjectives(); } }
+});
+$("offer-no").addEventListener("click", () => showOffer(null));
 
 function showJob(ev) {
   let el = document.getElementById("job-" + ev.id);
