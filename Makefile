@@ -14,7 +14,7 @@ $(PY):
 
 $(STAMP): $(PY) pyproject.toml
 	@rm -f $(VENV)/.installed-*
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,pi]'
 	@touch $@
 
 install: $(STAMP)

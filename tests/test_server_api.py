@@ -17,7 +17,7 @@ from fastapi.testclient import TestClient
 
 from retroscope.server import build_runtime, create_app
 
-STATUS_KEYS = {"mode", "stage", "objective", "job", "lease"}
+STATUS_KEYS = {"mode", "stage", "objective", "job", "lease", "camera"}  # camera: its health (issue 8)
 STAGE_KEYS = {"x_um", "y_um", "z_um", "x_steps", "y_steps", "z_steps", "moving", "position_verified"}
 
 
@@ -69,6 +69,7 @@ def test_status_has_exactly_the_contract_shape(client):
     assert set(st["stage"]) == STAGE_KEYS
     assert st["mode"] == "sim" and st["objective"] == "4x" and st["job"] is None and st["lease"] is None
     assert st["stage"]["position_verified"] is True
+    assert st["camera"]["state"] == "ok" and st["camera"]["frames"] >= 0
     assert client.get("/openapi.json").status_code == 200
 
 
