@@ -469,3 +469,34 @@ def test_shutter_parsing():
     assert shutter_ms("30") == 30000 and shutter_ms("0.5") == 500 and shutter_ms("2s") == 2000
     assert shutter_ms("bulb") is None
     assert nearest_choice(["1/60", "1/125", "bulb"], 9.0, shutter_ms) == "1/125"
+
+
+def test_snapshot_job_takes_a_dslr_still_beside_the_live_view(fake_gphoto2, tmp_path):
+    """`snapshot` with camera "stills": the DSLR's full-resolution frame is stored with the stills mode's
+    µm/px, while the live camera keeps streaming."""
+    from retroscope.acquisition import JobRunner
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.storage.ometiff import read_ome_tiff
+
+    inst = build_sim_instrument(clock=VirtualClock())
+    try:
+        with JobRunner(inst, clock=inst.clock) as runner:
+            info = runner.wait(runner.submit("snapshot", {"camera": "stills", "out": str(tmp_path / "a.png")}),
+                               timeout_s=30)
+            assert info.state.value == "failed" and "no stills camera is configured" in info.message
+            inst.stills = DslrCamera(CameraMode("still", 120, 80, 0.5)).open()
+            info = runner.wait(runner.submit("snapshot", {"camera": "stills", "store": {
+                "library": str(tmp_path / "lib"), "um_per_px": 0.37}}), timeout_s=30)
+            assert info.state.value == "completed", info.message
+            assert (info.result["width"], info.result["height"]) == (120, 80)
+            assert inst.stills.locked_by is None  # the job's lock was released
+            img, meta = read_ome_tiff(info.result["ome_path"])
+            assert img.shape == (1, 80, 120, 3)
+            assert meta.ome.images[0].pixels.physical_size_x == pytest.approx(0.37)
+            live = runner.wait(runner.submit("snapshot", {"out": str(tmp_path / "live.png")}), timeout_s=30)
+            assert live.result["width"] == inst.camera.resolution[0]
+    finally:
+        if inst.stills is not None:
+            inst.stills.close()
+        inst.close()

@@ -12,6 +12,7 @@ import pytest
 from fake_i2c import FakeADS1115, FakeINA219, FakeSMBus
 from retroscope.server.runtime import ServerError, build_runtime
 from sangaboard_fixtures import bench  # noqa: F401
+from test_cameras import fake_gphoto2  # noqa: F401
 from video_source import write_video
 
 gpiozero = pytest.importorskip("gpiozero")
@@ -172,3 +173,23 @@ def test_bad_config_is_one_clear_line(tmp_path):
     assert "encoder.pin_a: must be a BCM GPIO number of the 40-pin header, 2..27 (got 41)" in ei.value.message
     with pytest.raises(ServerError, match="no such file"):
         build_runtime(sim=False, config_file=tmp_path / "nope.toml")
+
+
+def test_dslr_stills_through_the_server(tmp_path, bench, pins, i2c, fake_gphoto2):  # noqa: F811
+    em = bench.emulator(speed=20)
+    video = tmp_path / "cam.avi"
+    write_video(video, 300)
+    cfg = write_config(tmp_path, em.path, video, stills="width = 120\nheight = 80")
+    rt = build_runtime(sim=False, config_file=cfg, config_dir=tmp_path / "cfg", data_dir=tmp_path / "data")
+    try:
+        assert rt.status()["stills"]["state"] == "ok"
+        with pytest.raises(ServerError, match=r"no um_per_px for the stills mode 'still'"):
+            rt.submit_job("me", "snapshot", {"camera": "stills"})
+        rt.update_objective("me", "4x", {"um_per_px": {"full": 2.0, "still": 0.4}})
+        job = rt.submit_job("me", "snapshot", {"camera": "stills"})
+        info = rt.runner.wait(job, timeout_s=30)
+        assert info.state.value == "completed", info.message
+        assert info.result["width"] == 120 and info.result["capture_id"]
+        assert rt.capture(info.result["capture_id"])["um_per_px"] == pytest.approx(0.4)
+    finally:
+        rt.close()

@@ -10,6 +10,7 @@ pixel, the stage position in µm, the objective's NA) is given by the caller, wh
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -43,6 +44,7 @@ class SnapshotStore(JobParams):
 class SnapshotParams(JobParams):
     out: Path | None = None  # PNG file to write (~ expanded, made absolute at submit); None: only report the frame
     store: SnapshotStore | None = None  # also store it in the capture library (OME-TIFF + catalog)
+    camera: Literal["live", "stills"] = "live"  # stills: the full-resolution camera (a DSLR) beside the live one
 
     @field_validator("out")
     @classmethod
@@ -86,6 +88,16 @@ def write_png_atomic(path: Path, rgb: np.ndarray) -> None:
     write_bytes_atomic(path, buf.tobytes())
 
 
+def _camera(ctx: JobContext, params: SnapshotParams):
+    if params.camera == "live":
+        return ctx.instrument.camera
+    stills = getattr(ctx.instrument, "stills", None)
+    if stills is None:
+        raise ValueError("camera: 'stills' asked for, but no stills camera is configured ([stills] in the "
+                         "hardware configuration)")
+    return stills
+
+
 @register_job
 class SnapshotJob(Job):
     kind = "snapshot"
@@ -95,7 +107,7 @@ class SnapshotJob(Job):
     def run(self, ctx: JobContext, params: SnapshotParams) -> SnapshotResult:
         ctx.progress(0.0, "snapping")
         if params.store is None:
-            frame = ctx.instrument.camera.snap()
+            frame = _camera(ctx, params).snap()
             height, width = frame.image.shape[:2]
             if params.out is not None:
                 ctx.progress(0.5, f"writing {params.out}")  # also the last point where a cancel is noticed
@@ -113,11 +125,16 @@ class SnapshotJob(Job):
         library = CaptureLibrary(store.library, reconcile=False)
         try:
             objective = inst.nosepiece.active
-            pipeline = CapturePipeline(inst.camera, objective=objective,
+            cam = _camera(ctx, params)
+            pipeline = CapturePipeline(cam, objective=objective,
                                        references=ReferenceStore(library.references_dir), correct=store.correct,
                                        illumination=getattr(inst, "illumination", None))
-            ctx.lock_camera()  # settings frozen for the job; the runner releases the lock however it ends
-            shot = pipeline.snap()
+            if cam is inst.camera:
+                ctx.lock_camera()  # settings frozen for the job; the runner releases the lock however it ends
+                shot = pipeline.snap()
+            else:
+                with pipeline.locked(ctx.owner):
+                    shot = pipeline.snap()
             height, width = shot.image.shape[:2]
             ctx.progress(0.4, f"storing in {library.root}")  # the last point where a cancel is noticed
             if params.out is not None:

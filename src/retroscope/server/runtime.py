@@ -695,11 +695,25 @@ class ServerRuntime:
         return self.camera_settings()
 
     # --- jobs -------------------------------------------------------------------------------------------
-    def _store_defaults(self, store: dict | None) -> dict:
+    def stills_um_per_px(self) -> float:
+        """µm/px of the stills camera's mode in the active objective's profile (its own calibration: a DSLR's
+        sensor and the live view's HDMI picture are not the same pixels)."""
+        stills = self.inst.stills
+        if stills is None:
+            raise ServerError(422, "camera: no stills camera is configured ([stills] in the hardware "
+                                   "configuration)", "camera")
+        prof = self.objective_profile(self.inst.nosepiece.active)
+        mode = stills.mode.name
+        if mode not in prof.um_per_px:
+            raise ServerError(409, f"objective {prof.name!r} has no um_per_px for the stills mode {mode!r} (calibrate "
+                                   f"it, or set um_per_px.{mode} with PUT /api/v1/objectives/{prof.name})")
+        return float(prof.um_per_px[mode])
+
+    def _store_defaults(self, store: dict | None, stills: bool = False) -> dict:
         store = dict(store or {})
         store.setdefault("library", str(self.library_root))
         if "um_per_px" not in store:
-            store["um_per_px"] = self.um_per_px()
+            store["um_per_px"] = self.stills_um_per_px() if stills else self.um_per_px()
         if "position_um" not in store:
             st = self.stage_status()
             store["position_um"] = {"x_um": st["x_um"], "y_um": st["y_um"], "z_um": st["z_um"]}
@@ -732,7 +746,7 @@ class ServerRuntime:
         elif kind in ("snapshot", "stack"):
             if kind == "stack" or p.get("out") is None or "store" in p:
                 if p.get("store", {}) is not None:
-                    p["store"] = self._store_defaults(p.get("store"))
+                    p["store"] = self._store_defaults(p.get("store"), stills=p.get("camera") == "stills")
         elif kind == "scan":
             active = self.inst.nosepiece.active
             p.setdefault("objective", active)
