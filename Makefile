@@ -14,7 +14,7 @@ $(PY):
 
 $(STAMP): $(PY) pyproject.toml
 	@rm -f $(VENV)/.installed-*
-	$(PY) -m pip install -q -e '.[test,cad]'
+	$(PY) -m pip install -q -e '.[test,cad,pi]'
 	@touch $@
 
 install: $(STAMP)
