@@ -593,3 +593,20 @@ def test_idle_motors_are_released_keeping_the_position(client):
     finally:
         assert client.put("/api/v1/motion/settings", json={"release_after_s": 120}).status_code == 200
     assert client.put("/api/v1/motion/settings", json={"release_after_s": -1}).status_code == 422
+
+
+def test_confirm_position_after_a_hand_move_allows_absolute_moves_again(client, rt):
+    wait_idle(client)
+    t_end = time.monotonic() + 10
+    while client.get("/api/v1/status").json()["stage"]["watch"] != "watching":
+        assert time.monotonic() < t_end, "the watcher never took its reference"
+        time.sleep(0.05)
+    rt.inst.sim.stage.move_by_hand(-200.0, 0.0)
+    t_end = time.monotonic() + 10
+    while client.get("/api/v1/status").json()["stage"]["position_verified"]:
+        assert time.monotonic() < t_end, "the hand move was not noticed"
+        time.sleep(0.05)
+    r = client.post("/api/v1/stage/confirm_position")
+    assert r.status_code == 200 and r.json()["position_verified"], r.text
+    st = client.get("/api/v1/status").json()["stage"]
+    assert client.post("/api/v1/stage/move", json={"x_um": st["x_um"] + 10, "relative": False}).status_code == 200

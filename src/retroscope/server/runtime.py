@@ -142,6 +142,7 @@ class ServerRuntime:
         self._jog_deadline = 0.0
         self._jog_owner: str | None = None
         self._jog_last_chunk = 0.0
+        self._jog_last_warning: str | None = None
         self.hub = EventHub()
         self.runner = JobRunner(inst, clock=inst.clock)
         self.runner.subscribe(self._on_job_event)
@@ -450,8 +451,11 @@ class ServerRuntime:
             try:
                 if self.jogger.tick():
                     self._jog_last_chunk = now
+                    self._jog_last_warning = None
                 elif self.jogger.last_error:
-                    log.warning("jog: %s", self.jogger.last_error)
+                    if self.jogger.last_error != self._jog_last_warning:  # a joystick renews 20×/s: say it once
+                        log.warning("jog: %s", self.jogger.last_error)
+                    self._jog_last_warning = self.jogger.last_error
                     self.jogger.last_error = None
             except Exception as exc:
                 self.jogger.set_velocity(0, 0, 0)
@@ -481,6 +485,9 @@ class ServerRuntime:
         """The operator vouches for the position as it stands (e.g. the hand move was put back)."""
         self._check_idle_for_manual(client)
         with self._mlock:
+            confirm = getattr(self.inst.stage, "confirm_position", None)
+            if confirm is not None:  # the controller's own doubt (a link lost, no persisted position at start)
+                confirm()
             self.motion.confirm_position()
         self.watcher.reset()
         return self.stage_status()
