@@ -31,6 +31,7 @@ import numpy as np
 from retroscope.bench.truth import TruthCamera, truth_profiles
 
 OBJECTIVE = "10x"
+SEAM_BLOCK = 8  # seam contrast over the central SEAM_BLOCK × SEAM_BLOCK tiles at most
 
 
 # --- the scan ---------------------------------------------------------------------------------------------
@@ -286,7 +287,7 @@ def _child(args: list[str], timeout_s: float = 3600) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def truth_twin(folder: Path, recs) -> list[np.ndarray] | None:
+def truth_twin(folder: Path, recs, keep: list[int] | None = None) -> list[np.ndarray] | None:
     """The scan's tiles as the simulator's truth renders them (at each tile's true stage position, in focus,
     without shading, lamp colour or noise): blended at the same positions, the mosaic's specimen alone."""
     from retroscope.sim.config import load_sim_config
@@ -297,7 +298,8 @@ def truth_twin(folder: Path, recs) -> list[np.ndarray] | None:
         return None
     vm = VirtualMicroscope(load_sim_config(None), objective=OBJECTIVE)
     stage = truth["truth_stage_um"]
-    return [vm.truth_render(stage[k][0], stage[k][1], OBJECTIVE) for k in range(len(recs))]
+    return [vm.truth_render(stage[k][0], stage[k][1], OBJECTIVE) for k in (keep if keep is not None else
+                                                                          range(len(recs)))]
 
 
 def seam_contrasts(folder: Path, al, recs, meta, gain) -> dict:
@@ -309,13 +311,19 @@ def seam_contrasts(folder: Path, al, recs, meta, gain) -> dict:
     from retroscope.imaging.stitch import candidate_pairs
 
     shape = tuple(meta["tile_shape"])
+    # at most the central 8×8 tiles: the measure holds whole mosaics in memory (a 20×20 scan's would be GBs)
+    rows, cols = sorted({r.row for r in recs}), sorted({r.col for r in recs})
+    r0, c0 = rows[max(0, (len(rows) - SEAM_BLOCK) // 2)], cols[max(0, (len(cols) - SEAM_BLOCK) // 2)]
+    keep = [k for k, r in enumerate(recs) if r0 <= r.row < r0 + SEAM_BLOCK and c0 <= r.col < c0 + SEAM_BLOCK]
+    recs = [recs[k] for k in keep]
+    positions = np.asarray(al.positions)[keep]
     tiles = [read_tile(folder / "tiles" / r.file) for r in recs]
-    pairs = candidate_pairs(al.positions, shape)
-    twin = truth_twin(folder, recs)
-    ref = render_mosaic(twin, al.positions, shape)[0] if twin is not None else None
+    pairs = candidate_pairs(positions, shape)
+    twin = truth_twin(folder, recs, keep)
+    ref = render_mosaic(twin, positions, shape)[0] if twin is not None else None
     out = {}
     for name, g in (("before", None), ("after", gain)):
-        m, p = render_mosaic(tiles, al.positions, shape, gain=g)
+        m, p = render_mosaic(tiles, positions, shape, gain=g)
         out[f"seam_contrast_plain_{name}"] = round(seam_contrast(m, p, shape, pairs), 4)
         out[f"seam_contrast_{name}"] = round(seam_contrast(m, p, shape, pairs, reference=ref), 4) \
             if ref is not None else out[f"seam_contrast_plain_{name}"]
