@@ -7,7 +7,7 @@ part sits, and the conflicts that make a sheet impossible (each naming the measu
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 from retroscope.cad.sheet import Knob, Sheet
 
@@ -252,12 +252,6 @@ class Derived:
     camera: dict
     endstop: dict
     design_rules: dict = field(default_factory=dict)
-
-    def as_dict(self) -> dict:
-        out = asdict(self)
-        out["axes"] = {a: {**asdict(v), "pinion": v.pinion.summary(), "sleeve": v.sleeve.summary()}
-                       for a, v in self.axes.items()}
-        return out
 
 
 def derive(sheet: Sheet) -> Derived:
