@@ -435,17 +435,20 @@ def test_calibration_job_result_numbers_and_report_plots(client, rt):
     # stage scale measures with the camera↔stage matrix: store the one the server uses (the sim's nominal)
     rt.store.save_objective(rt.objective_profile("4x"))
     try:
-        _stage_scale_report(client)
+        _stage_scale_report(client, rt)
     finally:
         rt.store.objective_path("4x").unlink()
 
 
-def _stage_scale_report(client):
-    # on tissue (where earlier tests left the stage there may be only glass to measure on)
+def _stage_scale_report(client, rt):
+    # amid tissue (where earlier tests left the stage there may be glass or lumina to measure on)
+    from retroscope.bench.relocalize import _tissue_centre
+
+    cx, cy = _tissue_centre(rt.inst.sim, (6000.0, 4000.0))
     truth = client.get("/api/v1/sim/truth").json()["stage_um"]
     st = wait_idle(client)
-    r = client.post("/api/v1/stage/move", json={"x_um": -2600 - truth["x"] + st["x_um"],
-                                               "y_um": 700 - truth["y"] + st["y_um"], "relative": False})
+    r = client.post("/api/v1/stage/move", json={"x_um": cx - truth["x"] + st["x_um"],
+                                               "y_um": cy - truth["y"] + st["y_um"], "relative": False})
     assert r.status_code == 200, r.text
     wait_idle(client)
     r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
