@@ -421,6 +421,27 @@ def test_settings_motion_saved_and_bad_values_marked(page, server):
     form.locator("[name=step_delay_us]").fill("1000")
     form.locator("button[type=submit]").click()
     page.wait_for_function("document.querySelector('#set-motion .msg').textContent === 'saved'")
+    # camera: exposure saved; a bad gain refused and marked
+    cam = page.locator("#set-camera")
+    exp0 = httpx.get(f"{server}/api/v1/camera/settings", timeout=10).json()["exposure_ms"]
+    cam.locator("[name=exposure_ms]").fill(f"{exp0 * 1.5:g}")
+    cam.locator("button[type=submit]").click()
+    page.wait_for_function("document.querySelector('#set-camera .msg').textContent === 'saved'")
+    assert httpx.get(f"{server}/api/v1/camera/settings", timeout=10).json()["exposure_ms"] == pytest.approx(exp0 * 1.5)
+    cam.locator("[name=gain]").fill("-3")
+    cam.locator("button[type=submit]").click()
+    page.wait_for_selector("#set-camera [name=gain].bad-field")
+    cam.locator("[name=gain]").fill("1")
+    cam.locator("[name=exposure_ms]").fill(f"{exp0:g}")
+    cam.locator("button[type=submit]").click()
+    page.wait_for_function("document.querySelector('#set-camera .msg').textContent === 'saved'")
+    # objectives: the NA of one saved in its profile
+    obj = page.locator("#set-objectives form[data-name='10x']")
+    obj.locator("[name=na]").fill("0.3")
+    obj.locator("button[type=submit]").click()
+    page.wait_for_function("document.querySelector(\"#set-objectives form[data-name='10x'] .msg\").textContent === 'saved'")
+    tenx = [o for o in httpx.get(f"{server}/api/v1/objectives", timeout=10).json()["items"] if o["name"] == "10x"][0]
+    assert tenx["na"] == 0.3 and tenx["source"] == "profile"
     page.locator("#set-storage").scroll_into_view_if_needed()
     page.screenshot(path=str(ARTIFACTS / "ui-settings-storage.png"))
     _tab(page, "control")
