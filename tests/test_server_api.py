@@ -613,3 +613,18 @@ def test_confirm_position_after_a_hand_move_allows_absolute_moves_again(client, 
     assert r.status_code == 200 and r.json()["position_verified"], r.text
     st = client.get("/api/v1/status").json()["stage"]
     assert client.post("/api/v1/stage/move", json={"x_um": st["x_um"] + 10, "relative": False}).status_code == 200
+
+
+def test_emergency_stop_keeps_the_recording_and_cancels_the_rest(client):
+    rec = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 60, "max_width": 320}}).json()["id"]
+    t_end = time.monotonic() + 10
+    while client.get(f"/api/v1/jobs/{rec}").json()["progress"] <= 0 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    stack = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 40}}).json()["id"]
+    time.sleep(0.5)
+    r = client.post("/api/v1/stage/stop").json()
+    assert r["finished"] == [rec] and stack in r["cancelled"]
+    assert wait_job(client, stack, 10)["state"] == "cancelled"
+    j = wait_job(client, rec, 10)
+    assert j["state"] == "completed" and j["result"]["frames"] > 0, j
+    assert not client.get("/api/v1/status").json()["stage"]["moving"]

@@ -438,10 +438,14 @@ class JobRunner:
             self._cond.notify_all()
             return rec.info()
 
-    def cancel_all(self) -> None:
-        """Cancel the running job (stopping the stage) and every queued one. For the emergency stop."""
+    def cancel_all(self, spare: set[str] | frozenset[str] = frozenset()) -> None:
+        """Cancel the running jobs (stopping the stage) and every queued one. For the emergency stop. `spare`:
+        ids of running jobs that do not hold the hardware and are left to end by themselves (a recording that
+        was asked to finish keeps its video); a job holding the hardware is never spared."""
         with self._cond:
             for running in self._running.values():
+                if running.id in spare and not running.holding:
+                    continue
                 running.cancel_event.set()
             self._cond.notify_all()
             self._stop_stage()  # always, and first: the stage may be moving without a job, too

@@ -464,16 +464,31 @@ class ServerRuntime:
                 self._mlock.release()
 
     def emergency_stop(self) -> dict:
-        """Bypasses every queue: the jog ends, the running job is cancelled (the stage stopped under it), the
-        queue is cleared, and the stage is stopped even when no job runs."""
+        """Bypasses every queue: the jog ends, the stage stops, the running jobs are cancelled, the queue is
+        cleared. A recording (which only reads the camera) is finished instead, keeping its video."""
+        from retroscope.acquisition import job_class
+
         t0 = time.perf_counter()
         self.jogger.set_velocity(0, 0, 0)
-        pending = [i.id for i in self.runner.list() if i.state in (JobState.pending, JobState.running)]
-        self.runner.cancel_all()  # stops the stage first thing, also when nothing runs
+        try:
+            self.inst.stage.stop()  # first of all; cancel_all stops it again once the jobs are flagged
+        except Exception:  # noqa: BLE001  (cancel_all tries again and logs)
+            pass
+
+        jobs = self.runner.list()
+        # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
+        kept = {i.id for i in jobs if i.state is JobState.running and not i.holding and job_class(i.kind).finishable}
+        for jid in kept:
+            try:
+                self.runner.finish(jid)
+            except ValueError:  # it ended meanwhile
+                pass
+        pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
+        self.runner.cancel_all(spare=kept)  # stops the stage first thing, also when nothing runs
         ms = (time.perf_counter() - t0) * 1000.0
         log.warning("emergency stop (%.1f ms); cancelled jobs: %s", ms, ", ".join(pending) or "none")
-        self.hub.publish({"type": "estop", "cancelled": pending, "elapsed_ms": ms})
-        return {"stopped": True, "cancelled": pending, "elapsed_ms": round(ms, 2)}
+        self.hub.publish({"type": "estop", "cancelled": pending, "finished": sorted(kept), "elapsed_ms": ms})
+        return {"stopped": True, "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2)}
 
     # --- position integrity ------------------------------------------------------------------------------
     def _on_manual_motion(self, ev) -> None:

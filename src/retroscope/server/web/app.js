@@ -204,7 +204,8 @@ function connectEvents() {
     else if (ev.type === "capture_added" || ev.type === "capture_updated") loadGallery();
     else if (ev.type === "position_unverified") { log("position unverified: " + ev.reason); refreshStatus(); }
     else if (ev.type === "position_verified") refreshStatus();
-    else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing"));
+    else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing") +
+                                      ((ev.finished || []).length ? "; recording kept" : ""));
     else if (ev.type === "log") log(ev.message);
     else if (ev.type === "error") log("error: " + ev.detail);
     else if (ev.type === "objective") { $("objective").value = ev.objective; loadCamera(); showOffer(null); }
