@@ -143,3 +143,14 @@ def test_server_info_shows_the_token_only_to_local_clients(server):
     assert httpx.get(url + "/api/v1/server", timeout=10).status_code == 401
     # the page's cookie is accepted like the bearer header
     assert httpx.get(url + "/api/v1/storage", cookies={"retroscope_token": rt.token}, timeout=10).status_code == 200
+
+
+def test_update_capture_slide_metadata(scope):
+    cid = scope.run("snapshot", {})["capture_id"]
+    c = scope.update_capture(cid, tags=["teaching"], slide_id="S-7", specimen="lung", stain="H&E")
+    assert c["tags"] == ["teaching"] and c["slide"]["specimen"] == "lung" and c["slide"]["stain"] == "H&E"
+    c = scope.update_capture(cid, notes="alveoli")
+    assert c["slide"]["notes"] == "alveoli" and c["slide"]["slide_id"] == "S-7" and c["tags"] == ["teaching"]
+    with pytest.raises(MicroscopeError) as e:
+        scope.update_capture(cid, colour="red")
+    assert e.value.status == 422 and e.value.field == "slide.colour"

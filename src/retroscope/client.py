@@ -215,6 +215,22 @@ class Microscope:
     def capture(self, capture_id: str) -> dict:
         return self._json("GET", f"/captures/{capture_id}")
 
+    def update_capture(self, capture_id: str, *, tags: list[str] | None = None, name: str | None = None,
+                       **slide: str | None) -> dict:
+        """Tags, name and slide metadata (slide_id, specimen, stain, operator, notes; only those given change)."""
+        body: dict[str, Any] = {}
+        if tags is not None:
+            body["tags"] = list(tags)
+        if name is not None:
+            body["name"] = name
+        if slide:
+            body["slide"] = slide
+        return self._json("PATCH", f"/captures/{capture_id}", json=body)
+
+    def finish(self, job_id: str) -> dict:
+        """End a finishable job (a recording) early, keeping its result."""
+        return self._json("POST", f"/jobs/{job_id}/finish")
+
     def download(self, capture_id: str, dest: str | Path = ".") -> Path:
         """Save a capture's file: into `dest` if it is a folder (under the server's file name), else as `dest`."""
         dest = Path(dest)
