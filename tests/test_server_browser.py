@@ -505,7 +505,25 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     page.click("#wizard-done")
     page.wait_for_function("document.querySelector('#wizard-stage_scale b').textContent.startsWith('✓')")
     assert page.locator("#wizard-camera_stage b").text_content().startswith("✓")
+    # objective offsets: 10x against 4x (the nosepiece turns; parfocal and parcentric offsets, the focus plot)
+    page.click("#wizard-offsets")
+    page.locator("#wizard-form [name=reference]").select_option("4x")
+    page.locator("#wizard-form [name=objective]").select_option("10x")
+    page.click("#wizard-start")
+    page.wait_for_selector("#wizard[data-step='result']", timeout=120_000)
+    text = page.locator("#wizard-result").inner_text()
+    assert "parfocal" in text and "parcentric" in text, text
+    page.wait_for_function("[...document.querySelectorAll('#wizard-plots img')].some(i => i.naturalWidth > 0)",
+                           timeout=TIMEOUT_MS)
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-offsets-result.png"))
+    page.wait_for_function("document.getElementById('objective').value === '10x'", timeout=TIMEOUT_MS)
+    page.click("#wizard-done")
     _tab(page, "control")
+    page.select_option("#objective", "4x")  # back to the objective the other tests expect
+    t_end = time.monotonic() + 30
+    while httpx.get(server + "/api/v1/status", timeout=10).json()["objective"] != "4x" and time.monotonic() < t_end:
+        time.sleep(0.1)
+    assert httpx.get(server + "/api/v1/status", timeout=10).json()["objective"] == "4x"
 
 
 def test_desktop_layout_screenshots(server, browser):

@@ -199,7 +199,11 @@ function connectEvents() {
   ws.onmessage = (m) => {
     const ev = JSON.parse(m.data);
     if (ev.type === "hello") showStatus(ev.status);
-    else if (ev.type === "position") showStage(ev.stage);
+    else if (ev.type === "position") {
+      showStage(ev.stage);
+      // a job may turn the nosepiece (the offsets calibration): follow it
+      if (ev.objective && state.objectives && $("objective").value !== ev.objective) { $("objective").value = ev.objective; loadCamera().catch(() => {}); }
+    }
     else if (ev.type === "job") showJob(ev);
     else if (ev.type === "capture_added" || ev.type === "capture_updated") loadGallery();
     else if (ev.type === "position_unverified") { log("position unverified: " + ev.reason); refreshStatus(); }
