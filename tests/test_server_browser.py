@@ -1,11 +1,15 @@
 """The touch UI in a real browser: Debian's chromium, headless, driven by Playwright (never a downloaded browser).
 
 `retroscope serve` runs as a subprocess on a free port (virtual microscope through the Sangaboard emulator,
-`--sim-speed 50`). The test opens the page, sees live frames arrive, holds the jog pad and sees the stage and
-the image move, taps to move, starts a snapshot job and finds it in the gallery, presses the e-stop, runs
-autofocus and watches its progress and focus curve, runs a 3×3 scan and finds it in the gallery (measures on it
-and goes to its position), and measures a distance on the live view.
-Screenshots are kept in build/test-artifacts/ (or $RETROSCOPE_TEST_ARTIFACTS).
+`--sim-speed 50`). At 800×480 (the Pi touchscreen) the tests open the page, see live frames arrive, hold the jog
+pad and see the stage and the image move, tap to move, start a snapshot job and find it in the gallery, press
+the e-stop, run autofocus and watch its progress and focus curve, run a 3×3 scan and find it in the gallery
+(measure on it, go to its position), measure a distance, an angle and an area on the live view (zoomed, with
+the grid, focus and histogram overlays), stitch the scan and zoom, pan and measure the mosaic from its tiles,
+edit slide metadata and filter the gallery by it, record a video while jogging and play it, change motion,
+camera and objective settings (and see a bad value refused at its field), and run the pixel-scale (by hand),
+camera↔stage, stage-scale and objective-offsets wizards to their numbers and plots. A last test takes
+desktop-size screenshots. Screenshots are kept in build/test-artifacts/ (or $RETROSCOPE_TEST_ARTIFACTS).
 """
 
 from __future__ import annotations
