@@ -431,7 +431,18 @@ def test_storage_and_server_info(client, rt):
     assert info["token_required"] is False and info["token"] is None
 
 
+def _back_to_the_textured_centre(client):
+    """A relative move to the slide's true origin (tissue there); relative, so also while unverified."""
+    wait_idle(client)
+    t = client.get("/api/v1/sim/truth").json()
+    r = client.post("/api/v1/stage/move", json={"x_um": -t["stage_um"]["x"], "y_um": -t["stage_um"]["y"],
+                                                "z_um": t["focus_z_um"] - t["stage_um"]["z"], "relative": True})
+    assert r.status_code == 200, r.text
+    wait_idle(client)
+
+
 def test_calibration_job_result_numbers_and_report_plots(client, rt):
+    _back_to_the_textured_centre(client)
     # stage scale measures with the camera↔stage matrix: store the one the server uses (the sim's nominal)
     rt.store.save_objective(rt.objective_profile("4x"))
     try:
@@ -494,11 +505,7 @@ def test_a_recording_stopped_early_is_kept(client):
 
 
 def test_live_focus_score_is_higher_in_focus(client, rt):
-    client.post("/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False})  # textured at the centre
-    wait_idle(client)
-    truth = client.get("/api/v1/sim/truth").json()
-    client.post("/api/v1/stage/move", json={"z_um": truth["focus_z_um"] - truth["stage_um"]["z"], "relative": True})
-    wait_idle(client)
+    _back_to_the_textured_centre(client)
     time.sleep(0.2)
     inf = client.get("/api/v1/camera/focus").json()["score"]
     client.post("/api/v1/stage/move", json={"z_um": 150, "relative": True})
