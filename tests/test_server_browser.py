@@ -14,6 +14,7 @@ desktop-size screenshots. Screenshots are kept in build/test-artifacts/ (or $RET
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import time
@@ -451,6 +452,17 @@ def test_settings_motion_saved_and_bad_values_marked(page, server):
     _tab(page, "control")
 
 
+def _to_textured_centre(server, page) -> None:
+    """Back to the slide's true origin (tissue there, in focus) by a relative move: also while unverified."""
+    _wait_idle(server)
+    t = httpx.get(server + "/api/v1/sim/truth", timeout=10).json()
+    r = httpx.post(server + "/api/v1/stage/move", json={
+        "x_um": -t["stage_um"]["x"], "y_um": -t["stage_um"]["y"], "z_um": t["focus_z_um"] - t["stage_um"]["z"],
+        "relative": True}, headers=_client_headers(page), timeout=10)
+    assert r.status_code == 200, r.text
+    _wait_idle(server)
+
+
 def _run_wizard(page, wid: str, fill: dict | None = None, timeout_ms: int = 120_000) -> str:
     page.click(f"#wizard-{wid}")
     page.wait_for_selector("#wizard[data-step='prepare']")
@@ -462,10 +474,7 @@ def _run_wizard(page, wid: str, fill: dict | None = None, timeout_ms: int = 120_
 
 
 def test_calibration_wizards_show_numbers_and_plots(page, server):
-    _wait_idle(server)
-    httpx.post(server + "/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False},
-               headers=_client_headers(page), timeout=10)
-    _wait_idle(server)
+    _to_textured_centre(server, page)
     cam = page.evaluate("window.retroscope.camera")
     _tab(page, "calibrate")
     page.wait_for_selector("#wizard-pixel_scale")
@@ -477,7 +486,7 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     _live_click(page, 0.2, 0.5)
     _live_click(page, 0.8, 0.5)
     pts = page.evaluate("window.retroscope.liveMeasure.points")
-    px = abs(pts[1][0] - pts[0][0])
+    px = math.hypot(pts[1][0] - pts[0][0], pts[1][1] - pts[0][1])  # image px (the view may shift: a banner)
     page.fill("#wizard-form [name=distance_um]", f"{px * cam['um_per_px']:.3f}")
     page.screenshot(path=str(ARTIFACTS / "ui-wizard-pixel-scale-prepare.png"))
     page.click("#wizard-start")
@@ -528,6 +537,7 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     while httpx.get(server + "/api/v1/status", timeout=10).json()["objective"] != "4x" and time.monotonic() < t_end:
         time.sleep(0.1)
     assert httpx.get(server + "/api/v1/status", timeout=10).json()["objective"] == "4x"
+    _to_textured_centre(server, page)  # where the next tests expect tissue
 
 
 def test_desktop_layout_screenshots(server, browser):
