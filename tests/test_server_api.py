@@ -431,18 +431,24 @@ def test_storage_and_server_info(client, rt):
     assert info["token_required"] is False and info["token"] is None
 
 
-def _back_to_the_textured_centre(client):
-    """A relative move to the slide's true origin (tissue there); relative, so also while unverified."""
+def _to_tissue_in_focus(client, rt):
+    """A relative move (allowed also while the position is unverified) to a field that is all tissue (found from
+    the simulator's specimen), then to its true focus."""
+    from retroscope.bench.relocalize import _tissue_centre
+
+    cx, cy = _tissue_centre(rt.inst.sim, (3000.0, 1800.0))
+    wait_idle(client)
+    t = client.get("/api/v1/sim/truth").json()["stage_um"]
+    r = client.post("/api/v1/stage/move", json={"x_um": cx - t["x"], "y_um": cy - t["y"], "relative": True})
+    assert r.status_code == 200, r.text
     wait_idle(client)
     t = client.get("/api/v1/sim/truth").json()
-    r = client.post("/api/v1/stage/move", json={"x_um": -t["stage_um"]["x"], "y_um": -t["stage_um"]["y"],
-                                                "z_um": t["focus_z_um"] - t["stage_um"]["z"], "relative": True})
+    r = client.post("/api/v1/stage/move", json={"z_um": t["focus_z_um"] - t["stage_um"]["z"], "relative": True})
     assert r.status_code == 200, r.text
     wait_idle(client)
 
 
 def test_calibration_job_result_numbers_and_report_plots(client, rt):
-    _back_to_the_textured_centre(client)
     # stage scale measures with the camera↔stage matrix: store the one the server uses (the sim's nominal)
     rt.store.save_objective(rt.objective_profile("4x"))
     try:
@@ -505,7 +511,7 @@ def test_a_recording_stopped_early_is_kept(client):
 
 
 def test_live_focus_score_is_higher_in_focus(client, rt):
-    _back_to_the_textured_centre(client)
+    _to_tissue_in_focus(client, rt)
     time.sleep(0.2)
     inf = client.get("/api/v1/camera/focus").json()["score"]
     client.post("/api/v1/stage/move", json={"z_um": 150, "relative": True})
