@@ -79,9 +79,13 @@ class MotionWatcher:
 
     def step(self) -> str:
         now = self.clock.now()
+        if self.busy():  # a job's own moves: not even a look at the controller (its link is the job's)
+            self._counters, self._still_since = None, now
+            self.reset()
+            return self.state
         counters = tuple(self.stage.position_steps())
         ctx = self.context()
-        if self.stage.is_moving() or self.busy() or counters != self._counters or ctx != self._ctx:
+        if self.stage.is_moving() or counters != self._counters or ctx != self._ctx:
             self._counters, self._ctx = counters, ctx
             self._still_since = now
             self.reset()

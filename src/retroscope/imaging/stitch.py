@@ -48,6 +48,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from retroscope.imaging.focus import to_luma
+from retroscope.priority import lower_thread_priority
 from retroscope.imaging.registration import RegistrationError
 
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
@@ -58,7 +59,8 @@ DEFAULT_STAGE_SIGMA_PX = 30.0
 MIN_TEXTURE_SD = 2.0  # DN: an overlap flatter than this (after flat-field) is empty glass
 MIN_OVERLAP_PX = 48
 DEFAULT_MARGIN_PX = 32  # crops grown by this across the seam: room for the stage's error
-MIN_CROP_PX = 96  # retroscope.imaging.registration registers images of at least this size each way
+MIN_CROP_PX = 96
+REGISTRAR_NICE = 10  # retroscope.imaging.registration registers images of at least this size each way
 
 
 @dataclass(frozen=True)
@@ -519,7 +521,9 @@ class PairRegistrar:
 
         self.tile_shape = (int(tile_shape[0]), int(tile_shape[1]))
         self._args = (margin_px, min_quality, max_stage_error_px, upsample)
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pair-registrar")
+        # below the live view (nice +5) and the motion: registration only has to be done by the scan's end
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pair-registrar",
+                                        initializer=lower_thread_priority, initargs=(REGISTRAR_NICE,))
         self._slots = threading.BoundedSemaphore(max(1, max_pending))
         self._lock = threading.Lock()
         self._luma: dict[int, np.ndarray] = {}

@@ -514,10 +514,13 @@ class ServerRuntime:
         while not self._closed.wait(0.5):
             try:
                 after = float(getattr(self.stage_profile.motion, "release_after_s", 0.0) or 0.0)
-                now_counters = self.inst.stage.position_steps()
-                busy = self.inst.stage.is_moving() or self._job_active() is not None or \
-                    self.jogger.velocity_um_s != (0.0, 0.0, 0.0) or now_counters != counters  # moved since
-                counters = now_counters
+                busy = self._job_active() is not None or self.jogger.velocity_um_s != (0.0, 0.0, 0.0)
+                if not busy and after > 0:  # only then ask the controller (its link is the jobs' first)
+                    now_counters = self.inst.stage.position_steps()
+                    busy = self.inst.stage.is_moving() or now_counters != counters  # moved since the last look
+                    counters = now_counters
+                else:
+                    counters = None
                 now = time.monotonic()
                 if busy:
                     self._last_activity = now

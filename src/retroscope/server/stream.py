@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import cv2
 
+from retroscope.priority import lower_thread_priority
+
 log = logging.getLogger(__name__)
 
 IDLE_AFTER_S = 1.0  # the producer stops this long after the last viewer went away
@@ -137,7 +139,7 @@ class FrameBroadcaster:
 
     def _run(self) -> None:
         last_index = -1
-        _lower_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
+        lower_thread_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
         while True:
             with self._cond:
                 if self._closed or not self._wanted():
@@ -168,17 +170,6 @@ class FrameBroadcaster:
         t = self._thread
         if t is not None:
             t.join(2.0)
-
-
-def _lower_priority(nice: int) -> None:
-    """Raise this thread's nice value (Linux: a thread is a task of its own); elsewhere nothing happens."""
-    try:
-        import os
-
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-    except (AttributeError, OSError):
-        pass
 
 
 def _resolve(fut: asyncio.Future) -> None:
