@@ -27,7 +27,8 @@ const WIZARDS = [
     prepare: "Centre and focus a textured spot with the reference objective. The nosepiece is switched to the " +
              "objective to calibrate (on real hardware: turn it when asked) and the same spot is found again.",
     fields: [{ name: "reference", label: "reference objective", objective: true, value: "4x" },
-             { name: "objective", label: "objective to calibrate", objective: true, value: "10x" }],
+             { name: "objective", label: "objective to calibrate", objective: true, value: "10x" },
+             { name: "z_range_um", label: "parfocal search (± µm)", value: 40 }],
     done: (o) => o.calibrated.includes("offsets") },
 ];
 
