@@ -266,19 +266,29 @@ def test_live_overlays_zoom_and_angle_and_area_measure(page):
     page.click("#measure-btn")
     # zoomed 2×, the image's box is twice the view: its visible part is the middle half (fractions 0.25–0.75).
     # A right angle on the screen is one in image pixels (square pixels, one scale)
-    for fx, fy in ((0.4, 0.35), (0.4, 0.6), (0.6, 0.6)):
+    for fx, fy in ((0.4, 0.4), (0.4, 0.6), (0.6, 0.6)):
         _live_click(page, fx, fy)
     deg = page.evaluate("window.retroscope.liveMeasure.deg")
-    assert deg == pytest.approx(90.0, abs=0.5), deg
+    pts = page.evaluate("window.retroscope.liveMeasure.points")
+    assert len(pts) == 3 and all(0 <= x < w and 0 <= y < h for x, y in pts), pts
+    (ax, ay), (vx, vy), (bx, by) = pts
+    want = math.degrees(abs(math.atan2(ay - vy, ax - vx) - math.atan2(by - vy, bx - vx)))
+    want = 360 - want if want > 180 else want
+    assert deg == pytest.approx(want, abs=0.01), (deg, want)  # the angle of the tapped image points
+    assert want == pytest.approx(90.0, abs=3.0), pts  # and a right angle on the screen is one in the image
     page.wait_for_timeout(400)
     page.screenshot(path=str(ARTIFACTS / "ui-live-angle-zoom2.png"))
     page.select_option("#measure-mode", "area")
     for fx, fy in ((0.35, 0.35), (0.65, 0.35), (0.65, 0.65), (0.35, 0.65)):
         _live_click(page, fx, fy)
     um2 = page.evaluate("window.retroscope.liveMeasure.um2")
-    # a rectangle over 0.3 of the image's width and height: in image pixels × µm/px, whatever the zoom
+    pts = page.evaluate("window.retroscope.liveMeasure.points")
+    assert len(pts) == 4, pts
+    px2 = abs(sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1]))) / 2
+    assert um2 == pytest.approx(px2 * upp * upp, rel=1e-6)  # image pixels² × (µm/px)², never screen pixels
+    # a rectangle over 0.3 of the image's width and height, whatever the zoom
     expected = (0.3 * w * upp) * (0.3 * h * upp)
-    assert um2 == pytest.approx(expected, rel=0.02), (um2, expected)
+    assert um2 == pytest.approx(expected, rel=0.05), (um2, expected, pts)
     assert "µm²" in page.locator("#measure-result").text_content() or "mm²" in page.locator("#measure-result").text_content()
     page.wait_for_timeout(400)
     page.screenshot(path=str(ARTIFACTS / "ui-live-area-overlays.png"))

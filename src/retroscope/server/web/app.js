@@ -58,6 +58,7 @@ document.querySelectorAll("#tabs button").forEach((b) => b.addEventListener("cli
 // --- live view: the MJPEG stream read with fetch, so each part's headers (timestamp, index) are seen ---------
 async function liveLoop() {
   const img = $("live");
+  img.addEventListener("load", () => { if (img.naturalWidth) state.frameSize = [img.naturalWidth, img.naturalHeight]; });
   let prevUrl = null, t0 = performance.now(), n0 = 0;
   for (;;) {
     try {
@@ -183,10 +184,13 @@ setInterval(pollFocus, 500);
 // tap / click: bring that point to the centre
 $("live").addEventListener("click", async (ev) => {
   const img = ev.currentTarget, rect = img.getBoundingClientRect();
-  const x = (ev.clientX - rect.left) * img.naturalWidth / rect.width;
-  const y = (ev.clientY - rect.top) * img.naturalHeight / rect.height;
+  // the frame's size as last decoded: while the next frame replaces src, naturalWidth is briefly 0
+  const [fw, fh] = state.frameSize || [img.naturalWidth, img.naturalHeight];
+  if (!fw || !rect.width) return;
+  const x = (ev.clientX - rect.left) * fw / rect.width;
+  const y = (ev.clientY - rect.top) * fh / rect.height;
   if (liveMeasure.active) { liveMeasure.add(x, y); return; }
-  const dx = x - (img.naturalWidth - 1) / 2, dy = y - (img.naturalHeight - 1) / 2;
+  const dx = x - (fw - 1) / 2, dy = y - (fh - 1) / 2;
   try { await api("POST", "/stage/move_image", { dx_px: dx, dy_px: dy }); log(`tap-to-move ${dx.toFixed(0)}, ${dy.toFixed(0)} px`); } catch (e) {}
 });
 
