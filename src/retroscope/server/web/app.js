@@ -271,7 +271,8 @@ function showFocus(ev) {
   $("af-panel").hidden = false;
   if (state.afJob !== ev.id) {
     state.afJob = ev.id; state.afCurve = []; state.afResult = null;
-    $("af-panel").scrollIntoView({ block: "nearest" });  // the curve in sight while it runs (800×480 scrolls)
+    { const tab = $("tab-control"), af = $("af-panel");  // scroll the panel only, never the page
+      tab.scrollTop = Math.max(0, af.offsetTop - tab.offsetTop - tab.clientHeight + af.offsetHeight + 8); }  // the curve in sight while it runs (800×480 scrolls)
   }
   if (ev.state === "completed" && !state.afResult && !ev.data) {  // the final event has no result: ask once
     state.afResult = "pending";
