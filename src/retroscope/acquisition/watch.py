@@ -29,7 +29,6 @@ from retroscope.imaging.localize import MIN_TEXTURE_SD, FrameShift, frame_shift,
 log = logging.getLogger(__name__)
 
 DEFAULT_THRESHOLD_PX = 4.0  # full-resolution px of consistent shift
-MIN_RESPONSE = 0.08  # phase-correlation peak below this: the shift is not trusted
 LOST_SIMILARITY = 0.25  # NCC at the best shift below this: the picture is another one
 RENEW_SIMILARITY = 0.6  # the reference is renewed (drift) only while the picture is this similar
 TEXTURE_CHANGE = 4.0  # band-passed texture grown or shrunk this many times: other content (glass ↔ tissue)
@@ -112,8 +111,9 @@ class MotionWatcher:
             self.state, self._hits = "blind", 0
             return self.state
         total = (sh.dx_px + self._carry[0], sh.dy_px + self._carry[1])
-        shifted = sh.texture and sh.response >= MIN_RESPONSE and sh.similarity >= LOST_SIMILARITY and \
-            math.hypot(*total) > self.threshold_px
+        # the similarity of the overlap at the measured shift confirms it (a large shift leaves a small overlap
+        # and a weak phase-correlation peak; an unrelated picture matches nowhere: similarity ≈ 0, "lost")
+        shifted = sh.texture and sh.similarity >= LOST_SIMILARITY and math.hypot(*total) > self.threshold_px
         lost = appeared or sh.similarity < LOST_SIMILARITY
         if shifted or lost:
             self._hits += 1
