@@ -119,7 +119,7 @@ def test_example_remote_scan(server, tmp_path, capsys):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     out = tmp_path / "centre.jpg"
-    rc = mod.main(["--url", url, "--token", rt.token, "--rows", "2", "--cols", "2", "--center-um", "300", "200",
+    rc = mod.main(["--url", url, f"--token={rt.token}", "--rows", "2", "--cols", "2", "--center-um", "300", "200",
                    "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0, text

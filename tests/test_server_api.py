@@ -467,12 +467,18 @@ def _stage_scale_report(client, rt):
     r = client.post("/api/v1/stage/move", json={"x_um": cx - truth["x"] + st["x_um"],
                                                "y_um": cy - truth["y"] + st["y_um"], "relative": False})
     assert r.status_code == 200, r.text
-    wait_idle(client)
+    t_end = time.monotonic() + 30  # the move is answered before the stage starts: wait for it to get there
+    while True:
+        t = client.get("/api/v1/sim/truth").json()["stage_um"]
+        if math.hypot(t["x"] - cx, t["y"] - cy) < 400 and not client.get("/api/v1/status").json()["stage"]["moving"]:
+            break
+        assert time.monotonic() < t_end, f"the stage did not reach the tissue at ({cx}, {cy}): {t}"
+        time.sleep(0.05)
     r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
                                           "params": {"n": 3, "steps": 120, "write_profile": False}})
     assert r.status_code == 201, r.text
     j = wait_job(client, r.json()["id"], 120)
-    assert j["state"] == "completed", j
+    assert j["state"] == "completed", j["error"]
     res = j["result"]
     assert set(res["x"]) == {"um_per_step", "sd", "n"} and res["x"]["n"] == 3 and res["y"]["um_per_step"] > 0
     name = res["report_name"]
@@ -533,7 +539,7 @@ def test_stitch_job_catalogs_a_zoomable_mosaic_of_a_scan(client, rt):
     r = client.post("/api/v1/jobs", json={"kind": "stitch", "params": {"capture_id": overview}})
     assert r.status_code == 201, r.text
     j = wait_job(client, r.json()["id"], 120)
-    assert j["state"] == "completed", j
+    assert j["state"] == "completed", j["error"]
     res = j["result"]
     cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
     assert cap["type"] == "scan" and cap["parent_id"] == overview and (cap["width"], cap["height"]) == (

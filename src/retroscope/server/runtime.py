@@ -1100,7 +1100,7 @@ def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
         if tok:
             return tok, False
     path.parent.mkdir(parents=True, exist_ok=True)
-    tok = secrets.token_urlsafe(24)
+    tok = secrets.token_hex(24)  # never starts with "-" (a command line would read it as an option)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(tok + "\n", encoding="utf-8")
     tmp.chmod(0o600)
