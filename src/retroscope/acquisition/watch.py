@@ -99,7 +99,7 @@ class MotionWatcher:
         cur = prepare_watch_frame(frame.image)
         if self._ref is None or self._ref.image.shape != cur.image.shape:
             self._ref, self._ref_t, self._carry = cur, frame.timestamp_s, (0.0, 0.0)
-            self.state = "watching" if cur.texture_sd >= 1.0 else "blind"
+            self.state = "watching" if cur.texture_sd >= MIN_TEXTURE_SD else "blind"
             return self.state
         sh = frame_shift(self._ref, cur)
         self.last = sh

@@ -113,11 +113,8 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
     watcher = MotionWatcher(inst.camera, inst.stage, clock, alarms.append,
                             context=lambda: (vm.objective, inst.camera.mode.name))
 
-    def watch_for(seconds: float, period: float = 0.5) -> None:
-        end = clock.now() + seconds
-        while clock.now() < end:
-            clock.sleep(period)
-            watcher.step()
+    def watch_for(seconds: float) -> None:
+        watch(clock, watcher, seconds)
 
     per_objective = {}
     all_rows = []
@@ -192,6 +189,14 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
     return out
 
 
+def watch(clock, watcher, seconds: float, period_s: float = 0.5) -> None:
+    """Let `seconds` of simulated time pass, the watcher checking every `period_s`."""
+    end = clock.now() + seconds
+    while clock.now() < end:
+        clock.sleep(period_s)
+        watcher.step()
+
+
 def _summary(rows: list[dict]) -> dict:
     big = [r for r in rows if r["displacement_um"] > r["quarter_field_um"]]
     errs = [r["error_um"] for r in rows if r["error_um"] is not None]
@@ -218,10 +223,7 @@ def ordinary_session(inst, motion, objs, watcher, alarms, centre, duration_s: fl
     base_exposure = cam.settings.exposure_ms
 
     def idle(seconds: float) -> None:
-        end = clock.now() + seconds
-        while clock.now() < end:
-            clock.sleep(0.5)
-            watcher.step()
+        watch(clock, watcher, seconds)
 
     while clock.now() < t_end:
         action = rng.choice(["move", "move", "jog", "absolute", "focus", "autofocus", "lamp", "exposure",

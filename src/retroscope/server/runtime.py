@@ -841,10 +841,7 @@ class ServerRuntime:
             obj = p["objective"]
             if isinstance(obj, str) and obj in self.inst.nosepiece.names and not self.store.has_objective(obj) \
                     and obj in self._profile_overrides:
-                from retroscope.motion.controller import matrix_for_mode
-
-                modes = {m.name: (m.width, m.height) for m in self.inst.camera.modes}
-                m = matrix_for_mode(self._profile_overrides[obj], self.inst.camera.mode.name, modes)
+                m = self._view_matrix(self._profile_overrides[obj])
                 if m is not None:
                     p.setdefault("matrix", m.tolist())
                 p.setdefault("um_per_step", [self.stage_profile.axis(a).um_per_step for a in AXES])
@@ -888,6 +885,13 @@ class ServerRuntime:
             d["result"] = {**res, "report_name": Path(res["report"]).parent.name}  # GET /calibration/reports/{name}
         return d
 
+    def _view_matrix(self, objective_profile):
+        """A of an objective for the camera mode in use (scaled from another mode's when needed), or None."""
+        from retroscope.motion.controller import matrix_for_mode
+
+        modes = {m.name: (m.width, m.height) for m in self.inst.camera.modes}
+        return matrix_for_mode(objective_profile, self.inst.camera.mode.name, modes)
+
     def _relocalize_defaults(self, p: dict) -> None:
         """The overview: a scan capture's folder (`capture_id`), or the newest scan whose folder still exists;
         the profiles of the objective in use and the overview's, as the server knows them."""
@@ -904,10 +908,7 @@ class ServerRuntime:
                 raise ServerError(422, "params.overview: no scan to re-localize against (scan an overview of the "
                                        "slide first, at a low magnification)", "params.overview")
         obj = self.objective_profile(p.setdefault("objective", self.inst.nosepiece.active))
-        from retroscope.motion.controller import matrix_for_mode
-
-        modes = {m.name: (m.width, m.height) for m in self.inst.camera.modes}
-        m = matrix_for_mode(obj, self.inst.camera.mode.name, modes)
+        m = self._view_matrix(obj)
         if m is not None:
             p.setdefault("matrix", m.tolist())
         p.setdefault("parcentric_um", list(obj.parcentric_um))
