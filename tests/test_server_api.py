@@ -431,21 +431,35 @@ def test_storage_and_server_info(client, rt):
     assert info["token_required"] is False and info["token"] is None
 
 
-def _to_tissue_in_focus(client, rt):
-    """A relative move (allowed also while the position is unverified) to a field that is all tissue (found from
-    the simulator's specimen), then to its true focus."""
+def _to_tissue_in_focus(client, rt, near=(3000.0, 1800.0)):
+    """Relative moves (allowed also while the position is unverified) to a field that is all tissue (found from
+    the simulator's specimen), then to its true focus: earlier tests may leave the stage on glass or far out of
+    focus (an emergency stop in the middle of a stack or an autofocus)."""
     from retroscope.bench.relocalize import _tissue_centre
 
-    cx, cy = _tissue_centre(rt.inst.sim, (3000.0, 1800.0))
+    cx, cy = _tissue_centre(rt.inst.sim, near)
     wait_idle(client)
     t = client.get("/api/v1/sim/truth").json()["stage_um"]
     r = client.post("/api/v1/stage/move", json={"x_um": cx - t["x"], "y_um": cy - t["y"], "relative": True})
     assert r.status_code == 200, r.text
-    wait_idle(client)
+    _wait_true_stage(client, lambda t: math.hypot(t["stage_um"]["x"] - cx, t["stage_um"]["y"] - cy) < 400,
+                     f"the stage did not reach the tissue at ({cx}, {cy})")
     t = client.get("/api/v1/sim/truth").json()
-    r = client.post("/api/v1/stage/move", json={"z_um": t["focus_z_um"] - t["stage_um"]["z"], "relative": True})
+    z = t["focus_z_um"]
+    r = client.post("/api/v1/stage/move", json={"z_um": z - t["stage_um"]["z"], "relative": True})
     assert r.status_code == 200, r.text
-    wait_idle(client)
+    _wait_true_stage(client, lambda t: abs(t["stage_um"]["z"] - z) < 5, f"the stage did not reach focus z {z}")
+
+
+def _wait_true_stage(client, arrived, what, timeout_s=30.0):
+    # a move is answered before the stage starts: wait until the simulator's truth says it got there and stopped
+    t_end = time.monotonic() + timeout_s
+    while True:
+        t = client.get("/api/v1/sim/truth").json()
+        if arrived(t) and not client.get("/api/v1/status").json()["stage"]["moving"]:
+            return
+        assert time.monotonic() < t_end, f"{what}: {t['stage_um']}"
+        time.sleep(0.05)
 
 
 def test_calibration_job_result_numbers_and_report_plots(client, rt):
@@ -458,22 +472,7 @@ def test_calibration_job_result_numbers_and_report_plots(client, rt):
 
 
 def _stage_scale_report(client, rt):
-    # amid tissue (where earlier tests left the stage there may be glass or lumina to measure on)
-    from retroscope.bench.relocalize import _tissue_centre
-
-    cx, cy = _tissue_centre(rt.inst.sim, (6000.0, 4000.0))
-    truth = client.get("/api/v1/sim/truth").json()["stage_um"]
-    st = wait_idle(client)
-    r = client.post("/api/v1/stage/move", json={"x_um": cx - truth["x"] + st["x_um"],
-                                               "y_um": cy - truth["y"] + st["y_um"], "relative": False})
-    assert r.status_code == 200, r.text
-    t_end = time.monotonic() + 30  # the move is answered before the stage starts: wait for it to get there
-    while True:
-        t = client.get("/api/v1/sim/truth").json()["stage_um"]
-        if math.hypot(t["x"] - cx, t["y"] - cy) < 400 and not client.get("/api/v1/status").json()["stage"]["moving"]:
-            break
-        assert time.monotonic() < t_end, f"the stage did not reach the tissue at ({cx}, {cy}): {t}"
-        time.sleep(0.05)
+    _to_tissue_in_focus(client, rt, near=(6000.0, 4000.0))
     r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
                                           "params": {"n": 3, "steps": 120, "write_profile": False}})
     assert r.status_code == 201, r.text

@@ -102,7 +102,8 @@ class StageScaleJob(Job):
                 m.move_raw_steps(**{"d" + axis: direction * take})
             if len(vals) < max(2, params.n // 2):
                 raise CalibrationError(f"stage-scale: only {len(vals)} of {attempts} {axis} moves could be measured "
-                                       f"({rejected} rejected): blank field or no features?")
+                                       f"({rejected} rejected): blank field, far out of focus, or no features? Focus on "
+                                       "tissue first")
             v = np.array(vals)
             mean, sd = float(v.mean()), float(v.std(ddof=1))
             if mean <= 0 or abs(mean * params.steps) < 2 * (1 / max(abs(A[0, 0]), abs(A[1, 1]), 1e-9)):
