@@ -21,7 +21,8 @@ from pydantic import BaseModel, Field, model_validator
 from scipy.optimize import least_squares
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
+from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, now_iso,
+                                          require_axes, write_report)
 from retroscope.imaging.focus import focus_score
 from retroscope.motion.profiles import Calibrated
 
@@ -91,12 +92,7 @@ class _XYSensor:
 
     def __init__(self, ses: Session, axis: str) -> None:
         self.ses = ses
-        A = ses.matrix()
-        if A is None:
-            raise CalibrationError(f"backlash: objective {ses.objective_name!r} has no camera↔stage matrix: run "
-                                   "'retroscope calibrate camera-stage' first")
-        self.A, self.A_inv = A, np.linalg.inv(A)
-        self.i = "xy".index(axis)
+        self.sensor = AxisShift(ses.require_matrix("backlash"), axis, ses.stage_profile.axis(axis).um_per_step)
         w, h = ses.camera.resolution
         self.rebase_px = 0.25 * min(w, h)
 
@@ -107,12 +103,11 @@ class _XYSensor:
 
     def read(self) -> float | None:
         img = self.ses.snap()
-        r = measure(self.ref, img)
-        if r is None:
+        d = self.sensor.measure_um(self.ref, img)
+        if d is None:
             return None
-        d = float((self.A_inv @ r.vector)[self.i])
         self.last = self.base + d
-        if np.hypot(*r.vector) > self.rebase_px:
+        if self.sensor.image_px(d) > self.rebase_px:
             self.ref, self.base = img, self.last
         return self.last
 
@@ -173,9 +168,7 @@ class BacklashJob(Job):
     Result = BacklashResult
 
     def run(self, ctx: JobContext, params: BacklashParams) -> BacklashResult:
-        for a in params.axes:
-            if a not in ("x", "y", "z"):
-                raise CalibrationError(f"backlash: axis {a!r} must be x, y or z")
+        require_axes("backlash", params.axes, "xyz")
         ses = Session(ctx, params)
         results: list[AxisBacklash] = []
         raw: dict[str, list] = {}
@@ -193,7 +186,7 @@ class BacklashJob(Job):
                 use = ses
                 sensor = _XYSensor(ses, axis)
                 inc = params.increment_steps or 4
-                upp = 1.0 / math.sqrt(abs(np.linalg.det(sensor.A)))
+                upp = 1.0 / math.sqrt(abs(np.linalg.det(sensor.sensor.A)))
                 onset_um = max(3.0 * upp, 3.0)
                 objective = ses.objective_name
                 take = int(min(params.max_sweep_steps, max(300, 3 * ax.backlash_steps)))

@@ -17,11 +17,11 @@ from __future__ import annotations
 import statistics
 import time
 
-import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, write_report
+from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, require_axes,
+                                          write_report)
 
 BLOCK = 5  # moves per direction
 
@@ -83,36 +83,21 @@ def run_check(ctx: JobContext, params: CheckParams, progress=None) -> CheckResul
     """The check itself (also run by a scan before its tiles when asked: `ScanParams.health_check`)."""
     report_progress = progress or ctx.progress
     t0 = time.perf_counter()
-    for a in params.axes:
-        if a not in ("x", "y"):
-            raise CalibrationError(f"calibrate.check: axis {a!r} must be x or y (z has no image shift)")
+    require_axes("calibrate.check", params.axes, "xy")
     ses = Session(ctx, params)
-    A = ses.matrix()
-    if A is None:
-        raise CalibrationError(f"calibrate.check: objective {ses.objective_name!r} has no camera↔stage matrix: "
-                               "run 'retroscope calibrate camera-stage' first")
-    A_inv = np.linalg.inv(A)
-    w, h = ses.camera.resolution
+    A = ses.require_matrix("calibrate.check")
+    res = ses.camera.resolution
     m = ses.motion
     out: dict[str, AxisCheck] = {}
     for ai, axis in enumerate(params.axes):
         prof = ses.stage_profile.axis(axis)
-        i = "xy".index(axis)
-        px_per_step = float(np.hypot(*(A @ (np.eye(2)[i] * prof.um_per_step))))
-        field_px = w if abs((A @ np.eye(2)[i])[0]) >= abs((A @ np.eye(2)[i])[1]) else h
-        steps = params.steps or max(1, int(0.15 * field_px / max(px_per_step, 1e-9)))
+        sensor = AxisShift(A, axis, prof.um_per_step)
+        steps = params.steps or max(1, int(0.15 * sensor.field_px(res) / max(sensor.px_per_step, 1e-9)))
         rev = params.reversal_steps or int(prof.backlash_steps + 60)
-        if steps * px_per_step > 0.3 * field_px:
-            raise CalibrationError(f"calibrate.check: {steps} steps move the image about "
-                                   f"{steps * px_per_step:.0f} px, more than 30% of the field; use fewer steps")
-        if rev <= prof.backlash_steps or (rev - prof.backlash_steps) * px_per_step > 0.3 * field_px:
+        sensor.check_move("calibrate.check", steps, res, 0.3)
+        if rev <= prof.backlash_steps or (rev - prof.backlash_steps) * sensor.px_per_step > 0.3 * sensor.field_px(res):
             raise CalibrationError(f"calibrate.check: reversal_steps {rev} must exceed the {axis} backlash "
                                    f"({prof.backlash_steps} steps) and move the image less than 30% of the field")
-
-        def shift_steps(ref, img, d_steps: int) -> float | None:
-            prior = A @ (np.eye(2)[i] * d_steps * prof.um_per_step)
-            r = measure(ref, img, prior=(float(prior[0]), float(prior[1])))
-            return None if r is None else float((A_inv @ r.vector)[i])
 
         take = int(prof.backlash_steps + 50)
         m.move_raw_steps(**{"d" + axis: -take})
@@ -128,7 +113,7 @@ def run_check(ctx: JobContext, params: CheckParams, progress=None) -> CheckResul
                 d = direction * (rev if reversal else steps)
                 m.move_raw_steps(**{"d" + axis: d})
                 img = ses.snap()
-                um = shift_steps(ref, img, d - direction * prof.backlash_steps if reversal else d)
+                um = sensor.measure_um(ref, img, d - direction * prof.backlash_steps if reversal else d)
                 if um is not None:
                     (reversal_um if reversal else scale).append(abs(um) if reversal else um / d)
                 ref = img

@@ -64,6 +64,13 @@ class Session:
     def matrix(self) -> np.ndarray | None:
         return matrix_for_mode(self.objective, self.mode, self.modes)
 
+    def require_matrix(self, what: str) -> np.ndarray:
+        A = self.matrix()
+        if A is None:
+            raise CalibrationError(f"{what}: objective {self.objective_name!r} has no camera↔stage matrix: run "
+                                   "'retroscope calibrate camera-stage' first")
+        return A
+
     def snap(self) -> np.ndarray:
         self.ctx.check_cancelled()
         return self.camera.snap().image
@@ -91,6 +98,52 @@ def measure(a: np.ndarray, b: np.ndarray, prior=None) -> Registration | None:
     except RegistrationError:
         return None
     return r if r.ok() else None
+
+
+def require_axes(what: str, axes: list[str], allowed: str) -> None:
+    for a in axes:
+        if a not in allowed:
+            why = " (z has no image shift)" if allowed == "xy" else ""
+            names = ", ".join(allowed[:-1]) + " or " + allowed[-1]
+            raise CalibrationError(f"{what}: axis {a!r} must be {names}{why}")
+
+
+class AxisShift:
+    """A stage axis seen by the camera: how far (µm along the axis) the stage moved between two images,
+    through the camera↔stage matrix A, with the commanded move as the registration's prior."""
+
+    def __init__(self, A: np.ndarray, axis: str, um_per_step: float) -> None:
+        self.A, self.A_inv = A, np.linalg.inv(A)
+        self.i = "xy".index(axis)
+        self.axis = axis
+        self.um_per_step = um_per_step
+        along = A @ np.eye(2)[self.i]
+        self.px_per_step = float(np.hypot(*along) * um_per_step)
+        self._along_columns = abs(along[0]) >= abs(along[1])
+
+    def field_px(self, resolution: tuple[int, int]) -> int:
+        """The image's extent in the direction this axis moves the content."""
+        return resolution[0] if self._along_columns else resolution[1]
+
+    def check_move(self, what: str, steps: int, resolution: tuple[int, int], max_frac: float) -> None:
+        """A measured move must leave the two images overlapping well."""
+        px = abs(steps) * self.px_per_step
+        if px > max_frac * self.field_px(resolution):
+            raise CalibrationError(f"{what}: {abs(steps)} steps move the image about {px:.0f} px, more than "
+                                   f"{max_frac:.0%} of the field; use fewer steps")
+
+    def measure_um(self, ref: np.ndarray, img: np.ndarray, steps: float | None = None) -> float | None:
+        """µm along the axis from `ref` to `img` (None: rejected); `steps`, when given, is the expected move."""
+        prior = None
+        if steps is not None:
+            p = self.A @ (np.eye(2)[self.i] * steps * self.um_per_step)
+            prior = (float(p[0]), float(p[1]))
+        r = measure(ref, img, prior=prior)
+        return None if r is None else float((self.A_inv @ r.vector)[self.i])
+
+    def image_px(self, um: float) -> float:
+        """About how far the image moves for `um` along the axis."""
+        return abs(um) / self.um_per_step * self.px_per_step
 
 
 def now_iso() -> str:

@@ -12,7 +12,8 @@ import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
+from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, now_iso,
+                                          require_axes, write_report)
 from retroscope.motion.profiles import Calibrated
 
 BLOCK = 5
@@ -56,26 +57,16 @@ class StageScaleJob(Job):
     Result = StageScaleResult
 
     def run(self, ctx: JobContext, params: StageScaleParams) -> StageScaleResult:
-        for a in params.axes:
-            if a not in ("x", "y"):
-                raise CalibrationError(f"stage-scale: axis {a!r} must be x or y (z has no image shift)")
+        require_axes("stage-scale", params.axes, "xy")
         ses = Session(ctx, params)
-        A = ses.matrix()
-        if A is None:
-            raise CalibrationError(f"stage-scale: objective {ses.objective_name!r} has no camera↔stage matrix: run "
-                                   "'retroscope calibrate camera-stage' first")
-        A_inv = np.linalg.inv(A)
-        w, h = ses.camera.resolution
+        A = ses.require_matrix("stage-scale")
         m = ses.motion
         out = []
         total = len(params.axes) * params.n
         for ai, axis in enumerate(params.axes):
             ax = ses.stage_profile.axis(axis)
-            i = "xy".index(axis)
-            est_px = np.hypot(*(A @ (np.eye(2)[i] * params.steps * ax.um_per_step)))
-            if est_px > 0.45 * (w if np.argmax(np.abs(A @ np.eye(2)[i])) == 0 else h):
-                raise CalibrationError(f"stage-scale: {params.steps} steps move the image about {est_px:.0f} px, "
-                                       f"more than 45% of the field; use fewer steps")
+            sensor = AxisShift(A, axis, ax.um_per_step)
+            sensor.check_move("stage-scale", params.steps, ses.camera.resolution, 0.45)
             take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 100))
             vals, rejected, attempts, direction = [], 0, 0, 1
             m.move_raw_steps(**{"d" + axis: -take})
@@ -87,14 +78,13 @@ class StageScaleJob(Job):
                         break
                     attempts += 1
                     d = direction * params.steps
-                    prior = A @ (np.eye(2)[i] * d * ax.um_per_step)
                     m.move_raw_steps(**{"d" + axis: d})
                     img = ses.snap()
-                    r = measure(ref, img, prior=(float(prior[0]), float(prior[1])))
-                    if r is None:
+                    um = sensor.measure_um(ref, img, d)
+                    if um is None:
                         rejected += 1
                     else:
-                        vals.append(float((A_inv @ r.vector)[i] / d))
+                        vals.append(um / d)
                     ref = img
                     ctx.progress(min(1.0, (ai * params.n + len(vals)) / total) * 0.95,
                                  f"{axis}: {len(vals)}/{params.n}")
@@ -106,7 +96,7 @@ class StageScaleJob(Job):
                                        "tissue first")
             v = np.array(vals)
             mean, sd = float(v.mean()), float(v.std(ddof=1))
-            if mean <= 0 or abs(mean * params.steps) < 2 * (1 / max(abs(A[0, 0]), abs(A[1, 1]), 1e-9)):
+            if mean <= 0 or sensor.image_px(mean * params.steps) < 2:
                 raise CalibrationError(f"stage-scale: the {axis} stage does not seem to move ({mean:.4g} µm/step)")
             out.append(AxisScale(axis=axis, steps=params.steps, n=len(vals), mean_um_per_step=mean,
                                  sd_um_per_step=sd, rejected=rejected, samples=vals))
