@@ -12,7 +12,8 @@ import time
 import cv2
 import numpy as np
 
-from retroscope.devices.protocols import CameraHealth, CameraLockedError, CameraMode, CameraSettings, Frame
+from retroscope.devices.camera_settings import SettingsLock, check_settings
+from retroscope.devices.protocols import CameraHealth, CameraMode, CameraSettings, Frame
 from retroscope.sim.clock import Clock, RealClock
 from retroscope.sim.config import SimConfig
 from retroscope.sim.mechanics import SimEndstop, SimStage
@@ -23,7 +24,6 @@ from retroscope.sim.specimen import TileCache, make_specimen
 
 EXPOSURE_MS_RANGE = (0.01, 2000.0)
 GAIN_RANGE = (0.1, 64.0)
-WHITE_BALANCE_RANGE = (0.05, 8.0)
 
 
 class SimIllumination:
@@ -40,7 +40,7 @@ class SimIllumination:
         self._level = float(level)
 
 
-class SimCamera:
+class SimCamera(SettingsLock):
     """Frames are rendered on demand for the moment they were exposed; the clock decides which frame is due.
 
     Frame n ends its exposure at n × period (period = max(1/fps, exposure)); `timestamp_s` is that moment.
@@ -55,6 +55,7 @@ class SimCamera:
         self._settings = CameraSettings(exposure_ms=cam.exposure_ms, gain=cam.gain)
         self._owner: str | None = None
         self._lock = threading.RLock()
+        self._guard = self._lock
         self._last: Frame | None = None
         self._last_key: tuple | None = None
         self.jpeg_quality = cam.jpeg_quality  # 0: no JPEG round trip
@@ -92,39 +93,16 @@ class SimCamera:
 
     def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
                      white_balance: tuple[float, float, float] | None = None) -> None:
+        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=EXPOSURE_MS_RANGE,
+                            gain_range=GAIN_RANGE)
         with self._lock:
-            if self._owner is not None:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
-            if exposure_ms is not None and not EXPOSURE_MS_RANGE[0] <= exposure_ms <= EXPOSURE_MS_RANGE[1]:
-                raise ValueError(f"exposure_ms must be in [{EXPOSURE_MS_RANGE[0]}, {EXPOSURE_MS_RANGE[1]}] "
-                                 f"(got {exposure_ms})")
-            if gain is not None and not GAIN_RANGE[0] <= gain <= GAIN_RANGE[1]:
-                raise ValueError(f"gain must be in [{GAIN_RANGE[0]}, {GAIN_RANGE[1]}] (got {gain})")
-            if white_balance is not None:
-                wb = tuple(float(v) for v in white_balance)
-                if len(wb) != 3 or not all(WHITE_BALANCE_RANGE[0] <= v <= WHITE_BALANCE_RANGE[1] for v in wb):
-                    raise ValueError(f"white_balance must be three multipliers in [{WHITE_BALANCE_RANGE[0]}, "
-                                     f"{WHITE_BALANCE_RANGE[1]}] (got {white_balance})")
+            self._check_unlocked()
+            if wb is not None:
                 self._settings.white_balance = wb
             if exposure_ms is not None:
                 self._settings.exposure_ms = float(exposure_ms)
             if gain is not None:
                 self._settings.gain = float(gain)
-
-    def lock(self, owner: str) -> None:
-        with self._lock:
-            if self._owner is not None and self._owner != owner:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
-            self._owner = owner
-
-    def unlock(self, owner: str) -> None:
-        with self._lock:
-            if self._owner == owner:
-                self._owner = None
-
-    @property
-    def locked_by(self) -> str | None:
-        return self._owner
 
     @property
     def health(self) -> CameraHealth:

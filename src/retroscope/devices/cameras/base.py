@@ -20,18 +20,16 @@ from typing import Callable
 
 import numpy as np
 
-from retroscope.devices.protocols import (
-    CameraHealth, CameraLockedError, CameraMode, CameraSettings, DeviceError, Frame,
-)
+from retroscope.devices.camera_settings import SettingsLock, check_settings
+from retroscope.devices.protocols import CameraHealth, CameraMode, CameraSettings, DeviceError, Frame
 
 log = logging.getLogger(__name__)
 
 EXPOSURE_MS_RANGE = (0.01, 30000.0)
 GAIN_RANGE = (0.01, 1000.0)
-WHITE_BALANCE_RANGE = (0.05, 8.0)
 
 
-class StreamingCamera:
+class StreamingCamera(SettingsLock):
     exposure_ms_range = EXPOSURE_MS_RANGE
     gain_range = GAIN_RANGE
 
@@ -52,6 +50,7 @@ class StreamingCamera:
         self.snap_timeout_s = snap_timeout_s
         self._pace = pace_fps  # sources that are not real time (a video file) are read at the mode's fps
         self._cond = threading.Condition()
+        self._guard = self._cond
         self._owner: str | None = None
         self._latest: Frame | None = None
         self._index = 0
@@ -114,8 +113,7 @@ class StreamingCamera:
         if m is None:
             raise ValueError(f"camera mode {name!r} is not one of {[m.name for m in self._modes]}")
         with self._cond:
-            if self._owner is not None:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
+            self._check_unlocked()
             if m == self._mode:
                 return
             self._wanted_mode = m
@@ -135,21 +133,10 @@ class StreamingCamera:
 
     def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
                      white_balance: tuple[float, float, float] | None = None) -> None:
-        lo, hi = self.exposure_ms_range
-        if exposure_ms is not None and not lo <= exposure_ms <= hi:
-            raise ValueError(f"exposure_ms must be in [{lo}, {hi}] (got {exposure_ms})")
-        glo, ghi = self.gain_range
-        if gain is not None and not glo <= gain <= ghi:
-            raise ValueError(f"gain must be in [{glo}, {ghi}] (got {gain})")
-        wb = None
-        if white_balance is not None:
-            wb = tuple(float(v) for v in white_balance)
-            if len(wb) != 3 or not all(WHITE_BALANCE_RANGE[0] <= v <= WHITE_BALANCE_RANGE[1] for v in wb):
-                raise ValueError(f"white_balance must be three multipliers in {list(WHITE_BALANCE_RANGE)} "
-                                 f"(got {white_balance})")
+        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=self.exposure_ms_range,
+                            gain_range=self.gain_range)
         with self._cond:
-            if self._owner is not None:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
+            self._check_unlocked()
             if exposure_ms is not None:
                 self._settings.exposure_ms = float(exposure_ms)
             if gain is not None:
@@ -158,21 +145,6 @@ class StreamingCamera:
                 self._settings.white_balance = wb
             self._epoch += 1
             self._cond.notify_all()
-
-    def lock(self, owner: str) -> None:
-        with self._cond:
-            if self._owner is not None and self._owner != owner:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
-            self._owner = owner
-
-    def unlock(self, owner: str) -> None:
-        with self._cond:
-            if self._owner == owner:
-                self._owner = None
-
-    @property
-    def locked_by(self) -> str | None:
-        return self._owner
 
     @property
     def health(self) -> CameraHealth:

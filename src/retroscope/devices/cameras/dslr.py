@@ -27,9 +27,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from retroscope.devices.protocols import (
-    CameraHealth, CameraLockedError, CameraMode, CameraSettings, DeviceError, Frame,
-)
+from retroscope.devices.camera_settings import SettingsLock, check_settings
+from retroscope.devices.protocols import CameraHealth, CameraMode, CameraSettings, DeviceError, Frame
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +58,7 @@ def nearest_choice(choices: list[str], target: float, value: Callable[[str], flo
     return min(scored)[1] if scored else None
 
 
-class DslrCamera:
+class DslrCamera(SettingsLock):
     def __init__(self, mode: CameraMode, *, model: str | None = None, keep_on_card: bool = False,
                  settings: CameraSettings | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self._mode = mode
@@ -68,6 +67,7 @@ class DslrCamera:
         self._settings = settings or CameraSettings(exposure_ms=8.0, gain=1.0)
         self._clock = clock
         self._lock = threading.RLock()
+        self._guard = self._lock
         self._owner: str | None = None
         self._latest: Frame | None = None
         self._index = 0
@@ -150,37 +150,17 @@ class DslrCamera:
 
     def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
                      white_balance: tuple[float, float, float] | None = None) -> None:
-        if exposure_ms is not None and not EXPOSURE_MS_RANGE[0] <= exposure_ms <= EXPOSURE_MS_RANGE[1]:
-            raise ValueError(f"exposure_ms must be in {list(EXPOSURE_MS_RANGE)} (got {exposure_ms})")
-        if gain is not None and not GAIN_RANGE[0] <= gain <= GAIN_RANGE[1]:
-            raise ValueError(f"gain must be in {list(GAIN_RANGE)} (ISO / 100; got {gain})")
-        if white_balance is not None and (len(white_balance) != 3 or not all(0.05 <= v <= 8 for v in white_balance)):
-            raise ValueError(f"white_balance must be three multipliers in [0.05, 8] (got {white_balance})")
+        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=EXPOSURE_MS_RANGE,
+                            gain_range=GAIN_RANGE, gain_unit="ISO / 100")
         with self._lock:
-            if self._owner is not None:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
+            self._check_unlocked()
             if exposure_ms is not None:
                 self._settings.exposure_ms = float(exposure_ms)
             if gain is not None:
                 self._settings.gain = float(gain)
-            if white_balance is not None:
-                self._settings.white_balance = tuple(float(v) for v in white_balance)
+            if wb is not None:
+                self._settings.white_balance = wb
             self._dirty = True
-
-    def lock(self, owner: str) -> None:
-        with self._lock:
-            if self._owner is not None and self._owner != owner:
-                raise CameraLockedError(f"camera settings are locked by {self._owner!r}")
-            self._owner = owner
-
-    def unlock(self, owner: str) -> None:
-        with self._lock:
-            if self._owner == owner:
-                self._owner = None
-
-    @property
-    def locked_by(self) -> str | None:
-        return self._owner
 
     @property
     def health(self) -> CameraHealth:
