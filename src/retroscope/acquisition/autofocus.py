@@ -114,13 +114,14 @@ class _Curve:
         return float((scores.max() - floor) / scores.max())
 
 
-def gaussian_peak(points: list[tuple[float, float]], step: float) -> float:
-    """Refine the peak: a parabola through log scores of the best point and its neighbours (a Gaussian)."""
+def gaussian_peak(points: list[tuple[float, float]], step: float, half_width: int = 2) -> float:
+    """Refine the peak: a parabola through log scores of the best point and `half_width` neighbours on each
+    side (a Gaussian). A broad, flat-topped curve (a low-NA objective) wants a wider fit than a sharp one."""
     pts = sorted(points)
     zs = np.array([p[0] for p in pts])
     ss = np.array([p[1] for p in pts])
     i = int(np.argmax(ss))
-    lo, hi = max(0, i - 2), min(len(pts), i + 3)
+    lo, hi = max(0, i - half_width), min(len(pts), i + half_width + 1)
     z, s = zs[lo:hi], ss[lo:hi]
     good = s > 0
     if good.sum() < 3 or i in (0, len(pts) - 1):

@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
+from retroscope.acquisition.autofocus import gaussian_peak
 from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
 from retroscope.imaging.focus import focus_score
 from retroscope.motion.controller import matrix_for_mode
@@ -47,10 +48,10 @@ def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: f
     if ss.max() <= 0 or ss.max() < 1.1 * np.median(ss) or i in (0, n - 1):
         raise CalibrationError(f"offsets: no focus peak within ±{half_range_um:.0f} µm of {centre_um:.1f} µm "
                                f"(objective {ses.objective_name}; blank field or far from focus)")
-    y0, y1, y2 = np.log(ss[i - 1:i + 2])
-    den = y0 - 2 * y1 + y2
-    frac = 0.5 * (y0 - y2) / den if den < 0 else 0.0
-    return float(zs[i] + np.clip(frac, -1, 1) * (zs[1] - zs[0]))
+    # the fit spans the curve's top (≥ half the peak), not just the best sample's neighbours: a low-NA
+    # objective's curve is flat-topped and its noisy best sample can sit a quarter DOF off the centre
+    top = int(np.sum(ss >= 0.5 * ss.max()))
+    return gaussian_peak(list(zip(zs.tolist(), ss.tolist())), step_um, half_width=max(1, top // 2))
 
 
 def best_focus(ses: Session, centre_um: float, half_range_um: float, dof_um: float, samples=None) -> float:
