@@ -171,8 +171,21 @@ def test_offsets_10x(tmp_path):
     assert info.state == JobState.completed, info.error
     p = ProfileStore(tmp_path).load_objective("10x")
     assert np.allclose(p.parcentric_um, (12.0, -8.0), atol=2.0)
-    assert abs(p.parfocal_um - 6.0) < 8.8  # within a 10x DOF (the 4x focus itself is only known to ~0.1 DOF4x)
+    assert abs(p.parfocal_um - 6.0) < 4.4  # half a 10x DOF (the moves between the two focus sweeps err by ~1%)
     assert p.derived_from == "4x" and info.result["derived"]
+
+
+def test_offsets_10x_at_full_resolution_beside_glass(tmp_path):
+    # a field that is half glass: the 4x view resampled to 10x pixels holds none of the 10x's fine detail, so
+    # the phase-correlation peak is weak (0.017) though the views match (template NCC 0.99, agreeing to 0.2 px)
+    at = (6615.29, 2657.30)
+    inst = _inst(mode="full", at=at)
+    _seed_profiles(ProfileStore(tmp_path), inst, mode="full")
+    info = _run(inst, "calibrate.offsets", {"config_dir": str(tmp_path), "objective": "10x", "reference": "4x"})
+    assert info.state == JobState.completed, info.error
+    p = ProfileStore(tmp_path).load_objective("10x")
+    assert np.allclose(p.parcentric_um, (12.0, -8.0), atol=1.0)
+    assert abs(p.parfocal_um - 6.0) < 4.4
 
 
 def test_bad_params_are_refused_with_the_field_named():

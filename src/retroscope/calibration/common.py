@@ -91,13 +91,14 @@ class Session:
         return prof
 
 
-def measure(a: np.ndarray, b: np.ndarray, prior=None) -> Registration | None:
-    """Registration A→B, or None when it fails or its two measurements disagree (a rejected trial)."""
+def measure(a: np.ndarray, b: np.ndarray, prior=None, min_check_quality: float | None = None) -> Registration | None:
+    """Registration A→B, or None when it fails or its two measurements disagree (a rejected trial);
+    `min_check_quality` as in `Registration.ok`."""
     try:
         r = register(a, b, prior=prior)
     except RegistrationError:
         return None
-    return r if r.ok() else None
+    return r if r.ok(min_check_quality=min_check_quality) else None
 
 
 def require_axes(what: str, axes: list[str], allowed: str) -> None:

@@ -1,6 +1,6 @@
 """Parfocal and parcentric offsets between objectives (the user confirms each nosepiece change).
 
-At the reference objective: focus (a z sweep approached from below, refined around the peak) and keep the
+At the reference objective: focus (a coarse z sweep up, a fine one down around its peak) and keep the
 view. At the other objective: focus again; the reference view is resampled into this objective's pixels
 through the two camera↔stage matrices and registered against the new view. The parfocal offset is the
 difference of the two focus positions (µm); the parcentric offset is the stage move (µm) that brings the
@@ -24,17 +24,18 @@ from retroscope.motion.profiles import Calibrated
 
 
 def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: float,
-                samples: list | None = None) -> float:
-    """Best-focus z (µm, position estimate) by a sweep approached from below, then a parabola on the peak."""
+                samples: list | None = None, direction: int = 1) -> float:
+    """Best-focus z (µm, position estimate) by a sweep in `direction` (+1 up, −1 down), approached from that
+    side (the backlash taken up), then a Gaussian fit on the curve's top."""
     m = ses.motion
     ups = ses.stage_profile.z.um_per_step
     take = int(max(2 * ses.stage_profile.z.backlash_steps, 60))
     z_now = m.position_um()[2]
-    lo = centre_um - half_range_um
-    m.move_by_steps(dz=int(round((lo - z_now) / ups)) - take, mode="raw")
-    m.move_by_steps(dz=take, mode="raw")
+    start = centre_um - direction * half_range_um
+    m.move_by_steps(dz=int(round((start - z_now) / ups)) - direction * take, mode="raw")
+    m.move_by_steps(dz=direction * take, mode="raw")
     n = int(np.ceil(2 * half_range_um / step_um)) + 1
-    step = max(1, int(round(step_um / ups)))
+    step = direction * max(1, int(round(step_um / ups)))
     zs, ss = [], []
     for _ in range(n):
         ses.ctx.check_cancelled()
@@ -55,10 +56,14 @@ def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: f
 
 
 def best_focus(ses: Session, centre_um: float, half_range_um: float, dof_um: float, samples=None) -> float:
+    """A coarse sweep up, then a fine one down: each starts near where the last ended. Every long move between
+    two focus measurements adds the motor's move-length error (about 1% of the move) to their difference,
+    which is what the parfocal offset is."""
     half_range_um = max(half_range_um, 2 * dof_um)
     coarse = min(max(dof_um / 2, half_range_um / 10), half_range_um / 4)
-    z = focus_sweep(ses, centre_um, half_range_um, coarse, samples)
-    return focus_sweep(ses, z, 2 * coarse, max(min(dof_um / 4, coarse / 3), ses.stage_profile.z.um_per_step), samples)
+    z = focus_sweep(ses, centre_um, half_range_um, coarse, samples, direction=1)
+    return focus_sweep(ses, z, 2 * coarse, max(min(dof_um / 4, coarse / 3), ses.stage_profile.z.um_per_step),
+                       samples, direction=-1)
 
 
 class OffsetsParams(CalibrationParams):
@@ -120,7 +125,17 @@ class OffsetsJob(Job):
         aff = np.hstack([M, (cr - M @ c)[:, None]])
         predicted = cv2.warpAffine(img_ref, aff, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                    borderMode=cv2.BORDER_REFLECT)
-        r = measure(predicted, img_t)
+        # the prediction only holds the reference's detail: take this view down to the same resolution (and
+        # back) so that the phase correlation compares like with like (the finer objective's own detail is
+        # noise to it, and its peak then drowns though the two views match)
+        s = float(np.sqrt(abs(np.linalg.det(M))))
+        if s < 1.0:
+            small = (max(16, int(round(w * s))), max(16, int(round(h * s))))
+            img_t_lp = cv2.resize(cv2.resize(img_t, small, interpolation=cv2.INTER_AREA), (w, h),
+                                  interpolation=cv2.INTER_LINEAR)
+        else:
+            img_t_lp = img_t
+        r = measure(predicted, img_t_lp, min_check_quality=0.8)
         if r is None:
             raise CalibrationError("offsets: the two objectives' views cannot be registered (too little overlap or "
                                    "texture: centre a textured spot, or calibrate the matrices)")

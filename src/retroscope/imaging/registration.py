@@ -66,9 +66,15 @@ class Registration:
     def vector(self) -> np.ndarray:
         return np.array([self.dx_px, self.dy_px])
 
-    def ok(self, min_quality: float = 0.02) -> bool:
-        """Both measurements agree and the correlation peak stands out of the noise."""
-        return self.agree and self.quality >= min_quality
+    def ok(self, min_quality: float = 0.02, min_check_quality: float | None = None) -> bool:
+        """Both measurements agree and the correlation peak stands out of the noise, or (where
+        `min_check_quality` is given) the template match is that good: views that differ in their detail
+        (two objectives, one resampled) flatten the phase-correlation peak though they match."""
+        if not self.agree:
+            return False
+        if self.quality >= min_quality:
+            return True
+        return min_check_quality is not None and self.check is not None and self.check.quality >= min_check_quality
 
 
 # --- helpers ---------------------------------------------------------------------------------------------
