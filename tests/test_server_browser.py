@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -543,8 +544,19 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     page.click("#wizard-done")
     page.wait_for_function("document.querySelector('#wizard-stage_scale b').textContent.startsWith('✓')")
     assert page.locator("#wizard-camera_stage b").text_content().startswith("✓")
-    # (the objective-offsets wizard is the same code path; its job's registration of 10x against 4x fails on
-    # some fields of the simulated slide, so it is not run here: tests/test_calibration.py covers the job)
+    # objective offsets: the job turns the (virtual) nosepiece to 10x, focuses and finds the spot again; the
+    # numbers against the simulator's (parfocal 6 µm, parcentric (12, −8) µm)
+    text = _run_wizard(page, "offsets")
+    assert "10x vs 4x" in text, text
+    m = re.search(r"parfocal (-?[\d.]+) µm.*parcentric x (-?[\d.]+), y (-?[\d.]+) µm", text, re.S)
+    assert m, text
+    parfocal, px, py = map(float, m.groups())
+    assert abs(parfocal - 6.0) < 4.4 and abs(px - 12.0) < 1.5 and abs(py + 8.0) < 1.5, text
+    page.screenshot(path=str(ARTIFACTS / "ui-wizard-offsets-result.png"))
+    page.click("#wizard-done")
+    r = httpx.post(server + "/api/v1/objectives/active", json={"name": "4x"}, headers=_client_headers(page),
+                   timeout=10)
+    assert r.status_code == 200, r.text
     _tab(page, "control")
     _to_textured_centre(server, page)  # where the next tests expect tissue
 
