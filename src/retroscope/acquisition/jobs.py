@@ -245,6 +245,11 @@ class JobContext:
     def cancelled(self) -> bool:
         return self._cancel.is_set()
 
+    @property
+    def cancel_event(self) -> threading.Event:
+        """Set when the job is cancelled: for lower layers that take a cancel event (homing), not to be set here."""
+        return self._cancel
+
     def check_cancelled(self) -> None:
         if self._cancel.is_set():
             raise JobCancelled(f"job {self.job_id} cancelled")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Literal
+from typing import Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -74,6 +74,19 @@ def _check_cancel(stage: Stage, cancel: threading.Event | None, axis: Axis) -> N
         raise HomingCancelled(f"homing {axis}: cancelled; the stage is stopped")
 
 
+PhaseCallback = Callable[[Axis, str], None]  # (axis, phase): "approach", "back off", "re-approach"
+
+
+def _phase(stage: Stage, on_phase: PhaseCallback | None, axis: Axis, name: str) -> None:
+    if on_phase is None:
+        return
+    try:
+        on_phase(axis, name)
+    except BaseException:  # the caller stops the homing (e.g. its job was cancelled): never leave it moving
+        _stop(stage)
+        raise
+
+
 def _stop(stage: Stage) -> None:
     try:
         stage.stop()
@@ -100,8 +113,11 @@ def _move_and_wait(stage: Stage, axis: Axis, steps: int, params: HomingParams, c
 
 
 def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams | None = None, *,
-              cancel: threading.Event | None = None) -> HomingResult:
-    """Home `axis` against the low-end switch `endstop` reports: approach, back off, slow re-approach, zero."""
+              cancel: threading.Event | None = None, on_phase: PhaseCallback | None = None) -> HomingResult:
+    """Home `axis` against the low-end switch `endstop` reports: approach, back off, slow re-approach, zero.
+
+    `on_phase(axis, phase)` is called as each phase starts (before the counters are zeroed, so a caller that
+    raises from it leaves them untouched)."""
     params = params or HomingParams()
     if axis not in AXES:
         raise ValueError(f"homing: axis must be one of {AXES} (got {axis!r})")
@@ -118,6 +134,7 @@ def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams |
     try:
         # 1. Fast approach: one long move, stopped the moment the switch closes.
         if not endstop.triggered(axis):
+            _phase(stage, on_phase, axis, "approach")
             d = [0, 0, 0]
             d[i] = -params.max_travel_steps
             stage.move_steps(*d)
@@ -139,6 +156,7 @@ def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams |
             result.first_hit_steps = stage.position_steps()[i]
         # 2. Back off until the switch is released.
         backed = 0
+        _phase(stage, on_phase, axis, "back off")
         while endstop.triggered(axis):
             if backed >= params.max_backoff_steps:
                 _stop(stage)
@@ -151,6 +169,7 @@ def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams |
         # 3. Slow re-approach in small increments.
         limit = backed + params.slow_margin_steps
         travelled = 0
+        _phase(stage, on_phase, axis, "re-approach")
         while not endstop.triggered(axis):
             if travelled >= limit:
                 _stop(stage)
@@ -179,13 +198,16 @@ def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams |
 
 
 def home(stage: Stage, axes: tuple[Axis, ...] = ("z",), endstop: Endstop | None = None,
-         params: HomingParams | None = None, *, cancel: threading.Event | None = None) -> list[HomingResult]:
+         params: HomingParams | None = None, *, cancel: threading.Event | None = None,
+         on_phase: PhaseCallback | None = None) -> list[HomingResult]:
     """Home `axes`: on the board's own endstops when it has them and no external `endstop` is given, else
     one axis after another against `endstop`. `HomingError` if neither is available."""
     board_home = getattr(stage, "board_home_min", None)
     if endstop is None and callable(board_home) and getattr(stage, "has_board_endstops", False):
         t0 = time.monotonic()
         before = stage.position_steps()
+        for a in axes:
+            _phase(stage, on_phase, a, "board")  # the firmware runs all its phases in one command
         after = board_home(tuple(axes))
         return [HomingResult(axis=a, method="board", first_hit_steps=None, final_hit_steps=None,
                              other_axes_before_zero={b: before[j] for j, b in enumerate(AXES) if b not in axes},
@@ -193,4 +215,4 @@ def home(stage: Stage, axes: tuple[Axis, ...] = ("z",), endstop: Endstop | None 
     if endstop is None:
         raise HomingError(f"homing {list(axes)}: the stage has no endstops of its own and no external endstop "
                           "input is configured")
-    return [home_axis(stage, endstop, a, params, cancel=cancel) for a in axes]
+    return [home_axis(stage, endstop, a, params, cancel=cancel, on_phase=on_phase) for a in axes]

@@ -87,6 +87,12 @@ class MoveReport:
     rejected_measurements: int = 0
 
 
+@dataclass
+class HomeReport:
+    results: list = field(default_factory=list)  # retroscope.devices.homing.HomingResult, one per axis
+    switch_before_um: dict[str, float] = field(default_factory=dict)  # each switch in the previous frame
+
+
 def _sign(v: float) -> int:
     return 1 if v > 0 else -1 if v < 0 else 0
 
@@ -228,6 +234,66 @@ class Motion:
             self.forget_slack((a,))
         self._apply_step_guard()
         self.confirm_position()
+
+    def home(self, endstop=None, axes=("z",), params=None, *, final_backoff_um: float = 0.0,
+             cancel=None, on_phase=None) -> "HomeReport":
+        """Home `axes` on their low-end switches (`retroscope.devices.homing`: `endstop`, or the board's own when
+        None) and carry the frame over: a homed axis counts µm from its switch (0 at the switch, met from above,
+        so its slack is taken up negatively); the other axes keep their µm although the board re-zeroed their
+        counters. Then `final_backoff_um` up off the switch, as a raw move. `params`: one `HomingParams`, or one
+        per axis (their steps differ in µm). The position becomes verified only when all three axes were homed.
+
+        A homing that fails or is cancelled raises with the stage stopped and the frame unchanged (the moves it
+        made are then seen as raw moves, like any counter change)."""
+        from retroscope.devices.homing import HomingParams, home
+
+        axes = tuple(axes)
+        if not axes or len(set(axes)) != len(axes) or any(a not in AXES for a in axes):
+            raise ValueError(f"home: axes must be distinct axes out of {list(AXES)} (got {list(axes)})")
+        if not (math.isfinite(final_backoff_um) and final_backoff_um >= 0):
+            raise ValueError(f"final_backoff_um must be a finite number >= 0 (got {final_backoff_um})")
+        # the final back-off is made here once the frame is set, so a cancel during it cannot strand zeroed counters
+        per_axis = {a: ((params.get(a) if isinstance(params, dict) else params) or HomingParams())
+                    .model_copy(update={"final_backoff_steps": 0}) for a in axes}
+        # the board homes all its axes in one command; an external switch one axis at a time (each zeroes all)
+        batches = [axes] if endstop is None else [(a,) for a in axes]
+        report = HomeReport()
+        for batch in batches:
+            self._sync()
+            res = home(self.stage, batch, endstop, per_axis[batch[0]], cancel=cancel, on_phase=on_phase)
+            report.switch_before_um.update(self._rehomed(batch, res))
+            report.results.extend(res)
+        if set(axes) == set(AXES):
+            self.confirm_position()
+        self._apply_step_guard()  # the driver's guard was in the old counters: all axes move to the new ones
+        self.save_state()
+        if final_backoff_um:
+            self.move_raw_steps(**{f"d{a}": int(round(final_backoff_um / self._ups(a))) for a in axes})
+        return report
+
+    def _rehomed(self, homed: tuple[str, ...], results: list) -> dict[str, float]:
+        """The counters were zeroed at the switch of each `homed` axis: set the frame from the homing results.
+        Returns where each switch lay in the previous frame (µm), where the counter at the switch is known."""
+        before = results[0].other_axes_before_zero
+        now = dict(zip(AXES, self.stage.position_steps()))
+        shifted = {}
+        for a in AXES:
+            if a in homed:
+                hit = next((r.final_hit_steps for r in results if r.axis == a), None)
+                if hit is not None:
+                    self._account(a, hit - self._counter[a])
+                    shifted[a] = self._q[a] * self._ups(a)
+                self._q[a] = 0.0
+                self._s[a] = -self._half(a)  # the switch is met from above
+                self._last_dir[a] = -1
+                self.slack_known[a] = True
+                if now[a]:  # the firmware's retreat after its own homing: a raw move off the switch
+                    self._account(a, now[a])
+            elif a in before and before[a] != self._counter[a]:
+                self._account(a, before[a] - self._counter[a])  # moved during the homing: a raw move
+            # a re-zeroed counter that did not move keeps the axis' µm: only the counter changes
+            self._counter[a] = now[a]
+        return shifted
 
     def release(self) -> None:
         """De-energise the motors (28BYJ-48s get hot holding); position and slack are kept (see above)."""
