@@ -266,7 +266,13 @@ def _run_job_with_bar(inst, kind: str, params: dict, label: str):
             job = runner.submit(kind, params)
         except JobParamsError as exc:
             fail(str(exc))
-        info = runner.wait(job)
+        try:
+            info = runner.wait(job)
+        except KeyboardInterrupt:  # Ctrl-C: cancel (the runner stops the stage at once) and say so
+            runner.cancel(job)
+            info = runner.wait(job, timeout_s=30)
+    if info.state == JobState.cancelled:
+        fail(f"{kind} cancelled; the stage is stopped")
     if info.state != JobState.completed:
         fail(f"{kind} {info.state.value}: {info.error}")
     return info.result
@@ -958,6 +964,82 @@ def bench_stream_cmd(
 
 
 # --- the instrument server (issue 7) -----------------------------------------------------------------------
+
+# --- homing -------------------------------------------------------------------------------------------------
+
+@app.command("home")
+def home_cmd(
+    axes: str = typer.Option("z", "--axes", help="Axes to home, comma-separated (x, y, z); each needs a switch."),
+    max_travel_um: Optional[float] = typer.Option(None, "--max-travel-um", help="Give up if the switch is not met "
+                                                  "within this (µm; default 100000 steps)."),
+    backoff_um: Optional[float] = typer.Option(None, "--backoff-um", help="First back-off off the switch (µm; "
+                                               "default 600 steps); must exceed backlash + switch hysteresis."),
+    slow_step_um: Optional[float] = typer.Option(None, "--slow-step-um", help="Increment of the slow "
+                                                 "re-approach (µm; default 4 steps): the homing's resolution."),
+    final_backoff_um: float = typer.Option(0.0, "--final-backoff-um", help="Afterwards move this far up off the "
+                                           "switch (µm; 0: stay on it)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Hardware configuration TOML: home the real "
+                                          "microscope (default: the virtual one, through the Sangaboard emulator)."),
+    sim_speed: float = typer.Option(1.0, "--sim-speed", help="Virtual microscope: mechanics N times faster."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """Home axes on their limit switches (the collision side, low end): z then reads 0 µm at its switch and x/y
+    keep their µm. Moves z DOWN to the switch. Ctrl-C cancels (the stage stops)."""
+    import logging
+
+    from retroscope.devices.protocols import DeviceError
+    from retroscope.motion.controller import Motion
+    from retroscope.motion.profiles import ProfileError, ProfileStore
+
+    if not sim_speed > 0:
+        fail(f"--sim-speed: must be > 0 (got {sim_speed})")
+    try:
+        profile = ProfileStore(config_dir).load_stage()
+    except ProfileError as exc:
+        fail(str(exc))
+    if config is not None:
+        from retroscope.instrument import build_hardware_instrument
+        from retroscope.instrument_config import HardwareConfigError, load_hardware_config
+
+        try:
+            inst = build_hardware_instrument(load_hardware_config(config))
+        except HardwareConfigError as exc:
+            fail(f"--config {exc}")
+        except DeviceError as exc:
+            fail(f"{exc} (`retroscope doctor --config {config}` checks every device)")
+    else:
+        import tempfile
+
+        from retroscope.instrument import build_sim_instrument
+        from retroscope.sim.clock import RealClock
+
+        cfg = _sim_config(sim_config)
+        run_dir = Path(tempfile.mkdtemp(prefix="retroscope-home-"))
+        inst = build_sim_instrument(cfg, clock=RealClock(sim_speed), serial=True, link_path=run_dir / "sangaboard",
+                                    state_path=run_dir / "sangaboard.json")
+        inst.sim.stage.place_um(0.0, 0.0, inst.sim.truth_focus_z_um(0.0, 0.0))  # a fresh slide, as `serve` has it
+        inst.stage.zero()
+    logging.getLogger("retroscope.acquisition.homing").setLevel(logging.ERROR)  # its warnings: printed below
+    try:
+        inst.motion = Motion(inst.stage, profile, camera=inst.camera)
+        params = {"axes": [a.strip() for a in axes.split(",") if a.strip()], "max_travel_um": max_travel_um,
+                  "backoff_um": backoff_um, "slow_step_um": slow_step_um, "final_backoff_um": final_backoff_um}
+        result = _run_job_with_bar(inst, "home", {k: v for k, v in params.items() if v is not None},
+                                   f"homing {axes}")
+        truth = inst.sim.truth_stage_um() if inst.sim is not None else None
+    finally:
+        inst.close()
+    if as_json:
+        typer.echo(json.dumps({**result, "truth_stage_um": truth}))
+        return
+    x, y, z = result["position_um"]
+    typer.echo(f"homed {', '.join(result['axes'])}: now at x {x:.2f}, y {y:.2f}, z {z:.3f} µm"
+               + ("" if result["position_verified"] else " (x/y position unverified)"))
+    for w in result["warnings"]:
+        typer.secho(f"warning: {w}", err=True, fg=typer.colors.YELLOW)
+
 
 @app.command("serve")
 def serve_cmd(

@@ -124,8 +124,8 @@ class HomeJob(Job):
 
         def on_phase(axis: str, phase: str) -> None:
             i = axes.index(axis)
-            ctx.progress(round((i + PHASE_START.get(phase, 0.0)) * 0.95 / n, 4), f"{axis}: {PHASE_TEXT.get(phase, phase)}",
-                         {"axis": axis, "phase": phase})
+            ctx.progress(round((i + PHASE_START.get(phase, 0.0)) * 0.95 / n, 4),
+                         f"{axis}: {PHASE_TEXT.get(phase, phase)}", {"axis": axis, "phase": phase})
 
         t0 = time.monotonic()
         ctx.check_cancelled()

@@ -934,6 +934,10 @@ class ServerRuntime:
             if ev.kind == "relocalize":  # the position was set from the view: watch again from here
                 self.watcher.reset()
                 self.hub.publish({"type": "position_verified", "job_id": ev.job_id})
+            if ev.kind == "home":  # the motion layer (the job's, which is ours) has the new frame; z moved far
+                self.watcher.reset()
+                self.hub.publish({"type": "homed", "job_id": ev.job_id, "axes": data.get("axes", []),
+                                  "position_verified": bool(data.get("position_verified"))})
             if ev.kind.startswith("calibrate."):  # the profiles may have changed under the motion layer
                 try:
                     self.stage_profile = self.store.load_stage()
