@@ -355,7 +355,7 @@ function dofUm() {
   const o = state.objectives && state.objectives.items.find((i) => i.name === $("objective").value);
   return o ? o.dof_um : 10;
 }
-document.querySelectorAll(".focus button").forEach((b) => b.addEventListener("click", () => {
+document.querySelectorAll(".focus button[data-dz]").forEach((b) => b.addEventListener("click", () => {
   api("POST", "/stage/move", { z_um: parseFloat(b.dataset.dz) * dofUm(), relative: true }).catch(() => {});
 }));
 $("live-wrap").addEventListener("wheel", (e) => {
@@ -371,6 +371,14 @@ document.querySelectorAll(".jobs button").forEach((b) => b.addEventListener("cli
   try { const r = await api("POST", "/jobs", { kind: b.dataset.kind, params: JOB_PARAMS[b.dataset.kind] });
         showJob({ id: r.id, kind: b.dataset.kind, state: r.state, progress: 0, message: "" }); } catch (e) {}
 }));
+
+// homing moves z a long way down, to the switch: asked first; its progress shows in the job list like any job's
+$("home-z").addEventListener("click", async () => {
+  stopJog();
+  if (!confirm("Home Z: drive the focus DOWN to its limit switch, which becomes z = 0 µm. Is the way clear?")) return;
+  try { const r = await api("POST", "/jobs", { kind: "home", params: { axes: ["z"] } });
+        showJob({ id: r.id, kind: "home", state: r.state, progress: 0, message: "" }); } catch (e) {}
+});
 
 // --- record: a video of the live view; the button stops it early (the video is kept) ------------------------
 function showRecording(ev) {
