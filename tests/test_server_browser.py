@@ -603,3 +603,27 @@ def test_hand_move_shows_unverified_and_relocalize_clears_it(page, server):
     st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
     assert st["position_verified"]
     page.screenshot(path=str(ARTIFACTS / "ui-position-relocalized.png"))
+
+
+def test_home_z_button_asks_first_then_homes_z_on_its_switch(page, server):
+    _tab(page, "control")
+    _wait_idle(server)
+
+    def home_jobs() -> list:
+        return [j for j in httpx.get(server + "/api/v1/jobs", timeout=10).json()["items"] if j["kind"] == "home"]
+
+    asked = []
+    page.once("dialog", lambda d: (asked.append(d.message), d.dismiss()))
+    page.click("#home-z")
+    page.wait_for_timeout(500)
+    assert asked and "limit switch" in asked[0]
+    assert home_jobs() == []  # declined: nothing started
+    page.once("dialog", lambda d: d.accept())
+    page.click("#home-z")
+    page.wait_for_function("Object.values(window.retroscope.jobs).some((j) => j.kind === 'home' && "
+                           "j.state === 'completed')", timeout=60_000)
+    (job,) = home_jobs()
+    assert page.locator(f"#job-{job['id']} .title").text_content() == "home · completed"
+    page.screenshot(path=str(ARTIFACTS / "ui-home-z.png"))
+    assert httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["z_um"] == 0.0
+    assert -950.0 - 7 * 0.0245 <= _truth(server)["z"] <= -950.0  # the virtual microscope's z switch
