@@ -15,12 +15,13 @@ import pytest
 from fastapi.testclient import TestClient
 
 from retroscope.acquisition import JobParamsError, JobRunner, JobState
-from retroscope.instrument import build_sim_instrument
+from retroscope.instrument import Instrument, build_sim_instrument
 from retroscope.motion.controller import Motion
 from retroscope.motion.profiles import StageProfile
 from retroscope.server import build_runtime, create_app
 from retroscope.sim.clock import RealClock
 from retroscope.sim.config import load_sim_config
+from sangaboard_fixtures import bench  # noqa: F401
 
 SWITCH_UM = -950.0  # the reference virtual microscope's z switch (true µm; the slide's focus is at 0)
 UM_Z = 0.0245
@@ -169,6 +170,28 @@ def test_a_step_smaller_than_the_motor_step_is_refused(sim):
     info, _ = run_job(sim, {"slow_step_um": 0.01})
     assert info.state is JobState.failed
     assert "slow_step_um: 0.01 µm is less than one z step (0.0245 µm/step)" in info.error
+
+
+def test_the_boards_own_endstops_home_z_when_no_external_switch_is_configured(bench):  # noqa: F811
+    em = bench.emulator(speed=50, endstops=True)
+    drv = bench.driver(em)
+    drv.zero()
+    inst = Instrument(mode="sim", stage=drv, camera=None, nosepiece=None, endstop=None)
+    inst.motion = Motion(drv, StageProfile())
+    inst.motion.move_by_um(300.0, 0.0, 0.0)
+    x0 = inst.motion.position_um()[0]
+    em.stage.move_by_hand(dz_um=-900.0)  # the counters know nothing of it
+    info, events = run_job(inst, {})
+    assert info.state is JobState.completed, info.error
+    assert info.result["homed"][0]["method"] == "board"
+    assert [e.data["phase"] for e in events if e.event == "progress" and e.data] == ["board"]
+    assert drv.position_steps()[2] == em.config.home_retreat_steps  # the firmware retreats after its zero
+    z = inst.motion.position_um()[2]
+    assert em.stage.true_position_um()[2] == pytest.approx(SWITCH_UM + z, abs=move_tol_um(z) + 0.3)
+    assert inst.motion.position_um()[0] == x0
+    # approach parameters are the firmware's own there: giving them is an error, not ignored
+    info, _ = run_job(inst, {"backoff_um": 20.0})
+    assert info.state is JobState.failed and "backoff_um: the board's own endstops" in info.error
 
 
 # --- the server ---------------------------------------------------------------------------------------------
