@@ -241,7 +241,8 @@ class Motion:
         None) and carry the frame over: a homed axis counts µm from its switch (0 at the switch, met from above,
         so its slack is taken up negatively); the other axes keep their µm although the board re-zeroed their
         counters. Then `final_backoff_um` up off the switch, as a raw move. `params`: one `HomingParams`, or one
-        per axis (their steps differ in µm). The position becomes verified only when all three axes were homed.
+        per axis (their steps differ in µm). An unverified position stays so unless all three axes were homed (a
+        hand move may have shifted x/y too); a verified one stays verified.
 
         A homing that fails or is cancelled raises with the stage stopped and the frame unchanged (the moves it
         made are then seen as raw moves, like any counter change)."""
