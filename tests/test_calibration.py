@@ -1,6 +1,7 @@
 """Calibration jobs against the simulator's truth, on the reference and on other mechanics and optics."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -80,8 +81,13 @@ def test_manual_two_point_fallback(tmp_path):
 def test_camera_stage_rotation_and_flips(tmp_path, rot, flip_x, flip_y):
     inst = _inst({"optics": {"camera_rotation_deg": rot, "flip_x": flip_x, "flip_y": flip_y}})
     _seed_profiles(ProfileStore(tmp_path), inst)
+    start = inst.sim.stage.true_position_um()
     info = _run(inst, "calibrate.camera_stage", {"config_dir": str(tmp_path), "moves": 3})
     assert info.state == JobState.completed, info.error
+    # it ends where it started, the spot the user centred, but for the moves' ~1% length error and the slack
+    # unknown at the start (without the way back: 930 µm away, a third of the field)
+    end = inst.sim.stage.true_position_um()
+    assert math.hypot(end[0] - start[0], end[1] - start[1]) < 150.0, (start, end)
     A = np.array(ProfileStore(tmp_path).load_objective("4x").matrix["half"])
     truth = inst.sim.truth_matrix("4x", "half")
     assert np.allclose(A, truth, atol=0.005 * np.abs(truth).max())

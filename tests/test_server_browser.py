@@ -545,18 +545,22 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     page.wait_for_function("document.querySelector('#wizard-stage_scale b').textContent.startsWith('✓')")
     assert page.locator("#wizard-camera_stage b").text_content().startswith("✓")
     # objective offsets: the job turns the (virtual) nosepiece to 10x, focuses and finds the spot again; the
-    # numbers against the simulator's (parfocal 6 µm, parcentric (12, −8) µm)
-    text = _run_wizard(page, "offsets")
-    assert "10x vs 4x" in text, text
-    m = re.search(r"parfocal (-?[\d.]+) µm.*parcentric x (-?[\d.]+), y (-?[\d.]+) µm", text, re.S)
-    assert m, text
-    parfocal, px, py = map(float, m.groups())
-    assert abs(parfocal - 6.0) < 4.4 and abs(px - 12.0) < 1.5 and abs(py + 8.0) < 1.5, text
-    page.screenshot(path=str(ARTIFACTS / "ui-wizard-offsets-result.png"))
-    page.click("#wizard-done")
-    r = httpx.post(server + "/api/v1/objectives/active", json={"name": "4x"}, headers=_client_headers(page),
-                   timeout=10)
-    assert r.status_code == 200, r.text
+    # numbers against the simulator's (parfocal 6 µm, parcentric (12, −8) µm). On a centred textured spot, as
+    # the wizard asks
+    _to_textured_centre(server, page)
+    try:
+        text = _run_wizard(page, "offsets")
+        assert "10x vs 4x" in text, text
+        m = re.search(r"parfocal (-?[\d.]+) µm.*parcentric x (-?[\d.]+), y (-?[\d.]+) µm", text, re.S)
+        assert m, text
+        parfocal, px, py = map(float, m.groups())
+        assert abs(parfocal - 6.0) < 4.4 and abs(px - 12.0) < 1.5 and abs(py + 8.0) < 1.5, text
+        page.screenshot(path=str(ARTIFACTS / "ui-wizard-offsets-result.png"))
+        page.click("#wizard-done")
+    finally:  # the next tests work at 4x
+        r = httpx.post(server + "/api/v1/objectives/active", json={"name": "4x"}, headers=_client_headers(page),
+                       timeout=10)
+        assert r.status_code == 200, r.text
     _tab(page, "control")
     _to_textured_centre(server, page)  # where the next tests expect tissue
 

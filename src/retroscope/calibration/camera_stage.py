@@ -97,6 +97,10 @@ class CameraStageJob(Job):
                 else:
                     vecs.append(r.vector / n)
                 ref = img
+            # back to where the user centred the spot (approached from the same side): the next calibration
+            # asks for that spot too
+            m.move_raw_steps(**{"d" + axis: -params.moves * n - take})
+            m.move_raw_steps(**{"d" + axis: take})
             if len(vecs) < max(1, params.moves // 2):
                 raise CalibrationError(f"camera-stage: only {len(vecs)} of {params.moves} {axis} moves could be "
                                        "measured (blank field, no features, or the stage does not move)")
