@@ -234,3 +234,29 @@ def test_seam_contrast_against_a_shading_free_reference_measures_the_shading_alo
     assert 0.02 < measured < 0.12, measured
     assert seam_contrast(render_mosaic(shaded, truth, (H, W), gain=gain_from_tiles(shaded))[0], p, (H, W), pairs,
                          reference=ref) < 0.2 * measured
+
+
+def test_glass_with_one_blurred_speck_registers_to_the_speck():
+    # what pulled a tile 4.2 px on a 20×20 scan: an overlap of empty glass with a blurred speck of debris (band-
+    # passed texture just above the glass threshold, NCC 0.7-0.8). The phase-correlation refinement, whitened,
+    # followed the noise 1-4 px away from the masked NCC's peak, which sits on the speck.
+    errors = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        step = W * 0.85
+        scene = np.full((H + 200, int(W + step) + 200), 200.0, np.float32)
+        speck = np.zeros_like(scene)
+        speck[int(100 + rng.uniform(40, H - 40)), int(100 + step + rng.uniform(0, W - step))] = 1.0
+        speck = cv2.GaussianBlur(speck, (0, 0), 6.0)
+        scene -= 30.0 * speck / speck.max()
+        truth = [np.array([100.0, 100.0]), np.array([100 + step + rng.uniform(-0.5, 0.5), 100 + rng.uniform(-3, 3)])]
+        tiles = []
+        for p in truth:
+            t = cv2.warpAffine(scene, np.float32([[1, 0, -p[0]], [0, 1, -p[1]]]), (W, H), flags=cv2.INTER_LINEAR)
+            t = np.clip(t + rng.normal(0, 2.5, t.shape), 0, 255).astype(np.uint8)
+            tiles.append(np.dstack([t, t, t]))
+        true_off = truth[1] - truth[0]
+        ps = register_pair(tiles[0], tiles[1], tuple(true_off + rng.normal(0, 15, 2)), margin_px=32)
+        assert ps.accepted, (seed, ps.reason)
+        errors.append(float(np.hypot(*(np.array(ps.offset) - true_off))))
+    assert max(errors) < 1.0 and np.mean(errors) < 0.35, np.round(errors, 2)

@@ -11,13 +11,17 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
 2. **Pairwise registration** (`register_pair`): the predicted overlap strips plus a margin are cropped from
    both tiles (flat-field corrected when a gain is given), shortened along the seam to the stretch with the
    most texture in *both* directions, and band-passed (difference of Gaussians, σ 1.5–12 px: nuclei-scale
-   texture; shading, vignetting residue and tissue/glass edges removed). The integer shift maximises the
+   texture; shading, vignetting residue and tissue/glass edges removed; filtered with the tile around the
+   crop, and replicating, not mirroring, the tile's own border). The integer shift maximises the
    **masked NCC** over the exact overlap of the two crops at each candidate shift (within a radius of the
-   stage's prediction); it is refined on the common content by partially whitened phase correlation with
-   upsampled-DFT peak location. (Windowed phase correlation of the raw strips, as in
-   `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile is defocused or
-   the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The **quality** is the
-   NCC of the band-passed overlap at the measured shift. A pair is rejected when the band-passed overlap has
+   stage's prediction, at half resolution, then uphill at full resolution); it is refined on the common
+   content by partially whitened phase correlation with upsampled-DFT peak location. The refinement must stay
+   on the peak it refines: when it lands more than `AGREE_PX` from the NCC's own sub-pixel vertex (parabolas
+   through the peak), it has followed noise (overlaps of glass with a few blurred specks: 3–4 px off) and the
+   vertex is taken instead (`agree` False, `disagreement_px` recorded). (Windowed phase correlation of the
+   raw strips, as in `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile
+   is defocused or the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The
+   **quality** is the NCC of the band-passed overlap at the measured (integer) shift. A pair is rejected when the band-passed overlap has
    no texture (empty glass, lumina), the quality is below `min_quality`, or the shift disagrees with the
    stage prediction by more than `max_stage_error_px`.
 3. **Global alignment** (`solve_positions`): weighted least squares over all accepted pair offsets at once
@@ -49,7 +53,7 @@ from scipy.sparse.csgraph import connected_components
 
 from retroscope.imaging.focus import to_luma
 from retroscope.priority import lower_thread_priority
-from retroscope.imaging.registration import RegistrationError
+from retroscope.imaging.registration import RegistrationError, _parabola
 
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
@@ -72,7 +76,7 @@ class PairShift:
     predicted: tuple[float, float]
     offset: tuple[float, float] | None  # None when registration failed outright
     quality: float  # NCC of the overlap at the measured offset (0..1)
-    agree: bool  # phase correlation and template matching agree
+    agree: bool  # the phase-correlation refinement stayed on the NCC's peak (else the NCC's vertex was used)
     disagreement_px: float
     accepted: bool
     reason: str = ""  # why rejected ("" when accepted)
@@ -271,13 +275,27 @@ MIN_HP_SD = 1.0  # DN: band-passed SD below which an overlap has no texture (gla
 
 
 def _band(x: np.ndarray) -> np.ndarray:
-    """Band-pass (difference of Gaussians): keeps nuclei-scale texture, drops shading and noise."""
+    """Band-pass (difference of Gaussians): keeps nuclei-scale texture, drops shading and noise. The image's
+    border is replicated: mirrored, tissue cut by a tile's edge becomes a false edge that is not at the same
+    place in the neighbour's tile (1.4 px off on the reference scan)."""
     # the wide Gaussian as three box passes (same variance; cost independent of σ)
     k = int(round(math.sqrt(4 * BAND_LOW_SIGMA ** 2 + 1))) | 1
     low = x
     for _ in range(3):
-        low = cv2.blur(low, (k, k), borderType=cv2.BORDER_REFLECT)
-    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA) - low
+        low = cv2.blur(low, (k, k), borderType=cv2.BORDER_REPLICATE)
+    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA, borderType=cv2.BORDER_REPLICATE) - low
+
+
+BAND_PAD_PX = 36  # the band-pass's reach (three box passes of the wide Gaussian: 3 · 12 px)
+
+
+def _band_in(tile: np.ndarray, crop: tuple[slice, slice]) -> np.ndarray:
+    """The band-passed crop of a tile, filtered with the tile around it: a crop filtered alone reflects its
+    content at the crop's border, and tissue cut by that border then pulls the registration by 1-3 px."""
+    ys, xs = crop
+    y0, x0 = max(0, ys.start - BAND_PAD_PX), max(0, xs.start - BAND_PAD_PX)
+    y1, x1 = min(tile.shape[0], ys.stop + BAND_PAD_PX), min(tile.shape[1], xs.stop + BAND_PAD_PX)
+    return _band(tile[y0:y1, x0:x1])[ys.start - y0:ys.stop - y0, xs.start - x0:xs.stop - x0]
 
 
 COARSE_WHITEN = 0.0
@@ -387,13 +405,39 @@ def _subpixel(a: np.ndarray, b: np.ndarray, upsample: int) -> tuple[float, float
     return float(cx), float(cy)
 
 
+AGREE_PX = 0.5  # px: phase correlation further than this from the NCC's sub-pixel peak has followed noise
+
+
+def _ncc_peak(a: np.ndarray, b: np.ndarray, dx: int, dy: int) -> tuple[int, int, float, tuple[float, float]]:
+    """The full-resolution integer maximum of the overlap NCC reached uphill from (dx, dy) (a half-resolution
+    search lands within a pixel of it), its NCC, and its sub-pixel position by parabolas through the peak and
+    its four neighbours."""
+    seen: dict[tuple[int, int], float] = {}
+
+    def ncc(x: int, y: int) -> float:
+        if (x, y) not in seen:
+            ca, cb = _common(a.shape, x, y)
+            seen[(x, y)] = _ncc(a[ca], b[cb]) if min(a[ca].shape) >= 2 else -1.0
+        return seen[(x, y)]
+
+    for _ in range(4):
+        best = max(((dx + u, dy + v) for v in (-1, 0, 1) for u in (-1, 0, 1)), key=lambda s: ncc(*s))
+        if best == (dx, dy):
+            break
+        dx, dy = best
+    c = ncc(dx, dy)
+    sx = _parabola(ncc(dx - 1, dy), c, ncc(dx + 1, dy))
+    sy = _parabola(ncc(dx, dy - 1), c, ncc(dx, dy + 1))
+    return dx, dy, c, (dx + sx, dy + sy)
+
+
 def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_px, upsample) -> PairShift:
     win = overlap_windows(pred, la.shape, margin_px)
     if win is None:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "no overlap")
     (sa, sb, prior) = win
     sa, sb = _best_segment(la, sa, sb)
-    ba, bb = _band(la[sa]), _band(lb[sb])
+    ba, bb = _band_in(la, sa), _band_in(lb, sb)
     # the crop offsets: crop i starts at (xa0, ya0) in tile i, crop j at (xb0, yb0) in tile j
     ya0, xa0 = sa[0].start, sa[1].start
     yb0, xb0 = sb[0].start, sb[1].start
@@ -411,23 +455,25 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
             dx, dy, _ = _masked_ncc_peak(ba, bb, prior, radius)
     except RegistrationError as exc:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, f"registration failed: {exc}")
-    for _ in range(3):  # refine on the common content; move to the next pixel if the peak is beyond ±0.5
-        ca, cb = _common(ba.shape, dx, dy)
-        pa, pb = ba[ca], bb[cb]
-        if min(pa.shape) < 16:
-            return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "overlap too small at the measured shift")
-        fx, fy = _subpixel(pa, pb, upsample)
-        if abs(fx) <= 1.5 and abs(fy) <= 1.5:  # common region exact to a pixel or so: good enough
-            break
-        dx, dy = dx + int(round(fx)), dy + int(round(fy))
-        fx, fy = fx - round(fx), fy - round(fy)
-    ncc = _ncc(pa, pb)
-    sd = float(min(pa.std(), pb.std()))
+    dx, dy, quality, ncc_xy = _ncc_peak(ba, bb, dx, dy)
+    ca, cb = _common(ba.shape, dx, dy)
+    pa, pb = ba[ca], bb[cb]
+    if min(pa.shape) < 16:
+        return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "overlap too small at the measured shift")
+    fx, fy = _subpixel(pa, pb, upsample)
     rdx, rdy = dx + fx, dy + fy
+    disagreement = math.hypot(rdx - ncc_xy[0], rdy - ncc_xy[1])
+    agree = disagreement <= AGREE_PX
+    if not agree:
+        # a refinement that leaves the peak it refines has found another one: partially whitened phase
+        # correlation follows noise where the overlap is glass with a few blurred specks (3-4 px off at NCC
+        # 0.7-0.8, the NCC's vertex within 0.1 px); the NCC's own vertex is the measurement
+        rdx, rdy = ncc_xy
+    sd = float(min(pa.std(), pb.std()))
     # content moved by (rdx, rdy) from crop i to crop j: a point at (xa0 + u) in tile i is at (xb0 + u + rdx)
     # in tile j; so p_j - p_i = xa0 - xb0 - rdx
     off = (float(xa0 - xb0 - rdx), float(ya0 - yb0 - rdy))
-    quality = max(0.0, ncc)
+    quality = max(0.0, quality)
     err = math.hypot(off[0] - pred[0], off[1] - pred[1])
     reason = ""
     if sd < MIN_HP_SD:
@@ -436,7 +482,7 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
         reason = f"low quality (NCC {quality:.2f} < {min_quality})"
     elif err > max_stage_error_px:
         reason = f"shift disagrees with the stage by {err:.0f} px (> {max_stage_error_px:.0f})"
-    return PairShift(i, j, pred, off, quality, True, 0.0, not reason, reason)
+    return PairShift(i, j, pred, off, quality, agree, disagreement, not reason, reason)
 
 
 def _single_threaded_blas():
