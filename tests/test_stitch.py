@@ -101,6 +101,23 @@ def test_outlier_pair_is_rejected_by_the_global_solve():
     assert err.max() < 0.5
 
 
+def test_outlier_whose_misfit_is_shared_by_its_loops_is_rejected():
+    # a pair 2.5 px off in a 3×3 grid leaves a residual of about half that on itself (its loops share the
+    # rest), under the 1.5 px outlier threshold; left out, it misses by its whole error (a 20×20 scan: a 3.8 px
+    # pair over glass pulled two tiles 1-2 px)
+    tiles, truth, pred = make_scan(3, 3, stage_sd=5.0)
+    al = stitch_positions(tiles, pred, (H, W))
+    pairs = list(al.pairs)
+    k = next(n for n, p in enumerate(pairs) if (p.i, p.j) == (4, 5))
+    bad = pairs[k]
+    pairs[k] = PairShift(bad.i, bad.j, bad.predicted, (bad.offset[0] + 2.0, bad.offset[1] - 1.5), bad.quality,
+                         True, 0.0, True)
+    assert solve_positions(pred, pairs, max_rejections=0).residual_max_px < 1.5  # hidden from a plain test
+    al2 = solve_positions(pred, pairs)
+    assert al2.outliers == [k]
+    assert position_errors(al2.positions, truth).max() < 0.3
+
+
 def test_tile_without_good_neighbour_is_anchored_to_the_stage():
     # the whole middle of the scan is empty glass: its pairs are rejected, its tiles stay at the stage position
     tiles, truth, pred = make_scan(3, 3, stage_sd=5.0, blank=[(1, 1)])

@@ -660,6 +660,11 @@ class PairRegistrar:
 
 def _solve(n: int, edges: list[tuple[int, int, float, float, float]], predicted: np.ndarray,
            w_prior: float) -> np.ndarray:
+    return np.linalg.solve(*_normal_equations(n, edges, predicted, w_prior))
+
+
+def _normal_equations(n: int, edges: list[tuple[int, int, float, float, float]], predicted: np.ndarray,
+                      w_prior: float) -> tuple[np.ndarray, np.ndarray]:
     L = np.zeros((n, n))
     b = np.zeros((n, 2))
     idx = np.arange(n)
@@ -674,7 +679,25 @@ def _solve(n: int, edges: list[tuple[int, int, float, float, float]], predicted:
         b[j, 1] += w * my
         b[i, 0] -= w * mx
         b[i, 1] -= w * my
-    return np.linalg.solve(L, b)
+    return L, b
+
+
+MIN_REDUNDANCY = 1e-3  # below: a pair no other pair checks (a bridge: only the stage prior is in parallel)
+
+
+def _loo_residuals(n: int, edges: list[tuple[int, int, float, float, float]], res: np.ndarray,
+                   w_prior: float) -> np.ndarray:
+    """Each pair's residual were it left out of the solve, in closed form: r / (1 − h), with h its leverage
+    (w · effective resistance between its tiles). A wrong pair in a loop of pairs shares its misfit with the
+    loop's other pairs (a 4-loop: a quarter each, under any residual threshold); left out, it shows it whole.
+    Pairs no other pair checks get 0: their misfit is only the stage's error."""
+    if not edges:
+        return np.zeros(0)
+    inv = np.linalg.inv(_normal_equations(n, edges, np.zeros((n, 2)), w_prior)[0])
+    e = np.array([(i, j, w) for i, j, _, _, w in edges])
+    i, j, w = e[:, 0].astype(int), e[:, 1].astype(int), e[:, 2]
+    redundancy = 1.0 - w * (inv[i, i] + inv[j, j] - 2 * inv[i, j])
+    return np.where(redundancy > MIN_REDUNDANCY, res / np.maximum(redundancy, MIN_REDUNDANCY), 0.0)
 
 
 def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
@@ -701,15 +724,18 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     pos = _solve(n, edges_of(active), pred, w_prior)
     res = residuals(pos, active)
     while len(active) and len(outliers) < limit:
-        top = float(res.max())
+        loo = _loo_residuals(n, edges_of(active), res, w_prior)
+        top = float(loo.max())
         if top <= outlier_px:
             break
-        # The pairs sharing the largest misfit (a bad pair spreads its error over its neighbours' pairs; a tile
-        # with two conflicting pairs splits it evenly between them): tried in order of how implausible the
-        # stage finds them (a registration that disagrees with the stage far beyond its error is the likely
-        # culprit), then by residual; the first that the others contradict (leave-one-out) is dropped.
-        cand = [m for m in range(len(active)) if res[m] >= max(outlier_px, 0.5 * top)]
-        cand.sort(key=lambda m: (-round(pairs[active[m]].stage_error_px / stage_sigma_px), -res[m]))
+        # The pairs sharing the largest misfit left out (in a loop of pairs every pair shows the loop's whole
+        # misfit; a tile with two conflicting pairs splits it between them): tried first if their two
+        # estimators disagreed (the shift is less certain), then in order of how implausible the stage finds
+        # them (a registration that disagrees with the stage far beyond its error is the likely culprit), then
+        # by residual; the first that the others contradict (leave-one-out, solved again) is dropped.
+        cand = [m for m in range(len(active)) if loo[m] >= max(outlier_px, 0.5 * top)]
+        cand.sort(key=lambda m: (pairs[active[m]].agree, -round(pairs[active[m]].stage_error_px / stage_sigma_px),
+                                 -res[m]))
         dropped = False
         for worst in cand[:8]:
             rest = active[:worst] + active[worst + 1:]
