@@ -420,8 +420,8 @@ def _ncc_peak(a: np.ndarray, b: np.ndarray, dx: int, dy: int) -> tuple[int, int,
             seen[(x, y)] = _ncc(a[ca], b[cb]) if min(a[ca].shape) >= 2 else -1.0
         return seen[(x, y)]
 
-    for _ in range(4):
-        best = max(((dx + u, dy + v) for v in (-1, 0, 1) for u in (-1, 0, 1)), key=lambda s: ncc(*s))
+    for _ in range(6):  # uphill through the four neighbours (a diagonal step is two of them, near a peak)
+        best = max(((dx, dy), (dx - 1, dy), (dx + 1, dy), (dx, dy - 1), (dx, dy + 1)), key=lambda s: ncc(*s))
         if best == (dx, dy):
             break
         dx, dy = best
