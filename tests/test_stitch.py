@@ -266,7 +266,8 @@ def test_glass_with_one_blurred_speck_registers_to_the_speck():
         speck[int(100 + rng.uniform(40, H - 40)), int(100 + step + rng.uniform(0, W - step))] = 1.0
         speck = cv2.GaussianBlur(speck, (0, 0), 6.0)
         scene -= 30.0 * speck / speck.max()
-        truth = [np.array([100.0, 100.0]), np.array([100 + step + rng.uniform(-0.5, 0.5), 100 + rng.uniform(-3, 3)])]
+        truth = [np.array([100.0, 100.0]),
+                 np.array([100 + step + rng.uniform(-0.5, 0.5), 100 + rng.uniform(-3, 3)])]
         tiles = []
         for p in truth:
             t = cv2.warpAffine(scene, np.float32([[1, 0, -p[0]], [0, 1, -p[1]]]), (W, H), flags=cv2.INTER_LINEAR)

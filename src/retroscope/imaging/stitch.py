@@ -21,17 +21,19 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
    vertex is taken instead (`agree` False, `disagreement_px` recorded). (Windowed phase correlation of the
    raw strips, as in `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile
    is defocused or the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The
-   **quality** is the NCC of the band-passed overlap at the measured (integer) shift. A pair is rejected when the band-passed overlap has
-   no texture (empty glass, lumina), the quality is below `min_quality`, or the shift disagrees with the
-   stage prediction by more than `max_stage_error_px`.
+   **quality** is the NCC of the band-passed overlap at the measured (integer) shift. A pair is rejected
+   when the band-passed overlap has no texture (empty glass, lumina), the quality is below `min_quality`, or
+   the shift disagrees with the stage prediction by more than `max_stage_error_px`.
 3. **Global alignment** (`solve_positions`): weighted least squares over all accepted pair offsets at once
    (`p_j − p_i = m_ij`, weight from the quality), with a weak prior tying every tile to its predicted
    position (weight `1/stage_sigma_px²`, orders of magnitude below a registration's): it fixes the gauge,
    anchors a tile with no good neighbour at its stage position and a disconnected group at the mean of its
-   stage positions, and biases connected tiles by far less than 0.01 px. Outliers are rejected iteratively:
-   among the pairs sharing the largest residual, the one the stage finds least plausible (disagreement in
-   units of `stage_sigma_px`) whose leave-one-out residual exceeds `max(outlier_px, outlier_k · robust σ)`
-   is dropped, and the system solved again.
+   stage positions, and biases connected tiles by far less than 0.01 px. Outliers are rejected iteratively,
+   on **leave-one-out** residuals (closed form; a wrong pair in a loop of pairs shares its misfit with the
+   loop, and its own residual can stay under any threshold): among the pairs sharing the largest one, those
+   whose two estimators disagreed first, then the one the stage finds least plausible (disagreement in units
+   of `stage_sigma_px`), the first whose leave-one-out residual exceeds `max(outlier_px, outlier_k · robust
+   σ)` is dropped, and the system solved again. A pair no other pair checks (a bridge) cannot be tested.
 
 Pure functions: arrays in, numbers out; tiles may be given lazily (a callable `i → array`) so that a big scan
 is never held in memory at once.
@@ -290,8 +292,8 @@ BAND_PAD_PX = 36  # the band-pass's reach (three box passes of the wide Gaussian
 
 
 def _band_in(tile: np.ndarray, crop: tuple[slice, slice]) -> np.ndarray:
-    """The band-passed crop of a tile, filtered with the tile around it: a crop filtered alone reflects its
-    content at the crop's border, and tissue cut by that border then pulls the registration by 1-3 px."""
+    """The band-passed crop of a tile, filtered with the tile around it: filtered alone, the crop's border
+    would stand in for content the tile has, differently in the two tiles of a pair."""
     ys, xs = crop
     y0, x0 = max(0, ys.start - BAND_PAD_PX), max(0, xs.start - BAND_PAD_PX)
     y1, x1 = min(tile.shape[0], ys.stop + BAND_PAD_PX), min(tile.shape[1], xs.stop + BAND_PAD_PX)
