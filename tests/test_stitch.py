@@ -101,6 +101,23 @@ def test_outlier_pair_is_rejected_by_the_global_solve():
     assert err.max() < 0.5
 
 
+def test_outlier_whose_misfit_is_shared_by_its_loops_is_rejected():
+    # a pair 2.5 px off in a 3×3 grid leaves a residual of about half that on itself (its loops share the
+    # rest), under the 1.5 px outlier threshold; left out, it misses by its whole error (a 20×20 scan: a 3.8 px
+    # pair over glass pulled two tiles 1-2 px)
+    tiles, truth, pred = make_scan(3, 3, stage_sd=5.0)
+    al = stitch_positions(tiles, pred, (H, W))
+    pairs = list(al.pairs)
+    k = next(n for n, p in enumerate(pairs) if (p.i, p.j) == (4, 5))
+    bad = pairs[k]
+    pairs[k] = PairShift(bad.i, bad.j, bad.predicted, (bad.offset[0] + 2.0, bad.offset[1] - 1.5), bad.quality,
+                         True, 0.0, True)
+    assert solve_positions(pred, pairs, max_rejections=0).residual_max_px < 1.5  # hidden from a plain test
+    al2 = solve_positions(pred, pairs)
+    assert al2.outliers == [k]
+    assert position_errors(al2.positions, truth).max() < 0.3
+
+
 def test_tile_without_good_neighbour_is_anchored_to_the_stage():
     # the whole middle of the scan is empty glass: its pairs are rejected, its tiles stay at the stage position
     tiles, truth, pred = make_scan(3, 3, stage_sd=5.0, blank=[(1, 1)])
@@ -234,3 +251,30 @@ def test_seam_contrast_against_a_shading_free_reference_measures_the_shading_alo
     assert 0.02 < measured < 0.12, measured
     assert seam_contrast(render_mosaic(shaded, truth, (H, W), gain=gain_from_tiles(shaded))[0], p, (H, W), pairs,
                          reference=ref) < 0.2 * measured
+
+
+def test_glass_with_one_blurred_speck_registers_to_the_speck():
+    # what pulled a tile 4.2 px on a 20×20 scan: an overlap of empty glass with a blurred speck of debris (band-
+    # passed texture just above the glass threshold, NCC 0.7-0.8). The phase-correlation refinement, whitened,
+    # followed the noise 1-4 px away from the masked NCC's peak, which sits on the speck.
+    errors = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        step = W * 0.85
+        scene = np.full((H + 200, int(W + step) + 200), 200.0, np.float32)
+        speck = np.zeros_like(scene)
+        speck[int(100 + rng.uniform(40, H - 40)), int(100 + step + rng.uniform(0, W - step))] = 1.0
+        speck = cv2.GaussianBlur(speck, (0, 0), 6.0)
+        scene -= 30.0 * speck / speck.max()
+        truth = [np.array([100.0, 100.0]),
+                 np.array([100 + step + rng.uniform(-0.5, 0.5), 100 + rng.uniform(-3, 3)])]
+        tiles = []
+        for p in truth:
+            t = cv2.warpAffine(scene, np.float32([[1, 0, -p[0]], [0, 1, -p[1]]]), (W, H), flags=cv2.INTER_LINEAR)
+            t = np.clip(t + rng.normal(0, 2.5, t.shape), 0, 255).astype(np.uint8)
+            tiles.append(np.dstack([t, t, t]))
+        true_off = truth[1] - truth[0]
+        ps = register_pair(tiles[0], tiles[1], tuple(true_off + rng.normal(0, 15, 2)), margin_px=32)
+        assert ps.accepted, (seed, ps.reason)
+        errors.append(float(np.hypot(*(np.array(ps.offset) - true_off))))
+    assert max(errors) < 1.0 and np.mean(errors) < 0.35, np.round(errors, 2)

@@ -11,23 +11,29 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
 2. **Pairwise registration** (`register_pair`): the predicted overlap strips plus a margin are cropped from
    both tiles (flat-field corrected when a gain is given), shortened along the seam to the stretch with the
    most texture in *both* directions, and band-passed (difference of Gaussians, σ 1.5–12 px: nuclei-scale
-   texture; shading, vignetting residue and tissue/glass edges removed). The integer shift maximises the
+   texture; shading, vignetting residue and tissue/glass edges removed; filtered with the tile around the
+   crop, and replicating, not mirroring, the tile's own border). The integer shift maximises the
    **masked NCC** over the exact overlap of the two crops at each candidate shift (within a radius of the
-   stage's prediction); it is refined on the common content by partially whitened phase correlation with
-   upsampled-DFT peak location. (Windowed phase correlation of the raw strips, as in
-   `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile is defocused or
-   the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The **quality** is the
-   NCC of the band-passed overlap at the measured shift. A pair is rejected when the band-passed overlap has
-   no texture (empty glass, lumina), the quality is below `min_quality`, or the shift disagrees with the
-   stage prediction by more than `max_stage_error_px`.
+   stage's prediction, at half resolution, then uphill at full resolution); it is refined on the common
+   content by partially whitened phase correlation with upsampled-DFT peak location. The refinement must stay
+   on the peak it refines: when it lands more than `AGREE_PX` from the NCC's own sub-pixel vertex (parabolas
+   through the peak), it has followed noise (overlaps of glass with a few blurred specks: 3–4 px off) and the
+   vertex is taken instead (`agree` False, `disagreement_px` recorded). (Windowed phase correlation of the
+   raw strips, as in `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile
+   is defocused or the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The
+   **quality** is the NCC of the band-passed overlap at the measured (integer) shift. A pair is rejected
+   when the band-passed overlap has no texture (empty glass, lumina), the quality is below `min_quality`, or
+   the shift disagrees with the stage prediction by more than `max_stage_error_px`.
 3. **Global alignment** (`solve_positions`): weighted least squares over all accepted pair offsets at once
    (`p_j − p_i = m_ij`, weight from the quality), with a weak prior tying every tile to its predicted
    position (weight `1/stage_sigma_px²`, orders of magnitude below a registration's): it fixes the gauge,
    anchors a tile with no good neighbour at its stage position and a disconnected group at the mean of its
-   stage positions, and biases connected tiles by far less than 0.01 px. Outliers are rejected iteratively:
-   among the pairs sharing the largest residual, the one the stage finds least plausible (disagreement in
-   units of `stage_sigma_px`) whose leave-one-out residual exceeds `max(outlier_px, outlier_k · robust σ)`
-   is dropped, and the system solved again.
+   stage positions, and biases connected tiles by far less than 0.01 px. Outliers are rejected iteratively,
+   on **leave-one-out** residuals (closed form; a wrong pair in a loop of pairs shares its misfit with the
+   loop, and its own residual can stay under any threshold): among the pairs sharing the largest one, those
+   whose two estimators disagreed first, then the one the stage finds least plausible (disagreement in units
+   of `stage_sigma_px`), the first whose leave-one-out residual exceeds `max(outlier_px, outlier_k · robust
+   σ)` is dropped, and the system solved again. A pair no other pair checks (a bridge) cannot be tested.
 
 Pure functions: arrays in, numbers out; tiles may be given lazily (a callable `i → array`) so that a big scan
 is never held in memory at once.
@@ -49,7 +55,7 @@ from scipy.sparse.csgraph import connected_components
 
 from retroscope.imaging.focus import to_luma
 from retroscope.priority import lower_thread_priority
-from retroscope.imaging.registration import RegistrationError
+from retroscope.imaging.registration import RegistrationError, _parabola
 
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
@@ -72,7 +78,7 @@ class PairShift:
     predicted: tuple[float, float]
     offset: tuple[float, float] | None  # None when registration failed outright
     quality: float  # NCC of the overlap at the measured offset (0..1)
-    agree: bool  # phase correlation and template matching agree
+    agree: bool  # the phase-correlation refinement stayed on the NCC's peak (else the NCC's vertex was used)
     disagreement_px: float
     accepted: bool
     reason: str = ""  # why rejected ("" when accepted)
@@ -271,13 +277,27 @@ MIN_HP_SD = 1.0  # DN: band-passed SD below which an overlap has no texture (gla
 
 
 def _band(x: np.ndarray) -> np.ndarray:
-    """Band-pass (difference of Gaussians): keeps nuclei-scale texture, drops shading and noise."""
+    """Band-pass (difference of Gaussians): keeps nuclei-scale texture, drops shading and noise. The image's
+    border is replicated: mirrored, tissue cut by a tile's edge becomes a false edge that is not at the same
+    place in the neighbour's tile (1.4 px off on the reference scan)."""
     # the wide Gaussian as three box passes (same variance; cost independent of σ)
     k = int(round(math.sqrt(4 * BAND_LOW_SIGMA ** 2 + 1))) | 1
     low = x
     for _ in range(3):
-        low = cv2.blur(low, (k, k), borderType=cv2.BORDER_REFLECT)
-    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA) - low
+        low = cv2.blur(low, (k, k), borderType=cv2.BORDER_REPLICATE)
+    return cv2.GaussianBlur(x, (0, 0), BAND_HIGH_SIGMA, borderType=cv2.BORDER_REPLICATE) - low
+
+
+BAND_PAD_PX = 36  # the band-pass's reach (three box passes of the wide Gaussian: 3 · 12 px)
+
+
+def _band_in(tile: np.ndarray, crop: tuple[slice, slice]) -> np.ndarray:
+    """The band-passed crop of a tile, filtered with the tile around it: filtered alone, the crop's border
+    would stand in for content the tile has, differently in the two tiles of a pair."""
+    ys, xs = crop
+    y0, x0 = max(0, ys.start - BAND_PAD_PX), max(0, xs.start - BAND_PAD_PX)
+    y1, x1 = min(tile.shape[0], ys.stop + BAND_PAD_PX), min(tile.shape[1], xs.stop + BAND_PAD_PX)
+    return _band(tile[y0:y1, x0:x1])[ys.start - y0:ys.stop - y0, xs.start - x0:xs.stop - x0]
 
 
 COARSE_WHITEN = 0.0
@@ -387,13 +407,39 @@ def _subpixel(a: np.ndarray, b: np.ndarray, upsample: int) -> tuple[float, float
     return float(cx), float(cy)
 
 
+AGREE_PX = 0.5  # px: phase correlation further than this from the NCC's sub-pixel peak has followed noise
+
+
+def _ncc_peak(a: np.ndarray, b: np.ndarray, dx: int, dy: int) -> tuple[int, int, float, tuple[float, float]]:
+    """The full-resolution integer maximum of the overlap NCC reached uphill from (dx, dy) (a half-resolution
+    search lands within a pixel of it), its NCC, and its sub-pixel position by parabolas through the peak and
+    its four neighbours."""
+    seen: dict[tuple[int, int], float] = {}
+
+    def ncc(x: int, y: int) -> float:
+        if (x, y) not in seen:
+            ca, cb = _common(a.shape, x, y)
+            seen[(x, y)] = _ncc(a[ca], b[cb]) if min(a[ca].shape) >= 2 else -1.0
+        return seen[(x, y)]
+
+    for _ in range(6):  # uphill through the four neighbours (a diagonal step is two of them, near a peak)
+        best = max(((dx, dy), (dx - 1, dy), (dx + 1, dy), (dx, dy - 1), (dx, dy + 1)), key=lambda s: ncc(*s))
+        if best == (dx, dy):
+            break
+        dx, dy = best
+    c = ncc(dx, dy)
+    sx = _parabola(ncc(dx - 1, dy), c, ncc(dx + 1, dy))
+    sy = _parabola(ncc(dx, dy - 1), c, ncc(dx, dy + 1))
+    return dx, dy, c, (dx + sx, dy + sy)
+
+
 def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_px, upsample) -> PairShift:
     win = overlap_windows(pred, la.shape, margin_px)
     if win is None:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "no overlap")
     (sa, sb, prior) = win
     sa, sb = _best_segment(la, sa, sb)
-    ba, bb = _band(la[sa]), _band(lb[sb])
+    ba, bb = _band_in(la, sa), _band_in(lb, sb)
     # the crop offsets: crop i starts at (xa0, ya0) in tile i, crop j at (xb0, yb0) in tile j
     ya0, xa0 = sa[0].start, sa[1].start
     yb0, xb0 = sb[0].start, sb[1].start
@@ -411,23 +457,25 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
             dx, dy, _ = _masked_ncc_peak(ba, bb, prior, radius)
     except RegistrationError as exc:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, f"registration failed: {exc}")
-    for _ in range(3):  # refine on the common content; move to the next pixel if the peak is beyond ±0.5
-        ca, cb = _common(ba.shape, dx, dy)
-        pa, pb = ba[ca], bb[cb]
-        if min(pa.shape) < 16:
-            return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "overlap too small at the measured shift")
-        fx, fy = _subpixel(pa, pb, upsample)
-        if abs(fx) <= 1.5 and abs(fy) <= 1.5:  # common region exact to a pixel or so: good enough
-            break
-        dx, dy = dx + int(round(fx)), dy + int(round(fy))
-        fx, fy = fx - round(fx), fy - round(fy)
-    ncc = _ncc(pa, pb)
-    sd = float(min(pa.std(), pb.std()))
+    dx, dy, quality, ncc_xy = _ncc_peak(ba, bb, dx, dy)
+    ca, cb = _common(ba.shape, dx, dy)
+    pa, pb = ba[ca], bb[cb]
+    if min(pa.shape) < 16:
+        return PairShift(i, j, pred, None, 0.0, False, 0.0, False, "overlap too small at the measured shift")
+    fx, fy = _subpixel(pa, pb, upsample)
     rdx, rdy = dx + fx, dy + fy
+    disagreement = math.hypot(rdx - ncc_xy[0], rdy - ncc_xy[1])
+    agree = disagreement <= AGREE_PX
+    if not agree:
+        # a refinement that leaves the peak it refines has found another one: partially whitened phase
+        # correlation follows noise where the overlap is glass with a few blurred specks (3-4 px off at NCC
+        # 0.7-0.8, the NCC's vertex within 0.1 px); the NCC's own vertex is the measurement
+        rdx, rdy = ncc_xy
+    sd = float(min(pa.std(), pb.std()))
     # content moved by (rdx, rdy) from crop i to crop j: a point at (xa0 + u) in tile i is at (xb0 + u + rdx)
     # in tile j; so p_j - p_i = xa0 - xb0 - rdx
     off = (float(xa0 - xb0 - rdx), float(ya0 - yb0 - rdy))
-    quality = max(0.0, ncc)
+    quality = max(0.0, quality)
     err = math.hypot(off[0] - pred[0], off[1] - pred[1])
     reason = ""
     if sd < MIN_HP_SD:
@@ -436,7 +484,7 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
         reason = f"low quality (NCC {quality:.2f} < {min_quality})"
     elif err > max_stage_error_px:
         reason = f"shift disagrees with the stage by {err:.0f} px (> {max_stage_error_px:.0f})"
-    return PairShift(i, j, pred, off, quality, True, 0.0, not reason, reason)
+    return PairShift(i, j, pred, off, quality, agree, disagreement, not reason, reason)
 
 
 def _single_threaded_blas():
@@ -614,6 +662,11 @@ class PairRegistrar:
 
 def _solve(n: int, edges: list[tuple[int, int, float, float, float]], predicted: np.ndarray,
            w_prior: float) -> np.ndarray:
+    return np.linalg.solve(*_normal_equations(n, edges, predicted, w_prior))
+
+
+def _normal_equations(n: int, edges: list[tuple[int, int, float, float, float]], predicted: np.ndarray,
+                      w_prior: float) -> tuple[np.ndarray, np.ndarray]:
     L = np.zeros((n, n))
     b = np.zeros((n, 2))
     idx = np.arange(n)
@@ -628,7 +681,25 @@ def _solve(n: int, edges: list[tuple[int, int, float, float, float]], predicted:
         b[j, 1] += w * my
         b[i, 0] -= w * mx
         b[i, 1] -= w * my
-    return np.linalg.solve(L, b)
+    return L, b
+
+
+MIN_REDUNDANCY = 1e-3  # below: a pair no other pair checks (a bridge: only the stage prior is in parallel)
+
+
+def _loo_residuals(n: int, edges: list[tuple[int, int, float, float, float]], res: np.ndarray,
+                   w_prior: float) -> np.ndarray:
+    """Each pair's residual were it left out of the solve, in closed form: r / (1 − h), with h its leverage
+    (w · effective resistance between its tiles). A wrong pair in a loop of pairs shares its misfit with the
+    loop's other pairs (a 4-loop: a quarter each, under any residual threshold); left out, it shows it whole.
+    Pairs no other pair checks get 0: their misfit is only the stage's error."""
+    if not edges:
+        return np.zeros(0)
+    inv = np.linalg.inv(_normal_equations(n, edges, np.zeros((n, 2)), w_prior)[0])
+    e = np.array([(i, j, w) for i, j, _, _, w in edges])
+    i, j, w = e[:, 0].astype(int), e[:, 1].astype(int), e[:, 2]
+    redundancy = 1.0 - w * (inv[i, i] + inv[j, j] - 2 * inv[i, j])
+    return np.where(redundancy > MIN_REDUNDANCY, res / np.maximum(redundancy, MIN_REDUNDANCY), 0.0)
 
 
 def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
@@ -655,15 +726,18 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     pos = _solve(n, edges_of(active), pred, w_prior)
     res = residuals(pos, active)
     while len(active) and len(outliers) < limit:
-        top = float(res.max())
+        loo = _loo_residuals(n, edges_of(active), res, w_prior)
+        top = float(loo.max())
         if top <= outlier_px:
             break
-        # The pairs sharing the largest misfit (a bad pair spreads its error over its neighbours' pairs; a tile
-        # with two conflicting pairs splits it evenly between them): tried in order of how implausible the
-        # stage finds them (a registration that disagrees with the stage far beyond its error is the likely
-        # culprit), then by residual; the first that the others contradict (leave-one-out) is dropped.
-        cand = [m for m in range(len(active)) if res[m] >= max(outlier_px, 0.5 * top)]
-        cand.sort(key=lambda m: (-round(pairs[active[m]].stage_error_px / stage_sigma_px), -res[m]))
+        # The pairs sharing the largest misfit left out (in a loop of pairs every pair shows the loop's whole
+        # misfit; a tile with two conflicting pairs splits it between them): tried first if their two
+        # estimators disagreed (the shift is less certain), then in order of how implausible the stage finds
+        # them (a registration that disagrees with the stage far beyond its error is the likely culprit), then
+        # by residual; the first that the others contradict (leave-one-out, solved again) is dropped.
+        cand = [m for m in range(len(active)) if loo[m] >= max(outlier_px, 0.5 * top)]
+        cand.sort(key=lambda m: (pairs[active[m]].agree, -round(pairs[active[m]].stage_error_px / stage_sigma_px),
+                                 -res[m]))
         dropped = False
         for worst in cand[:8]:
             rest = active[:worst] + active[worst + 1:]
