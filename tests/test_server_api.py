@@ -583,6 +583,11 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
     assert "by hand" in st["unverified_reason"] or "idle" in st["unverified_reason"]
     r = client.post("/api/v1/stage/move", json={"x_um": 0, "y_um": 0, "relative": False})
     assert r.status_code == 409 and "unverified" in r.json()["detail"]
+    # focusing does not need the x/y position: a stack (and its way back to the start z) still works
+    j = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 3}})
+    assert j.status_code == 201, j.text
+    done = wait_job(client, j.json()["id"], 60)
+    assert done["state"] == "completed", done["error"]
     j = client.post("/api/v1/jobs", json={"kind": "relocalize", "params": {}})
     assert j.status_code == 201, j.text
     done = wait_job(client, j.json()["id"], 60)
@@ -639,9 +644,12 @@ def test_emergency_stop_keeps_the_recording_and_cancels_the_rest(client):
     while client.get(f"/api/v1/jobs/{rec}").json()["progress"] <= 0 and time.monotonic() < t_end:
         time.sleep(0.05)
     stack = client.post("/api/v1/jobs", json={"kind": "stack", "params": {"planes": 40}}).json()["id"]
-    time.sleep(0.5)
+    t_end = time.monotonic() + 10
+    while (js := client.get(f"/api/v1/jobs/{stack}").json())["state"] == "pending" and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert js["state"] == "running", js
     r = client.post("/api/v1/stage/stop").json()
-    assert r["finished"] == [rec] and stack in r["cancelled"]
+    assert r["finished"] == [rec] and stack in r["cancelled"], (r, client.get(f"/api/v1/jobs/{stack}").json())
     assert wait_job(client, stack, 10)["state"] == "cancelled"
     j = wait_job(client, rec, 10)
     assert j["state"] == "completed" and j["result"]["frames"] > 0, j

@@ -307,7 +307,8 @@ class MotionFocusAxis:
         return self.motion.position_um()[2]
 
     def move_z_to(self, z_um: float) -> None:
-        self.motion.move_to_um(z_um=z_um, mode="overshoot")
+        # relative to the estimate (the same target): focusing needs no verified x/y position
+        self.motion.move_by_um(dz_um=z_um - self.z_um(), mode="overshoot")
 
     def take_up(self, direction: int) -> None:
         self.motion.move_by_steps(dz=1 if direction > 0 else -1, mode="slack_state")

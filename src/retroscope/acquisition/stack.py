@@ -87,7 +87,9 @@ class StackJob(Job):
                                        illumination=getattr(inst, "illumination", None))
             ctx.lock_camera()
             images, shots = [], []
-            motion.move_to_um(z_um=zs[0], mode="overshoot")  # the first plane approached from below
+            # z moves relative to the estimate (the same target): a stack is still possible while a hand move has
+            # left the x/y position unverified
+            motion.move_by_um(dz_um=zs[0] - motion.position_um()[2], mode="overshoot")  # from below
             for i, z in enumerate(zs):
                 ctx.check_cancelled()
                 if i:
@@ -120,7 +122,7 @@ class StackJob(Job):
         finally:
             if library is not None:
                 library.close()
-        motion.move_to_um(z_um=z0, mode="overshoot")
+        motion.move_by_um(dz_um=z0 - motion.position_um()[2], mode="overshoot")
         ctx.progress(1.0, f"fused {len(zs)} planes")
         return StackResult(planes=len(zs), z_um=zs, step_um=step, dof_um=dof, shifts_px=aligned.shifts_px,
                            unregistered=aligned.unregistered, align_s=round(align_s, 4),
