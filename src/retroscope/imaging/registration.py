@@ -190,7 +190,8 @@ def _phase_correlation(la: np.ndarray, lb: np.ndarray, upsample: int,
 
 # --- template matching -----------------------------------------------------------------------------------
 
-def _parabola(v_m: float, v_0: float, v_p: float) -> float:
+def parabola_vertex(v_m: float, v_0: float, v_p: float) -> float:
+    """Sub-pixel offset (−0.5..0.5) of a peak from three samples at −1, 0, +1 (0 at the middle one)."""
     den = v_m - 2 * v_0 + v_p
     return 0.0 if abs(den) < 1e-12 else float(np.clip(0.5 * (v_m - v_p) / den, -0.5, 0.5))
 
@@ -227,8 +228,8 @@ def _template_match(la: np.ndarray, lb: np.ndarray, prior, patch_fraction: float
         return Shift(float(cx), float(cy), 0.0, "template_match")
     res = cv2.matchTemplate(region, tpl, cv2.TM_CCOEFF_NORMED)
     _, score, _, (mx, my) = cv2.minMaxLoc(res)
-    sx = _parabola(res[my, mx - 1], res[my, mx], res[my, mx + 1]) if 0 < mx < res.shape[1] - 1 else 0.0
-    sy = _parabola(res[my - 1, mx], res[my, mx], res[my + 1, mx]) if 0 < my < res.shape[0] - 1 else 0.0
+    sx = parabola_vertex(res[my, mx - 1], res[my, mx], res[my, mx + 1]) if 0 < mx < res.shape[1] - 1 else 0.0
+    sy = parabola_vertex(res[my - 1, mx], res[my, mx], res[my + 1, mx]) if 0 < my < res.shape[0] - 1 else 0.0
     dx = bx0c + mx + sx - x0
     dy = by0c + my + sy - y0
     return Shift(float(dx), float(dy), float(max(score, 0.0)), "template_match")

@@ -54,8 +54,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from retroscope.imaging.focus import to_luma
+from retroscope.imaging.registration import RegistrationError, parabola_vertex
 from retroscope.priority import lower_thread_priority
-from retroscope.imaging.registration import RegistrationError, _parabola
 
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
@@ -428,8 +428,8 @@ def _ncc_peak(a: np.ndarray, b: np.ndarray, dx: int, dy: int) -> tuple[int, int,
             break
         dx, dy = best
     c = ncc(dx, dy)
-    sx = _parabola(ncc(dx - 1, dy), c, ncc(dx + 1, dy))
-    sy = _parabola(ncc(dx, dy - 1), c, ncc(dx, dy + 1))
+    sx = parabola_vertex(ncc(dx - 1, dy), c, ncc(dx + 1, dy))
+    sy = parabola_vertex(ncc(dx, dy - 1), c, ncc(dx, dy + 1))
     return dx, dy, c, (dx + sx, dy + sy)
 
 
