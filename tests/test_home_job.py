@@ -98,6 +98,17 @@ def test_final_backoff_leaves_the_switch_and_the_estimate_follows(sim):
     assert not sim.sim.endstop.triggered("z")
 
 
+def test_return_to_start_brings_z_back_near_its_focus_counted_from_the_switch(sim):
+    z0_true = sim.sim.truth_stage_um()[2]
+    info, events = run_job(sim, {"return_to_start": True})
+    assert info.state is JobState.completed, info.error
+    assert any(e.message == "back to where it started" for e in events if e.event == "progress")
+    d = z0_true - SWITCH_UM  # the way down to the switch and back up
+    assert sim.sim.truth_stage_um()[2] == pytest.approx(z0_true, abs=move_tol_um(d))
+    assert sim.motion.position_um()[2] == pytest.approx(d, abs=move_tol_um(d))  # now from the switch
+    assert not sim.sim.endstop.triggered("z")
+
+
 def test_cancel_during_the_approach_stops_the_stage_and_keeps_the_frame(sim):
     m, vm = sim.motion, sim.sim
     x0, y0, z0 = m.position_um()
@@ -159,6 +170,7 @@ def test_an_axis_without_a_switch_is_refused_before_anything_moves(sim):
 @pytest.mark.parametrize("params, field", [({"axes": ["w"]}, "axes.0"), ({"axes": ["z", "z"]}, "axes"),
                                            ({"axes": []}, "axes"), ({"backoff_um": -1}, "backoff_um"),
                                            ({"final_backoff_um": float("nan")}, "final_backoff_um"),
+                                           ({"final_backoff_um": 5, "return_to_start": True}, "params"),
                                            ({"speed": 3}, "speed")])
 def test_bad_parameters_are_refused_naming_the_field(sim, params, field):
     with JobRunner(sim) as runner, pytest.raises(JobParamsError) as exc:

@@ -628,6 +628,7 @@ def test_home_z_button_asks_first_then_homes_z_on_its_switch(page, server):
     def home_jobs() -> list:
         return [j for j in httpx.get(server + "/api/v1/jobs", timeout=10).json()["items"] if j["kind"] == "home"]
 
+    z0 = _truth(server)["z"]
     asked = []
     page.once("dialog", lambda d: (asked.append(d.message), d.dismiss()))
     page.click("#home-z")
@@ -641,5 +642,8 @@ def test_home_z_button_asks_first_then_homes_z_on_its_switch(page, server):
     (job,) = home_jobs()
     assert page.locator(f"#job-{job['id']} .title").text_content() == "home · completed"
     page.screenshot(path=str(ARTIFACTS / "ui-home-z.png"))
-    assert httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["z_um"] == 0.0
-    assert -950.0 - 7 * 0.0245 <= _truth(server)["z"] <= -950.0  # the virtual microscope's z switch
+    # z now counts from the switch (the virtual microscope's is at −950 µm) and is back where it started (the
+    # way down and up: ~1% move-length error)
+    z = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["z_um"]
+    assert z == pytest.approx(z0 + 950.0, abs=0.03 * (z0 + 950.0) + 1.0), (z, z0)
+    assert _truth(server)["z"] == pytest.approx(z0, abs=0.03 * (z0 + 950.0) + 1.0)

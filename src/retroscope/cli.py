@@ -978,6 +978,8 @@ def home_cmd(
                                                  "re-approach (µm; default 4 steps): the homing's resolution."),
     final_backoff_um: float = typer.Option(0.0, "--final-backoff-um", help="Afterwards move this far up off the "
                                            "switch (µm; 0: stay on it)."),
+    return_to_start: bool = typer.Option(False, "--return-to-start", help="Afterwards go back to where each axis "
+                                         "started (z near its focus again), now counted from the switch."),
     config: Optional[Path] = typer.Option(None, "--config", help="Hardware configuration TOML: home the real "
                                           "microscope (default: the virtual one, through the Sangaboard emulator)."),
     sim_speed: float = typer.Option(1.0, "--sim-speed", help="Virtual microscope: mechanics N times faster."),
@@ -1025,7 +1027,8 @@ def home_cmd(
     try:
         inst.motion = Motion(inst.stage, profile, camera=inst.camera)
         params = {"axes": [a.strip() for a in axes.split(",") if a.strip()], "max_travel_um": max_travel_um,
-                  "backoff_um": backoff_um, "slow_step_um": slow_step_um, "final_backoff_um": final_backoff_um}
+                  "backoff_um": backoff_um, "slow_step_um": slow_step_um, "final_backoff_um": final_backoff_um,
+                  "return_to_start": return_to_start}
         result = _run_job_with_bar(inst, "home", {k: v for k, v in params.items() if v is not None},
                                    f"homing {axes}")
         truth = inst.sim.truth_stage_um() if inst.sim is not None else None

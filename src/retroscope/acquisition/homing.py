@@ -4,7 +4,8 @@ The switch is the instrument's external `endstop` (the Pi's GPIO Z switch, the v
 `SimEndstop`), else the Sangaboard's own endstops module; with neither the job fails at once, naming both.
 The motion layer does the homing and carries the frame over (`Motion.home`): afterwards a homed axis reads
 0 µm at its switch (plus `final_backoff_um`), and the other axes keep their µm although the board re-zeroed
-all counters. The job maps the homing's phases (approach, back off, slow re-approach) onto progress, and its
+all counters; with `return_to_start` each axis then goes back to where it began (z near its focus again:
+the way down and up adds the motor's ~1% move-length error). The job maps the homing's phases (approach, back off, slow re-approach) onto progress, and its
 cancel reaches the homing's cancel event (the runner stops the stage too). A switch that is not found fails
 the job with the stage stopped and the frame unchanged.
 """
@@ -16,7 +17,7 @@ import math
 import time
 from typing import Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
 from retroscope.devices.homing import HomingError, HomingParams
@@ -40,6 +41,14 @@ class HomeParams(JobParams):
                                        "homing's resolution (default: 4 steps)")
     final_backoff_um: float = Field(0.0, ge=0, le=10_000, description="after homing, move this far up off "
                                     "the switch (0: stay on it)")
+    return_to_start: bool = Field(False, description="after homing, go back to where each axis started (the same "
+                                  "place, now counted from the switch): z near its focus again")
+
+    @model_validator(mode="after")
+    def _one_way_back(self) -> "HomeParams":
+        if self.return_to_start and self.final_backoff_um:
+            raise ValueError("final_backoff_um and return_to_start: give one of them (both say where to end)")
+        return self
 
     @field_validator("axes")
     @classmethod
@@ -129,10 +138,22 @@ class HomeJob(Job):
 
         t0 = time.monotonic()
         ctx.check_cancelled()
+        start_um = motion.position_um()
         report = motion.home(endstop, axes, hp, final_backoff_um=params.final_backoff_um, cancel=ctx.cancel_event,
                              on_phase=on_phase)
         ctx.check_cancelled()
         warnings = []
+        if params.return_to_start:
+            back = {}
+            for a in axes:
+                switch = report.switch_before_um.get(a)
+                if switch is None:  # the board's own homing does not say where its switch closed
+                    warnings.append(f"{a}: not returned to its start: where the switch lay before is not known")
+                    continue
+                back["d" + a + "_um"] = start_um["xyz".index(a)] - switch - motion.position_um()["xyz".index(a)]
+            if back:
+                ctx.progress(0.96, "back to where it started")
+                motion.move_by_um(**back, mode="overshoot")  # approached from below, like a focus move
         z_min = motion.profile.limits.z_min_um
         if "z" in axes and (z_min is None or z_min < 0):
             warnings.append(f"the soft limit z_min_um = {z_min} µm lies below the switch (z = 0 now): moves may "

@@ -376,8 +376,9 @@ document.querySelectorAll(".jobs button").forEach((b) => b.addEventListener("cli
 // homing moves z a long way down, to the switch: asked first; its progress shows in the job list like any job's
 $("home-z").addEventListener("click", async () => {
   stopJog();
-  if (!confirm("Home Z: drive the focus DOWN to its limit switch, which becomes z = 0 µm. Is the way clear?")) return;
-  try { const r = await api("POST", "/jobs", { kind: "home", params: { axes: ["z"] } });
+  if (!confirm("Home Z: drive the focus DOWN to its limit switch, which becomes z = 0 µm, then back up to " +
+               "where it is now. Is the way clear?")) return;
+  try { const r = await api("POST", "/jobs", { kind: "home", params: { axes: ["z"], return_to_start: true } });
         showJob({ id: r.id, kind: "home", state: r.state, progress: 0, message: "" }); } catch (e) {}
 });
 
