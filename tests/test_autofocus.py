@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import retroscope.acquisition.relocalize  # noqa: F401  (registers "relocalize")
 from retroscope.acquisition import JobRunner, JobState
 from retroscope.acquisition.autofocus import AutofocusParams
 from retroscope.bench.autofocus import start_at
@@ -144,6 +145,18 @@ def test_stack_step_beyond_the_dof_or_the_z_limit_is_refused_without_moving():
     before = inst.stage.position_steps()
     info = run(inst, "stack", {"planes": 40})
     assert info.state == JobState.failed and "z_min_um" in info.error
+    assert inst.stage.position_steps() == before
+
+
+@pytest.mark.parametrize("kind, params", [("autofocus", {}), ("stack", {}), ("home", {}),
+                                           ("relocalize", {"overview": "/nonexistent"})])
+def test_jobs_that_move_by_um_fail_at_once_without_a_motion_layer(kind, params):
+    _, inst = instrument("10x")
+    inst.motion = None  # no stage profile configured
+    before = inst.stage.position_steps()
+    info = run(inst, kind, params)
+    assert info.state == JobState.failed, info
+    assert info.error == f"MissingMotionLayer: {kind} needs the motion layer (a stage profile); none is configured"
     assert inst.stage.position_steps() == before
 
 

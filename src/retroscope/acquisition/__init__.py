@@ -15,6 +15,7 @@ from retroscope.acquisition.jobs import (
     JobParamsError,
     JobRunner,
     JobState,
+    MissingMotionLayer,
     RunnerClosed,
     UnknownJobKind,
     describe_error,
@@ -29,7 +30,7 @@ from retroscope.acquisition.homing import HomeJob  # noqa: E402  (registers "hom
 
 __all__ = [
     "Job", "JobCancelled", "JobContext", "JobError", "JobEvent", "JobInfo", "JobNotFound", "JobParams",
-    "JobParamsError", "JobRunner", "JobState", "RunnerClosed", "UnknownJobKind", "describe_error", "job_class",
+    "JobParamsError", "JobRunner", "JobState", "MissingMotionLayer", "RunnerClosed", "UnknownJobKind", "describe_error", "job_class",
     "job_kinds", "register_job",
     "SnapshotJob", "SnapshotParams", "SnapshotResult", "write_png_atomic", "AutofocusJob", "StackJob", "HomeJob",
 ]

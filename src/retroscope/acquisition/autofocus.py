@@ -346,8 +346,7 @@ class AutofocusJob(Job):
 
     def run(self, ctx: JobContext, params: AutofocusJobParams) -> AutofocusResult:
         inst = ctx.instrument
-        if inst.motion is None:
-            raise AutofocusError("autofocus needs the motion layer (a stage profile); none is configured")
+        ctx.require_motion()
         dof = params.dof_um or inst.nosepiece.dof_um()
         ctx.lock_camera()
         cam = inst.camera

@@ -100,9 +100,7 @@ class HomeJob(Job):
 
     def run(self, ctx: JobContext, params: HomeParams) -> HomeResult:
         inst = ctx.instrument
-        motion = getattr(inst, "motion", None)
-        if motion is None:
-            raise ValueError("home needs the motion layer (a stage profile); none is configured")
+        motion = ctx.require_motion()
         axes = tuple(params.axes)
         endstop = getattr(inst, "endstop", None)
         board = endstop is None and bool(getattr(inst.stage, "has_board_endstops", False))

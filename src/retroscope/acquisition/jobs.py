@@ -108,6 +108,10 @@ class JobError(Exception):
     """Base of the runner's own errors."""
 
 
+class MissingMotionLayer(JobError, ValueError):
+    """The job moves by µm, and the instrument has no motion layer (no stage profile)."""
+
+
 class UnknownJobKind(JobError, ValueError):
     def __init__(self, kind: str, known: list[str]) -> None:
         super().__init__(f"unknown job kind {kind!r}; known kinds: {', '.join(known) or '(none)'}")
@@ -244,6 +248,13 @@ class JobContext:
     @property
     def cancelled(self) -> bool:
         return self._cancel.is_set()
+
+    def require_motion(self):
+        """The instrument's motion layer; `MissingMotionLayer` (the job fails at once) when it has none."""
+        motion = getattr(self.instrument, "motion", None)
+        if motion is None:
+            raise MissingMotionLayer(f"{self.kind} needs the motion layer (a stage profile); none is configured")
+        return motion
 
     @property
     def cancel_event(self) -> threading.Event:

@@ -157,9 +157,7 @@ class RelocalizeJob(Job):
         from retroscope.motion import ProfileStore, matrix_for_mode
 
         inst = ctx.instrument
-        motion = getattr(inst, "motion", None)
-        if motion is None:
-            raise RelocalizeError("relocalize needs the motion layer (a stage profile); none is configured")
+        motion = ctx.require_motion()
         ctx.progress(0.05, "loading the overview")
         try:
             overview = Overview(params.overview)

@@ -60,9 +60,7 @@ class StackJob(Job):
         from retroscope.imaging.fusion import align_planes, fuse_stack
 
         inst = ctx.instrument
-        motion = inst.motion
-        if motion is None:
-            raise ValueError("stack needs the motion layer (a stage profile); none is configured")
+        motion = ctx.require_motion()
         dof = inst.nosepiece.dof_um()
         step = params.step_um if params.step_um is not None else dof / 2
         if step > dof * 1.0001:
