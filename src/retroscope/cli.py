@@ -786,11 +786,20 @@ def bench_relocalize_cmd(
 
 # --- autofocus and focus stacking ---------------------------------------------------------------------------
 
+def _stage_profile(config_dir: Optional[Path]):
+    """The stored stage profile (a corrupt or newer one: the command fails naming it)."""
+    from retroscope.motion.profiles import ProfileError, ProfileStore
+
+    try:
+        return ProfileStore(config_dir).load_stage()
+    except ProfileError as exc:
+        fail(str(exc))
+
+
 def _sim_with_motion(cfg, objective: str, x_um: float, y_um: float, z_um: Optional[float], dz_um: float,
                      config_dir: Optional[Path]):
     """A virtual microscope at (x, y, z + dz) with the motion layer on the stored stage profile."""
     from retroscope.motion.controller import Motion
-    from retroscope.motion.profiles import ProfileError, ProfileStore
 
     inst, z = _sim_at(cfg, objective, x_um, y_um, z_um)
     if z_um is None and dz_um:
@@ -799,11 +808,7 @@ def _sim_with_motion(cfg, objective: str, x_um: float, y_um: float, z_um: Option
             inst.sim.stage.place_um(x_um, y_um, z)
         except ValueError as exc:
             fail(str(exc))
-    try:
-        profile = ProfileStore(config_dir).load_stage()
-    except ProfileError as exc:
-        fail(str(exc))
-    inst.motion = Motion(inst.stage, profile, camera=inst.camera)
+    inst.motion = Motion(inst.stage, _stage_profile(config_dir), camera=inst.camera)
     return inst, z
 
 
@@ -993,14 +998,10 @@ def home_cmd(
 
     from retroscope.devices.protocols import DeviceError
     from retroscope.motion.controller import Motion
-    from retroscope.motion.profiles import ProfileError, ProfileStore
 
     if not sim_speed > 0:
         fail(f"--sim-speed: must be > 0 (got {sim_speed})")
-    try:
-        profile = ProfileStore(config_dir).load_stage()
-    except ProfileError as exc:
-        fail(str(exc))
+    profile = _stage_profile(config_dir)  # before any device is opened
     if config is not None:
         from retroscope.instrument import build_hardware_instrument
         from retroscope.instrument_config import HardwareConfigError, load_hardware_config
