@@ -28,7 +28,7 @@ import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
-from retroscope.imaging.focus import centre_region, focus_score
+from retroscope.imaging.focus import centre_region, focus_score, gaussian_peak
 
 
 class FocusAxis(Protocol):
@@ -112,26 +112,6 @@ class _Curve:
             return 0.0
         floor = float(np.percentile(scores, 20))
         return float((scores.max() - floor) / scores.max())
-
-
-def gaussian_peak(points: list[tuple[float, float]], step: float, half_width: int = 2) -> float:
-    """Refine the peak: a parabola through log scores of the best point and `half_width` neighbours on each
-    side (a Gaussian). A broad, flat-topped curve (a low-NA objective) wants a wider fit than a sharp one."""
-    pts = sorted(points)
-    zs = np.array([p[0] for p in pts])
-    ss = np.array([p[1] for p in pts])
-    i = int(np.argmax(ss))
-    lo, hi = max(0, i - half_width), min(len(pts), i + half_width + 1)
-    z, s = zs[lo:hi], ss[lo:hi]
-    good = s > 0
-    if good.sum() < 3 or i in (0, len(pts) - 1):
-        return float(zs[i])
-    z, ls = z[good], np.log(s[good])
-    a, b, _ = np.polyfit(z - zs[i], ls, 2)
-    if a >= 0:  # not a peak shape: keep the best sample
-        return float(zs[i])
-    offset = -b / (2 * a)
-    return float(zs[i] + np.clip(offset, -step, step))
 
 
 def _within(z: float, limits: tuple[float | None, float | None]) -> float:

@@ -92,7 +92,9 @@ class _XYSensor:
 
     def __init__(self, ses: Session, axis: str) -> None:
         self.ses = ses
-        self.sensor = AxisShift(ses.require_matrix("backlash"), axis, ses.stage_profile.axis(axis).um_per_step)
+        A = ses.require_matrix("backlash")
+        self.sensor = AxisShift(A, axis, ses.stage_profile.axis(axis).um_per_step)
+        self.um_per_px = 1.0 / math.sqrt(abs(np.linalg.det(A)))
         w, h = ses.camera.resolution
         self.rebase_px = 0.25 * min(w, h)
 
@@ -186,7 +188,7 @@ class BacklashJob(Job):
                 use = ses
                 sensor = _XYSensor(ses, axis)
                 inc = params.increment_steps or 4
-                upp = 1.0 / math.sqrt(abs(np.linalg.det(sensor.sensor.A)))
+                upp = sensor.um_per_px
                 onset_um = max(3.0 * upp, 3.0)
                 objective = ses.objective_name
                 take = int(min(params.max_sweep_steps, max(300, 3 * ax.backlash_steps)))

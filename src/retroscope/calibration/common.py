@@ -116,7 +116,6 @@ class AxisShift:
     def __init__(self, A: np.ndarray, axis: str, um_per_step: float) -> None:
         self.A, self.A_inv = A, np.linalg.inv(A)
         self.i = "xy".index(axis)
-        self.axis = axis
         self.um_per_step = um_per_step
         along = A @ np.eye(2)[self.i]
         self.px_per_step = float(np.hypot(*along) * um_per_step)

@@ -16,9 +16,8 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.acquisition.autofocus import gaussian_peak
 from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
-from retroscope.imaging.focus import focus_score
+from retroscope.imaging.focus import focus_score, gaussian_peak
 from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import Calibrated
 

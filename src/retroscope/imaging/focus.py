@@ -152,3 +152,23 @@ def focus_measure(image: np.ndarray, region: Region | str | None = "centre", *,
 def focus_score(image: np.ndarray, region: Region | str | None = "centre", **kw) -> float:
     """Just the score of `focus_measure`."""
     return focus_measure(image, region, **kw).score
+
+
+def gaussian_peak(points: list[tuple[float, float]], step: float, half_width: int = 2) -> float:
+    """Refine the peak: a parabola through log scores of the best point and `half_width` neighbours on each
+    side (a Gaussian). A broad, flat-topped curve (a low-NA objective) wants a wider fit than a sharp one."""
+    pts = sorted(points)
+    zs = np.array([p[0] for p in pts])
+    ss = np.array([p[1] for p in pts])
+    i = int(np.argmax(ss))
+    lo, hi = max(0, i - half_width), min(len(pts), i + half_width + 1)
+    z, s = zs[lo:hi], ss[lo:hi]
+    good = s > 0
+    if good.sum() < 3 or i in (0, len(pts) - 1):
+        return float(zs[i])
+    z, ls = z[good], np.log(s[good])
+    a, b, _ = np.polyfit(z - zs[i], ls, 2)
+    if a >= 0:  # not a peak shape: keep the best sample
+        return float(zs[i])
+    offset = -b / (2 * a)
+    return float(zs[i] + np.clip(offset, -step, step))
