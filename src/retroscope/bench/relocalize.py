@@ -113,9 +113,6 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
     watcher = MotionWatcher(inst.camera, inst.stage, clock, alarms.append,
                             context=lambda: (vm.objective, inst.camera.mode.name))
 
-    def watch_for(seconds: float) -> None:
-        watch(clock, watcher, seconds)
-
     per_objective = {}
     all_rows = []
     names = [OVERVIEW_OBJECTIVE, "10x"]
@@ -145,10 +142,10 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
             motion.move_to_um(z_um=motion.position_um()[2] + (z - vm.stage.true_position_um()[2]))
             watcher.reset()
             n_before = len(alarms)
-            watch_for(2.0)  # settle and take the reference; no alarm expected
+            watch(clock, watcher, 2.0)  # settle and take the reference; no alarm expected
             early = len(alarms) - n_before
             vm.stage.move_by_hand(dx, dy)
-            watch_for(1.5)
+            watch(clock, watcher, 1.5)
             detected = len(alarms) > n_before + early
             if detected:
                 motion.manual_motion(alarms[-1].reason)
@@ -222,9 +219,6 @@ def ordinary_session(inst, motion, objs, watcher, alarms, centre, duration_s: fl
     counts: dict[str, int] = {}
     base_exposure = cam.settings.exposure_ms
 
-    def idle(seconds: float) -> None:
-        watch(clock, watcher, seconds)
-
     while clock.now() < t_end:
         action = rng.choice(["move", "move", "jog", "absolute", "focus", "autofocus", "lamp", "exposure",
                              "objective", "release"], p=[.2, .1, .15, .1, .1, .05, .1, .08, .06, .06])
@@ -261,8 +255,8 @@ def ordinary_session(inst, motion, objs, watcher, alarms, centre, duration_s: fl
             motion.objective = objs[name]
         elif action == "release":
             motion.release()
-            idle(float(rng.uniform(5, 30)))
-        idle(float(rng.uniform(1.0, 8.0)))
+            watch(clock, watcher, float(rng.uniform(5, 30)))
+        watch(clock, watcher, float(rng.uniform(1.0, 8.0)))
     cam.set_settings(exposure_ms=base_exposure)
     return len(alarms) - n0, {"simulated_s": round(duration_s), "actions": counts}
 
