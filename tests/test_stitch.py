@@ -87,14 +87,20 @@ def test_global_solve_meets_accuracy_and_reports_everything():
     assert al.summary()["pairs_used"] == 24
 
 
-def test_outlier_pair_is_rejected_by_the_global_solve():
+def _scan_with_a_wrong_pair(ddx: float, ddy: float, quality: float | None = None):
+    """A registered 3×3 scan whose pair (4, 5) is then made (ddx, ddy) px wrong (its quality kept or set):
+    (truth, predicted positions, pairs, the wrong pair's index)."""
     tiles, truth, pred = make_scan(3, 3, stage_sd=5.0)
-    al = stitch_positions(tiles, pred, (H, W))
-    pairs = list(al.pairs)
+    pairs = list(stitch_positions(tiles, pred, (H, W)).pairs)
     k = next(n for n, p in enumerate(pairs) if (p.i, p.j) == (4, 5))
     bad = pairs[k]
-    pairs[k] = PairShift(bad.i, bad.j, bad.predicted, (bad.offset[0] + 9.0, bad.offset[1] - 7.0), 0.95,
-                         True, 0.0, True)
+    pairs[k] = PairShift(bad.i, bad.j, bad.predicted, (bad.offset[0] + ddx, bad.offset[1] + ddy),
+                         bad.quality if quality is None else quality, True, 0.0, True)
+    return truth, pred, pairs, k
+
+
+def test_outlier_pair_is_rejected_by_the_global_solve():
+    truth, pred, pairs, k = _scan_with_a_wrong_pair(9.0, -7.0, quality=0.95)
     al2 = solve_positions(pred, pairs)
     assert k in al2.outliers
     err = position_errors(al2.positions, truth)
@@ -105,13 +111,7 @@ def test_outlier_whose_misfit_is_shared_by_its_loops_is_rejected():
     # a pair 2.5 px off in a 3×3 grid leaves a residual of about half that on itself (its loops share the
     # rest), under the 1.5 px outlier threshold; left out, it misses by its whole error (a 20×20 scan: a 3.8 px
     # pair over glass pulled two tiles 1-2 px)
-    tiles, truth, pred = make_scan(3, 3, stage_sd=5.0)
-    al = stitch_positions(tiles, pred, (H, W))
-    pairs = list(al.pairs)
-    k = next(n for n, p in enumerate(pairs) if (p.i, p.j) == (4, 5))
-    bad = pairs[k]
-    pairs[k] = PairShift(bad.i, bad.j, bad.predicted, (bad.offset[0] + 2.0, bad.offset[1] - 1.5), bad.quality,
-                         True, 0.0, True)
+    truth, pred, pairs, k = _scan_with_a_wrong_pair(2.0, -1.5)
     assert solve_positions(pred, pairs, max_rejections=0).residual_max_px < 1.5  # hidden from a plain test
     al2 = solve_positions(pred, pairs)
     assert al2.outliers == [k]
