@@ -300,7 +300,6 @@ def _band_in(tile: np.ndarray, crop: tuple[slice, slice]) -> np.ndarray:
     return _band(tile[y0:y1, x0:x1])[ys.start - y0:ys.stop - y0, xs.start - x0:xs.stop - x0]
 
 
-COARSE_WHITEN = 0.0
 FINE_WHITEN = 0.5
 
 
