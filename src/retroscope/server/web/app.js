@@ -212,7 +212,7 @@ function connectEvents() {
     else if (ev.type === "capture_added" || ev.type === "capture_updated") loadGallery();
     else if (ev.type === "position_unverified") { log("position unverified: " + ev.reason); refreshStatus(); }
     else if (ev.type === "position_verified") refreshStatus();
-    else if (ev.type === "homed") { log("homed " + ev.axes.join(", ") + ": 0 µm at the switch"); refreshStatus(); }
+    else if (ev.type === "homed") { log("homed " + ev.axes.join(", ") + ": 0 µm is now at the switch"); refreshStatus(); }
     else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing") +
                                       ((ev.finished || []).length ? "; recording kept" : ""));
     else if (ev.type === "log") log(ev.message);
