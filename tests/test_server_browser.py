@@ -93,6 +93,12 @@ def test_page_shows_live_frames(page):
     page.wait_for_function("document.getElementById('conn').textContent === 'online'", timeout=TIMEOUT_MS)
     assert page.locator("#mode").text_content() == "sim"
     page.wait_for_function("document.getElementById('scalebar-label').textContent.includes('µm')")  # camera read
+    # a fresh start: nothing measured the pixel scale, so the bar says it is nominal, and the Control tab names
+    # what is uncalibrated in the wizards' order with the way to them
+    assert "(nominal)" in page.locator("#scalebar-label").text_content()
+    page.wait_for_selector("#calib-hint:not([hidden])")
+    hint = page.locator("#calib-hint").inner_text()
+    assert hint.index("Pixel scale") < hint.index("Camera ↔ stage") < hint.index("Backlash"), hint
     page.screenshot(path=str(ARTIFACTS / "ui-live.png"))
 
 
@@ -520,6 +526,8 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     text = page.locator("#wizard-result").inner_text()
     assert f"{cam['um_per_px']:.3f}"[:-1] in text, text
     page.click("#wizard-done")
+    assert page.locator("#wizard").is_hidden() and page.locator("#wizard-list").is_visible()  # result gone after Done
+    page.wait_for_function("!document.getElementById('scalebar-label').textContent.includes('nominal')")  # measured
     # camera ↔ stage: the job moves and measures; the wizard shows the matrix and the report's plots
     text = _run_wizard(page, "camera_stage", {"moves": 3})
     assert "rotation" in text and "A = [" in text, text

@@ -750,7 +750,9 @@ class ServerRuntime:
             upp = self.um_per_px()
         except ServerError:
             upp = None
-        return {"mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
+        prof = self.objective_profile(self.inst.nosepiece.active)
+        upp_calibrated = any(k.startswith("pixel_scale") for k in prof.calibration)
+        return {"um_per_px_calibrated": upp_calibrated, "mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
                                                   "fps": m.fps} for m in cam.modes],
                 "width": w, "height": h, "exposure_ms": s.exposure_ms, "gain": s.gain,
                 "white_balance": list(s.white_balance), "locked_by": cam.locked_by, "um_per_px": upp,

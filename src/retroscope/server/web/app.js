@@ -118,7 +118,11 @@ function drawOverlay() {
     const target = umPerScreenPx * cv.width / 5;
     const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].reduce((a, b) => (b <= target ? b : a), 1);
     $("scalebar-bar").style.width = (nice / umPerScreenPx) + "px";
-    $("scalebar-label").textContent = nice + " µm";
+    // until the pixel scale is measured the bar is the nominal optics' guess: say so, never look real
+    const nominal = !state.camera.um_per_px_calibrated;
+    $("scalebar").classList.toggle("nominal", nominal);
+    $("scalebar-label").textContent = nice + " µm" + (nominal ? " (nominal)" : "");
+    $("scalebar").title = nominal ? "nominal scale: run the Pixel scale calibration" : "calibrated scale";
   }
 }
 
