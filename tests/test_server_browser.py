@@ -156,7 +156,12 @@ def test_estop_stops_a_running_job(page, server):
     assert httpx.get(server + f"/api/v1/jobs/{job}", timeout=10).json()["state"] == "cancelled"
     assert not httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["moving"]
     page.wait_for_function("document.getElementById('log').textContent.includes('stopped in')")
+    # a banner says what was stopped, in the bench's words, until acknowledged
+    page.wait_for_selector("#estop-banner:not([hidden])")
+    assert "Cancelled: stack" in page.locator("#estop-banner").inner_text()
     page.screenshot(path=str(ARTIFACTS / "ui-estop.png"))
+    page.click("#estop-ok")
+    assert page.locator("#estop-banner").is_hidden()
 
 
 def _client_headers(page) -> dict:
@@ -438,7 +443,8 @@ def test_settings_motion_saved_and_bad_values_marked(page, server):
     form.locator("[name=x_lo]").fill("13000")  # above the high limit (12000): refused, the field marked
     form.locator("button[type=submit]").click()
     page.wait_for_selector("#set-motion [name=x_lo].bad-field")
-    assert "limits.x_um" in form.locator(".msg").text_content()
+    msg = form.locator(".msg").text_content()  # named as the form names it, not as the API does
+    assert msg.startswith("soft limit x (µm)") and "limits.x_um" not in msg, msg
     page.screenshot(path=str(ARTIFACTS / "ui-settings-motion-error.png"))
     form.locator("[name=x_lo]").fill("-12000")
     form.locator("[name=compensation]").select_option("slack_state")

@@ -24,13 +24,50 @@ async function api(method, path, body) {
   let data = null;
   try { data = text ? JSON.parse(text) : null; } catch (e) { data = text; }
   if (!r.ok) {
-    const msg = (data && data.detail) || r.statusText;
-    log(`${method} ${path}: ${r.status} ${msg}`);
+    const raw = (data && data.detail) || r.statusText;
+    const msg = plainError(r.status, String(raw));
+    console.debug(`${method} ${path}: ${r.status} ${raw}`);  // the API's words, for whoever debugs
+    log(msg);
     if (r.status === 401) askToken();
-    const err = new Error(msg); err.status = r.status; err.field = data && data.field;
+    const err = new Error(msg); err.status = r.status; err.field = data && data.field; err.raw = raw;
     throw err;
   }
   return data;
+}
+
+// The bench's words for what the API said: what happened and what to do (no routes, status codes, field paths
+// or CLI commands). A field's own label is added where its form shows the error (settings.js).
+const WIZARD_TITLES = { pixel_scale: "Pixel scale", camera_stage: "Camera ↔ stage", stage_scale: "Stage scale",
+                        backlash: "Backlash", offsets: "Objective offsets", check: "Health check" };
+function plainError(status, detail) {
+  if (status === 409 && /still moving/.test(detail)) return "The stage is still moving: wait for it to stop.";
+  let s = detail.split("; ").map((part) => part.replace(/^(?=[\w.\[\]]*[._])[\w.\[\]]+: /, "")).join("; ");
+  s = s.replace(/Input should be greater than or equal to /g, "at least ")
+       .replace(/Input should be less than or equal to /g, "at most ")
+       .replace(/Input should be greater than /g, "more than ").replace(/Input should be less than /g, "less than ")
+       .replace(/Input should be a valid number[^;]*/g, "a number is needed")
+       .replace(/Field required/g, "needed");
+  // "run the calibrate.pixel_scale job" / "retroscope calibrate pixel-scale": the wizard that does it
+  s = s.replace(/(?:the )?(?:calibrate\.|retroscope calibrate )([a-z_-]+)(?: job)?/g,
+                (m, k) => { const t = WIZARD_TITLES[k.replace(/-/g, "_")]; return t ? `the ${t} wizard (Calibrate tab)` : m; });
+  return s;
+}
+
+// Moves from the panel wait their turn: one sent while the stage still moves is sent when it stops (a queued
+// move), never refused with "still moving".
+let moveQueue = Promise.resolve();
+async function stageIdle(timeoutMs = 20000) {
+  const tEnd = Date.now() + timeoutMs;
+  while (Date.now() < tEnd) {
+    try { if (!(await api("GET", "/status")).stage.moving) return; } catch (e) { return; }
+    await new Promise((r) => setTimeout(r, 150));
+  }
+}
+function queueMove(path, body) {
+  const run = async () => { await stageIdle(); return api("POST", path, body); };
+  const p = moveQueue.then(run, run);
+  moveQueue = p.catch(() => {});
+  return p;
 }
 
 // bound beyond loopback the server wants a token: kept as a cookie, so streams and the socket carry it too
@@ -195,7 +232,7 @@ $("live").addEventListener("click", async (ev) => {
   const y = (ev.clientY - rect.top) * fh / rect.height;
   if (liveMeasure.active) { liveMeasure.add(x, y); return; }
   const dx = x - (fw - 1) / 2, dy = y - (fh - 1) / 2;
-  try { await api("POST", "/stage/move_image", { dx_px: dx, dy_px: dy }); log(`tap-to-move ${dx.toFixed(0)}, ${dy.toFixed(0)} px`); } catch (e) {}
+  try { await queueMove("/stage/move_image", { dx_px: dx, dy_px: dy }); log(`tap-to-move ${dx.toFixed(0)}, ${dy.toFixed(0)} px`); } catch (e) {}
 });
 
 // --- events --------------------------------------------------------------------------------------------
@@ -217,8 +254,7 @@ function connectEvents() {
     else if (ev.type === "position_unverified") { log("position unverified: " + ev.reason); refreshStatus(); }
     else if (ev.type === "position_verified") refreshStatus();
     else if (ev.type === "homed") { log("homed " + ev.axes.join(", ") + ": 0 µm is now at the switch"); refreshStatus(); }
-    else if (ev.type === "estop") log("EMERGENCY STOP: cancelled " + (ev.cancelled.join(", ") || "nothing") +
-                                      ((ev.finished || []).length ? "; recording kept" : ""));
+    else if (ev.type === "estop") showEstop(ev);
     else if (ev.type === "log") log(ev.message);
     else if (ev.type === "error") log("error: " + ev.detail);
     else if (ev.type === "objective") { $("objective").value = ev.objective; loadCamera(); showOffer(null); }
@@ -361,7 +397,7 @@ function dofUm() {
   return o ? o.dof_um : 10;
 }
 document.querySelectorAll(".focus button[data-dz]").forEach((b) => b.addEventListener("click", () => {
-  api("POST", "/stage/move", { z_um: parseFloat(b.dataset.dz) * dofUm(), relative: true }).catch(() => {});
+  queueMove("/stage/move", { z_um: parseFloat(b.dataset.dz) * dofUm(), relative: true }).catch(() => {});
 }));
 $("live-wrap").addEventListener("wheel", (e) => {
   e.preventDefault();
@@ -403,8 +439,24 @@ $("record-btn").addEventListener("click", async () => {
 
 async function estop() {
   stopJog();
-  try { const r = await api("POST", "/stage/stop"); log(`stopped in ${r.elapsed_ms} ms`); } catch (e) {}
+  try {
+    const r = await api("POST", "/stage/stop");
+    if (r.stopped === false) showEstopBanner(r.detail || "the board did not confirm the stop: the stage may still be moving", true);
+    log(`stopped in ${r.elapsed_ms} ms`);
+  } catch (e) { showEstopBanner(e.message + " — the stage may still be moving", true); }
 }
+// what the stop did, in one banner over the live view until acknowledged (every client sees it)
+function showEstop(ev) {
+  const jobs = (ev.cancelled || []).map((id) => (state.jobs[id] && state.jobs[id].kind) || id);
+  const text = "Stage stopped. " + (jobs.length ? "Cancelled: " + jobs.join(", ") + "." : "No job was running.") +
+    ((ev.finished || []).length ? " The recording was kept." : "") + " Nothing moves until you move it.";
+  log("EMERGENCY STOP: " + text);
+  showEstopBanner(text, false);
+}
+function showEstopBanner(text, bad) {
+  $("estop-msg").textContent = text; $("estop-banner").classList.toggle("unknown", bad); $("estop-banner").hidden = false;
+}
+$("estop-ok").addEventListener("click", () => { $("estop-banner").hidden = true; });
 $("estop").addEventListener("pointerdown", (e) => { e.preventDefault(); estop(); });
 
 // --- objectives, camera, gallery -------------------------------------------------------------------------

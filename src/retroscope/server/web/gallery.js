@@ -123,7 +123,7 @@ $("viewer-goto").addEventListener("click", async () => {
   const c = viewer.cap; if (!c) return;
   const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
   if (c.z_um !== null && c.z_um !== undefined) body.z_um = c.z_um;
-  try { await api("POST", "/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); closeViewer(); } catch (e) {}
+  try { await queueMove("/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); closeViewer(); } catch (e) {}
 });
 
 // --- stitch: a scan overview → the full-resolution mosaic (a job; the viewer opens the result) --------------

@@ -5,10 +5,22 @@
 function fieldError(form, err) {
   form.querySelectorAll(".bad-field").forEach((e) => e.classList.remove("bad-field"));
   const msg = form.querySelector(".msg");
-  msg.textContent = err.message; msg.className = "msg bad";
   const leaf = (err.field || "").split(".").pop();
   const names = { x_um: ["x_lo", "x_hi"], y_um: ["y_lo", "y_hi"], white_balance: ["wb_r", "wb_g", "wb_b"] }[leaf] || [leaf];
-  for (const n of names) if (form.elements[n]) form.elements[n].classList.add("bad-field");
+  const fields = names.map((n) => form.elements[n]).filter((el) => el instanceof Element);
+  fields.forEach((el) => el.classList.add("bad-field"));
+  // name the field as its form does ("soft limit x (µm)"), not as the API does ("limits.x_um")
+  const label = fields.length ? fieldLabel(fields[0]) : "";
+  msg.textContent = label ? `${label}: ${err.message}` : err.message; msg.className = "msg bad";
+  if (fields.length) { fields[0].scrollIntoView({ block: "center" }); fields[0].focus({ preventScroll: true }); }
+  else msg.scrollIntoView({ block: "nearest" });
+}
+function fieldLabel(el) {
+  const holder = el.closest("label, .pair");
+  if (!holder) return "";
+  const own = holder.matches("label") ? [...holder.childNodes].filter((n) => n.nodeType === 3).map((n) => n.textContent).join("")
+                                      : (holder.querySelector("span") || {}).textContent || "";
+  return own.trim();
 }
 function ok(form, text) {
   form.querySelectorAll(".bad-field").forEach((e) => e.classList.remove("bad-field"));
