@@ -627,6 +627,9 @@ def test_hand_move_shows_unverified_and_relocalize_clears_it(page, server):
     assert r.status_code == 200, r.text
     page.wait_for_selector("#unverified-banner:not([hidden])", timeout=TIMEOUT_MS)
     assert "idle" in page.locator("#unverified-reason").text_content()
+    # the warning leaves the live view usable at 800×480: one line, well under 40% of the view
+    banner, live = page.locator("#unverified-banner").bounding_box(), page.locator("#live-wrap").bounding_box()
+    assert banner["height"] <= 0.15 * live["height"], (banner, live)
     page.screenshot(path=str(ARTIFACTS / "ui-position-unverified.png"))
     page.click("#relocalize")
     page.wait_for_selector("#unverified-banner", state="hidden", timeout=60_000)

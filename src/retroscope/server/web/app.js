@@ -9,6 +9,8 @@ const state = { camera: null, objectives: null, status: null, frames: 0, lastFra
                 jobListeners: [], focusMax: 0 };
 window.retroscope = state;  // for tests and the curious
 
+$("log").addEventListener("click", () => $("log").classList.toggle("open"));
+$("unverified-banner").addEventListener("click", (e) => { if (e.target.tagName !== "BUTTON") $("unverified-banner").classList.toggle("open"); });
 function log(msg) {
   const d = document.createElement("div");
   d.textContent = new Date().toLocaleTimeString() + " " + msg;
