@@ -126,6 +126,9 @@ class _PointContext:
     def check_cancelled(self) -> None:
         self._ctx.check_cancelled()
 
+    def require_motion(self):  # a stack or autofocus point needs it (it failed with AttributeError)
+        return self._ctx.require_motion()
+
     def sleep(self, dt_s: float) -> None:
         self._ctx.sleep(dt_s)
 

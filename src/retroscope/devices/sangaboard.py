@@ -384,6 +384,7 @@ class SangaboardStage:
         self._move_deadline: float | None = None  # monotonic; set while a move may be running
         self._move_target: tuple[int, int, int] | None = None
         self._blocking_move: _Request | None = None  # v0.5: the outstanding `mr`
+        self._stop_owed = False  # an emergency stop that found the link down
         self.position_verified = False
         self.unverified_reason = "not connected yet"
         if connect:
@@ -508,6 +509,10 @@ class SangaboardStage:
                 command="version", reply=version.text, port=self.port)
         self.firmware = version
         self._blocking_move = None
+        if self._stop_owed and version.protocol == "v1":  # an emergency stop the board never acknowledged
+            self._estop_write_and_wait()
+            self._stop_owed = False
+            self._event("stop_sent", "the emergency stop pressed while the link was down")
         try:
             self.board = self._query("board", during_handshake=True)
         except CommandRejected:
@@ -1013,7 +1018,12 @@ class SangaboardStage:
                     f"{max((self._move_deadline or 0) - time.monotonic(), 0):.1f} s)", command="stop",
                     port=self.port)
             return self.position_steps()
-        self._estop_write_and_wait()
+        try:
+            self._estop_write_and_wait()
+        except SangaboardError:
+            self._stop_owed = True  # not acknowledged: `stop` goes out first thing when the link is back
+            raise
+        self._stop_owed = False
         with self._wake:
             self._wake.notify_all()
         with self._cmd_lock:

@@ -44,6 +44,9 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+import time
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -73,6 +76,50 @@ class PositionUnverifiedError(MotionError):
     """An absolute move was asked while the position is unverified; nothing was moved."""
 
 
+class EmergencyStopLatched(MotionError):
+    """The emergency stop is latched: no motor command goes out until a person moves or starts a job."""
+
+
+class StopLatch:
+    """What an emergency stop leaves behind: every motor command is refused until a person clears it (a manual
+    move or jog, a job the user starts). A cancel handler that tries to drive back fails instead of moving.
+
+    One latch per stage (`stop_latch(stage)`), so every `Motion` over that stage obeys the same stop."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()  # held from the check to the command sent: a stop cannot slip between
+        self.latched = False
+        self.by = ""
+        self.since_s: float | None = None
+
+    def latch(self, by: str) -> None:
+        self.latched, self.by, self.since_s = True, by, time.time()  # first: commands after this are refused
+
+    def clear(self, by: str) -> None:
+        if self.latched:
+            log.info("emergency stop cleared by %s", by)
+        self.latched, self.by, self.since_s = False, "", None
+
+    def check(self, what: str = "move") -> None:
+        if self.latched:
+            raise EmergencyStopLatched(f"{what} refused: emergency stop pressed by {self.by}; a manual move, a jog "
+                                       "or a new job clears it")
+
+    def status(self) -> dict:
+        return {"latched": self.latched, "by": self.by or None, "since_s": self.since_s}
+
+
+_LATCHES: "weakref.WeakKeyDictionary[object, StopLatch]" = weakref.WeakKeyDictionary()
+
+
+def stop_latch(stage) -> StopLatch:
+    """The stage's one emergency-stop latch (made on first use)."""
+    latch = _LATCHES.get(stage)
+    if latch is None:
+        latch = _LATCHES.setdefault(stage, StopLatch())
+    return latch
+
+
 @dataclass
 class MoveReport:
     requested_um: tuple[float, float, float]
@@ -91,6 +138,26 @@ class MoveReport:
 class HomeReport:
     results: list = field(default_factory=list)  # retroscope.devices.homing.HomingResult, one per axis
     switch_before_um: dict[str, float] = field(default_factory=dict)  # each switch in the previous frame
+
+
+class _LatchedStage:
+    """The stage as homing drives it: its motor commands obey the emergency-stop latch like Motion's own."""
+
+    def __init__(self, stage, latch: StopLatch) -> None:
+        self._stage, self._latch = stage, latch
+
+    def __getattr__(self, name: str):
+        return getattr(self._stage, name)
+
+    def move_steps(self, dx: int = 0, dy: int = 0, dz: int = 0) -> None:
+        with self._latch._lock:  # noqa: SLF001
+            self._latch.check(f"homing move ({dx}, {dy}, {dz})")
+            self._stage.move_steps(dx, dy, dz)
+
+    def board_home_min(self, axes):
+        with self._latch._lock:  # noqa: SLF001
+            self._latch.check("homing")
+            return self._stage.board_home_min(axes)
 
 
 def _sign(v: float) -> int:
@@ -125,6 +192,7 @@ class Motion:
         self._wait = wait
         self._check_cancelled = check_cancelled or (lambda: None)
         self.profile = profile
+        self.stop_latch = stop_latch(stage)
         counters = stage.position_steps()
         self._counter = dict(zip(AXES, counters))
         self._q = {a: float(c) for a, c in self._counter.items()}  # position estimate, steps
@@ -261,7 +329,7 @@ class Motion:
         report = HomeReport()
         for batch in batches:
             self._sync()
-            res = home(self.stage, batch, endstop, per_axis[batch[0]], cancel=cancel, on_phase=on_phase)
+            res = home(_LatchedStage(self.stage, self.stop_latch), batch, endstop, per_axis[batch[0]], cancel=cancel, on_phase=on_phase)
             report.switch_before_um.update(self._rehomed(batch, res))
             report.results.extend(res)
         if set(axes) == set(AXES):
@@ -295,6 +363,25 @@ class Motion:
             # a re-zeroed counter that did not move keeps the axis' µm: only the counter changes
             self._counter[a] = now[a]
         return shifted
+
+    def emergency_stop(self, by: str) -> None:
+        """Latch the stop (every later motor command is refused), then stop the stage. Raises what the stage
+        raises when the board did not acknowledge (the link is down: the stage may still be moving)."""
+        lock = self.stop_latch._lock  # noqa: SLF001
+        self.stop_latch.latch(by)
+        in_flight = not lock.acquire(blocking=False)  # a command that passed the check before the latch
+        if not in_flight:
+            lock.release()
+        self.stage.stop()
+        if in_flight and lock.acquire(timeout=2.0):  # it has gone out by now: stop what it started
+            try:
+                self.stage.stop()
+            finally:
+                lock.release()
+
+    def clear_stop(self, by: str) -> None:
+        """A person acts (a manual move or jog, a job they start): motor commands may go out again."""
+        self.stop_latch.clear(by)
 
     def release(self) -> None:
         """De-energise the motors (28BYJ-48s get hot holding); position and slack are kept (see above)."""
@@ -365,10 +452,12 @@ class Motion:
             return
         self._check_cancelled()
         self._sync()
-        try:
-            self.stage.move_steps(steps["x"], steps["y"], steps["z"])
-        except DeviceError as exc:
-            raise MotionError(f"stage refused the move {steps}: {exc}") from exc
+        with self.stop_latch._lock:  # noqa: SLF001  (the check and the command are one step for the e-stop)
+            self.stop_latch.check(f"move {steps}")
+            try:
+                self.stage.move_steps(steps["x"], steps["y"], steps["z"])
+            except DeviceError as exc:
+                raise MotionError(f"stage refused the move {steps}: {exc}") from exc
         for a in AXES:
             if steps[a]:
                 self._account(a, steps[a])

@@ -237,9 +237,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
         return rt.confirm_position(client)
 
     @api.post("/stage/stop")
-    async def stage_stop():
+    async def stage_stop(request: Request, client: str = Depends(client_id)):
         # async: runs on the event loop at once, never behind the thread pool that blocking routes use
-        return rt.emergency_stop()
+        host = request.client.host if request.client else "unknown"
+        out = rt.emergency_stop(by=f"{client} from {host}")
+        return out if out["acknowledged"] else JSONResponse(out, status_code=503)  # never a success not had
 
     # --- camera -------------------------------------------------------------------------------------------
     @api.get("/camera/stream.mjpg")

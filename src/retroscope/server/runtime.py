@@ -396,6 +396,7 @@ class ServerRuntime:
     def move(self, client: str, x_um, y_um, z_um, relative: bool, compensation: str | None,
              closed_loop: bool | None) -> dict:
         self._check_idle_for_manual(client)
+        self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
             if self.inst.stage.is_moving():
@@ -415,6 +416,7 @@ class ServerRuntime:
             raise ServerError(422, f"dx_px, dy_px: ({dx_px:g}, {dy_px:g}) lies outside the {w}×{h} image "
                                    f"(|dx_px| ≤ {w}, |dy_px| ≤ {h})", "dx_px")
         self._check_idle_for_manual(client)
+        self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
             if self.inst.stage.is_moving():
@@ -424,6 +426,8 @@ class ServerRuntime:
 
     def jog(self, client: str, vx: float, vy: float, vz: float) -> dict:
         self._check_idle_for_manual(client)
+        if (vx, vy, vz) != (0.0, 0.0, 0.0):
+            self._clear_stop(client)
         self.jogger.set_velocity(vx, vy, vz)
         self._jog_owner = client
         self._jog_deadline = time.monotonic() + JOG_DEADMAN_S
@@ -463,17 +467,18 @@ class ServerRuntime:
             finally:
                 self._mlock.release()
 
-    def emergency_stop(self) -> dict:
+    def emergency_stop(self, by: str = "the control panel") -> dict:
         """Bypasses every queue: the jog ends, the stage stops, the running jobs are cancelled, the queue is
         cleared. A recording (which only reads the camera) is finished instead, keeping its video."""
         from retroscope.acquisition import job_class
 
         t0 = time.perf_counter()
         self.jogger.set_velocity(0, 0, 0)
-        try:
-            self.inst.stage.stop()  # first of all; cancel_all stops it again once the jobs are flagged
-        except Exception:  # noqa: BLE001  (cancel_all tries again and logs)
-            pass
+        try:  # first of all, latched: no job (nor its cancel handler) sends a motor command until a person acts
+            self.motion.emergency_stop(by)
+            unacknowledged = None
+        except Exception as exc:  # noqa: BLE001  (said in the reply: the board did not acknowledge)
+            unacknowledged = exc
 
         jobs = self.runner.list()
         # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
@@ -486,9 +491,30 @@ class ServerRuntime:
         pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
         self.runner.cancel_all(spare=kept)  # stops the stage first thing, also when nothing runs
         ms = (time.perf_counter() - t0) * 1000.0
-        log.warning("emergency stop (%.1f ms); cancelled jobs: %s", ms, ", ".join(pending) or "none")
-        self.hub.publish({"type": "estop", "cancelled": pending, "finished": sorted(kept), "elapsed_ms": ms})
-        return {"stopped": True, "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2)}
+        out = {"stopped": unacknowledged is None, "acknowledged": unacknowledged is None, "by": by,
+               "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2),
+               "link": getattr(self.inst.stage, "link_state", "connected")}
+        if unacknowledged is not None:
+            out["detail"] = (f"link down: the stage may still be moving ({unacknowledged}); the stop is sent "
+                             "again first thing when the link returns")
+            log.error("emergency stop by %s NOT acknowledged (%.1f ms): %s; cancelled jobs: %s", by, ms,
+                      unacknowledged, ", ".join(pending) or "none")
+        else:
+            log.warning("emergency stop by %s (%.1f ms); cancelled jobs: %s", by, ms, ", ".join(pending) or "none")
+        self.hub.publish({"type": "estop", **out, "elapsed_ms": ms})
+        return out
+
+    def _clear_stop(self, client: str) -> None:
+        """A person's action (a manual move or jog, a job they start) clears a latched emergency stop, once the
+        jobs it stopped have ended (their cancel handlers must still find it latched)."""
+        if not self.motion.stop_latch.latched:
+            return
+        t_end = time.monotonic() + 5.0
+        while any(i.state is JobState.running for i in self.runner.list()):
+            if time.monotonic() > t_end:
+                raise ServerError(409, "the jobs stopped by the emergency stop are still ending; try again")
+            time.sleep(0.02)
+        self.motion.clear_stop(client)
 
     # --- position integrity ------------------------------------------------------------------------------
     def _on_manual_motion(self, ev) -> None:
@@ -874,6 +900,7 @@ class ServerRuntime:
         if kind not in job_kinds():
             raise ServerError(422, f"kind: unknown job kind {kind!r}; known kinds: {', '.join(job_kinds())}",
                               "kind")
+        self._clear_stop(client)
         return self.runner.submit(kind, self.prepare_params(kind, params))
 
     def job_json(self, info) -> dict:
