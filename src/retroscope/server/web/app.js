@@ -399,7 +399,10 @@ $("record-btn").addEventListener("click", async () => {
 
 async function estop() {
   stopJog();
-  try { const r = await api("POST", "/stage/stop"); log(`stopped in ${r.elapsed_ms} ms`); } catch (e) {}
+  try { const r = await api("POST", "/stage/stop"); log(`stopped in ${r.elapsed_ms} ms`); } catch (e) {
+    // not acknowledged (the link is down): said in red, never a quiet success
+    const d = $("log").firstChild; if (d) { d.style.color = "#ff4040"; d.style.fontWeight = "bold"; }
+  }
 }
 $("estop").addEventListener("pointerdown", (e) => { e.preventDefault(); estop(); });
 
