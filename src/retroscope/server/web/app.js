@@ -445,7 +445,11 @@ async function estop() {
     const r = await api("POST", "/stage/stop");
     if (r.stopped === false) showEstopBanner(r.detail || "the board did not confirm the stop: the stage may still be moving", true);
     log(`stopped in ${r.elapsed_ms} ms`);
-  } catch (e) { showEstopBanner(e.message + " — the stage may still be moving", true); }
+  } catch (e) {
+    // not acknowledged (the link is down): said in red, never a quiet success
+    const d = $("log").firstChild; if (d) { d.style.color = "#ff4040"; d.style.fontWeight = "bold"; }
+    showEstopBanner(e.message + " — the stage may still be moving", true);
+  }
 }
 // what the stop did, in one banner over the live view until acknowledged (every client sees it)
 function showEstop(ev) {
