@@ -292,6 +292,30 @@ def test_noise_has_the_shot_and_read_variance_and_changes_every_frame():
     assert abs(np.corrcoef((a - b)[patch].ravel(), (b - c)[patch].ravel())[0, 1]) < 0.55
 
 
+def test_noise_of_two_frames_is_uncorrelated_at_every_shift():
+    """Each frame's noise is fresh: the cross-correlation of two frames' noise is ≈ 0 at every lag (a shifted
+    window of one bank would correlate fully at the lag between the windows)."""
+    vm = vm_with({"optics": {"vignetting_corner": 0.0}})
+    clean = vm_with({"optics": {"vignetting_corner": 0.0}, "camera": {"noise": False}})
+    x, y = glass_spot(vm)
+    place_in_focus(vm, x, y)
+    place_in_focus(clean, x, y)
+    ref = clean.camera.snap().image.astype(np.float64)
+    noises = []
+    for _ in range(3):
+        n = vm.camera.snap().image.astype(np.float64) - ref
+        n = n.reshape(n.shape[0], -1)  # rows of interleaved RGB: every lag between channels is a lag here
+        n -= n.mean()
+        noises.append(n / n.std())
+    assert all(0.5 < np.abs(n).mean() < 1.0 for n in noises)  # there is noise to correlate
+    for a, b in ((noises[0], noises[1]), (noises[1], noises[2])):
+        # circular cross-correlation over every (row, column) lag at once
+        xc = np.fft.irfft2(np.fft.rfft2(a) * np.conj(np.fft.rfft2(b)), s=a.shape) / a.size
+        assert np.abs(xc).max() < 0.03
+    auto = np.fft.irfft2(np.abs(np.fft.rfft2(noises[0])) ** 2, s=noises[0].shape) / noises[0].size
+    assert auto[0, 0] == pytest.approx(1.0)  # the same computation does find a perfect match
+
+
 def test_frames_follow_the_clock():
     vm = vm_with()
     cam = vm.camera
@@ -401,9 +425,28 @@ def test_reversal_loses_the_backlash_and_slack_stays_in_band():
         lost.append(300 - (vm.truth_stage_um()[0] - x1) / upp)
         assert -b / 2 <= vm.truth_slack_steps()[0] <= b / 2
     lost = np.array(lost)
-    # mean lost motion is the band width; reversal to reversal it varies by the jitter
+    # mean lost motion is the band width
     assert lost.mean() == pytest.approx(b, abs=3 * cfg.backlash_jitter_steps / np.sqrt(len(lost)) + 1.5)
-    assert 0.4 * cfg.backlash_jitter_steps < lost.std() < 2.0 * cfg.backlash_jitter_steps
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_lost_motion_per_reversal_has_the_configured_sd_and_is_independent(axis):
+    """Over 2,000 reversals the lost motion's SD is the configured jitter (±15%), not jitter/√2, and one
+    reversal's lost motion says nothing about the next one's."""
+    vm = vm_with(NO_MOVE_NOISE)
+    cfg = getattr(vm.cfg.stage, axis)
+    i, d = "xyz".index(axis), 300
+    _move(vm, **{"d" + axis: d})
+    lost = []
+    for k in range(2000):
+        sign = -1 if k % 2 == 0 else 1
+        p0 = vm.truth_stage_um()[i]
+        _move(vm, **{"d" + axis: sign * d})
+        lost.append(d - abs(vm.truth_stage_um()[i] - p0) / cfg.um_per_step)
+    lost = np.array(lost)
+    assert lost.mean() == pytest.approx(cfg.backlash_steps, abs=1.0)
+    assert lost.std(ddof=1) == pytest.approx(cfg.backlash_jitter_steps, rel=0.15)
+    assert abs(np.corrcoef(lost[:-1], lost[1:])[0, 1]) < 0.1
 
 
 def test_paper_raw_200_step_forward_error():
@@ -464,6 +507,22 @@ def test_xy_moves_drift_z_and_hand_moves_are_invisible_to_the_counters():
     vm.stage.move_by_hand(dx_um=-500.0)
     assert vm.stage.position_steps() == counters
     assert vm.truth_stage_um()[0] == pytest.approx(x0 - 500.0)
+
+
+def test_latest_frame_after_a_hand_move_shows_the_new_view():
+    """A hand move between two `latest_frame()` calls in the same frame period: the second shows the new field."""
+    vm = vm_with({"camera": {"noise": False}})
+    x, y = 300.0, -200.0
+    place_in_focus(vm, x, y)
+    cam = vm.camera
+    before = cam.latest_frame()
+    vm.stage.move_by_hand(dx_um=60.0)  # 30 px at 4x, no clock time passes
+    after = cam.latest_frame()
+    assert after.index == before.index  # the same frame period ...
+    assert after.image is not before.image
+    shift, _, _ = phase_cross_correlation(luma(before.image), luma(after.image), upsample_factor=4)
+    expected = vm.truth_matrix("4x") @ np.array([60.0, 0.0])  # content moves with the stage through A
+    assert np.hypot(*(-shift[::-1] - expected)) < 1.0  # ... the view after the move
 
 
 def test_move_speed_comes_from_the_step_delay():

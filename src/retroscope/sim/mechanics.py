@@ -4,8 +4,8 @@ Per axis the motor turns a *drive* (its position in steps, noisy: move-length no
 stage follows the drive through a backlash band. The gap `g = drive - stage` lies in the paper's slack frame
 `[-b/2, +b/2]` (+b/2: fully taken up for positive moves). Inside the band the stage does not move; the last
 `compliance_steps` of the band are taken up smoothly (the stage starts creeping before the gap closes, and
-lags it exponentially afterwards), so the lost motion on a reversal is `b` on average, drawn afresh with
-SD `backlash_jitter_steps` at every reversal. The hard travel limits stop the stage; the motor then slips.
+lags it exponentially afterwards), so the lost motion on a reversal is `b` on average, drawn afresh (and
+independently) with SD `backlash_jitter_steps` at every reversal. The hard travel limits stop the stage; the motor then slips.
 """
 
 from __future__ import annotations
@@ -80,17 +80,21 @@ class AxisMechanics:
     def plan(self, steps: int) -> _Plan:
         cfg = self.cfg
         direction = 1 if steps > 0 else -1 if steps < 0 else 0
-        half_band = self.half_band
-        if direction and self.last_dir and direction != self.last_dir:
-            width = cfg.backlash_steps + self.rng.normal(0.0, cfg.backlash_jitter_steps) if cfg.backlash_jitter_steps else cfg.backlash_steps
-            half_band = max(width, 0.0) / 2
+        half_band, gap, drive = self.half_band, self.gap, self.drive
+        if direction and self.last_dir and direction != self.last_dir and cfg.backlash_jitter_steps:
+            # This reversal's lost motion is drawn afresh: the band takes the new width and the gap keeps its
+            # place in it (scaled), so a taken-up gap crosses exactly the new width. Redrawing only the far
+            # edge would lose the mean of the old and new widths: SD jitter/√2, correlated reversal to reversal.
+            half_band = max(cfg.backlash_steps + self.rng.normal(0.0, cfg.backlash_jitter_steps), 0.0) / 2
+            gap = gap * half_band / self.half_band if self.half_band > 0 else 0.0
+            drive = self.stage + gap  # the drive's hidden offset moves; the stage and the counter do not
         n = abs(steps)
         missed = 0
         if n and cfg.missed_step_prob and self.rng.random() < cfg.missed_step_prob:
             missed = min(n, int(self.rng.integers(1, 4)))
         scale = 1.0 + (self.rng.normal(0.0, cfg.scale_noise_frac) if cfg.scale_noise_frac and n else 0.0)
         drive_delta = direction * (n - missed) * max(scale, 0.0)
-        return _Plan(steps, drive_delta, half_band, self.gap, self.stage, self.drive)
+        return _Plan(steps, drive_delta, half_band, gap, self.stage, drive)
 
     def state_at(self, plan: _Plan, fraction: float) -> tuple[int, float, float, float]:
         """(steps done, drive, gap, stage) after `fraction` of the planned move, hard limits applied."""
@@ -145,6 +149,7 @@ class SimStage:
         self._idle.set()
         self._range: dict[str, tuple[int | None, int | None]] = {a: (None, None) for a in AXES}
         self.released = False
+        self.placed_version = 0  # bumped when the stage jumps without a move (by hand, `place_um`): frames re-render
 
     # --- the Stage protocol -------------------------------------------------------------------------
     def move_steps(self, dx: int = 0, dy: int = 0, dz: int = 0) -> None:
@@ -257,6 +262,7 @@ class SimStage:
         with self._lock:
             self.stop()
             self._history.clear()  # what the motors did before no longer says where the stage is
+            self.placed_version += 1
             for a, d in zip(AXES, (dx_um, dy_um, dz_um)):
                 ax = self.axes[a]
                 lo, hi = (t / ax.cfg.um_per_step for t in ax.cfg.travel_um)
@@ -272,6 +278,7 @@ class SimStage:
         with self._lock:
             self.stop()
             self._history.clear()
+            self.placed_version += 1
             for a, v in zip(AXES, (x_um, y_um, z_um)):
                 ax = self.axes[a]
                 lo, hi = ax.cfg.travel_um

@@ -156,7 +156,7 @@ class VirtualMicroscope:
         if objective is not None and objective not in objectives:
             raise ValueError(f"objective {objective!r} is not one of {objectives}")
         self.objective = objective or objectives[0]
-        self.state_version = 0  # bumped by changes a cached frame would not see (objective, hand moves)
+        self._objective_version = 0
         self.stage = SimStage(cfg.stage, self.clock, np.random.default_rng([cfg.seed, 1]))
         self.endstop = SimEndstop(self.stage)
         self.illumination = SimIllumination()
@@ -171,7 +171,12 @@ class VirtualMicroscope:
         if name not in self.cfg.optics.objectives:
             raise ValueError(f"objective {name!r} is not one of {list(self.cfg.optics.objectives)}")
         self.objective = name
-        self.state_version += 1
+        self._objective_version += 1
+
+    @property
+    def state_version(self) -> tuple[int, int]:
+        """Changes a cached frame would not see: an objective change, a hand move (or a benchmark's placing)."""
+        return self._objective_version, self.stage.placed_version
 
     def expose_frame(self, t0: float, t1: float, binning: int, size: tuple[int, int],
                      settings: CameraSettings, index: int, jpeg_quality: int) -> np.ndarray:

@@ -2,8 +2,9 @@
 
 Electrons per pixel = transmittance · vignetting · lamp colour · illumination · exposure/10 ms · 0.85 ·
 full well, so clear glass at the reference settings sits near 217 DN in the centre. Noise is Gaussian with
-the shot-plus-read variance, drawn from a pre-generated bank at a fresh random offset per frame (seeded by
-the frame index, so runs repeat; never the same pattern twice in a row).
+the shot-plus-read variance, drawn afresh for every frame (seeded by the frame index, so runs repeat): no
+two frames share any noise at any shift, since noise that moves with the image is what registration must
+never be given.
 """
 
 from __future__ import annotations
@@ -23,9 +24,6 @@ class Sensor:
     def __init__(self, cfg: SimConfig, seed: int) -> None:
         self.cfg = cfg
         self.seed = seed
-        self._bank: np.ndarray | None = None
-        self._bank_rng = np.random.default_rng([seed, 7])
-        self._last_offset = -1
         self._gain_maps: dict[tuple, np.ndarray] = {}
         self._local = threading.local()  # per-thread scratch buffers
 
@@ -63,14 +61,14 @@ class Sensor:
         buf = self._buffers(h, w)  # intermediates reused: fresh 11 MB arrays per frame cost page faults
         dn0 = cv2.multiply(transmittance, dn_map, dst=buf["dn0"], dtype=cv2.CV_8U)
         sd = cv2.LUT(dn0, self._sd_lut(tuple(dn_per_e)), dst=buf["sd"])
-        noise = cv2.multiply(sd, self._noise(h * w * 3, frame_index).reshape(h, w, 3), dst=buf["noise"])
+        noise = cv2.multiply(sd, self._noise(buf["normal"], frame_index), dst=buf["noise"])
         return cv2.add(dn0, noise, dtype=cv2.CV_8U)  # a new array: frames are handed out
 
     def _buffers(self, h: int, w: int) -> dict[str, np.ndarray]:
         bufs = getattr(self._local, "bufs", None)
         if bufs is None or bufs["dn0"].shape[:2] != (h, w):
             bufs = {"dn0": np.empty((h, w, 3), np.uint8), "sd": np.empty((h, w, 3), np.float32),
-                    "noise": np.empty((h, w, 3), np.float32)}
+                    "noise": np.empty((h, w, 3), np.float32), "normal": np.empty((h, w, 3), np.float32)}
             self._local.bufs = bufs
         return bufs
 
@@ -94,12 +92,10 @@ class Sensor:
             self._gain_maps[key] = lut
         return lut
 
-    def _noise(self, n: int, frame_index: int) -> np.ndarray:
-        spare = 1 << 16
-        if self._bank is None or self._bank.size < n + spare:
-            self._bank = self._bank_rng.standard_normal(n + spare, dtype=np.float32)
-        offset = int(np.random.default_rng([self.seed, 11, frame_index]).integers(0, self._bank.size - n))
-        if offset == self._last_offset:
-            offset = (offset + 1) % (self._bank.size - n)
-        self._last_offset = offset
-        return self._bank[offset:offset + n]
+    def _noise(self, out: np.ndarray, frame_index: int) -> np.ndarray:
+        """Fresh standard normal noise for one frame into `out`. OpenCV's generator (per thread, seeded here
+        for each frame) is about five times faster than numpy's for a 2.8 M-sample frame."""
+        state = np.random.SeedSequence([self.seed, 11, frame_index]).generate_state(1)[0]
+        cv2.setRNGSeed(int(state) & 0x7FFFFFFF)
+        cv2.randn(out.reshape(out.shape[0], -1), 0.0, 1.0)
+        return out
