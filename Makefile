@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: run test install clean java chromium
+.PHONY: run test install clean java chromium orthanc
 
 $(PY):
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -22,7 +22,7 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/retroscope serve
 
-test: $(STAMP) java chromium
+test: $(STAMP) java chromium orthanc
 	$(PY) -m pytest -q
 
 # The OME-TIFF tests open files with Bio-Formats (../shared/tools/bioformats-info), which needs java.
@@ -37,3 +37,12 @@ chromium:
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
+
+# The telepathology tests start a real Orthanc (with its DICOMweb and WSI plugins) on a loopback port, and
+# check the DICOM files with dicom3tools' dciodvfy.
+orthanc:
+	@{ command -v Orthanc >/dev/null && [ -e /usr/share/orthanc/plugins/libOrthancDicomWeb.so ] \
+	  && [ -e /usr/share/orthanc/plugins/libOrthancWSI.so ] && command -v dciodvfy >/dev/null; } || { \
+	  echo "installing Orthanc, its DICOMweb and WSI plugins and dicom3tools for the PACS tests (needs root)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq orthanc orthanc-dicomweb \
+	  orthanc-wsi dicom3tools; }
