@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from retroscope.storage import CaptureLibrary, ImageMeta, ObjectiveInfo, SlideInfo, StagePosition
 from retroscope.storage.mosaic import write_pyramid_strips
@@ -43,3 +44,11 @@ def make_slide(library: CaptureLibrary, *, width: int = 1500, height: int = 1100
         slide=SlideInfo(slide_id=slide_id, stain=stain, specimen=specimen, operator=operator),
         params={"workflow": "stitch", "params": {"folder": str(folder), "grid": False}})
     return rec, img
+
+
+@pytest.fixture()
+def library(tmp_path):
+    """A capture library in the test's temp folder."""
+    lib = CaptureLibrary(tmp_path / "lib")
+    yield lib
+    lib.close()

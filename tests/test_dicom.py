@@ -8,21 +8,13 @@ import numpy as np
 import pydicom
 import pytest
 
-from retroscope.storage import CaptureLibrary
 from retroscope.storage.dicom import (
     NotASlide, WSI_SOP_CLASS, dciodvfy, read_back_diff, slide_study_uid, to_dicom, validate_file,
 )
-from slide_fixtures import make_slide
+from slide_fixtures import library, make_slide  # noqa: F401  (library: a fixture)
 
 JPEG90_MAX_ABS = 60  # q90 with 4:2:2 chroma on H&E edges: a few pixels differ this much
 JPEG90_MEAN_ABS = 4.0
-
-
-@pytest.fixture()
-def library(tmp_path):
-    lib = CaptureLibrary(tmp_path / "lib")
-    yield lib
-    lib.close()
 
 
 def test_slide_converts_to_a_valid_wsi_series_that_reads_back(library, tmp_path):

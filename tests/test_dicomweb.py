@@ -9,23 +9,15 @@ import pytest
 from pydicom.encaps import generate_frames
 
 from orthanc_server import PASSWORD, USER, OrthancServer
-from retroscope.storage import CaptureLibrary
 from retroscope.storage.dicom import to_dicom
 from retroscope.storage.dicomweb import DicomWebClient, PacsConfig, PacsRefused, PacsUnreachable, tag_value
-from slide_fixtures import make_slide
+from slide_fixtures import library, make_slide  # noqa: F401  (library: a fixture)
 
 
 @pytest.fixture(scope="module")
 def orthanc(tmp_path_factory):
     with OrthancServer(tmp_path_factory.mktemp("orthanc")) as server:
         yield server
-
-
-@pytest.fixture()
-def library(tmp_path):
-    lib = CaptureLibrary(tmp_path / "lib")
-    yield lib
-    lib.close()
 
 
 def test_stow_then_qido_finds_it_and_wado_frames_are_our_pixels(orthanc, library, tmp_path):

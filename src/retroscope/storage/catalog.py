@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.storage.metadata import CAPTURE_TYPES, CaptureType, SlideInfo
 
-SCHEMA_VERSION = 2  # 2: captures.specimen
+SCHEMA_VERSION = 3  # 2: captures.specimen; 3: publications (the PACS outbox, storage.outbox)
 SORT_KEYS = {"created": "created_utc", "name": "name", "type": "type", "size": "file_bytes",
              "slide": "slide_id", "objective": "objective"}
 MAX_PAGE_SIZE = 1000
@@ -64,6 +64,27 @@ CREATE INDEX IF NOT EXISTS captures_created ON captures (created_utc);
 CREATE INDEX IF NOT EXISTS captures_slide ON captures (slide_id);
 CREATE INDEX IF NOT EXISTS captures_type ON captures (type, created_utc);
 CREATE INDEX IF NOT EXISTS tags_tag ON capture_tags (tag);
+""" + """
+CREATE TABLE IF NOT EXISTS publications (
+    capture_id TEXT PRIMARY KEY REFERENCES captures(id) ON DELETE CASCADE,
+    state TEXT NOT NULL CHECK (state IN ('queued', 'sending', 'sent', 'failed')),
+    pacs_url TEXT NOT NULL,             -- the DICOMweb root it goes to (never credentials)
+    study_uid TEXT, series_uid TEXT,
+    instances_total INTEGER NOT NULL DEFAULT 0,
+    instances_sent INTEGER NOT NULL DEFAULT 0,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    retry_utc TEXT,                     -- the next attempt after an outage
+    last_error TEXT,                    -- the PACS's answer (or why it did not answer)
+    queued_utc TEXT NOT NULL, updated_utc TEXT NOT NULL, sent_utc TEXT
+);
+CREATE TABLE IF NOT EXISTS publication_instances (
+    capture_id TEXT NOT NULL REFERENCES publications(capture_id) ON DELETE CASCADE,
+    sop_uid TEXT NOT NULL,
+    file TEXT NOT NULL,                 -- the converted instance, relative to the library root
+    stow_requests INTEGER NOT NULL DEFAULT 0,  -- how often it was sent (1 when all went well)
+    sent_utc TEXT,
+    PRIMARY KEY (capture_id, sop_uid)
+);
 """
 
 
@@ -185,8 +206,12 @@ class Catalog:
                         if statement.strip():
                             self._db.execute(statement)
                     self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                elif version == 1:  # a catalog from before the slide's specimen field
-                    self._db.execute("ALTER TABLE captures ADD COLUMN specimen TEXT")
+                elif version < SCHEMA_VERSION:
+                    if version == 1:  # a catalog from before the slide's specimen field
+                        self._db.execute("ALTER TABLE captures ADD COLUMN specimen TEXT")
+                    for statement in _SCHEMA.split(";"):  # new tables (IF NOT EXISTS): the PACS outbox
+                        if statement.strip():
+                            self._db.execute(statement)
                     self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         except sqlite3.DatabaseError as e:
             raise CatalogError(f"catalog {self.path}: {e}") from e
@@ -215,6 +240,15 @@ class Catalog:
 
     def _tx(self) -> "Catalog._Tx":
         return Catalog._Tx(self)
+
+    def transaction(self) -> "Catalog._Tx":
+        """`with catalog.transaction() as db:` one write transaction (for a module owning its own table)."""
+        return self._tx()
+
+    def fetch(self, sql: str, args: Iterable[Any] = ()) -> list[sqlite3.Row]:
+        """Rows of one read query."""
+        with self._lock:
+            return self._db.execute(sql, list(args)).fetchall()
 
     def close(self) -> None:
         with self._lock:

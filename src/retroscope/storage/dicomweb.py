@@ -103,7 +103,12 @@ class PacsError(RuntimeError):
 
 
 class PacsUnreachable(PacsError):
-    """No answer (connection refused, timeout, DNS): worth retrying later."""
+    """No answer (connection refused, timeout, DNS): worth retrying later. `reached`: the request may have
+    arrived (the connection was made, the answer was lost)."""
+
+    def __init__(self, message: str, reached: bool) -> None:
+        super().__init__(message)
+        self.reached = reached
 
 
 class PacsRefused(PacsError):
@@ -166,8 +171,9 @@ class DicomWebClient:
         try:
             r = self._http.request(method, path, **kw)
         except httpx.TransportError as e:
+            reached = not isinstance(e, (httpx.ConnectError, httpx.ConnectTimeout))
             raise PacsUnreachable(f"{what}: the PACS at {self.cfg.url} does not answer ({type(e).__name__}: "
-                                  f"{e or 'no detail'})") from None
+                                  f"{e or 'no detail'})", reached) from None
         if r.status_code >= 400:
             answer = _answer_text(r)
             hint = ""
