@@ -394,6 +394,25 @@ def test_slide_metadata_edit_and_filter(page, server):
     page.wait_for_function("document.getElementById('gallery-count').textContent.startsWith('1 of 1')")
     page.screenshot(path=str(ARTIFACTS / "ui-gallery-filtered.png"))
     page.fill("#gallery-tag", "")
+    # the next capture of the slide: its form offers the previous slide's metadata (not saved until Save) and
+    # the tags in use as choices
+    r = httpx.post(server + "/api/v1/jobs", json={"kind": "snapshot", "params": {}}, headers=_client_headers(page),
+                   timeout=10)
+    assert r.status_code == 201, r.text
+    page.wait_for_function(f"(window.retroscope.jobs['{r.json()['id']}'] || {{}}).state === 'completed'",
+                           timeout=60_000)
+    page.wait_for_function(f"document.querySelector('#gallery a.capture').dataset.id !== '{cid}'")
+    page.locator("#gallery a.capture").first.click()
+    page.wait_for_function(f"window.retroscope.viewer.cap && window.retroscope.viewer.cap.id !== '{cid}'")
+    page.wait_for_function("document.querySelector('#viewer-meta [name=slide_id]').value === 'T-2026-031 B2'")
+    assert form.locator("[name=stain]").input_value() == "PAS" and form.locator("[name=notes]").input_value() == ""
+    assert "check and Save" in form.locator(".msg").text_content()
+    chips = page.locator("#viewer-tag-choices .tag-chip")
+    page.wait_for_function("document.querySelectorAll('#viewer-tag-choices .tag-chip').length >= 2")
+    assert {chips.nth(i).text_content() for i in range(chips.count())} >= {"teaching", "kidney"}
+    new_id = page.evaluate("window.retroscope.viewer.cap.id")
+    assert httpx.get(f"{server}/api/v1/captures/{new_id}", timeout=10).json()["slide"]["slide_id"] is None
+    page.click("#viewer-close")
 
 
 def test_record_a_video_while_jogging_and_play_it(page, server):

@@ -1046,7 +1046,8 @@ class ServerRuntime:
         except ValueError as exc:
             raise ServerError(422, str(exc)) from None
         return {"total": page.total, "page": page.page, "page_size": page.page_size,
-                "items": [r.model_dump(mode="json") for r in page.items]}
+                "items": [r.model_dump(mode="json") for r in page.items],
+                "all_tags": self.library.catalog.tags()}  # every tag in use, for the metadata form's choices
 
     def update_capture(self, client: str, capture_id: str, *, tags: list[str] | None = None,
                        slide: dict | None = None, name: str | None = None) -> dict:

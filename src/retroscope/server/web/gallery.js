@@ -84,18 +84,47 @@ function showViewerInfo(c) {
   $("viewer-info").innerHTML = "";
   for (const line of lines) { const d = document.createElement("div"); d.textContent = line; $("viewer-info").append(d); }
 }
+const SLIDE_FIELDS = ["slide_id", "specimen", "stain", "operator", "notes"];
 function fillMeta(c) {
   const f = $("viewer-meta").elements, s = c.slide || {};
   f.name.value = c.name || ""; f.tags.value = (c.tags || []).join(", ");
-  for (const k of ["slide_id", "specimen", "stain", "operator", "notes"]) f[k].value = s[k] || "";
+  for (const k of SLIDE_FIELDS) f[k].value = s[k] || "";
   $("viewer-meta").querySelector(".msg").textContent = "";
+  showTagChoices();
+  if (!SLIDE_FIELDS.some((k) => s[k]) && !(c.tags || []).length) carryOverMeta(c).catch(() => {});
+}
+// a capture with no slide metadata yet: offer the previous capture's slide (most captures in a row are of one
+// slide), filled in but not saved — the operator checks it and saves, so a swapped slide is never mislabelled
+async function carryOverMeta(c) {
+  const r = await api("GET", "/captures?page_size=50");
+  const prev = r.items.find((p) => p.id !== c.id && p.created <= c.created && p.slide && p.slide.slide_id);
+  if (!prev || !viewer.cap || viewer.cap.id !== c.id) return;
+  const f = $("viewer-meta").elements;
+  if (SLIDE_FIELDS.some((k) => f[k].value) || f.tags.value) return;  // the operator is already typing
+  for (const k of SLIDE_FIELDS) if (k !== "notes") f[k].value = prev.slide[k] || "";
+  f.tags.value = (prev.tags || []).join(", ");
+  const msg = $("viewer-meta").querySelector(".msg");
+  msg.textContent = `filled from ${prev.name} (slide ${prev.slide.slide_id}): check and Save`; msg.className = "msg";
+}
+// the tags in use, tappable: one tap adds it to the list (no retyping, no near-duplicate spellings)
+async function showTagChoices() {
+  const box = $("viewer-tag-choices"); box.innerHTML = "";
+  const tags = Object.keys((await api("GET", "/captures?page_size=1")).all_tags || {});
+  for (const t of tags) {
+    const b = document.createElement("button"); b.type = "button"; b.className = "tag-chip"; b.textContent = t;
+    b.addEventListener("click", () => {
+      const f = $("viewer-meta").elements.tags, have = f.value.split(",").map((x) => x.trim()).filter(Boolean);
+      if (!have.includes(t)) f.value = [...have, t].join(", ");
+    });
+    box.append(b);
+  }
 }
 $("viewer-meta").addEventListener("submit", async (e) => {
   e.preventDefault();
   const f = e.target.elements, c = viewer.cap, msg = e.target.querySelector(".msg");
   const body = { tags: f.tags.value.split(",").map((t) => t.trim()).filter(Boolean), slide: {} };
   if (f.name.value.trim()) body.name = f.name.value.trim();
-  for (const k of ["slide_id", "specimen", "stain", "operator", "notes"]) body.slide[k] = f[k].value;
+  for (const k of SLIDE_FIELDS) body.slide[k] = f[k].value;
   try {
     viewer.cap = await api("PATCH", `/captures/${c.id}`, body);
     fillMeta(viewer.cap); showViewerInfo(viewer.cap);
