@@ -145,6 +145,32 @@ def test_snapshot_button_starts_a_job_that_lands_in_the_gallery(page):
     _tab(page, "control")
 
 
+def test_acquisition_settings_are_sent_and_kept_per_objective(page):
+    _tab(page, "control")
+    page.click("#acq summary")
+    form = page.locator("#acq-form")
+    form.locator("[name=rows]").fill("2")
+    form.locator("[name=cols]").fill("4")
+    form.locator("[name=focus_mode]").select_option("map")
+    form.locator("[name=planes]").fill("7")
+    form.locator("[name=planes]").dispatch_event("change")
+    assert page.locator("#job-scan").text_content() == "Scan 2×4"
+    scan = page.evaluate("jobParams('scan')")
+    assert scan["plan"]["rows"] == 2 and scan["plan"]["cols"] == 4 and scan["focus"]["mode"] == "map", scan
+    assert page.evaluate("jobParams('stack')")["planes"] == 7
+    assert "step_um" not in page.evaluate("jobParams('stack')")  # left empty: the job's own default applies
+    # another objective has its own settings; this one's come back with it (and after a reload)
+    page.evaluate("() => { const s = document.getElementById('objective'); s.value = '10x'; showAcq(); }")
+    assert page.locator("#job-scan").text_content() == "Scan 3×3"
+    page.reload()
+    page.wait_for_function("document.getElementById('job-scan').textContent === 'Scan 2×4'")
+    page.screenshot(path=str(ARTIFACTS / "ui-acquisition-settings.png"))
+    page.click("#acq summary")
+    page.click("#acq-form button")  # Defaults
+    assert page.locator("#job-scan").text_content() == "Scan 3×3"
+    page.click("#acq summary")
+
+
 def test_estop_stops_a_running_job(page, server):
     r = httpx.post(server + "/api/v1/jobs", json={"kind": "stack", "params": {"planes": 40}},
                    headers={"X-Client-Id": page.evaluate("localStorage.getItem('retroscope_client')")}, timeout=10)

@@ -411,7 +411,7 @@ const JOB_PARAMS = { snapshot: {}, autofocus: {}, stack: { planes: 5 },
                      scan: { plan: { kind: "grid", rows: 3, cols: 3, overlap_pct: 15 }, focus: { mode: "none" } } };
 document.querySelectorAll(".jobs button").forEach((b) => b.addEventListener("click", async () => {
   stopJog();
-  try { const r = await api("POST", "/jobs", { kind: b.dataset.kind, params: JOB_PARAMS[b.dataset.kind] });
+  try { const r = await api("POST", "/jobs", { kind: b.dataset.kind, params: jobParams(b.dataset.kind) });
         showJob({ id: r.id, kind: b.dataset.kind, state: r.state, progress: 0, message: "" }); } catch (e) {}
 }));
 
