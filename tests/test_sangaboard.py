@@ -422,14 +422,22 @@ def test_reset_at_the_persisted_position_carries_on(bench):  # noqa: F811
     assert drv.position_verified and drv.position_steps() == (0, 0, 0)
 
 
-def test_reconnect_gives_up_with_a_clear_error(bench):  # noqa: F811
+def test_reconnect_never_gives_up_and_says_lost_meanwhile(bench):  # noqa: F811
+    """Issue 16: the driver gave up after reconnect_timeout_s and never came back though the port did."""
     em = bench.emulator()
     drv = bench.driver(em, reconnect_timeout_s=0.3)
+    drv.zero()
     em.drop_connection(None)
-    assert wait_for(lambda: drv.link_state == "disconnected", 2.0)
+    assert wait_for(lambda: drv.link_state == "lost", 3.0)
     with pytest.raises(LinkLostError, match="not connected"):
         drv.position_steps()
-    assert any(e.kind == "gave_up" for e in drv.events)
+    assert drv.link_status()["state"] == "lost" and drv.link_status()["last_position_steps"] == [0, 0, 0]
+    time.sleep(1.5)  # well past the old give-up
+    em.restore_connection()
+    t_back = time.monotonic()
+    assert wait_for(lambda: drv.link_state == "connected", 5.0)
+    assert time.monotonic() - t_back <= 2.0
+    assert drv.position_steps() == (0, 0, 0) and drv.position_verified  # the counters prove nothing moved
 
 
 # --- firmware v0.5 --------------------------------------------------------------------------------------

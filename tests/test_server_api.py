@@ -19,7 +19,7 @@ from retroscope.server import build_runtime, create_app
 
 STATUS_KEYS = {"mode", "stage", "objective", "job", "lease", "camera"}  # camera: its health (issue 8)
 STAGE_KEYS = {"x_um", "y_um", "z_um", "x_steps", "y_steps", "z_steps", "moving", "position_verified"}
-STAGE_ADDED = {"unverified_reason", "motors_released", "watch"}  # fields added to the contract's
+STAGE_ADDED = {"unverified_reason", "motors_released", "watch", "link", "estop"}  # fields added to the contract's (link, estop: issue 16)
 
 
 @pytest.fixture(scope="module")

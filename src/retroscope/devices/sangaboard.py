@@ -120,8 +120,13 @@ class SangaboardConfig(BaseModel):
     move_margin_s: float = Field(default=0.5, ge=0, description="added to a move's expected duration")
     move_margin_frac: float = Field(default=0.2, ge=0, description="relative margin on a move's duration")
     poll_interval_s: float = Field(default=0.01, gt=0, description="`moving?` polling period while waiting")
-    reconnect_interval_s: float = Field(default=0.05, gt=0, description="between attempts to reopen the port")
-    reconnect_timeout_s: float = Field(default=30.0, gt=0, description="give up reconnecting after this")
+    reconnect_interval_s: float = Field(default=0.05, gt=0, description="first pause between attempts to reopen "
+                                        "the port (it doubles up to reconnect_max_interval_s)")
+    reconnect_max_interval_s: float = Field(default=0.5, gt=0,
+                                            description="longest pause between reconnect attempts (bounds the "
+                                            "time from the port's return to the link's)")
+    reconnect_timeout_s: float = Field(default=30.0, gt=0, description="after this the link is reported `lost`; "
+                                       "the driver keeps reconnecting for as long as it runs")
     reader_poll_s: float = Field(default=0.05, gt=0, description="how often the reader thread checks for close")
     home_timeout_s: float = Field(default=300.0, gt=0, description="deadline for the board's own homing")
     step_delay_us: int | None = Field(default=None, gt=0,
@@ -341,7 +346,7 @@ class _Request:
 
 @dataclass
 class LinkEvent:
-    """Something the link did: `connected`, `lost`, `reset`, `reconnected`, `gave_up`, `endstop_hit`, `stray`."""
+    """Something the link did: `connected`, `lost`, `reset`, `reconnected`, `still_lost`, `stop_sent`, `endstop_hit`, `stray`."""
 
     kind: str
     time_s: float
@@ -364,7 +369,9 @@ class SangaboardStage:
         self._partial = b""
         self._ready = threading.Event()
         self._closed = False
-        self._state: Literal["disconnected", "connecting", "connected", "reconnecting", "closed"] = "disconnected"
+        self._state: Literal["disconnected", "connecting", "connected", "reconnecting", "lost", "closed"] = \
+            "disconnected"
+        self._state_since = time.time()
         self._need_sync = False
         self._wake = threading.Condition()
         self._cancel_gen = 0
@@ -401,6 +408,17 @@ class SangaboardStage:
     def link_state(self) -> str:
         return self._state
 
+    def _set_state(self, state: str) -> None:
+        if state != self._state:
+            self._state, self._state_since = state, time.time()  # type: ignore[assignment]
+
+    def link_status(self) -> dict:
+        """What the link is doing (never asks the board): `connected`, `reconnecting` (a drop being retried) or
+        `lost` (retried for longer than `reconnect_timeout_s`; still retried), since when, and the last position
+        the board reported."""
+        return {"state": self._state, "since_s": self._state_since, "port": self.port,
+                "last_position_steps": list(self._last_pos) if self._last_pos is not None else None}
+
     @property
     def has_board_endstops(self) -> bool:
         return any(m.startswith("Endstops") and "min" in m.split(":", 1)[1].split() for m in self.modules)
@@ -413,13 +431,13 @@ class SangaboardStage:
         """Open the port and handshake. `ConnectError` naming the port if there is no Sangaboard there."""
         if self._closed:
             raise ConnectError(f"Sangaboard on {self.port}: driver closed", port=self.port)
-        self._state = "connecting"
+        self._set_state("connecting")
         try:
             self._open_and_handshake(self.config.connect_timeout_s)
         except SangaboardError:
-            self._state = "disconnected"
+            self._set_state("disconnected")
             raise
-        self._state = "connected"
+        self._set_state("connected")
         self._event("connected", f"{self.firmware.text if self.firmware else '?'} on {self.port}")
 
     def wait_connected(self, timeout_s: float) -> None:
@@ -440,7 +458,7 @@ class SangaboardStage:
         except Exception as exc:  # closing must not fail on a dying link
             log.debug("close: %s", exc)
         self._closed = True
-        self._state = "closed"
+        self._set_state("closed")
         self._ready.clear()
         self._teardown_link(LinkLostError(f"Sangaboard on {self.port}: driver closed", port=self.port))
         with self._wake:
@@ -668,7 +686,7 @@ class SangaboardStage:
 
     def _on_link_lost(self, exc: Exception) -> None:
         self._event("lost", str(exc))
-        self._state = "reconnecting"
+        self._set_state("reconnecting")
         err = LinkLostError(f"serial link to the Sangaboard on {self.port} lost ({exc}); reconnecting",
                             port=self.port)
         self._teardown_link(err)
@@ -691,29 +709,32 @@ class SangaboardStage:
         self._supervisor.start()
 
     def _supervise(self, reopen: bool) -> None:
-        t_end = time.monotonic() + self.config.reconnect_timeout_s
-        while not self._closed and time.monotonic() < t_end:
+        """Reconnect for as long as the driver runs (a USB cable comes back after seconds or hours): attempts
+        back off from `reconnect_interval_s` to `reconnect_max_interval_s`; after `reconnect_timeout_s` the link
+        is reported `lost`, and still retried."""
+        t0 = time.monotonic()
+        pause = self.config.reconnect_interval_s
+        while not self._closed:
             try:
                 with self._cmd_lock:
                     if reopen or self._ser is None:
-                        self._open_and_handshake(min(self.config.connect_timeout_s,
-                                                     max(t_end - time.monotonic(), 0.01)))
+                        self._open_and_handshake(self.config.connect_timeout_s)
                     else:
                         self._handshake(self.config.connect_timeout_s)
                         self._ready.set()
-                self._state = "connected"
-                self._event("reconnected", f"position {'verified' if self.position_verified else 'UNVERIFIED'}")
+                self._set_state("connected")
+                self._event("reconnected", f"position {'verified' if self.position_verified else 'UNVERIFIED'} "
+                                           f"after {time.monotonic() - t0:.1f} s")
                 return
-            except ConnectError as exc:
+            except SangaboardError as exc:
+                reopen = True
                 if isinstance(exc, UnsupportedFirmwareError):
-                    break
-                reopen = True
-            except SangaboardError:
-                reopen = True
-            time.sleep(self.config.reconnect_interval_s)
-        if not self._closed:
-            self._state = "disconnected"
-            self._event("gave_up", f"after {self.config.reconnect_timeout_s:.1f} s")
+                    log.error("Sangaboard on %s: %s (retrying)", self.port, exc)
+            if self._state != "lost" and time.monotonic() - t0 > self.config.reconnect_timeout_s:
+                self._set_state("lost")
+                self._event("still_lost", f"for {self.config.reconnect_timeout_s:.1f} s; still reconnecting")
+            time.sleep(pause)
+            pause = min(pause * 2, self.config.reconnect_max_interval_s)
 
     def _write_raw(self, command: str) -> None:
         ser = self._ser

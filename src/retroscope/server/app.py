@@ -22,6 +22,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.acquisition import JobNotFound, JobParamsError, UnknownJobKind
+from retroscope.devices.protocols import DeviceError
 from retroscope.server.runtime import ServerError, ServerRuntime
 
 log = logging.getLogger(__name__)
@@ -198,6 +199,10 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @app.exception_handler(UnknownJobKind)
     async def _kind_error(request, exc: UnknownJobKind):
         return _err(422, f"kind: {exc}", "kind")
+
+    @app.exception_handler(DeviceError)
+    async def _device_error(request, exc: DeviceError):  # a device that failed mid-request: never a 500
+        return _err(503, f"{type(exc).__name__}: {exc}")
 
     @app.exception_handler(JobNotFound)
     async def _job_missing(request, exc: JobNotFound):

@@ -332,7 +332,40 @@ class ServerRuntime:
         job = self.running_job()
         return job is not None and job.holding
 
+    def _link(self) -> dict:
+        status = getattr(self.inst.stage, "link_status", None)
+        return status() if status is not None else {"state": "connected", "since_s": None}
+
+    def _require_link(self) -> None:
+        """Moves and jobs while the stage's link is down: 503 naming its state (never a misleading 409)."""
+        link = self._link()
+        if link["state"] != "connected":
+            since = datetime.fromtimestamp(link["since_s"]).strftime("%H:%M:%S") if link.get("since_s") else "?"
+            raise ServerError(503, f"the stage's serial link is {link['state']} (since {since}); moves and jobs "
+                                   "wait until it is back (the driver keeps reconnecting)")
+
     def stage_status(self) -> dict:
+        """Never raises: with the link down, the last known position and the link's state."""
+        link = self._link()
+        out = None
+        if link["state"] == "connected":
+            try:
+                out = self._stage_status_live()
+            except DeviceError as exc:
+                link = {**self._link(), "error": str(exc)}
+        if out is None:
+            m = self.motion
+            steps = link.get("last_position_steps") or [m._counter[a] for a in AXES]  # noqa: SLF001
+            pos = tuple(m._q[a] * m._ups(a) for a in AXES)  # noqa: SLF001  (the estimate as last accounted)
+            out = {"x_um": round(pos[0], 3), "y_um": round(pos[1], 3), "z_um": round(pos[2], 4),
+                   "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": None,
+                   "position_verified": False, "motors_released": self.motors_released, "watch": self.watcher.state,
+                   "unverified_reason": f"the stage's serial link is {link['state']}: the last known position"}
+        out["link"] = link
+        out["estop"] = self.motion.stop_latch.status()
+        return out
+
+    def _stage_status_live(self) -> dict:
         stage = self.inst.stage
         steps = stage.position_steps()
         moving = bool(stage.is_moving())
@@ -396,6 +429,7 @@ class ServerRuntime:
     def move(self, client: str, x_um, y_um, z_um, relative: bool, compensation: str | None,
              closed_loop: bool | None) -> dict:
         self._check_idle_for_manual(client)
+        self._require_link()
         self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
@@ -416,6 +450,7 @@ class ServerRuntime:
             raise ServerError(422, f"dx_px, dy_px: ({dx_px:g}, {dy_px:g}) lies outside the {w}×{h} image "
                                    f"(|dx_px| ≤ {w}, |dy_px| ≤ {h})", "dx_px")
         self._check_idle_for_manual(client)
+        self._require_link()
         self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
@@ -427,6 +462,7 @@ class ServerRuntime:
     def jog(self, client: str, vx: float, vy: float, vz: float) -> dict:
         self._check_idle_for_manual(client)
         if (vx, vy, vz) != (0.0, 0.0, 0.0):
+            self._require_link()
             self._clear_stop(client)
         self.jogger.set_velocity(vx, vy, vz)
         self._jog_owner = client
@@ -889,6 +925,7 @@ class ServerRuntime:
 
     def submit_job(self, client: str, kind: str, params: dict) -> str:
         self.check_control(client)
+        self._require_link()
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
         try:
