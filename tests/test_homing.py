@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -152,3 +155,41 @@ class TestBoardEndstopsConformance(EndstopConformance):
     def device(self, bench):  # noqa: F811
         em = bench.emulator(endstops=True)
         yield SangaboardEndstops(bench.driver(em))
+
+
+# --- homing on a loaded machine (issue 16) --------------------------------------------------------------------
+
+
+class LatePolls:
+    """The switch as a loaded Pi polls it: every read comes `late_s` after it was asked for."""
+
+    def __init__(self, switch: SimEndstop, late_s: float) -> None:
+        self._switch, self._late_s = switch, late_s
+        self.axes = switch.axes
+
+    def triggered(self, axis) -> bool:
+        time.sleep(self._late_s)
+        return self._switch.triggered(axis)
+
+
+def test_homing_frame_does_not_depend_on_cpu_load(bench):  # noqa: F811
+    """Issue 16: homing z lost ~117 µm of its frame on a busy machine. The fast approach ran past the switch by
+    speed × poll latency into the hard stop (50 µm below the switch), where the motor slips: the counters then
+    counted steps the stage never made. Beside a CPU hog, with switch reads 80 ms late, the travel counted from
+    the start to the switch must still match the true travel."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        em = bench.emulator(speed=50)  # 50 000 steps/s: 80 ms is 4000 steps (98 µm) at full speed
+        drv = bench.driver(em)
+        em.stage.move_by_hand(dz_um=-700.0)  # 250 µm above the switch
+        start_true = em.stage.true_position_um()[2]
+        start_counter = drv.position_steps()[2]
+        res = home_axis(drv, LatePolls(SimEndstop(em.stage), 0.08), "z", HomingParams())
+        counted_um = (res.final_hit_steps - start_counter) * UM_Z
+        true_um = em.stage.true_position_um()[2] - start_true
+        assert counted_um == pytest.approx(true_um, abs=3.0), (counted_um, true_um)
+        assert SWITCH_UM - 8 * UM_Z - 1.0 <= em.stage.true_position_um()[2] <= SWITCH_UM + 1e-9
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()

@@ -44,6 +44,11 @@ class HomingParams(BaseModel):
     max_travel_steps: int = Field(default=100_000, gt=0,
                                   description="the approach gives up if the switch is not met within this")
     poll_s: float = Field(default=0.002, gt=0, description="how often the switch is read during the approach")
+    max_overshoot_steps: int = Field(default=500, gt=0,
+                                     description="the approach runs past the switch by at most this: it moves in "
+                                     "pieces this long, the next one sent only after the switch was read, so its "
+                                     "speed is bounded by the polling period actually achieved (a busy CPU slows "
+                                     "it instead of driving it into the hard stop, where the motor slips)")
     backoff_steps: int = Field(default=600, gt=0,
                                description="first back-off; must exceed backlash + switch hysteresis + overshoot")
     max_backoff_steps: int = Field(default=5000, gt=0, description="back off at most this far to release the switch")
@@ -112,6 +117,37 @@ def _move_and_wait(stage: Stage, axis: Axis, steps: int, params: HomingParams, c
                                   f"within {params.move_timeout_s:.1f} s ({exc})") from exc
 
 
+def _approach(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams, cancel: threading.Event | None
+              ) -> None:
+    """Towards the switch until it triggers, in pieces of at most `max_overshoot_steps`: each piece ends by itself,
+    and the next goes out only after the switch was read, so however late a poll comes (a loaded CPU), the stage
+    runs past the switch by one piece at most."""
+    i = AXES.index(axis)
+    travelled = 0
+    t_end = time.monotonic() + params.move_timeout_s
+    while travelled < params.max_travel_steps:
+        piece = min(params.max_overshoot_steps, params.max_travel_steps - travelled)
+        d = [0, 0, 0]
+        d[i] = -piece
+        stage.move_steps(*d)
+        travelled += piece
+        while True:
+            if endstop.triggered(axis):
+                stage.stop()
+                return
+            _check_cancel(stage, cancel, axis)
+            if not stage.is_moving():
+                if endstop.triggered(axis):
+                    return
+                break  # this piece is done: the next one
+            if time.monotonic() > t_end:
+                _stop(stage)
+                raise HomingError(f"homing {axis}: the approach took longer than {params.move_timeout_s:.1f} s")
+            time.sleep(params.poll_s)
+    raise HomingError(f"homing {axis}: no switch within {params.max_travel_steps} steps "
+                      "(check the switch and its wiring, or raise max_travel_steps)")
+
+
 def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams | None = None, *,
               cancel: threading.Event | None = None, on_phase: PhaseCallback | None = None) -> HomingResult:
     """Home `axis` against the low-end switch `endstop` reports: approach, back off, slow re-approach, zero.
@@ -135,24 +171,7 @@ def home_axis(stage: Stage, endstop: Endstop, axis: Axis, params: HomingParams |
         # 1. Fast approach: one long move, stopped the moment the switch closes.
         if not endstop.triggered(axis):
             _phase(stage, on_phase, axis, "approach")
-            d = [0, 0, 0]
-            d[i] = -params.max_travel_steps
-            stage.move_steps(*d)
-            t_end = time.monotonic() + params.move_timeout_s
-            while True:
-                if endstop.triggered(axis):
-                    stage.stop()
-                    break
-                _check_cancel(stage, cancel, axis)
-                if not stage.is_moving():
-                    if endstop.triggered(axis):
-                        break
-                    raise HomingError(f"homing {axis}: no switch within {params.max_travel_steps} steps "
-                                      "(check the switch and its wiring, or raise max_travel_steps)")
-                if time.monotonic() > t_end:
-                    _stop(stage)
-                    raise HomingError(f"homing {axis}: the approach took longer than {params.move_timeout_s:.1f} s")
-                time.sleep(params.poll_s)
+            _approach(stage, endstop, axis, params, cancel)
             result.first_hit_steps = stage.position_steps()[i]
         # 2. Back off until the switch is released.
         backed = 0
