@@ -246,7 +246,7 @@ def test_snapshot_job_on_a_full_disk_fails_clearly_and_stores_nothing(sim, tmp_p
         info = runner.wait(runner.submit("snapshot", {"store": {"library": str(tmp_path / "lib"), "um_per_px": 2,
                                                                 "keep_raw": True}}), timeout_s=T)
     assert info.state is JobState.failed
-    assert info.error.startswith("StorageFullError: disk full: could not write")
+    assert info.error.startswith("StorageFullError: disk full: ") and "MB free on" in info.error
     assert "nothing was stored" in info.error
     lib = CaptureLibrary(tmp_path / "lib")
     assert lib.catalog.count() == 0 and lib.last_reconcile.clean

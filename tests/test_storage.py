@@ -200,7 +200,7 @@ def test_disk_full_injected_at_the_write_call(tmp_path: Path, monkeypatch):
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(tifffile.TiffWriter, "write", full)
-    with pytest.raises(StorageFullError, match="disk full: could not write .*nothing was stored"):
+    with pytest.raises(StorageFullError, match="disk full: .* MB free on .*not stored; nothing was stored"):
         lib.save_snapshot(rgb(), um_per_px=2.0, raw=rgb(seed=3))
     assert lib.catalog.count() == 0
     assert [p for p in (tmp_path / "lib" / "captures").rglob("*") if p.is_file()] == []

@@ -62,20 +62,78 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+_SHORT_WRITE_RE = re.compile(r"\d+ requested and \d+ written")  # numpy's tofile (tifffile) on a full disk
+
+
 def is_disk_full(e: BaseException) -> bool:
-    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
+    if not isinstance(e, OSError):
+        return False
+    return e.errno in (errno.ENOSPC, errno.EDQUOT) or (e.errno is None and bool(_SHORT_WRITE_RE.search(str(e))))
 
 
-def disk_full_error(path: Path, e: OSError) -> StorageFullError:
+def device_of(path: Path) -> str:
+    """The device (or file system) a path lives on, as `/proc/self/mounts` names it; else its mount point."""
+    path = Path(path).resolve()
+    best, dev = "", str(path)
     try:
-        st = os.statvfs(path.parent)
-        free = f"{st.f_bavail * st.f_frsize / 1e6:.1f} MB free"
+        with open("/proc/self/mounts", encoding="utf-8") as f:
+            for line in f:
+                parts = line.split()
+                if len(parts) >= 2:
+                    mnt = parts[1].replace("\\040", " ")
+                    if (str(path) == mnt or str(path).startswith(mnt.rstrip("/") + "/")) and len(mnt) > len(best):
+                        best, dev = mnt, f"{parts[0]} ({mnt})"
     except OSError:
-        free = "free space unknown"
-    err = StorageFullError(e.errno, f"disk full: could not write {str(path)!r} ({free} on its file system); "
-                                    "nothing was stored")
+        pass
+    return dev
+
+
+def free_mb(path: Path) -> float | None:
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        st = os.statvfs(p)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize / 1e6
+
+
+def disk_full_message(path: Path, what: str = "nothing was stored") -> str:
+    """`disk full: N MB free on DEVICE, <what>`: the one wording of every writer's full disk."""
+    free = free_mb(Path(path).parent)
+    return (f"disk full: {free:.1f} MB free on {device_of(Path(path).parent)}, {what}" if free is not None
+            else f"disk full: free space unknown on {device_of(Path(path).parent)}, {what}")
+
+
+def disk_full_error(path: Path, e: OSError, what: str | None = None) -> StorageFullError:
+    err = StorageFullError(e.errno or errno.ENOSPC,
+                           disk_full_message(path, what or f"{Path(path).name} not stored; nothing was stored"))
     err.filename = str(path)
     return err
+
+
+_ANY_TEMP_RE = re.compile(r"^\..+\.(?P<pid>\d+)(?:\.[0-9a-f]{8})?\.tmp$")  # also the scan's older `.<name>.<pid>.tmp`
+
+
+def remove_stale_temps(root: Path) -> list[str]:
+    """Remove the temp files of dead writers anywhere under `root` (at start: a crash or a full disk left them).
+    A live writer's (its pid runs) are kept. Returns the paths removed."""
+    removed: list[str] = []
+    root = Path(root)
+    if not root.is_dir():
+        return removed
+    for dirpath, _dirs, files in os.walk(root):
+        for name in files:
+            m = _ANY_TEMP_RE.match(name)
+            if m and not pid_alive(int(m["pid"])):
+                p = Path(dirpath) / name
+                try:
+                    p.unlink()
+                    removed.append(str(p))
+                except OSError:
+                    pass
+    return removed
 
 
 @contextmanager

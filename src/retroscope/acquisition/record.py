@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
+from retroscope.atomic import disk_full_error, is_disk_full
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
@@ -108,10 +109,14 @@ class RecordJob(Job):
                              slide=store.slide, planes=[PlaneInfo(position=store.position_um, delta_t_s=0.0)])
             rec = library.save_video(tmp, poster, meta, frames=frames, fps=params.fps, tags=store.tags,
                                      job_id=ctx.job_id)
-        except BaseException:
+        except BaseException as exc:
+            frames_written = writer.frames if writer is not None else 0
             if writer is not None:
                 writer.abort()
             Path(tmp).unlink(missing_ok=True)
+            if is_disk_full(exc):
+                raise disk_full_error(Path(tmp), exc, f"the recording is not stored ({frames_written} frames "
+                                      "written before the disk filled were discarded)") from exc
             raise
         finally:
             library.close()

@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, Field, field_validator, model_validator
 
+from retroscope.atomic import disk_full_error, is_disk_full
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
@@ -259,9 +260,10 @@ def fit_focus_map(points: list[tuple[float, float, float]]):
 def write_tile(path: Path, image: np.ndarray) -> None:
     import tifffile
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tifffile.imwrite(tmp, image, photometric="rgb")
-    os.replace(tmp, path)
+    from retroscope.atomic import atomic_file
+
+    with atomic_file(path) as f:  # the temp file goes on any failure (a full disk left a 2 MB one for good)
+        tifffile.imwrite(f, image, photometric="rgb")
 
 
 def read_tile(path: Path) -> np.ndarray:
@@ -447,10 +449,17 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                 if kept:
                     if journal is not None:  # registered on the worker while the stage moves on
                         journal.add(rec, image)
-                    write_tile(out / "tiles" / name, image)
-                    lines.write(rec.model_dump_json() + "\n")
-                    lines.flush()
-                    os.fsync(lines.fileno())
+                    try:
+                        write_tile(out / "tiles" / name, image)
+                        lines.write(rec.model_dump_json() + "\n")
+                        lines.flush()
+                        os.fsync(lines.fileno())
+                    except OSError as exc:
+                        if not is_disk_full(exc):
+                            raise
+                        k = len(records) + 1
+                        raise disk_full_error(out / "tiles" / name, exc, f"tile {k} of {len(plan)} not stored; "
+                                              f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
                 progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",

@@ -10,6 +10,7 @@ import asyncio
 import json
 import logging
 import math
+import sqlite3
 import time
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -199,6 +200,24 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     @app.exception_handler(UnknownJobKind)
     async def _kind_error(request, exc: UnknownJobKind):
         return _err(422, f"kind: {exc}", "kind")
+
+    @app.exception_handler(OSError)
+    async def _os_error(request, exc: OSError):  # a full disk under a catalog write: said, never a 500
+        from retroscope.atomic import disk_full_message, is_disk_full
+
+        if is_disk_full(exc):
+            msg = str(exc) if str(exc).startswith("disk full:") else \
+                disk_full_message(rt.library_root / "catalog.sqlite", "the change was not stored")
+            return _err(507, msg)
+        return _err(500, f"{type(exc).__name__}: {exc}")
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _catalog_error(request, exc: sqlite3.OperationalError):
+        from retroscope.atomic import disk_full_message
+
+        if "full" in str(exc):  # "database or disk is full"
+            return _err(507, disk_full_message(rt.library_root / "catalog.sqlite", "the change was not stored"))
+        return _err(503, f"the capture catalog failed: {exc}")
 
     @app.exception_handler(DeviceError)
     async def _device_error(request, exc: DeviceError):  # a device that failed mid-request: never a 500

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from retroscope.acquisition import JobEvent, JobRunner, JobState
+from retroscope.atomic import remove_stale_temps
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
 from retroscope.server.stream import FrameBroadcaster
@@ -133,6 +134,9 @@ class ServerRuntime:
         self._profile_overrides = dict(objective_profiles or {})  # e.g. the simulator's nominal profiles
         self.stage_profile = stage_profile or self.store.load_stage()
         self.library_root = self.data_dir / "library"
+        removed = remove_stale_temps(self.data_dir)  # a crash or a full disk left them (the library's own too)
+        if removed:
+            log.info("removed %d temp files of dead writers under %s", len(removed), self.data_dir)
         self.library = CaptureLibrary(self.library_root)
         self._mlock = threading.RLock()  # one manual motion command at a time (and no status sync during one)
         inst.motion = Motion(inst.stage, self.stage_profile, camera=inst.camera,

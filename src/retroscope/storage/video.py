@@ -48,18 +48,24 @@ class Mp4Writer:
         self.frames += 1
 
     def close(self) -> None:
-        if self._c is None:
+        """Flush and finalize. The container is closed once only, even when this fails (a full disk): closing
+        it a second time crashed the process (a segfault in FFmpeg)."""
+        c, self._c = self._c, None
+        if c is None:
             return
         try:
             for packet in self._s.encode():
-                self._c.mux(packet)
+                c.mux(packet)
         finally:
-            self._c.close()
-            self._c = None
+            c.close()
 
     def abort(self) -> None:
+        """Give up the file (the caller removes it): close the container if it is still open, without flushing."""
+        c, self._c = self._c, None
+        if c is None:
+            return
         try:
-            self.close()
+            c.close()
         except Exception:  # noqa: BLE001  (the file is thrown away anyway)
             pass
 
