@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from retroscope.acquisition import JobEvent, JobRunner, JobState
+from retroscope.atomic import remove_stale_temps
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
 from retroscope.server.stream import FrameBroadcaster
@@ -133,6 +134,9 @@ class ServerRuntime:
         self._profile_overrides = dict(objective_profiles or {})  # e.g. the simulator's nominal profiles
         self.stage_profile = stage_profile or self.store.load_stage()
         self.library_root = self.data_dir / "library"
+        removed = remove_stale_temps(self.data_dir)  # a crash or a full disk left them (the library's own too)
+        if removed:
+            log.info("removed %d temp files of dead writers under %s", len(removed), self.data_dir)
         self.library = CaptureLibrary(self.library_root)
         self._mlock = threading.RLock()  # one manual motion command at a time (and no status sync during one)
         inst.motion = Motion(inst.stage, self.stage_profile, camera=inst.camera,
@@ -332,7 +336,40 @@ class ServerRuntime:
         job = self.running_job()
         return job is not None and job.holding
 
+    def _link(self) -> dict:
+        status = getattr(self.inst.stage, "link_status", None)
+        return status() if status is not None else {"state": "connected", "since_s": None}
+
+    def _require_link(self) -> None:
+        """Moves and jobs while the stage's link is down: 503 naming its state (never a misleading 409)."""
+        link = self._link()
+        if link["state"] != "connected":
+            since = datetime.fromtimestamp(link["since_s"]).strftime("%H:%M:%S") if link.get("since_s") else "?"
+            raise ServerError(503, f"the stage's serial link is {link['state']} (since {since}); moves and jobs "
+                                   "wait until it is back (the driver keeps reconnecting)")
+
     def stage_status(self) -> dict:
+        """Never raises: with the link down, the last known position and the link's state."""
+        link = self._link()
+        out = None
+        if link["state"] == "connected":
+            try:
+                out = self._stage_status_live()
+            except DeviceError as exc:
+                link = {**self._link(), "error": str(exc)}
+        if out is None:
+            m = self.motion
+            steps = link.get("last_position_steps") or [m._counter[a] for a in AXES]  # noqa: SLF001
+            pos = tuple(m._q[a] * m._ups(a) for a in AXES)  # noqa: SLF001  (the estimate as last accounted)
+            out = {"x_um": round(pos[0], 3), "y_um": round(pos[1], 3), "z_um": round(pos[2], 4),
+                   "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": None,
+                   "position_verified": False, "motors_released": self.motors_released, "watch": self.watcher.state,
+                   "unverified_reason": f"the stage's serial link is {link['state']}: the last known position"}
+        out["link"] = link
+        out["estop"] = self.motion.stop_latch.status()
+        return out
+
+    def _stage_status_live(self) -> dict:
         stage = self.inst.stage
         steps = stage.position_steps()
         moving = bool(stage.is_moving())
@@ -396,6 +433,7 @@ class ServerRuntime:
     def move(self, client: str, x_um, y_um, z_um, relative: bool, compensation: str | None,
              closed_loop: bool | None) -> dict:
         self._check_idle_for_manual(client)
+        self._require_link()
         self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
@@ -416,6 +454,7 @@ class ServerRuntime:
             raise ServerError(422, f"dx_px, dy_px: ({dx_px:g}, {dy_px:g}) lies outside the {w}×{h} image "
                                    f"(|dx_px| ≤ {w}, |dy_px| ≤ {h})", "dx_px")
         self._check_idle_for_manual(client)
+        self._require_link()
         self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
@@ -427,6 +466,7 @@ class ServerRuntime:
     def jog(self, client: str, vx: float, vy: float, vz: float) -> dict:
         self._check_idle_for_manual(client)
         if (vx, vy, vz) != (0.0, 0.0, 0.0):
+            self._require_link()
             self._clear_stop(client)
         self.jogger.set_velocity(vx, vy, vz)
         self._jog_owner = client
@@ -891,6 +931,7 @@ class ServerRuntime:
 
     def submit_job(self, client: str, kind: str, params: dict) -> str:
         self.check_control(client)
+        self._require_link()
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
         try:
