@@ -20,6 +20,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from retroscope.devices.sangaboard import SangaboardConfig
+from retroscope.motion.nominal import StandDescription
 
 HEADER_GPIOS = tuple(range(2, 28))  # BCM GPIO 2..27 are on the 40-pin header (0 and 1 are the HAT EEPROM bus)
 I2C1_PINS = {2: "I2C1 SDA", 3: "I2C1 SCL"}
@@ -267,6 +268,19 @@ class HardwareConfig(_Section):
     endstop: EndstopConfig | None = None
     power: PowerConfig | None = None
     nosepiece: NosepieceConfig = NosepieceConfig(objectives=["4x", "10x", "40x"])
+    stand: StandDescription | None = Field(None, description="what the stand says before calibrating (engraved "
+                                           "objectives, camera pitch and relay, travel per knob turn, gears, motor "
+                                           "steps per turn, a stated backlash): the nominal profiles "
+                                           "(retroscope.motion.nominal)")
+
+    @model_validator(mode="after")
+    def _stand_objectives(self):
+        if self.stand is not None:
+            missing = [o for o in self.nosepiece.objectives if o not in self.stand.objectives]
+            if missing:
+                raise ValueError(f"stand.objectives: no engraved magnification/NA for {missing} (the nosepiece "
+                                 f"has {self.nosepiece.objectives})")
+        return self
 
     @model_validator(mode="after")
     def _pins_and_addresses(self):

@@ -84,11 +84,23 @@ class MotionDefaults(_Model):
     release_after_s: float = Field(120.0, ge=0, le=86_400)  # idle time before the coils are released (0: never)
 
 
+def _nominal_axis(axis: str):
+    """The default axis: the nominal value of the packaged virtual stand's description (motion.nominal), what a
+    user of that stand could type; a configured stand's own description replaces it where one is given."""
+    def make() -> AxisProfile:
+        from retroscope.motion.nominal import packaged_stand
+
+        stand = packaged_stand()
+        return AxisProfile(um_per_step=getattr(stand.stage, axis).um_per_step,
+                           backlash_steps=stand.stage.backlash_steps(axis))
+    return make
+
+
 class StageProfile(_Model):
     format_version: int = FORMAT_VERSION
-    x: AxisProfile = AxisProfile(um_per_step=2.223, backlash_steps=100)
-    y: AxisProfile = AxisProfile(um_per_step=3.136, backlash_steps=130)
-    z: AxisProfile = AxisProfile(um_per_step=0.0245, backlash_steps=40)
+    x: AxisProfile = Field(default_factory=_nominal_axis("x"))
+    y: AxisProfile = Field(default_factory=_nominal_axis("y"))
+    z: AxisProfile = Field(default_factory=_nominal_axis("z"))
     limits: Limits = Limits()
     motion: MotionDefaults = MotionDefaults()
 

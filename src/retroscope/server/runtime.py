@@ -1114,18 +1114,11 @@ def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
 
 
 def _sim_nominal_profiles(vm) -> dict:
-    """Objective profiles from the simulator's nominal optics, for objectives nobody calibrated yet."""
-    from retroscope.motion.profiles import ObjectiveProfile
+    """Objective profiles from the virtual stand's description (what its owner could type), for objectives
+    nobody calibrated yet. Nothing is read from the simulator but its camera modes."""
+    from retroscope.motion.nominal import camera_mode_widths, nominal_objective_profiles, packaged_stand
 
-    out = {}
-    widths = {m.name: m.width for m in vm.camera.modes}
-    for name, o in vm.cfg.optics.objectives.items():
-        upp = {mode: o.um_per_px * widths["full"] / w for mode, w in widths.items()}
-        matrix = {mode: vm.truth_matrix(name, mode).tolist() for mode in widths}
-        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
-        out[name] = ObjectiveProfile(name=name, magnification=float(digits or 1), na=o.na, um_per_px=upp,
-                                     matrix=matrix, derived_from="simulator nominal optics (uncalibrated)")
-    return out
+    return nominal_objective_profiles(packaged_stand(), camera_mode_widths(vm.camera))
 
 
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
@@ -1162,15 +1155,13 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
             inst.camera.latest_frame()  # warm the specimen tiles: the first live frame comes at once
             profiles = _sim_nominal_profiles(vm) if nominal_profiles else {}
             stage_profile = None
-            from retroscope.motion.profiles import ProfileStore, StageProfile
+            from retroscope.motion.profiles import ProfileStore
 
             store = ProfileStore(config_dir)
             if not store.stage_path.exists() and nominal_profiles:
-                st = cfg.stage
-                base = StageProfile()
-                stage_profile = base.model_copy(update={
-                    a: base.axis(a).model_copy(update={"um_per_step": getattr(st, a).um_per_step})
-                    for a in AXES})
+                from retroscope.motion.nominal import nominal_stage_profile, packaged_stand
+
+                stage_profile = nominal_stage_profile(packaged_stand())
             token = None
             if not is_loopback(host):
                 token, created = load_or_create_token(config_dir)
