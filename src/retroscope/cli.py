@@ -616,6 +616,89 @@ def calibrate_offsets_cmd(
                + (" (matrix derived from the reference)" if r["derived"] else ""))
 
 
+ProfilesOpt = typer.Option("calibrated,truth", "--profiles", help="calibrated (the calibration chain runs first, "
+                           "from the nominal profiles, and only its results are used), truth (the simulator's "
+                           "mechanics and optics), or both comma separated: the first at the top level, every one "
+                           "under by_profiles.")
+
+
+@calibrate_app.command("all")
+def calibrate_all_cmd(
+    objective: str = CalObjectiveOpt,
+    from_step: str = typer.Option("pixel_scale", "--from-step", help="Start at this step: pixel_scale, "
+                                  "camera_stage, stage_scale, backlash or offsets (the ones before are kept)."),
+    stage_scale_n: int = typer.Option(10, "--stage-scale-n", min=2, help="x, y stage scale: moves per axis."),
+    config_dir: Optional[Path] = ConfigDirOpt,
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """The whole calibration chain from the nominal profiles: pixel scale (stage micrometer), then on tissue
+    camera↔stage, stage scale x, y, z, backlash and objective offsets. On the virtual microscope the micrometer
+    slide is put on first and swapped for the tissue slide when the job asks for the slide change."""
+    import threading
+
+    import retroscope.calibration  # noqa: F401  (registers the jobs)
+    from retroscope.acquisition import JobParamsError, JobRunner, JobState
+    from retroscope.calibration.chain import SLIDE_CHANGE, STEPS
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.sim.clock import VirtualClock
+
+    if from_step not in STEPS:
+        fail(f"--from-step: {from_step!r} is not one of {', '.join(STEPS)}")
+    cfg = _sim_config(sim_config)
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    tissue = cfg.specimen.model_dump(mode="python")
+    micrometer_first = from_step == "pixel_scale"
+    inst = build_sim_instrument(cfg.with_overrides({"specimen": {"kind": "micrometer"}}) if micrometer_first
+                                else cfg, clock=VirtualClock(), objective=objective)
+    if micrometer_first:
+        typer.echo("virtual microscope: the stage micrometer is on the stage for the pixel scale")
+    params = {"objective": objective, "from_step": from_step, "slide_change": micrometer_first,
+              "stage_scale_n": stage_scale_n, "config_dir": config_dir and str(config_dir)}
+    slide_wanted = threading.Event()
+    with JobRunner(inst) as runner, _progress() as bar:
+        task = bar.add_task("calibrate all", total=100)
+
+        def on_event(ev):
+            if ev.event == "progress":
+                bar.update(task, completed=round(ev.progress * 100), description=ev.message or "calibrate all")
+                if (ev.data or {}).get("waiting_for") == SLIDE_CHANGE:
+                    slide_wanted.set()
+
+        runner.subscribe(on_event)
+        try:
+            job = runner.submit("calibrate.all", {k: v for k, v in params.items() if v is not None})
+        except JobParamsError as exc:
+            fail(str(exc))
+        try:
+            while not runner.info(job).state.finished:
+                if slide_wanted.wait(0.1):
+                    slide_wanted.clear()
+                    inst.sim.load_slide(tissue)  # the virtual user swaps the slides (same focus surface)
+                    bar.console.print("virtual microscope: the tissue slide is on; going on")
+                    runner.finish(job)
+            info = runner.wait(job)
+        except KeyboardInterrupt:  # Ctrl-C: cancel (the runner stops the stage at once) and say so
+            runner.cancel(job)
+            info = runner.wait(job, timeout_s=30)
+    if info.state == JobState.cancelled:
+        fail("calibrate all cancelled; the stage is stopped (the steps completed so far are saved)")
+    if info.state != JobState.completed:
+        fail(f"calibrate all failed: {info.error}")
+    s = info.result["summary"]
+    for name, v in s.get("um_per_px", {}).items():
+        typer.echo(f"pixel scale {name}: {v:.5f} µm/px")
+    if "rotation_deg" in s:
+        typer.echo(f"camera rotation {s['rotation_deg']:.3f}°, flip_x {s['flip_x']}, flip_y {s['flip_y']}")
+    for a, v in s.get("um_per_step", {}).items():
+        typer.echo(f"stage scale {a}: {v:.5f} µm/step")
+    for a, v in s.get("backlash_steps", {}).items():
+        typer.echo(f"backlash {a}: {v:.1f} steps")
+    for name, o in s.get("offsets", {}).items():
+        typer.echo(f"offsets {name}: parfocal {o['parfocal_um']:+.2f} µm, parcentric ({o['parcentric_um'][0]:+.1f}, "
+                   f"{o['parcentric_um'][1]:+.1f}) µm")
+
+
 @bench_app.command("motion")
 def bench_motion_cmd(
     trials: int = typer.Option(10, "--trials", min=1, help="Trials per axis × steps × mode."),
@@ -751,6 +834,7 @@ def bench_stitch_cmd(
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scans (default: a temp folder)."),
     focus: str = typer.Option("auto", "--focus", help="Scan focus mode: auto (a focus map above 9 tiles, as "
                                                      "a scan does by default), map, every or none."),
+    profiles: str = ProfilesOpt,
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Scan, stitch and compare with the truth on the reference virtual microscope at 10x (3 variants)."""
@@ -760,9 +844,34 @@ def bench_stitch_cmd(
         fail(f"--focus: must be auto, map, every or none (got {focus!r})")
     with _progress() as bar:
         task = bar.add_task("bench stitch", total=100)
-        result = run_bench(rows, cols, overlap, work=work, peers=peers, focus=focus,
-                           progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+        try:
+            result = run_bench(rows, cols, overlap, work=work, peers=peers, focus=focus, profiles=profiles,
+                               progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+        except ValueError as exc:
+            fail(str(exc))
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
+
+
+@bench_app.command("generalize")
+def bench_generalize_cmd(
+    n: int = typer.Option(20, "--n", min=1, max=500, help="Microscopes to draw."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the drawn set (the same seed, the same microscopes)."),
+    work: Optional[Path] = typer.Option(None, "--work", help="Folder for the servers' profiles, data and logs "
+                                        "(default: a temp folder)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """The calibration chain and the workflows on unseen virtual microscopes, through the REST API (a new server
+    per microscope): per target how many passed, refused clearly, silently wrong."""
+    from retroscope.bench.generalize import bench_generalize
+
+    with _progress() as bar:
+        task = bar.add_task("bench generalize", total=100)
+        result = bench_generalize(n, seed, work,
+                                  progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+    if as_json:
+        typer.echo(json.dumps(result, default=str))
+        return
+    typer.echo(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=1))
 
 
 @bench_app.command("relocalize")
@@ -772,6 +881,7 @@ def bench_relocalize_cmd(
                                                                      "alarms (s)."),
     seed: int = typer.Option(0, "--seed"),
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the overview (default: a temp folder)."),
+    profiles: str = ProfilesOpt,
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Hand-move detection and re-localization against a 4x overview on the reference virtual microscope."""
@@ -779,8 +889,11 @@ def bench_relocalize_cmd(
 
     with _progress() as bar:
         task = bar.add_task("bench relocalize", total=100)
-        result = run_bench(trials, seed=seed, work=work, session_s=session_s,
-                           progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+        try:
+            result = run_bench(trials, seed=seed, work=work, session_s=session_s, profiles=profiles,
+                               progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+        except ValueError as exc:
+            fail(str(exc))
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
 
 
@@ -884,6 +997,7 @@ def bench_autofocus_cmd(
     objectives: list[str] = typer.Option(["4x", "40x"], "--objective", help="Objective (repeatable)."),
     trials: int = typer.Option(50, "--trials", min=1, help="Trials per objective and mode."),
     seed: int = typer.Option(0, "--seed", help="Seed for the random fields and starts."),
+    profiles: str = ProfilesOpt,
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
@@ -898,21 +1012,23 @@ def bench_autofocus_cmd(
         with _progress() as bar:
             task = bar.add_task("autofocus trials", total=len(objectives) * trials * 2)
             result = bench_autofocus(objectives, trials, cfg, seed,
-                                     progress=lambda i, n: bar.update(task, completed=i))
+                                     progress=lambda i, n: bar.update(task, completed=i), profiles=profiles)
     except ValueError as exc:
         fail(str(exc))
     if as_json:
         typer.echo(json.dumps(result))
         return
-    for obj, r in result["objectives"].items():
-        for mode, m in r["modes"].items():
-            typer.echo(f"{obj:4s} {mode:8s} within DOF/4 {m['within_quarter_dof']:.2%}  median |err| "
-                       f"{m['median_abs_error_um']:.3f} µm  frames {m['median_frames']:g}  sim time "
-                       f"{m['median_sim_time_s']:.2f} s (one pass {r['one_pass_s']:.2f} s)  failures {m['failures']}")
+    for prof, res in result["by_profiles"].items():
+        for obj, r in res["objectives"].items():
+            for mode, m in r["modes"].items():
+                typer.echo(f"{prof:10s} {obj:4s} {mode:8s} within DOF/4 {m['within_quarter_dof']:.2%}  median |err| "
+                           f"{m['median_abs_error_um']:.3f} µm  frames {m['median_frames']:g}  sim time "
+                           f"{m['median_sim_time_s']:.2f} s (one pass {r['one_pass_s']:.2f} s)  failures {m['failures']}")
 
 
 @bench_app.command("stack")
 def bench_stack_cmd(
+    profiles: str = ProfilesOpt,
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
@@ -920,14 +1036,18 @@ def bench_stack_cmd(
     from retroscope.bench.stack import bench_stack
 
     cfg = _sim_config(sim_config)
-    with _progress() as bar:
-        bar.add_task("focus stack", total=None)
-        result = bench_stack(cfg)
+    try:
+        with _progress() as bar:
+            bar.add_task("focus stack", total=None)
+            result = bench_stack(cfg, profiles=profiles)
+    except ValueError as exc:
+        fail(str(exc))
     if as_json:
         typer.echo(json.dumps(result))
         return
-    typer.echo(f"{result['planes']} planes at 40x: SSIM fused {result['ssim_fused']:.4f}, best plane "
-               f"{result['ssim_best_plane']:.4f}, align + fuse {result['time_s']:.2f} s")
+    for prof, r in result["by_profiles"].items():
+        typer.echo(f"{prof:10s} {r['planes']} planes at 40x: SSIM fused {r['ssim_fused']:.4f}, best plane "
+                   f"{r['ssim_best_plane']:.4f}, align + fuse {r['time_s']:.2f} s")
 
 
 @bench_app.command("stream")

@@ -5,8 +5,8 @@ on the tilted reference focus surface; the stage starts at a random offset withi
 of the section's mid-plane; the job runs with its defaults (no hint of where focus is) through the job
 runner, the motion layer and the camera. Error = true stage z after the job − true focus z there.
 
-The motion layer's stage profile is the configured mechanics of the simulator (µm/step and backlash per
-axis): the calibration chain that measures them is benchmarked on its own (`bench motion`).
+The motion layer's stage profile comes from `--profiles` (bench.profiles): `calibrated` (the calibration
+chain's results, from the nominal profiles) and/or `truth` (the simulator's configured mechanics).
 `one_pass_s` = the time the z motor needs to pass through ±2 DOF (4 DOF at the configured step delay).
 """
 
@@ -30,13 +30,15 @@ def stage_profile_from_sim(cfg: SimConfig) -> StageProfile:
     return StageProfile(**axes)
 
 
-def start_at(inst, cfg: SimConfig, x_um: float, y_um: float, z_um: float) -> Motion:
-    """Put the stage at a true (x, y, z) with a fresh motion layer whose z slack state is known, the way a
-    running instrument's is: placed b steps low, a raw move up and one down (longer than b) leave it at z
-    with the slack taken up downwards and the motion layer knowing so."""
+def start_at(inst, cfg: SimConfig, x_um: float, y_um: float, z_um: float,
+             stage_profile: StageProfile | None = None) -> Motion:
+    """Put the stage at a true (x, y, z) with a fresh motion layer (on `stage_profile`; default: the simulator's
+    mechanics) whose z slack state is known, the way a running instrument's is: placed b steps low, a raw move
+    up and one down (longer than b) leave it at z with the slack taken up downwards and the motion layer
+    knowing so."""
     b = int(round(cfg.stage.z.backlash_steps))
     inst.sim.stage.place_um(x_um, y_um, z_um - b * cfg.stage.z.um_per_step)
-    motion = Motion(inst.stage, stage_profile_from_sim(cfg), camera=inst.camera)
+    motion = Motion(inst.stage, stage_profile or stage_profile_from_sim(cfg), camera=inst.camera)
     motion.move_raw_steps(dz=b + 10)
     motion.move_raw_steps(dz=-(b + 10))
     inst.motion = motion
@@ -56,10 +58,19 @@ def _tissue_field(vm, rng, objective: str) -> tuple[float, float]:
 
 
 def bench_autofocus(objectives: list[str], trials: int = 50, cfg: SimConfig | None = None, seed: int = 0,
-                    progress: Callable[[int, int], None] | None = None) -> dict:
+                    progress: Callable[[int, int], None] | None = None, profiles: str = "truth") -> dict:
+    """`profiles`: `calibrated`, `truth` or both comma separated (bench.profiles.by_profiles)."""
+    from retroscope.bench.profiles import bench_profiles, by_profiles, parse_profiles
+
+    modes = parse_profiles(profiles)
     if trials < 1:
         raise ValueError(f"trials must be >= 1 (got {trials})")
     cfg = (cfg or load_sim_config(None)).with_overrides({"specimen": {"layers_um": [0.0]}})
+    return by_profiles(modes, lambda mode: _bench_autofocus(
+        objectives, trials, cfg, seed, progress, bench_profiles(mode, cfg, None)[0]))
+
+
+def _bench_autofocus(objectives, trials, cfg, seed, progress, stage_profile) -> dict:
     for obj in objectives:
         if obj not in cfg.optics.objectives:
             raise ValueError(f"objective {obj!r} is not one of {list(cfg.optics.objectives)}")
@@ -79,7 +90,7 @@ def bench_autofocus(objectives: list[str], trials: int = 50, cfg: SimConfig | No
         for mode in ("stepped", "sweep"):
             errors, frames, times, failures = [], [], [], 0
             for x, y, z_start in fields:
-                start_at(inst, cfg, x, y, z_start)
+                start_at(inst, cfg, x, y, z_start, stage_profile)
                 t0 = vm.clock.now()
                 with JobRunner(inst, clock=vm.clock) as runner:
                     info = runner.wait(runner.submit("autofocus", {"mode": mode}))

@@ -38,8 +38,10 @@ from retroscope.bench.truth import TruthCamera, truth_profiles
 OVERVIEW_OBJECTIVE = "4x"
 
 
-def _profiles(cfg, vm):
-    return truth_profiles(cfg, vm, OVERVIEW_OBJECTIVE)
+def _profiles(cfg, vm, mode: str = "truth"):
+    from retroscope.bench.profiles import bench_profiles
+
+    return bench_profiles(mode, cfg, vm, OVERVIEW_OBJECTIVE)
 
 
 def _tissue_centre(vm, extent_um: tuple[float, float]) -> tuple[float, float]:
@@ -80,7 +82,17 @@ def _field_um(objs, name: str, size: tuple[int, int]) -> tuple[float, float]:
 
 
 def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, session_s: float = 600.0,
-              progress=lambda f, m: None) -> dict:
+              progress=lambda f, m: None, profiles: str = "truth") -> dict:
+    """`profiles`: `calibrated`, `truth` or both comma separated (bench.profiles.by_profiles)."""
+    from retroscope.bench.profiles import by_profiles, parse_profiles
+
+    modes = parse_profiles(profiles)
+    return by_profiles(modes, lambda mode: _run_bench(trials, seed, work, session_s, progress, mode))
+
+
+def _run_bench(trials, seed, work, session_s, progress, mode) -> dict:
+    if work is not None and mode != "truth":
+        work = Path(work) / mode  # truth keeps the folders it always had
     from retroscope.acquisition.relocalize import relocalize
     from retroscope.acquisition.watch import MotionWatcher
     from retroscope.instrument import build_sim_instrument
@@ -94,7 +106,7 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
     clock = VirtualClock()
     inst = build_sim_instrument(cfg, clock, OVERVIEW_OBJECTIVE)
     vm = inst.sim
-    stage_profile, objs = _profiles(cfg, vm)
+    stage_profile, objs = _profiles(cfg, vm, mode)
     motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=objs[OVERVIEW_OBJECTIVE])
     size = inst.camera.resolution
     f4 = _field_um(objs, OVERVIEW_OBJECTIVE, size)

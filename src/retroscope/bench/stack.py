@@ -38,8 +38,18 @@ def ssim_to_truth(image: np.ndarray, truth: np.ndarray) -> float:
 
 
 def bench_stack(cfg: SimConfig | None = None, objective: str = "40x", x_um: float = 300.0,
-                y_um: float = -200.0) -> dict:
+                y_um: float = -200.0, profiles: str = "truth") -> dict:
+    """`profiles`: `calibrated`, `truth` or both comma separated (bench.profiles.by_profiles): the stage profile
+    and the objective's µm/px the stack is stored with."""
+    from retroscope.bench.profiles import bench_profiles, by_profiles, parse_profiles
+
+    modes = parse_profiles(profiles)
     cfg = (cfg or load_sim_config(None)).with_overrides({"specimen": {"layers_um": [-1.5, 1.5]}})
+    return by_profiles(modes, lambda mode: _bench_stack(cfg, objective, x_um, y_um,
+                                                       *bench_profiles(mode, cfg, None)))
+
+
+def _bench_stack(cfg, objective, x_um, y_um, stage_profile, objective_profiles) -> dict:
     inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=objective)
     vm = inst.sim
     with tempfile.TemporaryDirectory(prefix="retroscope-bench-stack-") as tmp:
@@ -50,8 +60,8 @@ def bench_stack(cfg: SimConfig | None = None, objective: str = "40x", x_um: floa
         CapturePipeline(inst.camera, objective=objective,
                         references=ReferenceStore(library.references_dir)).acquire_flat()
         library.close()
-        start_at(inst, cfg, x_um, y_um, vm.truth_focus_z_um(x_um, y_um))
-        upp = cfg.optics.objectives[objective].um_per_px
+        start_at(inst, cfg, x_um, y_um, vm.truth_focus_z_um(x_um, y_um), stage_profile)
+        upp = objective_profiles[objective].um_per_px["full"]
         with JobRunner(inst, clock=vm.clock) as runner:
             info = runner.wait(runner.submit("stack", {"store": {"library": str(lib_root), "um_per_px": upp}}))
         if info.state != JobState.completed:

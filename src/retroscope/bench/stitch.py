@@ -7,8 +7,9 @@ its true position (`−A_true · true stage position` at exposure): error = dist
 offset. The peers (openflexure-stitching, m2stitch) run on the same tiles and stage positions, each in its
 own subprocess (`python -m retroscope.bench.stitch peer NAME FOLDER`).
 
-The stage and objective profiles are built from the simulator's configuration (µm/step, backlash, true `A`)
-— the benchmark measures stitching, not calibration.
+The stage and objective profiles (µm/step, backlash, `A`, the scan's matrix) come from `--profiles`
+(bench.profiles): `calibrated` (the calibration chain's results from the nominal profiles) and/or `truth`
+(the simulator's configuration); the tiles are scored against the truth either way.
 
 `stitch_s`: pairwise registration + global alignment, tiles read from disk included. `mosaic_s`: flat-field
 corrected feathered blending and pyramidal OME-TIFF writing (reference variant). `peak_rss_mb`: peak RSS of
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from retroscope.bench.truth import TruthCamera, truth_profiles
+from retroscope.bench.truth import TruthCamera
 
 OBJECTIVE = "10x"
 SEAM_BLOCK = 8  # seam contrast over the central SEAM_BLOCK × SEAM_BLOCK tiles at most
@@ -36,8 +37,10 @@ SEAM_BLOCK = 8  # seam contrast over the central SEAM_BLOCK × SEAM_BLOCK tiles 
 
 # --- the scan ---------------------------------------------------------------------------------------------
 
-def _profiles(cfg, vm):
-    stage, objs = truth_profiles(cfg, vm)
+def _profiles(cfg, vm, mode: str = "truth"):
+    from retroscope.bench.profiles import bench_profiles
+
+    stage, objs = bench_profiles(mode, cfg, vm)
     return stage, objs[OBJECTIVE]
 
 
@@ -59,7 +62,8 @@ def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float 
     return best
 
 
-def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map") -> dict:
+def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map",
+            profiles: str = "truth") -> dict:
     from retroscope.acquisition.scan import ScanParams, ScanPlan, FocusPlan, field_of_view_um, run_scan
     from retroscope.instrument import build_sim_instrument
     from retroscope.motion import Motion
@@ -76,7 +80,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     clock = VirtualClock()
     inst = build_sim_instrument(cfg, clock, OBJECTIVE)
     vm = inst.sim
-    profile, obj = _profiles(cfg, vm)
+    profile, obj = _profiles(cfg, vm, profiles)
     a_true = vm.truth_matrix(OBJECTIVE, "full")
     w, h = inst.camera.resolution
     fov = field_of_view_um(a_true, w, h)
@@ -89,7 +93,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     cam = TruthCamera(inst.camera, vm)
     motion = Motion(inst.stage, profile, camera=cam, objective=obj)
     params = ScanParams(plan=ScanPlan(kind="grid", rows=rows, cols=cols, center_um=(cx, cy), overlap_pct=overlap),
-                        out=out, objective=OBJECTIVE, matrix=a_true.tolist(),
+                        out=out, objective=OBJECTIVE, matrix=obj.matrix["full"],
                         focus=FocusPlan(mode=focus))
     res = run_scan(motion, cam, params, clock=clock, dof_um=obj.dof_um)
     # the truth of the tiles kept, in acquisition order (the last len(records) frames are the tiles)
@@ -334,15 +338,24 @@ def seam_contrasts(folder: Path, al, recs, meta, gain) -> dict:
 # --- the benchmark ------------------------------------------------------------------------------------------
 
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
-              peers: bool = True, progress=lambda f, m: None, focus: str = "auto") -> dict:
+              peers: bool = True, progress=lambda f, m: None, focus: str = "auto", profiles: str = "truth",
+              variants: tuple[str, ...] = ("reference", "rough", "sparse")) -> dict:
+    """`profiles`: `calibrated`, `truth` or both comma separated (bench.profiles.by_profiles)."""
+    from retroscope.bench.profiles import by_profiles, parse_profiles
+
+    modes = parse_profiles(profiles)
     work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="retroscope-bench-stitch-"))
+    return by_profiles(modes, lambda mode: _run_bench(rows, cols, overlap, work, peers, progress, focus, mode,
+                                                      list(variants)))
+
+
+def _run_bench(rows, cols, overlap, work, peers, progress, focus, mode, names) -> dict:
     variants = {}
     totals = {}
-    names = ["reference", "rough", "sparse"]
     for k, v in enumerate(names):
-        folder = work / v
-        progress(k / 3, f"{v}: scanning {rows}×{cols}")
-        info = acquire(v, folder, rows, cols, overlap, focus=focus)
+        folder = work / (v if mode == "truth" else f"{v}-{mode}")  # truth keeps the folders it always had
+        progress(k / 3, f"{v} ({mode} profiles): scanning {rows}×{cols}")
+        info = acquire(v, folder, rows, cols, overlap, focus=focus, profiles=mode)
         progress((k + 0.4) / 3, f"{v}: stitching")
         # the product's path: pairs registered while the scan ran, then the solve after it
         al, recs, meta, gain, after_scan_s = stitch_folder(folder, reuse_pairs=True)

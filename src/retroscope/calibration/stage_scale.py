@@ -224,6 +224,9 @@ def z_scale(ses: Session, params: StageScaleParams, progress) -> AxisScale:
             continue  # no blur to measure (a blank field): rejected
         vals.append(d_um / d_steps)
         progress((t + 1) / params.z_n, f"z: {len(vals)}/{params.z_n}")
+    # back to focus, from below (the way the views were taken): the next step starts from a sharp view
+    m.move_raw_steps(dz=int(round((z_focus - m.position_um()[2]) / ax.um_per_step)) - take)
+    m.move_raw_steps(dz=take)
     if len(vals) < 2:
         raise CalibrationError("stage-scale z: the views do not blur with defocus (a blank field?); centre tissue "
                                "and focus first")

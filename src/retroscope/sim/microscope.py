@@ -178,6 +178,15 @@ class VirtualMicroscope:
         """Changes a cached frame would not see: an objective change, a hand move (or a benchmark's placing)."""
         return self._objective_version, self.stage.placed_version
 
+    def load_slide(self, specimen: dict) -> None:
+        """Another slide on the stage (e.g. `{"kind": "micrometer"}`, keys of `[specimen]`): the stage, optics and
+        camera stay as they are. What a user does between the pixel scale and the rest of the chain."""
+        self.cfg = self.cfg.with_overrides({"specimen": specimen})
+        self.specimen = make_specimen(self.cfg.specimen, self.cfg.seed)
+        self.tiles = TileCache(self.specimen)
+        self.renderer = Renderer(self.optics, self.tiles)
+        self._objective_version += 1  # the next frame shows the new slide
+
     def expose_frame(self, t0: float, t1: float, binning: int, size: tuple[int, int],
                      settings: CameraSettings, index: int, jpeg_quality: int) -> np.ndarray:
         """The frame exposed over simulated time [t0, t1]: optics at mid-exposure, smear, sensor, JPEG."""

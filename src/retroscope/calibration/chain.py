@@ -1,0 +1,199 @@
+"""The calibration chain from scratch, as a user runs it on a newly mounted stand (`calibrate.all`).
+
+Starting from the nominal profiles (what the stand's description says), in order, each step reading what the
+ones before it measured:
+
+1. pixel scale (µm/px) of every objective, on the stage micrometer;
+   then the slide change: the job waits (hardware released, so the user can jog and focus) until it is told
+   to go on (`finish`: POST /jobs/{id}/finish, or the CLI); with `slide_change` false it goes straight on;
+2. camera↔stage matrix (rotation, flips) at the main objective, on tissue in focus;
+3. stage scale x, y (at the main objective) and z (by defocus at `z_objective`);
+4. backlash x, y (main objective) and z (`backlash_z_objective`);
+5. parfocal and parcentric offsets of every other objective against the main one.
+
+Each step is the calibration job of its own kind, run inside this one (one job holds the hardware), so each
+writes its result, confidence and report into the profiles as it would alone. Where a step fails the chain
+stops there with the step's message and advice on what to do; what the steps before it measured is kept, and
+`from_step` resumes at the failed step.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from retroscope.acquisition.jobs import Job, JobCancelled, JobContext, job_class, register_job
+from retroscope.calibration.common import CalibrationError, CalibrationParams
+
+Step = Literal["pixel_scale", "camera_stage", "stage_scale", "backlash", "offsets"]
+STEPS: tuple[str, ...] = ("pixel_scale", "camera_stage", "stage_scale", "backlash", "offsets")
+# share of the job's progress bar per step (the slide change waits inside pixel_scale's share)
+WEIGHTS = {"pixel_scale": 0.15, "camera_stage": 0.1, "stage_scale": 0.35, "backlash": 0.25, "offsets": 0.15}
+ADVICE = {
+    "pixel_scale": "put the stage micrometer on, its rulers in view and in focus, and run the chain again (or give "
+                   "µm/px by hand: retroscope calibrate pixel-scale --points x1,y1,x2,y2 --distance-um D)",
+    "camera_stage": "centre a textured field of tissue in focus (a sparse field or blank glass cannot be "
+                    "registered), then resume with from_step=camera_stage",
+    "stage_scale": "centre textured tissue in focus; if the moves leave the field use fewer stage_scale_steps; "
+                   "then resume with from_step=stage_scale",
+    "backlash": "centre textured tissue in focus (z needs it at the backlash z objective too), then resume with "
+                "from_step=backlash",
+    "offsets": "centre a textured spot in focus at the main objective and check the objectives' engraved "
+               "magnifications in the stand description, then resume with from_step=offsets",
+}
+SLIDE_CHANGE = "slide change"
+
+
+class CalibrateAllParams(CalibrationParams):
+    from_step: Step = Field("pixel_scale", description="start at this step (the ones before it are kept)")
+    until_step: Step = Field("offsets", description="end after this step (e.g. pixel_scale alone, on the "
+                                                    "micrometer, when the slide change is a restart)")
+    slide_change: bool = Field(True, description="after the pixel scale, wait for the tissue slide to be put on "
+                                                 "(go on with POST /jobs/{id}/finish)")
+    stage_scale_steps: int = Field(200, ge=1, le=100000, description="x, y stage scale: steps per move")
+    stage_scale_n: int = Field(10, ge=2, le=1000, description="x, y stage scale: moves per axis")
+    z_objective: str = Field("10x", description="objective for the z stage scale by defocus")
+    z_n: int = Field(3, ge=2, le=100, description="z stage scale: trials")
+    backlash_reversals: int = Field(4, ge=1, le=20, description="backlash: reversals per axis")
+    backlash_z_objective: str = Field("20x", description="objective for the z backlash (high NA)")
+
+
+class StepOutcome(BaseModel):
+    step: str
+    state: Literal["completed", "kept"]  # kept: before `from_step`, not run again
+    results: list[dict] = Field(default_factory=list)  # the step's job results
+
+
+class CalibrateAllResult(BaseModel):
+    objective: str
+    steps: list[StepOutcome]
+    summary: dict
+
+
+class _PhaseContext:
+    """The chain's context seen by one step's job: its progress lands in the step's share of the bar."""
+
+    def __init__(self, ctx: JobContext, lo: float, hi: float, label: str) -> None:
+        self._ctx, self._lo, self._hi, self._label = ctx, lo, hi, label
+
+    def __getattr__(self, name):
+        return getattr(self._ctx, name)
+
+    def progress(self, fraction: float, message: str = "", data=None) -> None:
+        f = self._lo + (self._hi - self._lo) * min(max(float(fraction), 0.0), 1.0)
+        last = self._ctx._rec.progress  # the step boundaries may differ from the last report by rounding
+        self._ctx.progress(max(f, last), f"{self._label}: {message}" if message else self._label, data)
+
+
+@register_job
+class CalibrateAllJob(Job):
+    kind = "calibrate.all"
+    Params = CalibrateAllParams
+    Result = CalibrateAllResult
+    finishable = True  # finish = "the slide is changed, go on" while it waits for the slide change
+
+    def run(self, ctx: JobContext, params: CalibrateAllParams) -> CalibrateAllResult:
+        nose = ctx.instrument.nosepiece
+        main = params.objective or nose.active
+        for what, name in (("objective", main), ("z_objective", params.z_objective),
+                           ("backlash_z_objective", params.backlash_z_objective)):
+            if name not in nose.names:
+                raise CalibrationError(f"calibrate.all: {what} {name!r} is not one of {nose.names}")
+        base = {"config_dir": params.config_dir, "camera_mode": params.camera_mode,
+                "write_profile": params.write_profile}
+        others = [o for o in nose.names if o != main]
+        plan = {
+            "pixel_scale": [("calibrate.pixel_scale", {**base, "objective": o}) for o in [main] + others],
+            "camera_stage": [("calibrate.camera_stage", {**base, "objective": main})],
+            "stage_scale": [("calibrate.stage_scale", {**base, "objective": main, "axes": ["x", "y"],
+                                                       "steps": params.stage_scale_steps, "n": params.stage_scale_n}),
+                            ("calibrate.stage_scale", {**base, "objective": params.z_objective, "axes": ["z"],
+                                                       "z_n": params.z_n})],
+            "backlash": [("calibrate.backlash", {**base, "objective": main, "axes": ["x", "y", "z"],
+                                                 "reversals": params.backlash_reversals,
+                                                 "z_objective": params.backlash_z_objective})],
+            "offsets": [("calibrate.offsets", {**base, "objective": o, "reference": main}) for o in others],
+        }
+        outcomes: list[StepOutcome] = []
+        start, end = STEPS.index(params.from_step), STEPS.index(params.until_step)
+        if end < start:
+            raise CalibrationError(f"calibrate.all: until_step {params.until_step!r} comes before from_step "
+                                   f"{params.from_step!r} (the order is {', '.join(STEPS)})")
+        lo = 0.0
+        for i, step in enumerate(STEPS):
+            hi = lo + WEIGHTS[step]
+            if i < start:
+                outcomes.append(StepOutcome(step=step, state="kept"))
+                lo = hi
+                continue
+            if i > end:
+                break
+            results = []
+            jobs = plan[step]
+            for j, (kind, p) in enumerate(jobs):
+                sub_lo = lo + (hi - lo) * j / len(jobs)
+                sub_hi = lo + (hi - lo) * (j + 1) / len(jobs)
+                label = f"{i + 1}/{len(STEPS)} {step.replace('_', ' ')} ({p.get('objective')})"
+                results.append(self._run_step(ctx, step, kind, p, sub_lo, sub_hi, label,
+                                              required=(step != "pixel_scale" or j == 0)))
+            if nose.active != main:
+                nose.set_active(main)
+            outcomes.append(StepOutcome(step=step, state="completed", results=[r for r in results if r]))
+            if step == "pixel_scale" and params.slide_change and end > i:
+                self._wait_for_slide(ctx, hi)
+            lo = hi
+        ctx.progress(1.0, "calibration chain completed")
+        return CalibrateAllResult(objective=main, steps=outcomes, summary=_summary(outcomes))
+
+    def _run_step(self, ctx, step, kind, params, lo, hi, label, required: bool) -> dict | None:
+        cls = job_class(kind)
+        sub = _PhaseContext(ctx, lo, hi, label)
+        try:
+            result = cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
+        except JobCancelled:
+            raise
+        except Exception as exc:  # noqa: BLE001  (every failure stops the chain with its message and advice)
+            if not required:  # another objective's pixel scale: the offsets step derives it from the main one
+                ctx.progress(hi, f"{label}: skipped ({exc}); derived from the main objective later")
+                return None
+            raise CalibrationError(f"calibration chain stopped at step {STEPS.index(step) + 1} of {len(STEPS)}, "
+                                   f"{step} ({params.get('objective')}): {exc}. What to do: {ADVICE[step]}. "
+                                   "The steps before it are saved.") from None
+        out = result.model_dump(mode="json") if isinstance(result, BaseModel) else dict(result)
+        out["kind"] = kind
+        return out
+
+    def _wait_for_slide(self, ctx: JobContext, at: float) -> None:
+        """Hand the stage to the user (jog, focus) until told to go on."""
+        ctx.progress(at, f"{SLIDE_CHANGE}: put the tissue slide on, centre and focus it, then go on (finish this job's "
+                         "wait: POST /jobs/{id}/finish)", {"waiting_for": SLIDE_CHANGE})
+        ctx.release_hardware()
+        try:
+            while not ctx.finish_requested:
+                ctx.wait_wall(0.05)
+        finally:
+            ctx.acquire_hardware()
+        ctx.progress(at, "slide changed: going on")
+
+
+def _summary(outcomes: list[StepOutcome]) -> dict:
+    """The chain's figures in one place (each step's own result has the rest)."""
+    out: dict = {}
+    for o in outcomes:
+        for r in o.results:
+            kind = r.get("kind")
+            if kind == "calibrate.pixel_scale":
+                out.setdefault("um_per_px", {})[r["objective"]] = r["um_per_px"]
+            elif kind == "calibrate.camera_stage":
+                out.update(rotation_deg=r["rotation_deg"], flip_x=r["flip_x"], flip_y=r["flip_y"])
+            elif kind == "calibrate.stage_scale":
+                for a in r["axes"]:
+                    out.setdefault("um_per_step", {})[a["axis"]] = a["mean_um_per_step"]
+            elif kind == "calibrate.backlash":
+                for a in r["axes"]:
+                    out.setdefault("backlash_steps", {})[a["axis"]] = a["steps"]
+            elif kind == "calibrate.offsets":
+                out.setdefault("offsets", {})[r["objective"]] = {"parfocal_um": r["parfocal_um"],
+                                                                 "parcentric_um": r["parcentric_um"]}
+    return out

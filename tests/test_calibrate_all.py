@@ -1,0 +1,99 @@
+"""`calibrate.all`: the chain from the nominal profiles on the virtual microscope, as a user runs it (the test
+plays the user: it swaps the micrometer for the tissue slide when the job asks), scored against the truth."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+import retroscope.calibration  # noqa: F401  (registers the jobs)
+from retroscope.acquisition import JobRunner, JobState
+from retroscope.calibration.chain import SLIDE_CHANGE
+from retroscope.instrument import build_sim_instrument
+from retroscope.motion.nominal import nominal_stage_profile, packaged_stand
+from retroscope.motion.profiles import ProfileStore
+from retroscope.sim.clock import VirtualClock
+from retroscope.sim.config import load_sim_config
+
+SHORT = {"stage_scale_n": 4, "z_n": 2, "backlash_reversals": 2}
+
+
+def _chain(tmp_path, cfg, params: dict):
+    tissue = cfg.specimen.model_dump(mode="python")
+    inst = build_sim_instrument(cfg.with_overrides({"specimen": {"kind": "micrometer"}}), clock=VirtualClock(),
+                                objective="4x")
+    wanted = threading.Event()
+    messages = []
+
+    def on_event(ev):
+        if ev.event == "progress":
+            messages.append((ev.progress, ev.message))
+            if (ev.data or {}).get("waiting_for") == SLIDE_CHANGE:
+                wanted.set()
+
+    with JobRunner(inst) as runner:
+        runner.subscribe(on_event)
+        job = runner.submit("calibrate.all", {"config_dir": str(tmp_path), **params})
+        assert wanted.wait(600), "the chain never asked for the slide change"
+        assert runner.info(job).state is JobState.running and not runner.info(job).holding  # the user may jog
+        inst.sim.load_slide(tissue)
+        runner.finish(job)
+        info = runner.wait(job, timeout_s=1800)
+    return info, messages
+
+
+def test_the_chain_from_nominal_measures_the_reference(tmp_path):
+    cfg = load_sim_config(None)
+    info, messages = _chain(tmp_path, cfg, {**SHORT, "until_step": "backlash"})
+    assert info.state is JobState.completed, info.error
+    fractions = [f for f, _ in messages]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert any(m.startswith("1/5 pixel scale") for _, m in messages)
+    s = info.result["summary"]
+    assert s["um_per_px"]["4x"] == pytest.approx(cfg.optics.objectives["4x"].um_per_px, rel=0.002)
+    assert s["rotation_deg"] == pytest.approx(cfg.optics.camera_rotation_deg, abs=0.2)
+    assert (s["flip_x"], s["flip_y"]) == (cfg.optics.flip_x, cfg.optics.flip_y)
+    for a in "xyz":
+        assert s["um_per_step"][a] == pytest.approx(getattr(cfg.stage, a).um_per_step, rel=0.02 if a == "z" else 0.01)
+    for a in "xy":
+        assert s["backlash_steps"][a] == pytest.approx(getattr(cfg.stage, a).backlash_steps, rel=0.1)
+    stored = ProfileStore(tmp_path).load_stage()
+    nominal = nominal_stage_profile(packaged_stand())
+    for a in "xyz":  # what is stored is the measurement, not the nominal value it started from
+        assert stored.axis(a).um_per_step == pytest.approx(s["um_per_step"][a])
+        assert stored.axis(a).um_per_step != nominal.axis(a).um_per_step
+    A = np.array(ProfileStore(tmp_path).load_objective("4x").matrix["full"])
+    assert np.allclose(A, np.array(load_sim_config(None).optics.objectives["4x"].um_per_px) ** -1 * np.array(
+        [[np.cos(np.radians(0.7)), -np.sin(np.radians(0.7))], [np.sin(np.radians(0.7)), np.cos(np.radians(0.7))]]),
+        rtol=0.01, atol=0.002)
+
+
+def test_a_failing_step_stops_the_chain_with_advice(tmp_path):
+    """On blank glass the camera↔stage step cannot register anything: the chain stops there, says what to do,
+    and keeps the pixel scale it measured before."""
+    cfg = load_sim_config(None)
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="4x")
+    inst.sim.stage.place_um(-14_000.0, 0.0, 0.0)  # beyond the section: glass
+    store = ProfileStore(tmp_path)
+    o = store.load_objective("4x")
+    o.um_per_px["full"] = 2.0
+    store.save_objective(o)
+    with JobRunner(inst) as runner:
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "camera_stage",
+                                                           **SHORT}), timeout_s=600)
+    assert info.state is JobState.failed
+    assert "stopped at step 2 of 5, camera_stage (4x)" in info.error
+    assert "What to do: centre a textured field of tissue" in info.error and "from_step=camera_stage" in info.error
+    assert ProfileStore(tmp_path).load_objective("4x").um_per_px["full"] == 2.0
+
+
+def test_bad_chain_parameters_are_refused_naming_the_field(tmp_path):
+    inst = build_sim_instrument(None, clock=VirtualClock(), objective="4x")
+    with JobRunner(inst) as runner:
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "offsets",
+                                                           "until_step": "pixel_scale"}))
+        assert info.state is JobState.failed and "until_step 'pixel_scale' comes before from_step 'offsets'" in info.error
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "z_objective": "60x"}))
+        assert info.state is JobState.failed and "z_objective '60x' is not one of" in info.error
