@@ -129,6 +129,8 @@ class CalibrateAllJob(Job):
                 continue
             if i > end:
                 break
+            if step == "stage_scale":
+                _pixel_scale_for(ctx, params, params.z_objective, main)
             results = []
             jobs = plan[step]
             for j, (kind, p) in enumerate(jobs):
@@ -175,6 +177,22 @@ class CalibrateAllJob(Job):
         finally:
             ctx.acquire_hardware()
         ctx.progress(at, "slide changed: going on")
+
+
+def _pixel_scale_for(ctx: JobContext, params: CalibrateAllParams, name: str, main: str) -> None:
+    """An objective whose own pixel scale could not be measured gets the main objective's, scaled by the engraved
+    magnifications and marked `derived_from` it (as the offsets step does), so the z scale can use it."""
+    from retroscope.motion.profiles import ProfileStore
+
+    store = ProfileStore(params.config_dir)
+    mode = params.camera_mode or ctx.instrument.camera.mode.name
+    prof, ref = store.load_objective(name), store.load_objective(main)
+    if prof.um_per_px.get(mode) or not ref.um_per_px.get(mode) or name == main or not params.write_profile:
+        return
+    prof.um_per_px[mode] = ref.um_per_px[mode] * ref.magnification / prof.magnification
+    prof.derived_from = main
+    store.save_objective(prof)
+    ctx.progress(ctx._rec.progress, f"pixel scale {name}: derived from {main} by magnification (not measured)")
 
 
 def _summary(outcomes: list[StepOutcome]) -> dict:

@@ -30,6 +30,13 @@ const WIZARDS = [
              { name: "objective", label: "objective to calibrate", objective: true, value: "10x" },
              { name: "z_range_um", label: "parfocal search (± µm)", value: 40 }],
     done: (o) => o.calibrated.includes("offsets") },
+  { id: "all", kind: "calibrate.all", title: "Whole chain from scratch", what: "all of the above, in order",
+    prepare: "Put the stage micrometer on and focus it. The pixel scale of every objective is measured; then the " +
+             "job asks for the tissue slide: put it on, centre and focus a textured area, and tap \u201cSlide " +
+             "changed\u201d. Camera ↔ stage, stage scale (x, y, z), backlash and offsets follow. A step that fails " +
+             "stops the chain with what to do; what was measured before it is kept.",
+    fields: [{ name: "stage_scale_n", label: "stage scale: moves per axis", value: 10 }],
+    done: (o) => o.calibrated.includes("offsets") && o.calibrated.some((k) => k.startsWith("camera_stage")) },
 ];
 
 const wiz = { cur: null, job: null, motion: null };
@@ -154,6 +161,13 @@ function showRun(w, ev) {
     cancel.addEventListener("click", () => api("DELETE", "/jobs/" + wiz.job).catch(() => {}));
     el.append(cancel);
   }
+  const waiting = (ev.message || "").startsWith("slide change");  // calibrate.all waits for the tissue slide
+  let go = $("wizard-slide-changed");
+  if (waiting && !go) {
+    go = document.createElement("button"); go.textContent = "Slide changed: go on"; go.id = "wizard-slide-changed";
+    go.addEventListener("click", () => api("POST", `/jobs/${wiz.job}/finish`).then(() => go.remove()).catch(() => {}));
+    el.append(go);
+  } else if (!waiting && go) go.remove();
   $("wizard-progress").value = ev.progress || 0;
   $("wizard-msg").textContent = `${ev.state} · ${Math.round(100 * (ev.progress || 0))} % · ${ev.message || ""}`;
 }
@@ -168,6 +182,14 @@ function resultLines(w, r) {
     case "stage_scale": return ["x", "y"].filter((a) => r[a]).map((a) =>
       `${a}: ${num(r[a].um_per_step, 4)} ± ${num(r[a].sd, 4)} µm/step (n ${r[a].n})`);
     case "backlash": return ["x", "y", "z"].filter((a) => r[a]).map((a) => `${a}: ${num(r[a].steps, 1)} ± ${num(r[a].sd, 1)} steps`);
+    case "all": {
+      const s = r.summary || {};
+      return [...Object.entries(s.um_per_px || {}).map(([k, v]) => `pixel scale ${k}: ${num(v, 4)} µm/px`),
+              s.rotation_deg !== undefined ? `rotation ${num(s.rotation_deg, 2)}°, flip x ${s.flip_x ? "yes" : "no"}, flip y ${s.flip_y ? "yes" : "no"}` : "",
+              ...Object.entries(s.um_per_step || {}).map(([a, v]) => `stage scale ${a}: ${num(v, 5)} µm/step`),
+              ...Object.entries(s.backlash_steps || {}).map(([a, v]) => `backlash ${a}: ${num(v, 1)} steps`),
+              ...Object.entries(s.offsets || {}).map(([k, o]) => `offsets ${k}: parfocal ${num(o.parfocal_um, 2)} µm`)].filter(Boolean);
+    }
     case "offsets": return [`${r.objective} vs ${r.reference}`, `parfocal ${num(r.parfocal_um, 2)} µm`,
                             `parcentric x ${num(r.parcentric_um[0], 1)}, y ${num(r.parcentric_um[1], 1)} µm`,
                             r.derived ? "scale and matrix derived from the reference (calibrate them too)" : ""].filter(Boolean);
