@@ -594,8 +594,18 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
     assert done["state"] == "completed", done["error"]
     st = client.get("/api/v1/status").json()["stage"]
     assert st["position_verified"] and st["unverified_reason"] == ""
-    assert st["x_um"] - before["x_um"] == pytest.approx(400.0, abs=2.0)
-    assert st["y_um"] - before["y_um"] == pytest.approx(-300.0, abs=2.0)
+    # the hand move as the instrument sees it: the view found on the overview, through its (here nominal,
+    # uncalibrated) camera↔stage matrix — a few % and a rotation away from the true 400, −300 µm
+    import numpy as np
+
+    from retroscope.motion.controller import matrix_for_mode
+
+    mode = rt.inst.camera.mode.name
+    a_prof = matrix_for_mode(rt.objective_profile(rt.inst.nosepiece.active), mode,
+                             {m.name: (m.width, m.height) for m in rt.inst.camera.modes})
+    seen = np.linalg.inv(a_prof) @ rt.inst.sim.truth_matrix(None, mode) @ np.array([400.0, -300.0])
+    assert st["x_um"] - before["x_um"] == pytest.approx(seen[0], abs=2.0)
+    assert st["y_um"] - before["y_um"] == pytest.approx(seen[1], abs=2.0)
     r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"], "y_um": st["y_um"], "relative": False})
     assert r.status_code == 200, r.text
 

@@ -131,6 +131,7 @@ class CalibrateAllJob(Job):
                 break
             if step == "stage_scale":
                 _pixel_scale_for(ctx, params, params.z_objective, main)
+                plan["stage_scale"][0][1]["steps"] = _stage_scale_steps(ctx, params, main)
             results = []
             jobs = plan[step]
             for j, (kind, p) in enumerate(jobs):
@@ -177,6 +178,28 @@ class CalibrateAllJob(Job):
         finally:
             ctx.acquire_hardware()
         ctx.progress(at, "slide changed: going on")
+
+
+def _stage_scale_steps(ctx: JobContext, params: CalibrateAllParams, main: str) -> int:
+    """`stage_scale_steps`, or fewer where a move that long would carry the image past 30% of the field on this
+    stand (from the camera↔stage matrix and µm/step measured so far): the moves must stay measurable."""
+    import numpy as np
+
+    from retroscope.motion.controller import matrix_for_mode
+    from retroscope.motion.profiles import ProfileStore
+
+    store = ProfileStore(params.config_dir)
+    cam = ctx.instrument.camera
+    A = matrix_for_mode(store.load_objective(main), cam.mode.name, {m.name: (m.width, m.height) for m in cam.modes})
+    if A is None:
+        return params.stage_scale_steps
+    stage = store.load_stage()
+    px_per_step = max(float(np.hypot(*A[:, i])) * stage.axis(a).um_per_step for i, a in enumerate("xy"))
+    steps = max(1, min(params.stage_scale_steps, int(0.3 * min(cam.resolution) / px_per_step)))
+    if steps < params.stage_scale_steps:
+        ctx.progress(ctx._rec.progress, f"stage scale: {steps} steps per move (not {params.stage_scale_steps}: "
+                                        "the field would not hold the move)")
+    return steps
 
 
 def _pixel_scale_for(ctx: JobContext, params: CalibrateAllParams, name: str, main: str) -> None:
