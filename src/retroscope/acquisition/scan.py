@@ -679,9 +679,9 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     `reuse_pairs`: take the pairs the scan registered while it ran (pairs.jsonl) instead of registering again."""
     import time
 
-    from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
+    from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
     from retroscope.imaging.stitch import grid_positions, stitch_positions
-    from retroscope.storage.mosaic import COMPRESSIONS, write_mosaic
+    from retroscope.storage.mosaic import COMPRESSIONS, DEFAULT_FILL_RGB, write_mosaic
 
     if compression not in COMPRESSIONS:
         raise ValueError(f"--compression: must be one of {', '.join(COMPRESSIONS)} (got {compression!r})")
@@ -694,10 +694,11 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
     progress(0.02, "flat field")
     gain = None
+    fill = DEFAULT_FILL_RGB
     flat_note = "none"
     if flat:
         try:
-            gain = gain_from_tiles(load, len(recs), max_tiles=64)
+            gain, fill = shading_from_tiles(load, len(recs), max_tiles=64, positions=pred)
             flat_note = "estimated from the tiles"
         except FlatFieldError as exc:
             flat_note = f"none ({exc})"
@@ -726,13 +727,13 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     progress(0.5, "blending and writing the pyramid")
     t1 = time.perf_counter()
     _, (mw, mh) = write_mosaic(mosaic_path, load, positions, shape, um_per_px=meta["um_per_px"], gain=gain,
-                               name=folder.name, objective=meta.get("objective"),
+                               name=folder.name, objective=meta.get("objective"), fill=fill,
                                compression=None if compression == "none" else compression,
                                workflow_params={"plan": meta.get("plan"), "stitch": summary.get("mode")},
                                progress=lambda f: progress(0.5 + 0.5 * f, "blending and writing the pyramid"))
     result = {"folder": str(folder), "mosaic": str(mosaic_path), "width": mw, "height": mh, "tiles": len(recs),
               "unregistered": [t["index"] for t in per_tile if not t["registered"]] if not grid else [],
-              "flat_field": flat_note, "stitch_s": stitch_s, "mosaic_s": time.perf_counter() - t1,
+              "flat_field": flat_note, "background_fill_rgb": list(fill), "stitch_s": stitch_s, "mosaic_s": time.perf_counter() - t1,
               "summary": summary, "per_tile": per_tile}
     tmp = folder / ".stitch.json.tmp"
     tmp.write_text(json.dumps(result, indent=1, default=str), encoding="utf-8")

@@ -42,7 +42,8 @@ def _profiles(cfg, vm):
 
 
 def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float = 5.0):
-    """A stage centre near the origin whose field region is all tissue (`full`) or partly (`sparse`)."""
+    """A stage centre near the origin whose field region is all tissue (`full`), partly (`sparse`) or none
+    (`glass`)."""
     pc = np.array(vm.cfg.optics.objectives[OBJECTIVE].parcentric_um)
     best, best_score = None, None
     gx = np.linspace(-extent_um[0] / 2, extent_um[0] / 2, 60)
@@ -53,13 +54,14 @@ def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float 
             spec = pc - np.array([cx, cy])  # specimen point at the field centre
             frac = float(vm.specimen.tissue_points(spec[0] - X, spec[1] - Y).mean())
             d = float(np.hypot(cx, cy)) / 1e6
-            score = (frac - d) if want == "full" else -(abs(frac - 0.55) + d)
+            score = {"full": frac - d, "sparse": -(abs(frac - 0.55) + d), "glass": -(frac + d)}[want]
             if best_score is None or score > best_score:
                 best, best_score = (float(cx), float(cy), frac), score
     return best
 
 
 def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map") -> dict:
+    from retroscope.acquisition.capture import CapturePipeline
     from retroscope.acquisition.scan import ScanParams, ScanPlan, FocusPlan, field_of_view_um, run_scan
     from retroscope.instrument import build_sim_instrument
     from retroscope.motion import Motion
@@ -68,7 +70,10 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
 
     done = out / "acquire.json"
     if done.exists() and (out / "truth.json").exists():  # --work with a finished scan: reuse it
-        return json.loads(done.read_text(encoding="utf-8"))
+        info = json.loads(done.read_text(encoding="utf-8"))
+        if "white_balance" in info:  # (older scans were taken unbalanced: taken again)
+            return info
+        shutil.rmtree(out)
     overrides = {}
     if variant == "rough":
         overrides = {"stage": {"x": {"backlash_jitter_steps": 20}, "y": {"backlash_jitter_steps": 24}}}
@@ -83,6 +88,11 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     f = 1 - overlap / 100
     extent = (fov[0] * (1 + f * (cols - 1)), fov[1] * (1 + f * (rows - 1)))
     cx, cy, frac = find_region(vm, extent, "sparse" if variant == "sparse" else "full")
+    # white balance on blank glass first, as an operator does (the capture pipeline's own step): the
+    # halogen lamp is warm, unbalanced glass is cream
+    gx, gy, _ = find_region(vm, (fov[0] * 1.5, fov[1] * 1.5), "glass")
+    vm.stage.place_um(gx, gy, vm.truth_focus_z_um(gx, gy, OBJECTIVE))
+    white_balance = CapturePipeline(inst.camera, objective=OBJECTIVE).balance_white()
     x0 = cx - fov[0] * f * (cols - 1) / 2 - 300.0  # start a little before the first tile, taken up positively
     y0 = cy - fov[1] * f * (rows - 1) / 2 - 300.0
     vm.stage.place_um(x0, y0, vm.truth_focus_z_um(cx, cy, OBJECTIVE))
@@ -103,7 +113,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
                                                 "variant": variant}), encoding="utf-8")
     info = {"scan_s": res.scan_s, "motor_bound_s": res.motor_bound_s, "tissue_fraction": frac,
             "tiles": res.tiles, "pairs_registered_while_scanning": res.pairs_registered,
-            "register_busy_s": res.register_busy_s, "focus": focus}
+            "register_busy_s": res.register_busy_s, "focus": focus, "white_balance": list(white_balance)}
     done.write_text(json.dumps(info), encoding="utf-8")
     return info
 
@@ -114,7 +124,7 @@ def stitch_folder(folder: Path, *, workers: int = 2, reuse_pairs: bool = False):
     """Positions from the tiles on disk: every pair registered again (`reuse_pairs=False`, the work the peers
     do), or the pairs the scan registered while it ran plus the solve (what `retroscope stitch` does)."""
     from retroscope.acquisition.scan import load_pair_journal, load_scan, predicted_positions_px, read_tile
-    from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
+    from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
     from retroscope.imaging.stitch import candidate_pairs, stitch_positions
 
     meta, recs = load_scan(folder)
@@ -124,7 +134,7 @@ def stitch_folder(folder: Path, *, workers: int = 2, reuse_pairs: bool = False):
 
     def flat_gain():
         try:
-            return gain_from_tiles(load, len(recs), max_tiles=64)
+            return shading_from_tiles(load, len(recs), max_tiles=64, positions=pred)[0]
         except FlatFieldError:
             return None
 
@@ -255,11 +265,14 @@ def mosaic_child(folder: Path, out: Path) -> dict:
     from retroscope.acquisition.scan import read_tile
     from retroscope.storage.mosaic import write_mosaic
 
-    al, recs, meta, gain, stitch_s = stitch_folder(folder)
+    from retroscope.imaging.flatfield import shading_from_tiles
+
+    al, recs, meta, _, stitch_s = stitch_folder(folder)
     t0 = time.perf_counter()
     load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
+    gain, fill = shading_from_tiles(load, len(recs), max_tiles=64, positions=al.predicted)
     write_mosaic(out, load, al.positions, tuple(meta["tile_shape"]), um_per_px=meta["um_per_px"], gain=gain,
-                 name=folder.name, objective=meta.get("objective"))
+                 name=folder.name, objective=meta.get("objective"), fill=fill)
     mosaic_s = time.perf_counter() - t0
     return {"stitch_s": stitch_s, "mosaic_s": mosaic_s, "peak_rss_mb": peak_rss_mb()}
 
@@ -331,6 +344,53 @@ def seam_contrasts(folder: Path, al, recs, meta, gain) -> dict:
     return out
 
 
+def slide_quality(folder: Path, al, recs, meta) -> dict:
+    """Colour (ΔE2000 against the truth twin), strips along the mosaic's edges and the flat field's residual
+    shading, on the mosaic as `retroscope stitch` blends it (the flat field estimated from the tiles, the
+    declared fill beyond the scanned area). At most SEAM_BLOCK × SEAM_BLOCK tiles from the top-left corner
+    (the whole mosaic, all four edges, up to 8×8; its top and left edges beyond)."""
+    from retroscope.acquisition.scan import read_tile
+    from retroscope.bench.mosaic_quality import colour_metrics, coverage_mask, shading_residual, strip_metrics
+    from retroscope.imaging.blend import render_mosaic
+    from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
+
+    shape = tuple(meta["tile_shape"])
+    load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
+    t0 = time.perf_counter()
+    try:
+        gain, fill = shading_from_tiles(load, len(recs), max_tiles=64, positions=al.predicted)
+    except FlatFieldError:
+        gain, fill = None, (128, 128, 128)
+    ours_s = time.perf_counter() - t0
+    rows, cols = sorted({r.row for r in recs}), sorted({r.col for r in recs})
+    whole = len(rows) <= SEAM_BLOCK and len(cols) <= SEAM_BLOCK
+    keep = [k for k, r in enumerate(recs) if r.row in rows[:SEAM_BLOCK] and r.col in cols[:SEAM_BLOCK]]
+    tiles = [load(k) for k in keep]
+    twin = truth_twin(folder, recs, keep)
+    if twin is None:
+        return {}
+    positions = np.asarray(al.positions)[keep]
+    m, p = render_mosaic(tiles, positions, shape, gain=gain, background=fill)
+    t, _ = render_mosaic(twin, positions, shape)
+    covered = coverage_mask(p, shape, (m.shape[1], m.shape[0]))
+    # which mosaic edges the block holds: all four of a whole scan; else the ones at the first row/column
+    # (the mosaic's frame runs with the stage's signs, so the block's own top/left may be the scan's bottom)
+    if whole:
+        sides = ("top", "bottom", "left", "right")
+    else:
+        allp, mine = np.asarray(al.positions), positions
+        sides = ("left" if mine[:, 0].min() <= allp[:, 0].min() + 1 else "right",
+                 "top" if mine[:, 1].min() <= allp[:, 1].min() + 1 else "bottom")
+    colour = colour_metrics(m, t, covered)
+    strips = strip_metrics(m, t, covered, p, shape, sides=sides)
+    residual = shading_residual(tiles, twin, gain)
+    del m, t
+    return {"colour": colour, "strips": strips,
+            "flatfield": {"ours_residual": round(residual, 5), "uncorrected_residual": round(
+                shading_residual(tiles, twin, None), 5), "ours_s": round(ours_s, 3)},
+            "background_fill_rgb": list(fill)}
+
+
 # --- the benchmark ------------------------------------------------------------------------------------------
 
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
@@ -378,6 +438,8 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
                 for j, peer in enumerate(("openflexure", "m2stitch")):
                     progress((k + 0.5 + 0.2 * j) / 3, f"{v}: peer {peer}")
                     entry["peers"][peer] = run_peer(peer, folder)
+        progress((k + 0.8) / 3, f"{v}: colour, strips, flat field")
+        entry.update(slide_quality(folder, al, recs, meta))
         variants[v] = entry
         if v == "reference":
             totals["scan_s"] = round(info["scan_s"], 2)

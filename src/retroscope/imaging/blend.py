@@ -44,12 +44,13 @@ def mosaic_bounds(positions: np.ndarray, tile_shape: tuple[int, int]) -> tuple[n
 
 def render_region(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[int, int],
                   region: tuple[int, int, int, int], *, gain: np.ndarray | None = None,
-                  ramp_px: float | None = None, background: int = 255,
+                  ramp_px: float | None = None, background: int | tuple[int, int, int] = 255,
                   skip: Sequence[bool] | None = None) -> np.ndarray:
     """The blended mosaic over `region` = (x0, y0, width, height) in mosaic pixels, RGB uint8.
 
     `positions` are in the same mosaic frame (subtract `mosaic_bounds` origin first); `gain` a flat-field
-    gain (h, w, 3) applied to every tile; `skip[i]` leaves tile i out (e.g. empty glass not acquired)."""
+    gain (h, w, 3) applied to every tile; `skip[i]` leaves tile i out (e.g. empty glass not acquired);
+    `background`: the fill (grey level or RGB) where no tile reaches."""
     x0, y0, rw, rh = region
     h, w = tile_shape[:2]
     if ramp_px is None:
@@ -86,7 +87,8 @@ def render_region(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[in
                              borderValue=0)
         acc[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += shifted * wsh[..., None]
         wsum[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += wsh
-    out = np.full((rh, rw, 3), float(background), np.float32)
+    out = np.empty((rh, rw, 3), np.float32)
+    out[:] = np.broadcast_to(np.asarray(background, np.float32), (3,))
     ok = wsum > 1e-6
     out[ok] = acc[ok] / wsum[ok][:, None]
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)

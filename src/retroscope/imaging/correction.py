@@ -42,8 +42,13 @@ def flat_field_gain(flat: np.ndarray, dark: np.ndarray | None = None) -> np.ndar
     """Per-pixel, per-channel gain that makes the blank field uniform at its bright (98th percentile) level."""
     f = flat.astype(np.float32) - (dark.astype(np.float32) if dark is not None else 0.0)
     f = np.maximum(f, FLAT_FLOOR)
-    level = np.percentile(f.reshape(-1, f.shape[-1]), FLAT_NORM_PERCENTILE, axis=0).astype(np.float32)
-    return (level / f).astype(np.float32)
+    return (flat_level(f) / f).astype(np.float32)
+
+
+def flat_level(flat: np.ndarray) -> np.ndarray:
+    """Per channel, the level a corrected blank field is brought to (the flat's bright percentile)."""
+    f = np.asarray(flat, np.float32)
+    return np.percentile(f.reshape(-1, f.shape[-1]), FLAT_NORM_PERCENTILE, axis=0).astype(np.float32)
 
 
 def correct_frame(raw: np.ndarray, *, dark: np.ndarray | None = None, gain: np.ndarray | None = None) -> np.ndarray:

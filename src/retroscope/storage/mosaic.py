@@ -27,6 +27,7 @@ from retroscope.storage.ometiff import DEFAULT_TILE, _levels, build_ome
 
 COMPRESSIONS = ("zlib", "jpeg", "none")
 RENDER_BLOCK_PX = 2048  # a strip is blended this many columns at a time
+DEFAULT_FILL_RGB = (128, 128, 128)  # beyond the scanned area when the caller knows no blank level
 
 
 def _halve(strip: np.ndarray) -> np.ndarray:
@@ -131,8 +132,11 @@ def write_pyramid_strips(path: Path, width: int, height: int, render: Callable[[
 def write_mosaic(path: Path, tiles, positions: np.ndarray, tile_shape: tuple[int, int], *, um_per_px: float,
                  gain: np.ndarray | None = None, name: str = "mosaic", objective: str | None = None,
                  compression: str | None = "zlib", tile: int = DEFAULT_TILE, workflow_params: dict | None = None,
-                 skip=None, progress: Callable[[float], None] = lambda f: None) -> tuple[Path, tuple[int, int]]:
-    """Blend the tiles at their positions (feathered, flat-field gain applied) and write the pyramid."""
+                 skip=None, fill: tuple[int, int, int] = DEFAULT_FILL_RGB,
+                 progress: Callable[[float], None] = lambda f: None) -> tuple[Path, tuple[int, int]]:
+    """Blend the tiles at their positions (feathered, flat-field gain applied) and write the pyramid. Beyond
+    the scanned area the mosaic is `fill` (RGB), declared in the file's workflow metadata
+    (`background_fill_rgb`)."""
     from retroscope.imaging.blend import mosaic_bounds, render_region
     from retroscope.storage.metadata import ObjectiveInfo
 
@@ -160,10 +164,14 @@ def write_mosaic(path: Path, tiles, positions: np.ndarray, tile_shape: tuple[int
         for bx in range(0, mw, RENDER_BLOCK_PX):
             bw = min(RENDER_BLOCK_PX, mw - bx)
             out[:, bx:bx + bw] = render_region(lambda k: get(sel[k]), p[sel], tile_shape, (bx, y0, bw, n),
-                                               gain=gain, skip=sk)
+                                               gain=gain, skip=sk, background=fill)
         return out
 
-    meta = ImageMeta(name=name, um_per_px=um_per_px, workflow="scan", workflow_params=workflow_params or {},
+    fill = tuple(int(v) for v in fill)
+    if len(fill) != 3 or not all(0 <= v <= 255 for v in fill):
+        raise ValueError(f"fill: must be three levels in [0, 255] (got {fill})")
+    params = {**(workflow_params or {}), "background_fill_rgb": list(fill)}
+    meta = ImageMeta(name=name, um_per_px=um_per_px, workflow="scan", workflow_params=params,
                      objective=ObjectiveInfo.from_name(objective) if objective else None)
     write_pyramid_strips(path, mw, mh, render, meta, tile=tile, compression=compression, progress=progress)
     return Path(path), (mw, mh)

@@ -1,0 +1,95 @@
+"""Issue 18: the mosaic's colour and shading on half-tissue, half-glass scans, and the declared fill."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from retroscope.bench.mosaic_quality import colour_metrics, coverage_mask, shading_residual, strip_metrics
+from retroscope.imaging.blend import render_mosaic
+from retroscope.imaging.flatfield import blank_fill, estimate_flat, shading_from_tiles
+
+H, W = 180, 320
+LAMP = np.array([1.0, 0.95, 0.85], np.float32)
+
+
+def vignetting(corner: float = 0.25) -> np.ndarray:
+    x = (np.arange(W) - (W - 1) / 2) / ((W - 1) / 2)
+    y = (np.arange(H) - (H - 1) / 2) / ((H - 1) / 2)
+    return (1 - corner * (x[None, :] ** 2 + y[:, None] ** 2) / 2).astype(np.float32)
+
+
+def he_slide(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """Transmittance (0..1, RGB): pink stroma with purple nuclei on the left half-and-a-bit, glass elsewhere
+    (a wavy boundary), like the sparse variant of the stitch bench."""
+    rng = np.random.default_rng(seed)
+    img = np.ones((h, w, 3), np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    tissue = xx < 0.55 * w + 0.1 * w * np.sin(yy / h * 6.0)
+    stroma = np.array([0.91, 0.45, 0.88], np.float32)  # eosin absorbs green
+    tex = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 2.0)
+    tex = 0.8 + 0.4 * (tex - tex.min()) / np.ptp(tex)
+    img[tissue] = np.clip(stroma[None] * tex[tissue][:, None], 0, 1)
+    nuclei = (rng.random((h, w)) < 0.004) & tissue
+    nuclei = cv2.dilate(nuclei.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & tissue
+    img[nuclei] = np.array([0.35, 0.25, 0.6], np.float32)
+    return img
+
+
+def scan(rows=4, cols=4, overlap=0.2, seed=2):
+    step = np.array([W * (1 - overlap), H * (1 - overlap)])
+    slide = he_slide(int(H + step[1] * (rows - 1)) + 2, int(W + step[0] * (cols - 1)) + 2, seed)
+    vig = vignetting()
+    rng = np.random.default_rng(seed)
+    tiles, twins, pos = [], [], []
+    for r in range(rows):
+        for c in range(cols):
+            x, y = int(c * step[0]), int(r * step[1])
+            t = slide[y:y + H, x:x + W]
+            raw = t * vig[..., None] * LAMP * 217.0 + rng.normal(0, 1.5, t.shape)
+            tiles.append(np.clip(np.rint(raw), 0, 255).astype(np.uint8))
+            twins.append(np.clip(np.rint(t * 250.0), 0, 255).astype(np.uint8))
+            pos.append((x, y))
+    return tiles, twins, np.array(pos, float)
+
+
+def test_flat_field_of_a_half_glass_scan_follows_the_glass_not_the_stroma():
+    tiles, twins, pos = scan()
+    flat = estimate_flat(tiles, positions=pos)
+    vig = vignetting()
+    for c in range(3):  # every channel's shape is the vignetting (the stroma absorbs green: it must not show)
+        rel = flat[..., c] / flat[..., c].max()
+        assert np.abs(rel - vig / vig.max()).max() < 0.03, c
+    gain, _ = shading_from_tiles(tiles, positions=pos)
+    assert shading_residual(tiles, twins, gain) < 0.2 * shading_residual(tiles, twins, None)
+
+
+def test_mosaic_glass_keeps_the_cameras_colour_and_the_fill_is_declared_grey():
+    tiles, twins, pos = scan()
+    gain, fill = shading_from_tiles(tiles, positions=pos)
+    assert fill[0] == fill[1] == fill[2] and 180 < fill[0] < 230  # grey at the blank field's brightness
+    m, p = render_mosaic(tiles, pos, (H, W), gain=gain, background=fill)
+    t, _ = render_mosaic(twins, pos, (H, W))
+    covered = coverage_mask(p, (H, W), (m.shape[1], m.shape[0]))
+    c = colour_metrics(m, t, covered)
+    # the lamp is warm and this camera is not white-balanced: glass stays the lamp's cream (b* > 0), as in a
+    # snapshot; it is not turned green (a* < 0) by a flat field that followed the stroma
+    assert c["glass_b"] > 5 and abs(c["glass_a"]) < 2, c
+    s = strip_metrics(m, t, covered, p, (H, W))
+    assert s["edge_delta"] <= max(s["interior_spread"], 0.01), s
+
+
+def test_white_balanced_tiles_give_neutral_glass_and_true_tissue():
+    tiles, twins, pos = scan()
+    balanced = [np.clip(np.rint(t.astype(np.float32) / LAMP), 0, 255).astype(np.uint8) for t in tiles]
+    gain, fill = shading_from_tiles(balanced, positions=pos)
+    m, p = render_mosaic(balanced, pos, (H, W), gain=gain, background=fill)
+    t, _ = render_mosaic(twins, pos, (H, W))
+    c = colour_metrics(m, t, coverage_mask(p, (H, W), (m.shape[1], m.shape[0])))
+    assert c["glass_ab_max"] <= 2 and c["glass_de_median"] <= 2, c
+    assert c["tissue_de_median"] <= 3 and c["tissue_de_p95"] <= 6, c
+
+
+def test_blank_fill_is_neutral():
+    flat = np.dstack([np.full((8, 8), v, np.float32) for v in (200.0, 190.0, 170.0)])
+    assert blank_fill(flat) == (187, 187, 187)
