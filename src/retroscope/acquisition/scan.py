@@ -537,6 +537,8 @@ def load_pair_journal(folder: Path, records: list[TileRecord]):
         try:
             d = json.loads(line)
             d.pop("stage_error_px", None)
+            if "significance" not in d:  # measured before the coarse match was tested: registered again
+                continue
             p = PairShift(**{**d, "predicted": tuple(d["predicted"]),
                              "offset": None if d["offset"] is None else tuple(d["offset"])})
         except (ValueError, TypeError, KeyError):

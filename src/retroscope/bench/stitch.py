@@ -157,6 +157,14 @@ def _errors(positions: np.ndarray, truth: np.ndarray, mask=None) -> tuple[float,
     return (float(e.mean()), float(e.max())) if len(e) else (0.0, 0.0)
 
 
+def wrong_placements(al, truth: np.ndarray, limit_px: float = 2.0) -> int:
+    """Tiles more than `limit_px` from their true place within their group (each group registered among
+    itself, its mean offset removed): a false match accepted shows here; a tile the stage places does not."""
+    from retroscope.imaging.stitch import position_errors
+
+    return int(sum((position_errors(al.positions[g], truth[g]) > limit_px).sum() for g in al.groups if len(g) > 1))
+
+
 # --- peers ------------------------------------------------------------------------------------------------
 
 def _peer_inputs(folder: Path, work: Path):
@@ -422,7 +430,9 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
             entry.update({"unregistered": int((~reg).sum()),
                           "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
                           "detached_groups": al.detached_groups,
-                          "no_pair": int(len(recs) - sum(len(g) for g in al.groups))})
+                          "no_pair": int(len(recs) - sum(len(g) for g in al.groups)),
+                          "wrong_placements": wrong_placements(al, truth),
+                          "stage_placed": al.stage_placed})
             if (~reg).any():
                 um, ux = _errors(al.positions, truth, ~reg)
                 entry["unregistered_mean_error_px"] = round(um, 2)

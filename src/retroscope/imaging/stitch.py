@@ -22,8 +22,11 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
    raw strips, as in `retroscope.imaging.registration`, locks onto the window/shading pattern when one tile
    is defocused or the true overlap sits at the edge of the crops: 20–40 px errors with NCC > 0.9.) The
    **quality** is the NCC of the band-passed overlap at the measured (integer) shift. A pair is rejected
-   when the band-passed overlap has no texture (empty glass, lumina), the quality is below `min_quality`, or
-   the shift disagrees with the stage prediction by more than `max_stage_error_px`.
+   when the band-passed overlap has no texture (empty glass, lumina), the coarse match is not significant
+   (a second peak outside the best one's lobe reaches `MAX_SECOND_RATIO` of it, or the peak's robust z-score
+   over the searched surface is under `MIN_SIGNIFICANCE`: a repetitive or near-empty overlap gives no
+   measurement, never a wrong one), the quality is below `min_quality`, or the shift disagrees with the stage
+   prediction by more than `max_stage_error_px`.
 3. **Global alignment** (`solve_positions`): weighted least squares over all accepted pair offsets at once
    (`p_j − p_i = m_ij`, weight from the quality), with a weak prior tying every tile to its predicted
    position (weight `1/stage_sigma_px²`, orders of magnitude below a registration's): it fixes the gauge,
@@ -33,7 +36,9 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
    loop, and its own residual can stay under any threshold): among the pairs sharing the largest one, those
    whose two estimators disagreed first, then the one the stage finds least plausible (disagreement in units
    of `stage_sigma_px`), the first whose leave-one-out residual exceeds `max(outlier_px, outlier_k · robust
-   σ)` is dropped, and the system solved again. A pair no other pair checks (a bridge) cannot be tested.
+   σ)` is dropped, and the system solved again. A pair no other pair checks (a bridge) cannot be tested:
+   a tile that hangs on one *weak* pair (`_weak`) is placed by the stage model instead, and every tile
+   placed by the stage is listed (`Alignment.stage_placed`) with its uncertainty (the stage's σ).
 
 Pure functions: arrays in, numbers out; tiles may be given lazily (a callable `i → array`) so that a big scan
 is never held in memory at once.
@@ -82,6 +87,10 @@ class PairShift:
     disagreement_px: float
     accepted: bool
     reason: str = ""  # why rejected ("" when accepted)
+    # the coarse search's peak against its surface: robust z-score, and the best value outside the peak's lobe
+    # over the peak (None: measured before these were recorded)
+    significance: float | None = None
+    second_ratio: float | None = None
 
     @property
     def stage_error_px(self) -> float:
@@ -112,6 +121,8 @@ class Alignment:
     register_s: float = 0.0
     solve_s: float = 0.0
     pairs_reused: int = 0  # pairs measured before (while the scan ran), not registered again
+    # tiles whose place rests on the stage model, with its uncertainty: {"tile", "uncertainty_px", "why"}
+    stage_placed: list[dict] = field(default_factory=list)
 
     @property
     def unregistered(self) -> list[int]:
@@ -128,7 +139,8 @@ class Alignment:
                 "outliers": len(self.outliers), "unregistered": self.unregistered,
                 "detached_groups": self.detached_groups,
                 "residual_rms_px": self.residual_rms_px, "residual_max_px": self.residual_max_px,
-                "register_s": self.register_s, "solve_s": self.solve_s, "pairs_reused": self.pairs_reused}
+                "register_s": self.register_s, "solve_s": self.solve_s, "pairs_reused": self.pairs_reused,
+                "stage_placed": self.stage_placed}
 
 
 # --- helpers ----------------------------------------------------------------------------------------------
@@ -368,7 +380,28 @@ def _masked_ncc_peak(a: np.ndarray, b: np.ndarray, prior: tuple[float, float], r
     iy, ix = np.unravel_index(int(np.argmax(c)), c.shape)
     if not np.isfinite(c[iy, ix]):
         raise RegistrationError("no texture at any admissible shift")
-    return int(xs[ix]), int(ys[iy]), float(c[iy, ix])
+    return int(xs[ix]), int(ys[iy]), float(c[iy, ix]), _peak_significance(c, iy, ix)
+
+
+MAX_SECOND_RATIO = 0.8  # the best value outside the peak's lobe over the peak, above which a match is ambiguous
+MIN_SIGNIFICANCE = 8.0  # robust z-score of the coarse peak over its surface (true matches: 18-41 on the bench)
+SECOND_PEAK_EXCLUSION_PX = 12  # at the search's resolution: the band-passed correlation's main lobe
+
+
+def _peak_significance(c: np.ndarray, iy: int, ix: int) -> tuple[float, float]:
+    """How far the surface's peak stands out: (z, second) with z = (peak − median) / (1.4826 · MAD) over the
+    searched surface, and `second` the best value outside the peak's main lobe (a repetitive pattern or a
+    few specks on glass give another peak almost as high)."""
+    finite = c[np.isfinite(c)]
+    med = float(np.median(finite))
+    mad = 1.4826 * float(np.median(np.abs(finite - med)))
+    peak = float(c[iy, ix])
+    z = (peak - med) / mad if mad > 1e-9 else float("inf")
+    r = SECOND_PEAK_EXCLUSION_PX
+    rest = c.copy()
+    rest[max(0, iy - r):iy + r + 1, max(0, ix - r):ix + r + 1] = -np.inf
+    second = float(rest.max()) if np.isfinite(rest).any() else -1.0
+    return z, second
 
 
 def _common(shape: tuple[int, int], dx: int, dy: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
@@ -449,13 +482,14 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
         if min(h, w) >= 4 * MIN_COMMON_PX:  # the search at half resolution (the band is below Nyquist/3)
             ha = cv2.resize(ba, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
             hb = cv2.resize(bb, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-            dx, dy, _ = _masked_ncc_peak(ha, hb, (prior[0] / 2, prior[1] / 2), (radius[0] / 2, radius[1] / 2),
-                                         MIN_COMMON_PX // 2)
+            dx, dy, coarse, (z, second) = _masked_ncc_peak(ha, hb, (prior[0] / 2, prior[1] / 2),
+                                                           (radius[0] / 2, radius[1] / 2), MIN_COMMON_PX // 2)
             dx, dy = 2 * dx, 2 * dy
         else:
-            dx, dy, _ = _masked_ncc_peak(ba, bb, prior, radius)
+            dx, dy, coarse, (z, second) = _masked_ncc_peak(ba, bb, prior, radius)
     except RegistrationError as exc:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, f"registration failed: {exc}")
+    second_ratio = second / coarse if coarse > 1e-9 else 1.0
     dx, dy, quality, ncc_xy = _ncc_peak(ba, bb, dx, dy)
     ca, cb = _common(ba.shape, dx, dy)
     pa, pb = ba[ca], bb[cb]
@@ -479,11 +513,18 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
     reason = ""
     if sd < MIN_HP_SD:
         reason = f"no texture in the overlap (band-passed sd {sd:.2f} DN)"
+    elif second_ratio > MAX_SECOND_RATIO or z < MIN_SIGNIFICANCE:
+        # no measurement rather than a wrong one: a repetitive or near-empty overlap matches elsewhere
+        # about as well (a pair 215 px off at NCC 0.93 on a sparse scan; the bench's false matches score
+        # 0.95-0.99 of their peak elsewhere, true ones at most 0.45)
+        reason = (f"ambiguous match (second peak {second_ratio:.2f} of the best, > {MAX_SECOND_RATIO}; "
+                  f"significance {z:.1f}, at least {MIN_SIGNIFICANCE} wanted)")
     elif quality < min_quality:
         reason = f"low quality (NCC {quality:.2f} < {min_quality})"
     elif err > max_stage_error_px:
         reason = f"shift disagrees with the stage by {err:.0f} px (> {max_stage_error_px:.0f})"
-    return PairShift(i, j, pred, off, quality, agree, disagreement, not reason, reason)
+    return PairShift(i, j, pred, off, quality, agree, disagreement, not reason, reason, round(z, 2),
+                     round(second_ratio, 3))
 
 
 def _single_threaded_blas():
@@ -710,6 +751,10 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     pred = np.asarray(predicted, float)
     n = len(pred)
     active = [k for k, p in enumerate(pairs) if p.accepted and p.offset is not None]
+    # a tile held by one weak pair alone: nothing can check that pair, so the stage places the tile
+    count = np.bincount(np.array([pairs[k].i for k in active] + [pairs[k].j for k in active], int), minlength=n)
+    weak_sole = {k for k in active if _weak(pairs[k]) and min(count[pairs[k].i], count[pairs[k].j]) == 1}
+    active = [k for k in active if k not in weak_sole]
     w_prior = 1.0 / stage_sigma_px ** 2
     outliers: list[int] = []
     limit = max_rejections if max_rejections is not None else max(1, len(active) // 3)
@@ -755,11 +800,33 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     registered = np.zeros(n, bool)
     if groups:
         registered[groups[0]] = True
+    weak_tiles = {t for k in weak_sole for t in (pairs[k].i, pairs[k].j) if count[t] == 1}
+    in_group = {t for g in groups for t in g}
+    stage_placed = []
+    for t in range(n):
+        if t in in_group and registered[t]:
+            continue
+        if t in in_group:  # a detached group: placed at the mean of its stage positions
+            g = next(g for g in groups if t in g)
+            why, sigma = "detached group", stage_sigma_px / math.sqrt(len(g))
+        else:
+            why = "one weak pair" if t in weak_tiles else "no accepted pair"
+            sigma = stage_sigma_px
+        stage_placed.append({"tile": t, "uncertainty_px": round(float(sigma), 1), "why": why})
     return Alignment(positions=pos, predicted=pred, registered=registered, groups=groups, pairs=list(pairs),
-                     used=active,
+                     used=active, stage_placed=stage_placed,
                      outliers=outliers, residual_rms_px=float(np.sqrt(np.mean(res ** 2))) if len(res) else 0.0,
                      residual_max_px=float(res.max()) if len(res) else 0.0,
                      solve_s=time.perf_counter() - t0)
+
+
+WEAK_QUALITY = 0.6  # NCC below which a pair nothing else checks is not trusted to place a tile
+WEAK_SECOND_RATIO = 0.6
+
+
+def _weak(p: PairShift) -> bool:
+    """A pair too uncertain to hang a tile on alone: low NCC, or a runner-up peak not far below its own."""
+    return p.quality < WEAK_QUALITY or (p.second_ratio is not None and p.second_ratio > WEAK_SECOND_RATIO)
 
 
 def _groups(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:

@@ -1,0 +1,74 @@
+"""Issue 18: a coarse match is tested for significance (repetitive or near-empty overlaps give no measurement,
+never a wrong one), and a tile on one weak pair is placed by the stage and listed."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from retroscope.imaging.stitch import PairShift, register_pair, solve_positions
+
+H, W = 360, 640
+
+
+def tiles_of(big: np.ndarray, offset: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    a = big[0:H, 0:W]
+    b = big[offset[1]:offset[1] + H, offset[0]:offset[0] + W]
+    rgb = lambda t: np.dstack([np.clip(t, 0, 255).astype(np.uint8)] * 3)  # noqa: E731
+    return rgb(a), rgb(b)
+
+
+def noise(shape, sd=2.0, seed=0):
+    return np.random.default_rng(seed).normal(0, sd, shape)
+
+
+def test_repetitive_overlap_gives_no_measurement():
+    # a regular lattice of dots (period 40 px): every period matches as well as the true shift
+    yy, xx = np.mgrid[0:H + 40, 0:2 * W]
+    lattice = 200.0 - 90.0 * (((xx % 40) - 20) ** 2 + ((yy % 40) - 20) ** 2 < 36)
+    big = cv2.GaussianBlur(lattice.astype(np.float32), (0, 0), 1.5) + noise(lattice.shape)
+    a, b = tiles_of(big, (540, 0))
+    ps = register_pair(a, b, (540.0 + 37.0, 0.0), margin_px=32)  # the stage 37 px off: near another period
+    assert not ps.accepted and "ambiguous" in ps.reason, ps
+    assert ps.second_ratio is not None and ps.second_ratio > 0.8
+
+
+def test_near_empty_overlap_with_alike_specks_is_never_measured_wrong():
+    # glass with three identical blurred specks in the overlap: one speck matched to another is a false match
+    # at a fraction of the true one's NCC, or (stage far off) the only one in reach
+    big = np.full((H + 40, 2 * W), 225.0, np.float32)
+    for x, y in ((560, 150), (600, 150), (620, 230)):
+        cv2.circle(big, (x, y), 5, 120.0, -1)
+    big = cv2.GaussianBlur(big, (0, 0), 2.0) + noise(big.shape, seed=1)
+    a, b = tiles_of(big, (540, 0))
+    for stage_error in (-30.0, 0.0, 20.0, 40.0):
+        ps = register_pair(a, b, (540.0 + stage_error, 0.0), margin_px=32)
+        if ps.accepted:
+            assert abs(ps.offset[0] - 540.0) < 1.0 and abs(ps.offset[1]) < 1.0, (stage_error, ps)
+
+
+def test_textured_overlap_is_significant_and_right():
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.random((H + 40, 2 * W)).astype(np.float32), (0, 0), 3.0)
+    big = 60 + 140 * (base - base.min()) / np.ptp(base) + noise(base.shape, seed=4)
+    a, b = tiles_of(big, (540, 6))
+    ps = register_pair(a, b, (540.0 + 20.0, 6.0 - 15.0), margin_px=32)
+    assert ps.accepted, ps.reason
+    assert abs(ps.offset[0] - 540) < 0.3 and abs(ps.offset[1] - 6) < 0.3
+    assert ps.second_ratio < 0.6 and ps.significance > 10
+
+
+def test_tile_on_one_weak_pair_is_placed_by_the_stage_and_listed():
+    # three tiles in a row: 0–1 a strong pair, 1–2 the only pair of tile 2 and a weak one (NCC 0.45)
+    pred = np.array([[0.0, 0.0], [540.0, 0.0], [1080.0, 0.0]])
+    strong = PairShift(0, 1, (540.0, 0.0), (541.0, 0.5), 0.97, True, 0.0, True, "", 30.0, 0.2)
+    weak = PairShift(1, 2, (540.0, 0.0), (560.0, 9.0), 0.45, True, 0.0, True, "", 9.0, 0.5)
+    al = solve_positions(pred, [strong, weak])
+    placed = {d["tile"]: d for d in al.stage_placed}
+    assert set(placed) == {2} and placed[2]["why"] == "one weak pair" and placed[2]["uncertainty_px"] > 0
+    # tile 2 stays where the stage put it relative to tile 1's stage position, not 20 px off along the weak pair
+    assert abs((al.positions[2] - al.positions[0])[0] - 1080.0) < 2.0
+    assert not al.registered[2] and al.summary()["stage_placed"] == al.stage_placed
+    # the same pair, strong, places the tile
+    good = PairShift(1, 2, (540.0, 0.0), (541.0, 0.5), 0.95, True, 0.0, True, "", 30.0, 0.2)
+    assert solve_positions(pred, [strong, good]).stage_placed == []
