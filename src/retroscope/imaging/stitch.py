@@ -380,28 +380,35 @@ def _masked_ncc_peak(a: np.ndarray, b: np.ndarray, prior: tuple[float, float], r
     iy, ix = np.unravel_index(int(np.argmax(c)), c.shape)
     if not np.isfinite(c[iy, ix]):
         raise RegistrationError("no texture at any admissible shift")
-    return int(xs[ix]), int(ys[iy]), float(c[iy, ix]), _peak_significance(c, iy, ix)
+    # significance on the scale of the evidence, NCC · √(common pixels): a shift that leaves a thin common band
+    # scores a high NCC by chance more easily than the true shift's wide one
+    return int(xs[ix]), int(ys[iy]), float(c[iy, ix]), _peak_significance(c * np.sqrt(n), iy, ix)
 
 
 MAX_SECOND_RATIO = 0.8  # the best value outside the peak's lobe over the peak, above which a match is ambiguous
 MIN_SIGNIFICANCE = 8.0  # robust z-score of the coarse peak over its surface (true matches: 18-41 on the bench)
 SECOND_PEAK_EXCLUSION_PX = 12  # at the search's resolution: the band-passed correlation's main lobe
+LOCAL_MAX_PX = 3  # a runner-up peak is the largest value within this radius
 
 
-def _peak_significance(c: np.ndarray, iy: int, ix: int) -> tuple[float, float]:
-    """How far the surface's peak stands out: (z, second) with z = (peak − median) / (1.4826 · MAD) over the
-    searched surface, and `second` the best value outside the peak's main lobe (a repetitive pattern or a
-    few specks on glass give another peak almost as high)."""
+def _peak_significance(c: np.ndarray, iy: int, ix: int) -> tuple[float, float, float]:
+    """How far the surface's peak at (iy, ix) stands out: (z, second, peak) with z = (peak − median) / (1.4826 · MAD)
+    over the searched surface, and `second` the best local maximum outside the peak's main lobe (a
+    repetitive pattern or a few specks on glass give another peak almost as high)."""
     finite = c[np.isfinite(c)]
     med = float(np.median(finite))
     mad = 1.4826 * float(np.median(np.abs(finite - med)))
     peak = float(c[iy, ix])
     z = (peak - med) / mad if mad > 1e-9 else float("inf")
+    # the runner-up is a local maximum of its own (a ridge running out of the peak, as fibres give, is not)
+    from scipy.ndimage import maximum_filter
+
+    filled = np.where(np.isfinite(c), c, -1.0)
+    local = (filled == maximum_filter(filled, size=2 * LOCAL_MAX_PX + 1, mode="nearest")) & np.isfinite(c)
     r = SECOND_PEAK_EXCLUSION_PX
-    rest = c.copy()
-    rest[max(0, iy - r):iy + r + 1, max(0, ix - r):ix + r + 1] = -np.inf
-    second = float(rest.max()) if np.isfinite(rest).any() else -1.0
-    return z, second
+    local[max(0, iy - r):iy + r + 1, max(0, ix - r):ix + r + 1] = False
+    second = float(c[local].max()) if local.any() else -1.0
+    return z, second, peak
 
 
 def _common(shape: tuple[int, int], dx: int, dy: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
@@ -482,14 +489,14 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
         if min(h, w) >= 4 * MIN_COMMON_PX:  # the search at half resolution (the band is below Nyquist/3)
             ha = cv2.resize(ba, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
             hb = cv2.resize(bb, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-            dx, dy, coarse, (z, second) = _masked_ncc_peak(ha, hb, (prior[0] / 2, prior[1] / 2),
+            dx, dy, _, (z, second, peak_evidence) = _masked_ncc_peak(ha, hb, (prior[0] / 2, prior[1] / 2),
                                                            (radius[0] / 2, radius[1] / 2), MIN_COMMON_PX // 2)
             dx, dy = 2 * dx, 2 * dy
         else:
-            dx, dy, coarse, (z, second) = _masked_ncc_peak(ba, bb, prior, radius)
+            dx, dy, _, (z, second, peak_evidence) = _masked_ncc_peak(ba, bb, prior, radius)
     except RegistrationError as exc:
         return PairShift(i, j, pred, None, 0.0, False, 0.0, False, f"registration failed: {exc}")
-    second_ratio = second / coarse if coarse > 1e-9 else 1.0
+    second_ratio = second / peak_evidence if peak_evidence > 1e-9 else 1.0
     dx, dy, quality, ncc_xy = _ncc_peak(ba, bb, dx, dy)
     ca, cb = _common(ba.shape, dx, dy)
     pa, pb = ba[ca], bb[cb]
