@@ -478,6 +478,8 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
             rt.jog_release(client)
 
     app.include_router(api)
+    from retroscope.server.pacs import pacs_router  # telepathology: PACS settings, publish, PACS slides
+    app.include_router(pacs_router(rt))
 
     # --- the page -----------------------------------------------------------------------------------------
     @app.get("/", include_in_schema=False)

@@ -116,6 +116,7 @@ class ServerRuntime:
         from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
         from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
         from retroscope.acquisition import relocalize as _relocalize  # noqa: F401  (registers "relocalize")
+        from retroscope.acquisition import publish as _publish  # noqa: F401  (registers "publish")
         from retroscope.acquisition.watch import MotionWatcher
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
@@ -849,6 +850,9 @@ class ServerRuntime:
             p.setdefault("config_dir", str(self.config_dir))
         elif kind == "relocalize":
             self._relocalize_defaults(p)
+        elif kind == "publish":  # the library's outbox and the PACS of pacs.toml in the config dir
+            p.setdefault("library", str(self.library_root))
+            p.setdefault("config_dir", str(self.config_dir))
         elif kind == "timelapse":
             action = p.get("action", "snapshot")
             if isinstance(action, str) and action in ("snapshot", "stack", "scan"):

@@ -31,6 +31,7 @@ from retroscope.atomic import write_bytes_atomic
 
 CONFIG_NAME = "pacs.toml"
 TIMEOUT_S = 60.0  # one STOW of a full-resolution level can be tens of MB over a slow link
+CONNECT_TIMEOUT_S = 10.0  # a PACS that is off (or an unroutable address) is known sooner
 ANSWER_CHARS = 300  # how much of the PACS's answer an error message quotes
 
 
@@ -55,6 +56,8 @@ class PacsConfig(BaseModel):
     def _url(cls, v: str) -> str:
         if not re.match(r"^https?://[^/\s]+", v):
             raise ValueError(f"must be an http:// or https:// URL (got {v!r})")
+        if re.match(r"^https?://[^/]*@", v):  # the URL is stored and shown: credentials go in their own keys
+            raise ValueError("must not carry credentials (user:password@); give username and password instead")
         return v.rstrip("/")
 
     def public(self) -> dict[str, Any]:
@@ -150,13 +153,20 @@ def parse_multipart(body: bytes, content_type: str) -> list[bytes]:
     return out
 
 
+# QIDO include fields of a series row: manufacturer, station, operator, description, date, time, container id,
+# study id and description
+SERIES_FIELDS = ("00080070", "00081010", "00081070", "0008103E", "00080021", "00080031", "00400512", "00200010",
+                 "00081030", "00080020", "00080030")
+
+
 class DicomWebClient:
     """STOW-RS, QIDO-RS and WADO-RS against one PACS."""
 
     def __init__(self, cfg: PacsConfig, *, timeout_s: float = TIMEOUT_S) -> None:
         self.cfg = cfg
         auth = (cfg.username, cfg.password or "") if cfg.username else None
-        self._http = httpx.Client(base_url=cfg.url, auth=auth, timeout=timeout_s)
+        self._http = httpx.Client(base_url=cfg.url, auth=auth,
+                                  timeout=httpx.Timeout(timeout_s, connect=min(timeout_s, CONNECT_TIMEOUT_S)))
 
     def close(self) -> None:
         self._http.close()
@@ -216,12 +226,13 @@ class DicomWebClient:
         return {v for row in rows for v in _values(row, "00080018")}
 
     def series(self, **filters: str) -> list[dict]:
-        """QIDO-RS series search (DICOM JSON rows), e.g. `series(Modality="SM")`."""
-        params = {**filters, "includefield": "all"}
+        """QIDO-RS series search (DICOM JSON rows), e.g. `series(Modality="SM")`, with the attributes a slide
+        list shows (Orthanc returns only its main tags for "all")."""
+        params = {**filters, "includefield": list(SERIES_FIELDS)}
         return self._qido("/series", params)
 
-    def study_series(self, study_uid: str) -> list[dict]:
-        return self._qido(f"/studies/{study_uid}/series", {"includefield": "all"})
+    def studies(self, **filters: str) -> list[dict]:
+        return self._qido("/studies", {**filters, "includefield": "all"})
 
     # -- WADO-RS --------------------------------------------------------------------------------------
 
