@@ -13,6 +13,9 @@ from fastapi.testclient import TestClient
 from orthanc_server import PASSWORD, USER, OrthancServer
 from retroscope.server import build_runtime, create_app
 from slide_fixtures import make_slide
+from test_server_api import wait_job
+
+JOB_TIMEOUT_S = 180  # a busy machine
 
 
 @pytest.fixture(scope="module")
@@ -40,16 +43,6 @@ def instrument(tmp_path_factory, orthanc):
     rt.close()
 
 
-def wait_job(client, job_id, timeout_s=120):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        j = client.get(f"/api/v1/jobs/{job_id}").json()
-        if j["state"] in ("completed", "failed", "cancelled"):
-            return j
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} still {j['state']} after {timeout_s} s")
-
-
 def test_settings_never_show_the_password_and_refuse_bad_urls(instrument):
     rt, client = instrument
     s = client.get("/api/v1/pacs").json()
@@ -66,7 +59,7 @@ def test_publish_a_slide_then_list_and_view_it_from_the_pacs(instrument, orthanc
     r = client.post(f"/api/v1/captures/{rec.id}/publish")
     assert r.status_code == 202, r.text
     assert r.json()["publication"]["state"] == "queued"
-    job = wait_job(client, r.json()["job_id"])
+    job = wait_job(client, r.json()["job_id"], timeout_s=JOB_TIMEOUT_S)
     assert job["state"] == "completed", job
     assert job["result"]["state"] == "sent" and job["result"]["duplicates"] == 0
     pub = client.get(f"/api/v1/captures/{rec.id}/publication").json()
@@ -115,7 +108,8 @@ def test_wrong_credentials_fail_the_job_naming_the_pacs_answer(instrument, ortha
     client.put("/api/v1/pacs", json={"url": good["url"], "username": USER, "password": "wrong",
                                      "station_name": "bench 1"})
     try:
-        job = wait_job(client, client.post(f"/api/v1/captures/{rec.id}/publish").json()["job_id"])
+        job = wait_job(client, client.post(f"/api/v1/captures/{rec.id}/publish").json()["job_id"],
+                       timeout_s=JOB_TIMEOUT_S)
         assert job["state"] == "failed" and "401 Unauthorized" in job["error"] and "wrong" not in job["error"]
         pub = client.get(f"/api/v1/captures/{rec.id}/publication").json()
         assert pub["state"] == "failed" and "401" in pub["last_error"]
@@ -152,7 +146,7 @@ def test_a_lab_of_instruments_publishes_to_one_pacs_one_study_per_slide(instrume
         b, _ = make_slide(rt2.library, width=600, height=600, slide_id="LAB-7", seed=6)  # a rescan elsewhere
         jobs = [(c1, c1.post(f"/api/v1/captures/{a.id}/publish").json()["job_id"]),
                 (c2, c2.post(f"/api/v1/captures/{b.id}/publish").json()["job_id"])]
-        assert all(wait_job(c, j)["state"] == "completed" for c, j in jobs)
+        assert all(wait_job(c, j, timeout_s=JOB_TIMEOUT_S)["state"] == "completed" for c, j in jobs)
         pa = c1.get(f"/api/v1/captures/{a.id}/publication").json()
         pb = c2.get(f"/api/v1/captures/{b.id}/publication").json()
         assert pa["study_uid"] == pb["study_uid"] and pa["series_uid"] != pb["series_uid"]

@@ -1143,5 +1143,62 @@ def calibrate_joystick_cmd(
     typer.echo(f"joystick centre: x {cal.centre_x_v:.3f} V, y {cal.centre_y_v:.3f} V -> {path}")
 
 
+
+# --- telepathology: publish a slide to the PACS (retroscope.acquisition.publish, docs/telepathology.md) -------
+
+@app.command("publish")
+def publish_cmd(
+    capture: str = typer.Argument(..., help="The stitched slide's capture id (or the first characters of it)."),
+    data_dir: Optional[Path] = DataDirOpt,
+    config_dir: Optional[Path] = ConfigDirOpt,
+    max_attempts: Optional[int] = typer.Option(None, "--max-attempts", min=1,
+                                               help="Give up after this many attempts (default: keep retrying "
+                                                    "while the PACS does not answer)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Publish a stitched slide to the PACS of pacs.toml as DICOM WSI (resumable; nothing is sent twice)."""
+    lib = _library(data_dir, reconcile=False)
+    try:
+        ids = [i for i in lib.catalog.ids() if i.startswith(capture)]
+        root = lib.root
+    finally:
+        lib.close()
+    if len(ids) != 1:
+        fail(f"CAPTURE: {capture!r} matches {'no capture' if not ids else f'{len(ids)} captures'} in {root} "
+             "(give more of the id: 'retroscope captures list')")
+    params = {"capture_id": ids[0], "library": str(root), "max_attempts": max_attempts,
+              "config_dir": str(config_dir) if config_dir else None}
+    result = _run_job_with_bar(None, "publish", params, "publishing")
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        typer.echo(f"{result['state']}: {result['sent']}/{result['instances']} instances of capture "
+                   f"{result['published_id']} in study {result['study_uid']} at {result['pacs_url']}"
+                   + (f" ({result['last_error']})" if result["last_error"] else ""))
+
+
+@bench_app.command("publish")
+def bench_publish_cmd(
+    rows: int = typer.Option(10, "--rows", min=2, max=30, help="Tiles of the scanned slide."),
+    cols: int = typer.Option(10, "--cols", min=2, max=30),
+    outage_s: float = typer.Option(20.0, "--outage-s", min=0, help="How long the PACS is down mid-publish."),
+    lab: int = typer.Option(3, "--lab", min=0, max=10, help="Instruments publishing at once (0: skip)."),
+    work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scan, library and PACS (default: temp)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Scan and stitch a slide at 10x on the virtual microscope, convert it to DICOM WSI, publish it to a real
+    Orthanc (with an outage mid-publish), read it back; then a lab of instruments publishing at once."""
+    from retroscope.bench.publish import run_bench
+
+    with _progress() as bar:
+        task = bar.add_task("bench publish", total=100)
+        try:
+            result = run_bench(rows, cols, outage_s=outage_s, lab=lab, work=work,
+                               progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
+        except RuntimeError as exc:
+            fail(str(exc))
+    typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
+
+
 if __name__ == "__main__":
     app()

@@ -13,6 +13,7 @@ only edge frames are cropped to the image.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -24,6 +25,7 @@ from fastapi import APIRouter, Depends, Path as Path_, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from retroscope.server.runtime import ServerError
+from retroscope.storage.tiles import Level
 
 log = logging.getLogger(__name__)
 
@@ -46,19 +48,10 @@ class PacsSettingsBody(BaseModel):
 
 
 @dataclass(frozen=True)
-class PacsLevel:
-    sop_uid: str
-    width: int
-    height: int
-    tile: int
+class PacsLevel(Level):
+    """A level of a PACS series: the tile grid of the storage layer's `Level`, and the instance holding it."""
 
-    @property
-    def cols(self) -> int:
-        return -(-self.width // self.tile)
-
-    @property
-    def rows(self) -> int:
-        return -(-self.height // self.tile)
+    sop_uid: str = ""
 
 
 @dataclass(frozen=True)
@@ -237,8 +230,8 @@ class PacsService:
             kinds = [str(v) for v in ((ds.get("00080008") or {}).get("Value") or [])]
             if "VOLUME" not in kinds or _tag(ds, "00480006") is None:
                 continue
-            levels.append(PacsLevel(_tag(ds, "00080018"), int(_tag(ds, "00480006")), int(_tag(ds, "00480007")),
-                                    int(_tag(ds, "00280011"))))
+            levels.append(PacsLevel(0, int(_tag(ds, "00480006")), int(_tag(ds, "00480007")), int(_tag(ds, "00280011")),
+                                    sop_uid=_tag(ds, "00080018")))
             if spacing is None or levels[-1].width == max(lv.width for lv in levels):
                 try:
                     pm = ds["52009229"]["Value"][0]["00289110"]["Value"][0]["00280030"]["Value"]
@@ -247,7 +240,7 @@ class PacsService:
                     pass
         if not levels:
             raise ServerError(404, f"series {series_uid} in the PACS has no whole-slide volume images", "series_uid")
-        levels.sort(key=lambda lv: -lv.width)
+        levels = [dataclasses.replace(lv, level=k) for k, lv in enumerate(sorted(levels, key=lambda lv: -lv.width))]
         slide = PacsSlide(study_uid, series_uid, levels, spacing)
         with self._lock:
             self._slides[key] = slide
@@ -263,8 +256,7 @@ class PacsService:
         s = self.slide(study_uid, series_uid)
         w0 = s.levels[0].width
         return {"tile_size": s.levels[0].tile, "width": w0, "height": s.levels[0].height, "um_per_px": s.um_per_px,
-                "levels": [{"level": k, "width": lv.width, "height": lv.height, "cols": lv.cols, "rows": lv.rows,
-                            "downsample": round(w0 / lv.width)} for k, lv in enumerate(s.levels)],
+                "levels": [{**lv.as_dict(), "downsample": round(w0 / lv.width)} for lv in s.levels],
                 "study_uid": study_uid, "series_uid": series_uid}
 
     def frame(self, study_uid: str, series_uid: str, level: int, col: int, row: int) -> bytes:

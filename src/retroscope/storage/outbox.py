@@ -154,7 +154,7 @@ class Outbox:
     def _series_dir(self, capture_id: str) -> Path:
         return self.library.root / DICOM_DIR / capture_id
 
-    def _prepare(self, capture_id: str, station_name: str | None, progress) -> list[tuple[str, Path, int]]:
+    def prepare(self, capture_id: str, station_name: str | None, progress) -> list[tuple[str, Path, int]]:
         """(sop uid, file, stow requests so far) of every instance: converted once, then read from the catalog."""
         rows = self.catalog.fetch("SELECT sop_uid, file, stow_requests FROM publication_instances "
                                   "WHERE capture_id = ? ORDER BY rowid", (capture_id,))
@@ -193,7 +193,7 @@ class Outbox:
         self._update(capture_id, state="sending", pacs_url=pacs.url, retry_utc=None)
         sent_now = 0
         try:
-            instances = self._prepare(capture_id, pacs.station_name, progress)
+            instances = self.prepare(capture_id, pacs.station_name, progress)
             pub = self.get(capture_id)
             check_cancelled()
             with DicomWebClient(pacs) as client:
