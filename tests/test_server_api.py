@@ -293,16 +293,20 @@ def test_record_job_stores_an_h264_video_while_the_stage_stays_free(client, rt, 
     j = wait_job(client, jid, 30)
     assert j["state"] == "completed", j
     res = j["result"]
-    assert res["frames"] == 15 and res["capture_ids"] == [res["capture_id"]]
+    # every slot of 1/10 s is a frame or, where the recorder fell behind (a loaded machine), left empty
+    assert res["frames"] + res["dropped"] == 15 and res["duration_s"] == pytest.approx(1.5)
+    assert res["frames"] >= 5 and res["capture_ids"] == [res["capture_id"]]
     cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
-    assert cap["type"] == "video" and cap["params"]["frames"] == 15
+    assert cap["type"] == "video" and cap["params"]["frames"] == res["frames"]
+    assert cap["params"]["duration_s"] == pytest.approx(1.5)
     body = client.get(f"/api/v1/captures/{res['capture_id']}/file")
     assert body.status_code == 200 and body.headers["content-type"] == "video/mp4"
     f = tmp_path / "v.mp4"
     f.write_bytes(body.content)
     info = probe_mp4(f)
     w, h = rt.inst.camera.resolution
-    assert info["codec"] == "h264" and info["frames"] == 15 and info["fps"] == 10
+    assert info["codec"] == "h264" and info["frames"] == res["frames"] and info["fps"] == 10
+    assert info["duration_s"] == pytest.approx(1.5, abs=0.01)  # plays as long as it was recorded
     assert (info["width"], info["height"]) == (640, round(h * 640 / w) // 2 * 2)
     prev = client.get(f"/api/v1/captures/{res['capture_id']}/preview.jpg?size=160")
     assert prev.status_code == 200 and prev.headers["content-type"] == "image/jpeg"

@@ -305,3 +305,19 @@ def test_bioformats_sees_stacks_and_pyramids(bioformats):
     assert "Resolutions = 4" in bioformats["pyramid"][1]  # 1500 → 750 → 375 → 188 with 256 px tiles
     assert "Resolutions = 3" in bioformats["pyramid_stack"][1] and "SizeZ = 3" in bioformats["pyramid_stack"][1]
     assert "SizeZ = 3" in bioformats["library_planes"][1]
+
+
+def test_mp4_frames_keep_their_slots_so_a_video_plays_its_real_duration(tmp_path):
+    """A recorder that fell behind leaves slots empty: 6 frames in 10 slots of 0.1 s play for 1.0 s, each at its
+    own time (they used to play back to back: 0.6 s)."""
+    from retroscope.storage.video import Mp4Writer, probe_mp4
+
+    w = Mp4Writer(tmp_path / "v.mp4", 64, 48, 10)
+    for slot in (0, 1, 2, 5, 6, 9):
+        w.write(np.full((48, 64, 3), slot * 20, np.uint8), slot=slot)
+    with pytest.raises(ValueError, match="forward in time"):
+        w.write(np.zeros((48, 64, 3), np.uint8), slot=3)
+    w.close()
+    info = probe_mp4(tmp_path / "v.mp4")
+    assert info["frames"] == 6 and info["fps"] == 10
+    assert info["duration_s"] == pytest.approx(1.0, abs=1e-6)

@@ -5,7 +5,9 @@
   records, which is what a teacher wants to film. It never locks the camera settings either; a change of
   exposure shows in the video. A change of camera mode (frame size) ends the recording early, as it is.
 - Frame k is taken at k / fps on the wall clock (the newest frame then: a slow camera repeats a frame, a fast
-  one skips some), so the video plays in real time whatever the simulator's speed.
+  one skips some), so the video plays in real time whatever the simulator's speed. A recorder that falls behind
+  (encoding on a loaded Pi) leaves the slots already past empty (`dropped`): the video keeps its real duration
+  (29 frames written in 5.5 s used to play as 2.9 s).
 - `duration_s` is the longest length: `runner.finish(id)` (the UI's stop button) ends the video early and keeps
   it; a cancel keeps nothing (a cancelled job's result is not trusted). Progress is the fraction recorded.
 """
@@ -41,6 +43,7 @@ class RecordResult(BaseModel):
     height: int
     duration_s: float
     repeated: int  # frames that repeat the previous camera frame (the camera was slower than fps)
+    dropped: int = 0  # slots of 1 / fps left empty because the recorder fell behind (the video keeps real time)
 
 
 def _scaled(img: np.ndarray, max_width: int) -> np.ndarray:
@@ -79,8 +82,8 @@ class RecordJob(Job):
             acquired = utc_now()
             poster = img0
             t0 = time.monotonic()
-            last_index, repeated = None, 0
-            for k in range(n):
+            last_index, repeated, dropped, k, slots = None, 0, 0, 0, 0
+            while k < n:
                 left = t0 + k / params.fps - time.monotonic()
                 while left > 0 and not ctx.finish_requested:  # in slices: a stop is noticed within 50 ms
                     ctx.wait_wall(min(left, 0.05))
@@ -93,11 +96,15 @@ class RecordJob(Job):
                 repeated += f.index == last_index
                 last_index = f.index
                 img = img0 if k == 0 else _scaled(f.image, params.max_width)
-                writer.write(img)
-                if k == n // 2:
+                writer.write(img, slot=k)
+                dropped += k - slots  # slots left empty before this frame
+                slots = k + 1
+                if k <= n // 2:
                     poster = img  # the middle frame says more about the video than the first
-                if k % max(1, round(params.fps / 2)) == 0 or k == n - 1:
+                if writer.frames % max(1, round(params.fps / 2)) == 0 or k == n - 1:
                     ctx.progress((k + 1) / n, f"recording {(k + 1) / params.fps:.1f} / {params.duration_s:g} s")
+                # behind schedule: the slots already past stay empty, the next frame goes where the clock is
+                k = max(k + 1, min(n - 1, int((time.monotonic() - t0) * params.fps)))  # the last slot always taken
             writer.close()
             frames = writer.frames
             ctx.check_cancelled()
@@ -107,7 +114,7 @@ class RecordJob(Job):
                              workflow="record", workflow_params=params.model_dump(mode="json", exclude={"store"}),
                              slide=store.slide, planes=[PlaneInfo(position=store.position_um, delta_t_s=0.0)])
             rec = library.save_video(tmp, poster, meta, frames=frames, fps=params.fps, tags=store.tags,
-                                     job_id=ctx.job_id)
+                                     job_id=ctx.job_id, duration_s=slots / params.fps)
         except BaseException:
             if writer is not None:
                 writer.abort()
@@ -117,5 +124,5 @@ class RecordJob(Job):
             library.close()
         ctx.progress(1.0, f"stored {frames} frames")
         return RecordResult(capture_id=rec.id, path=library.abspath(rec.path), frames=frames, fps=params.fps,
-                            width=writer.width, height=writer.height, duration_s=frames / params.fps,
-                            repeated=repeated)
+                            width=writer.width, height=writer.height, duration_s=slots / params.fps,
+                            repeated=repeated, dropped=dropped)

@@ -272,7 +272,8 @@ class CaptureLibrary:
         return temp_name(folder / "recording.mp4")
 
     def save_video(self, video: Path, poster: np.ndarray, meta: ImageMeta, *, frames: int, fps: float,
-                   tags: Sequence[str] = (), job_id: str | None = None) -> CaptureRecord:
+                   tags: Sequence[str] = (), job_id: str | None = None,
+                   duration_s: float | None = None) -> CaptureRecord:
         """Store a recorded MP4 (`video`, a file inside the library from `video_temp_path`, moved into place)
         with `poster` (RGB, one frame) as its still: type "video", the main file is the MP4, the poster an
         OME-TIFF (role "poster", carrying the record like every capture file). Nothing is cataloged on error."""
@@ -291,7 +292,7 @@ class CaptureLibrary:
             x_um=pos.x_um if pos else None, y_um=pos.y_um if pos else None, z_um=pos.z_um if pos else None,
             slide=meta.slide, tags=list(tags), job_id=job_id,
             params={"workflow": meta.workflow, "frames": int(frames), "fps": float(fps),
-                    "duration_s": frames / fps, **({"params": meta.workflow_params} if meta.workflow_params else {})},
+                    "duration_s": duration_s if duration_s is not None else frames / fps, **({"params": meta.workflow_params} if meta.workflow_params else {})},
             files=[CaptureFile(role="poster", path=self.rel(poster_path), bytes=0),
                    CaptureFile(role="main", path=self.rel(main), bytes=0)])
         ann = {**meta.annotations, NS_CAPTURE: {"record": rec.model_dump_json(), "role": "poster",

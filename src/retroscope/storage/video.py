@@ -2,7 +2,8 @@
 
 H.264 through PyAV's bundled FFmpeg (libx264): OpenCV's wheels only write MPEG-4 part 2 (`mp4v`), which no
 browser plays. Frames are RGB uint8 `(rows, cols, 3)`; odd sizes are cropped by one pixel (4:2:0 needs even
-sizes). The frame rate is fixed: frame k is shown at k / fps.
+sizes). Frame times are slots of 1 / fps: `write(rgb, slot=k)` shows the frame at k / fps, so a recorder that fell
+behind (a loaded Pi) leaves slots out and the video still plays at its real duration.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class Mp4Writer:
             raise ValueError(f"video size {width}×{height} is too small")
         self.path = Path(path)
         self.frames = 0
+        self._next_slot = 0
         # format given explicitly: the path may be a temp name without the .mp4 suffix
         self._c = av.open(str(self.path), "w", format="mp4", options={"movflags": "+faststart"})
         from fractions import Fraction
@@ -37,12 +39,18 @@ class Mp4Writer:
         self._s.options = {"preset": "veryfast", "crf": str(int(crf)), "threads": "1"}
         self._av = av
 
-    def write(self, rgb: np.ndarray) -> None:
+    def write(self, rgb: np.ndarray, slot: int | None = None) -> None:
+        """The frame shown from `slot` / fps (default: the slot after the last one written)."""
         img = np.ascontiguousarray(rgb[: self.height, : self.width, :3], dtype=np.uint8)
         if img.shape[:2] != (self.height, self.width):
             raise ValueError(f"frame: {img.shape[1]}×{img.shape[0]} differs from the video's "
                              f"{self.width}×{self.height}")
+        slot = self._next_slot if slot is None else int(slot)
+        if slot < self._next_slot:
+            raise ValueError(f"slot {slot}: frames go forward in time (next free slot {self._next_slot})")
         frame = self._av.VideoFrame.from_ndarray(img, format="rgb24")
+        frame.pts = slot  # in the stream's time base, 1 / fps
+        self._next_slot = slot + 1
         for packet in self._s.encode(frame):
             self._c.mux(packet)
         self.frames += 1
@@ -70,7 +78,10 @@ def probe_mp4(path: Path) -> dict:
 
     with av.open(str(path)) as c:
         v = c.streams.video[0]
-        n = sum(1 for _ in c.decode(video=0))
-        fps = float(v.average_rate) if v.average_rate else None
-        return {"codec": v.codec_context.name, "width": v.width, "height": v.height, "frames": n, "fps": fps,
-                "duration_s": n / fps if fps else None}
+        times = [float(f.pts * f.time_base) for f in c.decode(video=0) if f.pts is not None]
+        rate = v.base_rate or v.guessed_rate  # the slot rate (average_rate counts frames, not time)
+        fps = float(rate) if rate else None
+        # played until the last frame's slot ends
+        duration = (max(times) + 1 / fps) if times and fps else None
+        return {"codec": v.codec_context.name, "width": v.width, "height": v.height, "frames": len(times),
+                "fps": fps, "duration_s": duration}
