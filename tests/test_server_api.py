@@ -509,7 +509,10 @@ def test_a_recording_stopped_early_is_kept(client):
     assert r.status_code == 200, r.text
     j = wait_job(client, jid, 20)
     assert j["state"] == "completed", j
-    assert 10 <= j["result"]["frames"] < 60
+    # ≥ 1 s recorded before the stop: 10 slots of 0.1 s, each a frame or (a loaded machine) left empty
+    res = j["result"]
+    assert 1.0 <= res["duration_s"] < 6.0 and res["frames"] >= 2, res
+    assert res["frames"] + res["dropped"] == round(res["duration_s"] * 10), res
     cap = client.get(f"/api/v1/captures/{j['result']['capture_id']}").json()
     assert cap["params"]["frames"] == j["result"]["frames"]
     # a job that cannot finish early says so
