@@ -671,3 +671,27 @@ def test_emergency_stop_keeps_the_recording_and_cancels_the_rest(client):
     j = wait_job(client, rec, 10)
     assert j["state"] == "completed" and j["result"]["frames"] > 0, j
     assert not client.get("/api/v1/status").json()["stage"]["moving"]
+
+
+def test_the_virtual_slide_is_swapped_like_a_real_one(client, rt):
+    """Tissue ↔ stage micrometer from the API (the UI's Calibrate tab): the next frames are of the new slide, the
+    stage and its counters stay, and the swap is no hand move; a slide that does not exist is refused by name."""
+    import numpy as np
+
+    steps = client.get("/api/v1/status").json()["stage"]
+    before = rt.inst.camera.latest_frame().image.astype(float)
+    r = client.post("/api/v1/sim/slide", json={"kind": "micrometer"})
+    assert r.status_code == 200, r.text
+    try:
+        time.sleep(0.5)
+        after = rt.inst.camera.latest_frame().image.astype(float)
+        assert np.abs(after - before).mean() > 10  # another picture
+        st = client.get("/api/v1/status").json()["stage"]
+        assert [st[f"{a}_steps"] for a in "xyz"] == [steps[f"{a}_steps"] for a in "xyz"]
+        bad = client.post("/api/v1/sim/slide", json={"kind": "blood smear"})
+        assert bad.status_code == 422 and "tissue" in bad.text and "micrometer" in bad.text
+        time.sleep(1.5)  # a few watcher checks
+        st = client.get("/api/v1/status").json()["stage"]
+        assert st["position_verified"], (st["unverified_reason"], st["watch"], st)
+    finally:
+        assert client.post("/api/v1/sim/slide", json={"kind": "tissue"}).status_code == 200

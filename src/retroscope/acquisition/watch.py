@@ -49,6 +49,9 @@ class MotionWatcher:
                  settle_s: float = 0.3, confirm: int = 2, renew_s: float = 5.0,
                  busy: Callable[[], bool] = lambda: False) -> None:
         self.camera, self.stage, self.clock = camera, stage, clock
+        # a reset from another thread waits for a check in progress: else that check, holding a frame of the old
+        # picture (before a slide swap, a re-localization), would take it as the new reference
+        self._lock = threading.RLock()
         self.on_motion = on_motion
         self.context = context
         self.busy = busy  # e.g. a job holding the hardware: its moves are its own
@@ -70,13 +73,21 @@ class MotionWatcher:
         self._stop = threading.Event()
 
     def reset(self) -> None:
-        """Forget the reference (e.g. after the position was set again)."""
-        self._ref = None
-        self._hits = 0
-        self._carry = (0.0, 0.0)
-        self.state = "settling"
+        """Forget the reference (e.g. after the position was set again, or the slide swapped): the next one is
+        taken from a frame exposed after the settling time counted from the next check, never from a frame that
+        was already on its way (it would show the old picture and make the new one look like a hand move)."""
+        with self._lock:
+            self._ref = None
+            self._still_since = None
+            self._hits = 0
+            self._carry = (0.0, 0.0)
+            self.state = "settling"
 
     def step(self) -> str:
+        with self._lock:
+            return self._step()
+
+    def _step(self) -> str:
         now = self.clock.now()
         if self.busy():  # a job's own moves: not even a look at the controller (its link is the job's)
             self._counters, self._still_since = None, now

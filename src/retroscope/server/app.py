@@ -115,6 +115,10 @@ class MotionSettingsBody(_Body):
     _f = field_validator("tolerance_um", "release_after_s")(lambda cls, v: _finite(v))
 
 
+class SlideBody(_Body):
+    kind: Literal["tissue", "micrometer"] = Field(description="the H&E tissue section or the stage micrometer")
+
+
 class HandMoveBody(_Body):
     dx_um: float = Field(0.0, ge=-30000, le=30000)
     dy_um: float = Field(0.0, ge=-30000, le=30000)
@@ -460,6 +464,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     def sim_hand_move(body: HandMoveBody, client: str = Depends(client_id)):
         """Sim only: someone turns the knobs (the stage moves without motor commands)."""
         return rt.sim_hand_move(client, body.dx_um, body.dy_um, body.dz_um)
+
+    @api.post("/sim/slide")
+    def sim_slide(body: SlideBody, client: str = Depends(client_id)):
+        """Sim only: swap the slide on the stage (tissue ↔ stage micrometer), as one would on a real stage."""
+        return rt.sim_load_slide(client, body.kind)
 
     # --- events -------------------------------------------------------------------------------------------
     @api.websocket("/events")

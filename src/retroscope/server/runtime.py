@@ -1158,6 +1158,17 @@ class ServerRuntime:
         vm.stage.move_by_hand(dx_um, dy_um, dz_um)
         return self.sim_truth()["stage_um"]
 
+    def sim_load_slide(self, client: str, kind: str) -> dict:
+        """Another slide clipped onto the virtual stage (the tissue section or the stage micrometer), as a person
+        swaps slides on a real one: the stage, its counters and the optics stay; the view is the new slide's."""
+        vm = self.inst.sim
+        if vm is None:
+            raise ServerError(404, "/sim/slide exists only on the virtual microscope")
+        self.check_control(client)
+        vm.load_slide({"kind": kind})
+        self.watcher.reset()  # our own doing: the new picture is no hand move
+        return {"slide": kind}
+
 
 def _report(rep) -> dict:
     return {"requested_um": list(rep.requested_um), "mode": rep.mode, "closed_loop": rep.closed_loop,

@@ -6,7 +6,7 @@ async function refreshCalibrationHint() {
   let motion = null;
   try { await loadObjectives(); motion = await api("GET", "/motion/settings"); } catch (e) { return; }
   const active = state.objectives && state.objectives.items.find((o) => o.active);
-  const missing = active ? WIZARDS.filter((w) => !w.done(active, motion)).map((w) => w.title) : [];
+  const missing = active ? WIZARDS.filter((w) => w.id !== "all" && !w.done(active, motion)).map((w) => w.title) : [];
   const hint = $("calib-hint");
   hint.hidden = missing.length === 0;
   if (missing.length)
@@ -18,3 +18,14 @@ $("calib-hint-open").addEventListener("click", () => $("tab-btn-calibrate").clic
 onTab("control", refreshCalibrationHint);
 $("objective").addEventListener("change", () => setTimeout(refreshCalibrationHint, 300));
 refreshCalibrationHint();
+
+// the virtual microscope: the slide is swapped from here, as a person swaps it on a real stage (the pixel scale
+// wants the stage micrometer, everything after it the tissue section)
+onTab("calibrate", () => { $("sim-slide").hidden = !(state.status && state.status.mode === "sim"); });
+document.querySelectorAll("#sim-slide button").forEach((b) => b.addEventListener("click", async () => {
+  try {
+    await api("POST", "/sim/slide", { kind: b.dataset.slide });
+    document.querySelectorAll("#sim-slide button").forEach((o) => o.classList.toggle("active", o === b));
+    log(`slide: the ${b.textContent.toLowerCase()} is on the stage`);
+  } catch (e) {}
+}));
