@@ -157,3 +157,56 @@ def test_a_lab_of_instruments_publishes_to_one_pacs_one_study_per_slide(instrume
     finally:
         c2.__exit__(None, None, None)
         rt2.close()
+
+
+def test_cancel_while_the_pacs_is_down_then_publish_again_resumes(instrument, orthanc):
+    from orthanc_server import free_port
+
+    rt, client = instrument
+    rec, _ = make_slide(rt.library, width=600, height=600, slide_id="API-4")
+    good = client.get("/api/v1/pacs").json()
+    client.put("/api/v1/pacs", json={"url": f"http://127.0.0.1:{free_port()}/dicom-web", "username": USER,
+                                     "station_name": "bench 1"})
+    try:
+        job_id = client.post(f"/api/v1/captures/{rec.id}/publish").json()["job_id"]
+        t_end = time.monotonic() + JOB_TIMEOUT_S
+        while "does not answer" not in (client.get(f"/api/v1/jobs/{job_id}").json()["message"] or ""):
+            assert time.monotonic() < t_end
+            time.sleep(0.2)
+        pub = client.get(f"/api/v1/captures/{rec.id}/publication").json()
+        assert pub["state"] == "queued" and pub["retry_utc"] and "Connection refused" in pub["last_error"]
+        assert client.delete(f"/api/v1/jobs/{job_id}").status_code == 200
+        assert wait_job(client, job_id, timeout_s=JOB_TIMEOUT_S)["state"] == "cancelled"
+        pub = client.get(f"/api/v1/captures/{rec.id}/publication").json()
+        assert pub["state"] == "failed" and "cancelled" in pub["last_error"]
+    finally:
+        client.put("/api/v1/pacs", json={"url": good["url"], "username": USER, "password": PASSWORD,
+                                         "station_name": "bench 1"})
+    job = wait_job(client, client.post(f"/api/v1/captures/{rec.id}/publish").json()["job_id"],
+                   timeout_s=JOB_TIMEOUT_S)
+    assert job["state"] == "completed" and job["result"]["state"] == "sent" and job["result"]["duplicates"] == 0
+
+
+def test_a_server_started_on_a_library_with_a_queued_publication_sends_it(orthanc, tmp_path):
+    from retroscope.storage import CaptureLibrary
+    from retroscope.storage.dicomweb import PacsConfig, save_pacs_config
+    from retroscope.storage.outbox import Outbox
+
+    lib = CaptureLibrary(tmp_path / "data" / "library")
+    try:  # left queued by a server that stopped (say, a power cut during an outage)
+        rec, _ = make_slide(lib, width=600, height=600, slide_id="API-5")
+        cfg = PacsConfig(url=orthanc.dicomweb, username=USER, password=PASSWORD)
+        Outbox(lib).enqueue(rec.id, cfg)
+    finally:
+        lib.close()
+    save_pacs_config(tmp_path / "cfg", cfg)
+    rt = build_runtime(sim=True, sim_speed=50, config_dir=tmp_path / "cfg", data_dir=tmp_path / "data", stream_fps=5)
+    try:
+        with TestClient(create_app(rt)) as client:
+            t_end = time.monotonic() + JOB_TIMEOUT_S
+            while client.get(f"/api/v1/captures/{rec.id}/publication").json()["state"] != "sent":
+                assert time.monotonic() < t_end, client.get(f"/api/v1/captures/{rec.id}/publication").json()
+                time.sleep(0.2)
+            assert [j["kind"] for j in client.get("/api/v1/jobs").json()["items"]] == ["publish"]
+    finally:
+        rt.close()

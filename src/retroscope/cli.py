@@ -1157,6 +1157,8 @@ def publish_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Publish a stitched slide to the PACS of pacs.toml as DICOM WSI (resumable; nothing is sent twice)."""
+    from retroscope.acquisition import publish as _publish  # noqa: F401  (registers "publish")
+
     lib = _library(data_dir, reconcile=False)
     try:
         ids = [i for i in lib.catalog.ids() if i.startswith(capture)]

@@ -41,6 +41,7 @@ PublicationState = Literal["queued", "sending", "sent", "failed"]
 DICOM_DIR = "dicom"  # converted series, inside the library root
 RETRY_FIRST_S = 2.0
 RETRY_MAX_S = 120.0
+CANCELLED = "cancelled by the user; publish again to resume"
 
 
 def retry_delay_s(attempts: int, first_s: float = RETRY_FIRST_S, max_s: float = RETRY_MAX_S) -> float:
@@ -250,10 +251,14 @@ class Outbox:
             self._update(capture_id, state="failed", last_error=str(e))
             return Attempt(self.get(capture_id), sent_now)
         except BaseException as e:
-            cancelled = type(e).__name__ in ("JobCancelled", "PublishCancelled", "KeyboardInterrupt")
-            why = "cancelled by the user; publish again to resume" if cancelled else f"{type(e).__name__}: {e}"
-            self._update(capture_id, state="failed", last_error=why)
+            self._interrupted(capture_id, e)
             raise
+
+    def _interrupted(self, capture_id: str, e: BaseException) -> None:
+        """A cancel (or a bug) ends the publication `failed`: a restart must not resume what the user stopped."""
+        cancelled = type(e).__name__ in ("JobCancelled", "PublishCancelled", "KeyboardInterrupt")
+        why = CANCELLED if cancelled else f"{type(e).__name__}: {e}"
+        self._update(capture_id, state="failed", last_error=why)
 
     def _mark_present(self, capture_id: str, have: set[str]) -> None:
         """Instances the PACS already lists count as sent (a resumed publish, an acknowledgement lost)."""
@@ -287,4 +292,8 @@ class Outbox:
             progress(min(0.99, 0.1 + 0.9 * res.publication.instances_sent / max(1, res.publication.instances_total)),
                      f"the PACS does not answer; retry {res.publication.attempts + 1} in {res.retry_in_s:.0f} s "
                      f"({res.publication.last_error})")
-            wait(res.retry_in_s)
+            try:
+                wait(res.retry_in_s)
+            except BaseException as e:  # cancelled while waiting for the PACS
+                self._interrupted(capture_id, e)
+                raise
