@@ -19,7 +19,7 @@ from retroscope.server import build_runtime, create_app
 
 STATUS_KEYS = {"mode", "stage", "objective", "job", "lease", "camera"}  # camera: its health (issue 8)
 STAGE_KEYS = {"x_um", "y_um", "z_um", "x_steps", "y_steps", "z_steps", "moving", "position_verified"}
-STAGE_ADDED = {"unverified_reason", "motors_released", "watch"}  # fields added to the contract's
+STAGE_ADDED = {"unverified_reason", "motors_released", "watch", "link", "estop"}  # fields added to the contract's (link, estop: issue 16)
 
 
 @pytest.fixture(scope="module")
@@ -293,16 +293,20 @@ def test_record_job_stores_an_h264_video_while_the_stage_stays_free(client, rt, 
     j = wait_job(client, jid, 30)
     assert j["state"] == "completed", j
     res = j["result"]
-    assert res["frames"] == 15 and res["capture_ids"] == [res["capture_id"]]
+    # every slot of 1/10 s is a frame or, where the recorder fell behind (a loaded machine), left empty
+    assert res["frames"] + res["dropped"] == 15 and res["duration_s"] == pytest.approx(1.5)
+    assert res["frames"] >= 5 and res["capture_ids"] == [res["capture_id"]]
     cap = client.get(f"/api/v1/captures/{res['capture_id']}").json()
-    assert cap["type"] == "video" and cap["params"]["frames"] == 15
+    assert cap["type"] == "video" and cap["params"]["frames"] == res["frames"]
+    assert cap["params"]["duration_s"] == pytest.approx(1.5)
     body = client.get(f"/api/v1/captures/{res['capture_id']}/file")
     assert body.status_code == 200 and body.headers["content-type"] == "video/mp4"
     f = tmp_path / "v.mp4"
     f.write_bytes(body.content)
     info = probe_mp4(f)
     w, h = rt.inst.camera.resolution
-    assert info["codec"] == "h264" and info["frames"] == 15 and info["fps"] == 10
+    assert info["codec"] == "h264" and info["frames"] == res["frames"] and info["fps"] == 10
+    assert info["duration_s"] == pytest.approx(1.5, abs=0.01)  # plays as long as it was recorded
     assert (info["width"], info["height"]) == (640, round(h * 640 / w) // 2 * 2)
     prev = client.get(f"/api/v1/captures/{res['capture_id']}/preview.jpg?size=160")
     assert prev.status_code == 200 and prev.headers["content-type"] == "image/jpeg"
@@ -594,8 +598,18 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
     assert done["state"] == "completed", done["error"]
     st = client.get("/api/v1/status").json()["stage"]
     assert st["position_verified"] and st["unverified_reason"] == ""
-    assert st["x_um"] - before["x_um"] == pytest.approx(400.0, abs=2.0)
-    assert st["y_um"] - before["y_um"] == pytest.approx(-300.0, abs=2.0)
+    # the hand move as the instrument sees it: the view found on the overview, through its (here nominal,
+    # uncalibrated) camera↔stage matrix — a few % and a rotation away from the true 400, −300 µm
+    import numpy as np
+
+    from retroscope.motion.controller import matrix_for_mode
+
+    mode = rt.inst.camera.mode.name
+    a_prof = matrix_for_mode(rt.objective_profile(rt.inst.nosepiece.active), mode,
+                             {m.name: (m.width, m.height) for m in rt.inst.camera.modes})
+    seen = np.linalg.inv(a_prof) @ rt.inst.sim.truth_matrix(None, mode) @ np.array([400.0, -300.0])
+    assert st["x_um"] - before["x_um"] == pytest.approx(seen[0], abs=2.0)
+    assert st["y_um"] - before["y_um"] == pytest.approx(seen[1], abs=2.0)
     r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"], "y_um": st["y_um"], "relative": False})
     assert r.status_code == 200, r.text
 

@@ -93,6 +93,12 @@ def test_page_shows_live_frames(page):
     page.wait_for_function("document.getElementById('conn').textContent === 'online'", timeout=TIMEOUT_MS)
     assert page.locator("#mode").text_content() == "sim"
     page.wait_for_function("document.getElementById('scalebar-label').textContent.includes('µm')")  # camera read
+    # a fresh start: nothing measured the pixel scale, so the bar says it is nominal, and the Control tab names
+    # what is uncalibrated in the wizards' order with the way to them
+    assert "(nominal)" in page.locator("#scalebar-label").text_content()
+    page.wait_for_selector("#calib-hint:not([hidden])")
+    hint = page.locator("#calib-hint").inner_text()
+    assert hint.index("Pixel scale") < hint.index("Camera ↔ stage") < hint.index("Backlash"), hint
     page.screenshot(path=str(ARTIFACTS / "ui-live.png"))
 
 
@@ -139,6 +145,32 @@ def test_snapshot_button_starts_a_job_that_lands_in_the_gallery(page):
     _tab(page, "control")
 
 
+def test_acquisition_settings_are_sent_and_kept_per_objective(page):
+    _tab(page, "control")
+    page.click("#acq summary")
+    form = page.locator("#acq-form")
+    form.locator("[name=rows]").fill("2")
+    form.locator("[name=cols]").fill("4")
+    form.locator("[name=focus_mode]").select_option("map")
+    form.locator("[name=planes]").fill("7")
+    form.locator("[name=planes]").dispatch_event("change")
+    assert page.locator("#job-scan").text_content() == "Scan 2×4"
+    scan = page.evaluate("jobParams('scan')")
+    assert scan["plan"]["rows"] == 2 and scan["plan"]["cols"] == 4 and scan["focus"]["mode"] == "map", scan
+    assert page.evaluate("jobParams('stack')")["planes"] == 7
+    assert "step_um" not in page.evaluate("jobParams('stack')")  # left empty: the job's own default applies
+    # another objective has its own settings; this one's come back with it (and after a reload)
+    page.evaluate("() => { const s = document.getElementById('objective'); s.value = '10x'; showAcq(); }")
+    assert page.locator("#job-scan").text_content() == "Scan 3×3"
+    page.reload()
+    page.wait_for_function("document.getElementById('job-scan').textContent === 'Scan 2×4'")
+    page.screenshot(path=str(ARTIFACTS / "ui-acquisition-settings.png"))
+    page.click("#acq summary")
+    page.click("#acq-form button")  # Defaults
+    assert page.locator("#job-scan").text_content() == "Scan 3×3"
+    page.click("#acq summary")
+
+
 def test_estop_stops_a_running_job(page, server):
     r = httpx.post(server + "/api/v1/jobs", json={"kind": "stack", "params": {"planes": 40}},
                    headers={"X-Client-Id": page.evaluate("localStorage.getItem('retroscope_client')")}, timeout=10)
@@ -150,7 +182,12 @@ def test_estop_stops_a_running_job(page, server):
     assert httpx.get(server + f"/api/v1/jobs/{job}", timeout=10).json()["state"] == "cancelled"
     assert not httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]["moving"]
     page.wait_for_function("document.getElementById('log').textContent.includes('stopped in')")
+    # a banner says what was stopped, in the bench's words, until acknowledged
+    page.wait_for_selector("#estop-banner:not([hidden])")
+    assert "Cancelled: stack" in page.locator("#estop-banner").inner_text()
     page.screenshot(path=str(ARTIFACTS / "ui-estop.png"))
+    page.click("#estop-ok")
+    assert page.locator("#estop-banner").is_hidden()
 
 
 def _client_headers(page) -> dict:
@@ -383,6 +420,25 @@ def test_slide_metadata_edit_and_filter(page, server):
     page.wait_for_function("document.getElementById('gallery-count').textContent.startsWith('1 of 1')")
     page.screenshot(path=str(ARTIFACTS / "ui-gallery-filtered.png"))
     page.fill("#gallery-tag", "")
+    # the next capture of the slide: its form offers the previous slide's metadata (not saved until Save) and
+    # the tags in use as choices
+    r = httpx.post(server + "/api/v1/jobs", json={"kind": "snapshot", "params": {}}, headers=_client_headers(page),
+                   timeout=10)
+    assert r.status_code == 201, r.text
+    page.wait_for_function(f"(window.retroscope.jobs['{r.json()['id']}'] || {{}}).state === 'completed'",
+                           timeout=60_000)
+    page.wait_for_function(f"document.querySelector('#gallery a.capture').dataset.id !== '{cid}'")
+    page.locator("#gallery a.capture").first.click()
+    page.wait_for_function(f"window.retroscope.viewer.cap && window.retroscope.viewer.cap.id !== '{cid}'")
+    page.wait_for_function("document.querySelector('#viewer-meta [name=slide_id]').value === 'T-2026-031 B2'")
+    assert form.locator("[name=stain]").input_value() == "PAS" and form.locator("[name=notes]").input_value() == ""
+    assert "check and Save" in form.locator(".msg").text_content()
+    chips = page.locator("#viewer-tag-choices .tag-chip")
+    page.wait_for_function("document.querySelectorAll('#viewer-tag-choices .tag-chip').length >= 2")
+    assert {chips.nth(i).text_content() for i in range(chips.count())} >= {"teaching", "kidney"}
+    new_id = page.evaluate("window.retroscope.viewer.cap.id")
+    assert httpx.get(f"{server}/api/v1/captures/{new_id}", timeout=10).json()["slide"]["slide_id"] is None
+    page.click("#viewer-close")
 
 
 def test_record_a_video_while_jogging_and_play_it(page, server):
@@ -432,7 +488,8 @@ def test_settings_motion_saved_and_bad_values_marked(page, server):
     form.locator("[name=x_lo]").fill("13000")  # above the high limit (12000): refused, the field marked
     form.locator("button[type=submit]").click()
     page.wait_for_selector("#set-motion [name=x_lo].bad-field")
-    assert "limits.x_um" in form.locator(".msg").text_content()
+    msg = form.locator(".msg").text_content()  # named as the form names it, not as the API does
+    assert msg.startswith("soft limit x (µm)") and "limits.x_um" not in msg, msg
     page.screenshot(path=str(ARTIFACTS / "ui-settings-motion-error.png"))
     form.locator("[name=x_lo]").fill("-12000")
     form.locator("[name=compensation]").select_option("slack_state")
@@ -520,6 +577,8 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     text = page.locator("#wizard-result").inner_text()
     assert f"{cam['um_per_px']:.3f}"[:-1] in text, text
     page.click("#wizard-done")
+    assert page.locator("#wizard").is_hidden() and page.locator("#wizard-list").is_visible()  # result gone after Done
+    page.wait_for_function("!document.getElementById('scalebar-label').textContent.includes('nominal')")  # measured
     # camera ↔ stage: the job moves and measures; the wizard shows the matrix and the report's plots
     text = _run_wizard(page, "camera_stage", {"moves": 3})
     assert "rotation" in text and "A = [" in text, text
@@ -613,6 +672,9 @@ def test_hand_move_shows_unverified_and_relocalize_clears_it(page, server):
     assert r.status_code == 200, r.text
     page.wait_for_selector("#unverified-banner:not([hidden])", timeout=TIMEOUT_MS)
     assert "idle" in page.locator("#unverified-reason").text_content()
+    # the warning leaves the live view usable at 800×480: one line, well under 40% of the view
+    banner, live = page.locator("#unverified-banner").bounding_box(), page.locator("#live-wrap").bounding_box()
+    assert banner["height"] <= 0.15 * live["height"], (banner, live)
     page.screenshot(path=str(ARTIFACTS / "ui-position-unverified.png"))
     page.click("#relocalize")
     page.wait_for_selector("#unverified-banner", state="hidden", timeout=60_000)

@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, Field, field_validator, model_validator
 
+from retroscope.atomic import disk_full_error, is_disk_full
 from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
@@ -259,9 +260,10 @@ def fit_focus_map(points: list[tuple[float, float, float]]):
 def write_tile(path: Path, image: np.ndarray) -> None:
     import tifffile
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tifffile.imwrite(tmp, image, photometric="rgb")
-    os.replace(tmp, path)
+    from retroscope.atomic import atomic_file
+
+    with atomic_file(path) as f:  # the temp file goes on any failure (a full disk left a 2 MB one for good)
+        tifffile.imwrite(f, image, photometric="rgb")
 
 
 def read_tile(path: Path) -> np.ndarray:
@@ -447,10 +449,17 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                 if kept:
                     if journal is not None:  # registered on the worker while the stage moves on
                         journal.add(rec, image)
-                    write_tile(out / "tiles" / name, image)
-                    lines.write(rec.model_dump_json() + "\n")
-                    lines.flush()
-                    os.fsync(lines.fileno())
+                    try:
+                        write_tile(out / "tiles" / name, image)
+                        lines.write(rec.model_dump_json() + "\n")
+                        lines.flush()
+                        os.fsync(lines.fileno())
+                    except OSError as exc:
+                        if not is_disk_full(exc):
+                            raise
+                        k = len(records) + 1
+                        raise disk_full_error(out / "tiles" / name, exc, f"tile {k} of {len(plan)} not stored; "
+                                              f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
                 progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",
@@ -537,6 +546,8 @@ def load_pair_journal(folder: Path, records: list[TileRecord]):
         try:
             d = json.loads(line)
             d.pop("stage_error_px", None)
+            if "significance" not in d:  # measured before the coarse match was tested: registered again
+                continue
             p = PairShift(**{**d, "predicted": tuple(d["predicted"]),
                              "offset": None if d["offset"] is None else tuple(d["offset"])})
         except (ValueError, TypeError, KeyError):
@@ -679,9 +690,9 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     `reuse_pairs`: take the pairs the scan registered while it ran (pairs.jsonl) instead of registering again."""
     import time
 
-    from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
+    from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
     from retroscope.imaging.stitch import grid_positions, stitch_positions
-    from retroscope.storage.mosaic import COMPRESSIONS, write_mosaic
+    from retroscope.storage.mosaic import COMPRESSIONS, DEFAULT_FILL_RGB, write_mosaic
 
     if compression not in COMPRESSIONS:
         raise ValueError(f"--compression: must be one of {', '.join(COMPRESSIONS)} (got {compression!r})")
@@ -694,10 +705,11 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     load = lambda i: read_tile(folder / "tiles" / recs[i].file)  # noqa: E731
     progress(0.02, "flat field")
     gain = None
+    fill = DEFAULT_FILL_RGB
     flat_note = "none"
     if flat:
         try:
-            gain = gain_from_tiles(load, len(recs), max_tiles=64)
+            gain, fill = shading_from_tiles(load, len(recs), max_tiles=64, positions=pred)
             flat_note = "estimated from the tiles"
         except FlatFieldError as exc:
             flat_note = f"none ({exc})"
@@ -726,13 +738,13 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     progress(0.5, "blending and writing the pyramid")
     t1 = time.perf_counter()
     _, (mw, mh) = write_mosaic(mosaic_path, load, positions, shape, um_per_px=meta["um_per_px"], gain=gain,
-                               name=folder.name, objective=meta.get("objective"),
+                               name=folder.name, objective=meta.get("objective"), fill=fill,
                                compression=None if compression == "none" else compression,
                                workflow_params={"plan": meta.get("plan"), "stitch": summary.get("mode")},
                                progress=lambda f: progress(0.5 + 0.5 * f, "blending and writing the pyramid"))
     result = {"folder": str(folder), "mosaic": str(mosaic_path), "width": mw, "height": mh, "tiles": len(recs),
               "unregistered": [t["index"] for t in per_tile if not t["registered"]] if not grid else [],
-              "flat_field": flat_note, "stitch_s": stitch_s, "mosaic_s": time.perf_counter() - t1,
+              "flat_field": flat_note, "background_fill_rgb": list(fill), "stitch_s": stitch_s, "mosaic_s": time.perf_counter() - t1,
               "summary": summary, "per_tile": per_tile}
     tmp = folder / ".stitch.json.tmp"
     tmp.write_text(json.dumps(result, indent=1, default=str), encoding="utf-8")
