@@ -66,6 +66,8 @@ def test_gallery_shows_the_state_and_opens_the_pacs_slide(published, browser):  
         page.locator("#gallery a.capture", has=page.locator('.pacs-badge[data-state="sent"]')).first.click()
         page.wait_for_function("() => document.querySelector('#viewer-publish-msg').textContent.startsWith('sent')")
         assert page.locator("#viewer-pacs-open").get_attribute("href").startswith("http")
+        page.wait_for_function("() => state.tileViewer.loaded >= 1")
+        page.wait_for_timeout(300)
         page.screenshot(path=str(ARTIFACTS / "pacs-viewer-local.png"))
         page.click("#viewer-close")
         item = page.locator(f'#pacs-slides a[data-series="{pub["series_uid"]}"]')
