@@ -35,6 +35,7 @@ Uid = Annotated[str, Path_(pattern=UID_PATTERN)]
 # what the PACS answered)
 PACS_FAILED = 424
 SERIES_CACHE = 32  # PACS series whose level layout is kept
+MAX_SLIDES = 1000  # whole-slide series a PACS list asks for at most
 
 
 class PacsSettingsBody(BaseModel):
@@ -203,7 +204,7 @@ class PacsService:
         """Whole-slide series in the PACS (QIDO-RS, modality SM), newest first."""
         def q():
             with self._client() as c:
-                return c.series(Modality="SM")
+                return c.series(Modality="SM", limit=str(MAX_SLIDES))
         items = []
         for r in self._pacs_call(q):
             item = {"study_uid": _tag(r, "0020000D"), "series_uid": _tag(r, "0020000E"),
