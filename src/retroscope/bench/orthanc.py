@@ -18,6 +18,17 @@ USER, PASSWORD = "lab", "s3cret-lab"
 START_TIMEOUT_S = 60.0  # a busy machine
 
 
+def _die_with_parent() -> None:
+    """In the child: SIGTERM when the process that started it dies (a killed test run leaves no Orthanc)."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -63,7 +74,7 @@ class OrthancServer:
     def start(self) -> "OrthancServer":
         self.log = open(self.folder / "orthanc.log", "ab")
         self.proc = subprocess.Popen([self.exe, str(self.config)], stdout=self.log, stderr=subprocess.STDOUT,
-                                     cwd=self.folder)
+                                     cwd=self.folder, preexec_fn=_die_with_parent)
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
