@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: run test install clean java chromium
+.PHONY: run test lint install clean java chromium
 
 $(PY):
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -14,7 +14,7 @@ $(PY):
 
 $(STAMP): $(PY) pyproject.toml
 	@rm -f $(VENV)/.installed-*
-	$(PY) -m pip install -q -e '.[test,cad,pi]'
+	$(PY) -m pip install -q -e '.[test,cad,pi,lint]'
 	@touch $@
 
 install: $(STAMP)
@@ -22,8 +22,14 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/retroscope serve
 
-test: $(STAMP) java chromium
+test: lint java chromium
 	$(PY) -m pytest -q
+
+# ruff (pyflakes + pycodestyle) and mypy, as configured in pyproject.toml; before the tests, so a merge that
+# brings a new warning stops here
+lint: $(STAMP)
+	$(PY) -m ruff check src tests
+	$(PY) -m mypy
 
 # The OME-TIFF tests open files with Bio-Formats (../shared/tools/bioformats-info), which needs java.
 java:

@@ -6,7 +6,6 @@ import socket
 import threading
 import time
 
-import pytest
 
 from retroscope.bench.stream import TARGETS, _Client, _p95, targets_met
 from retroscope.server import build_runtime, create_app

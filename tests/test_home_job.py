@@ -136,7 +136,7 @@ def test_cancel_during_the_approach_stops_the_stage_and_keeps_the_frame(sim):
 
 
 def test_switch_not_found_fails_with_the_stage_stopped_and_the_frame_unchanged(sim):
-    m, vm = sim.motion, sim.sim
+    m = sim.motion
     x0, y0, z0 = m.position_um()
     counters0 = sim.stage.position_steps()
     info, _ = run_job(sim, {"max_travel_um": 100.0})

@@ -40,7 +40,7 @@ from retroscope.sim.clock import RealClock, VirtualClock
 from retroscope.sim.config import load_sim_config
 from retroscope.sim.mechanics import SimStage
 
-T = 10.0  # s: upper bound for any wait in these tests; reached only when something is broken
+T = 60.0  # s: upper bound for any wait in these tests; reached only when something is broken (the Pi is never quiet)
 LONG_MOVE = 1_000_000  # steps: 1000 s of simulated travel, 20 s real at speed 50; always cancelled first
 
 

@@ -190,6 +190,6 @@ def test_dslr_stills_through_the_server(tmp_path, bench, pins, i2c, fake_gphoto2
         info = rt.runner.wait(job, timeout_s=30)
         assert info.state.value == "completed", info.message
         assert info.result["width"] == 120 and info.result["capture_id"]
-        assert rt.capture(info.result["capture_id"])["um_per_px"] == pytest.approx(0.4)
+        assert rt.gallery.capture(info.result["capture_id"])["um_per_px"] == pytest.approx(0.4)
     finally:
         rt.close()

@@ -493,7 +493,6 @@ def _stage_scale_report(client, rt):
 
 
 def test_a_recording_stopped_early_is_kept(client):
-    from retroscope.storage.video import probe_mp4
 
     jid = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 60, "fps": 10,
                                                                           "max_width": 320}}).json()["id"]

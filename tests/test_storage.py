@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import subprocess
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path

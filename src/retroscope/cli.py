@@ -252,7 +252,7 @@ def _run_job_with_bar(inst, kind: str, params: dict, label: str):
 
     from retroscope.acquisition import JobParamsError, JobRunner, JobState
 
-    logging.getLogger("retroscope.acquisition.jobs").setLevel(logging.CRITICAL)  # a failure: one clear line
+    logging.getLogger("retroscope.jobs.runner").setLevel(logging.CRITICAL)  # a failure: one clear line
 
     with JobRunner(inst) as runner, _progress() as bar:
         task = bar.add_task(label, total=100)
@@ -276,6 +276,59 @@ def _run_job_with_bar(inst, kind: str, params: dict, label: str):
     if info.state != JobState.completed:
         fail(f"{kind} {info.state.value}: {info.error}")
     return info.result
+
+
+@app.command("job")
+def job_cmd(
+    kind: Optional[str] = typer.Argument(None, help="Job kind (`retroscope job --list` lists them)."),
+    values: Optional[list[str]] = typer.Argument(None, help="Parameters as NAME=VALUE (VALUE read as JSON when "
+                                                "it parses, else as text), e.g. rows=2 'axes=[\"x\"]'."),
+    list_kinds: bool = typer.Option(False, "--list", help="List every job kind and its parameters (with defaults)."),
+    objective: str = typer.Option("4x", "--objective", help="Objective name from the sim config."),
+    config_dir: Optional[Path] = typer.Option(None, "--config-dir", envvar="RETROSCOPE_CONFIG_DIR",
+                                              help="Profile folder (default: the user config dir)."),
+    sim_config: Optional[Path] = SimConfigOpt,
+    as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
+) -> None:
+    """Any job kind on the virtual microscope, its parameters from the job's own schema (the verb of a new
+    job kind: nothing to add here)."""
+    from retroscope.instrument import build_sim_instrument, open_session
+    from retroscope.jobs import UnknownJobKind, job_class, job_classes
+    from retroscope.sim.clock import VirtualClock
+
+    if list_kinds or kind is None:
+        for cls in job_classes():
+            typer.echo(cls.kind)
+            for name, f in cls.Params.model_fields.items():
+                default = "required" if f.is_required() else f"default {f.get_default(call_default_factory=True)!r}"
+                typer.echo(f"    {name} ({default}){': ' + f.description if f.description else ''}")
+        return
+    try:
+        cls = job_class(kind)
+    except UnknownJobKind as exc:
+        fail(str(exc))
+    params: dict = {}
+    for item in values or []:
+        name, sep, text = item.partition("=")
+        if not sep or name not in cls.Params.model_fields:
+            fail(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(cls.Params.model_fields)}")
+        try:
+            params[name] = json.loads(text)
+        except ValueError:
+            params[name] = text
+    if config_dir is not None and "config_dir" in cls.Params.model_fields:
+        params.setdefault("config_dir", str(config_dir))
+    cfg = _sim_config(sim_config)
+    if objective not in cfg.optics.objectives:
+        fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=objective)
+    try:
+        inst.sim.stage.place_um(0.0, 0.0, inst.sim.truth_focus_z_um(0.0, 0.0, objective))  # a fresh slide, in focus
+        open_session(inst, config_dir=config_dir)
+        result = _run_job_with_bar(inst, kind, params, kind)
+    finally:
+        inst.close()
+    typer.echo(json.dumps(result) if as_json else "\n".join(f"{k}: {v}" for k, v in result.items()))
 
 
 @app.command("snapshot")
@@ -455,7 +508,7 @@ def captures_reference_cmd(
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
     """Take a blank-field (flat) or dark reference for an objective on the virtual microscope."""
-    from retroscope.acquisition.capture import CapturePipeline, ReferenceError, ReferenceStore
+    from retroscope.acquisition.capture import CapturePipeline, ReferenceStore
 
     if kind not in ("flat", "dark"):
         fail(f"--kind: {kind!r} is not one of flat, dark")
@@ -488,16 +541,20 @@ CalObjectiveOpt = typer.Option("4x", "--objective", help="Objective profile to c
 CameraModeOpt = typer.Option(None, "--camera-mode", help="Camera mode (default: the current one).")
 
 
-def _calibrate(kind: str, params: dict, sim_config: Optional[Path], objective: str, specimen: str | None = None,
-               label: str = "calibrating") -> dict:
-    """Run a calibration job on the virtual microscope with a progress bar; print where the report is."""
+def _axes(text: str) -> list[str]:
+    return [a.strip() for a in text.split(",") if a.strip()]
+
+
+def _calibrate(kind: str, params: dict, config_dir: Optional[Path], sim_config: Optional[Path], objective: str,
+               specimen: str | None = None, label: str = "calibrating") -> dict:
+    """Run a calibration job on the virtual microscope with a progress bar (profiles in `config_dir`); print
+    where the report is. Its options' defaults are the job's own (tests/test_job_schema.py checks them)."""
     import logging
 
-    import retroscope.calibration  # noqa: F401  (registers the jobs)
     from retroscope.instrument import build_sim_instrument
     from retroscope.sim.clock import VirtualClock
 
-    logging.getLogger("retroscope.acquisition.jobs").setLevel(logging.CRITICAL)  # failures: one clear line
+    logging.getLogger("retroscope.jobs.runner").setLevel(logging.CRITICAL)  # failures: one clear line
     cfg = _sim_config(sim_config)
     if objective not in cfg.optics.objectives:
         fail(f"--objective: {objective!r} is not one of {list(cfg.optics.objectives)}")
@@ -505,6 +562,7 @@ def _calibrate(kind: str, params: dict, sim_config: Optional[Path], objective: s
         typer.echo(f"virtual microscope: a {specimen} slide is put on the stage for this calibration")
         cfg = cfg.with_overrides({"specimen": {"kind": specimen}})
     inst = build_sim_instrument(cfg, clock=VirtualClock(), objective=objective)
+    params = {**params, "config_dir": config_dir and str(config_dir)}
     result = _run_job_with_bar(inst, kind, {k: v for k, v in params.items() if v is not None}, label)
     typer.echo(f"report: {result['report']}")
     return result
@@ -532,9 +590,8 @@ def calibrate_pixel_scale_cmd(
     if (pts is None) != (distance_um is None):
         fail("--points and --distance-um go together (the manual fallback)")
     r = _calibrate("calibrate.pixel_scale", {"objective": objective, "camera_mode": camera_mode,
-                                             "config_dir": config_dir and str(config_dir), "points_px": pts,
-                                             "distance_um": distance_um},
-                   sim_config, objective, specimen=None if pts else "micrometer", label="pixel scale")
+                                             "points_px": pts, "distance_um": distance_um},
+                   config_dir, sim_config, objective, specimen=None if pts else "micrometer", label="pixel scale")
     typer.echo(f"{r['objective']} {r['camera_mode']}: {r['um_per_px']:.5f} µm/px ({r['method']}, "
                f"confidence {r['confidence']:.2f})")
 
@@ -548,9 +605,8 @@ def calibrate_camera_stage_cmd(
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
     """Camera↔stage matrix A (rotation, flips) of an objective from moves along x and y."""
-    r = _calibrate("calibrate.camera_stage", {"objective": objective, "camera_mode": camera_mode, "moves": moves,
-                                              "config_dir": config_dir and str(config_dir)},
-                   sim_config, objective, label="camera-stage")
+    r = _calibrate("calibrate.camera_stage", {"objective": objective, "camera_mode": camera_mode, "moves": moves},
+                   config_dir, sim_config, objective, label="camera-stage")
     typer.echo(f"rotation {r['rotation_deg']:.3f}°, flip_x {r['flip_x']}, flip_y {r['flip_y']}, "
                f"rejected {sum(r['rejected'].values())}")
 
@@ -565,10 +621,8 @@ def calibrate_stage_scale_cmd(
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
     """µm/step per axis from n repeated moves with the backlash taken up."""
-    r = _calibrate("calibrate.stage_scale", {"objective": objective, "steps": steps, "n": n,
-                                             "axes": [a.strip() for a in axes.split(",") if a.strip()],
-                                             "config_dir": config_dir and str(config_dir)},
-                   sim_config, objective, label="stage scale")
+    r = _calibrate("calibrate.stage_scale", {"objective": objective, "steps": steps, "n": n, "axes": _axes(axes)},
+                   config_dir, sim_config, objective, label="stage scale")
     for a in r["axes"]:
         typer.echo(f"{a['axis']}: {a['mean_um_per_step']:.4f} ± {a['sd_um_per_step']:.4f} µm/step "
                    f"(n={a['n']}, rejected {a['rejected']})")
@@ -585,10 +639,8 @@ def calibrate_backlash_cmd(
 ) -> None:
     """Backlash width per axis from reversals (x, y by image shift; z on the flank of the focus curve)."""
     r = _calibrate("calibrate.backlash", {"objective": objective, "z_objective": z_objective,
-                                          "reversals": reversals,
-                                          "axes": [a.strip() for a in axes.split(",") if a.strip()],
-                                          "config_dir": config_dir and str(config_dir)},
-                   sim_config, objective, label="backlash")
+                                          "reversals": reversals, "axes": _axes(axes)},
+                   config_dir, sim_config, objective, label="backlash")
     for a in r["axes"]:
         typer.echo(f"{a['axis']}: {a['steps']:.1f} ± {a['sd_steps']:.1f} steps ({len(a['branches'])} reversals, "
                    f"{a['objective']})")
@@ -608,9 +660,8 @@ def calibrate_offsets_cmd(
     if not yes:
         typer.echo(f"the job focuses {reference}, then switches to {objective} "
                    "(on a real microscope: turn the nosepiece when asked; here the simulator does it)")
-    r = _calibrate("calibrate.offsets", {"objective": objective, "reference": reference,
-                                         "config_dir": config_dir and str(config_dir)},
-                   sim_config, reference, label="offsets")
+    r = _calibrate("calibrate.offsets", {"objective": objective, "reference": reference},
+                   config_dir, sim_config, reference, label="offsets")
     typer.echo(f"{r['objective']} vs {r['reference']}: parfocal {r['parfocal_um']:+.2f} µm, parcentric "
                f"({r['parcentric_um'][0]:+.1f}, {r['parcentric_um'][1]:+.1f}) µm"
                + (" (matrix derived from the reference)" if r["derived"] else ""))
@@ -799,7 +850,7 @@ def _stage_profile(config_dir: Optional[Path]):
 def _sim_with_motion(cfg, objective: str, x_um: float, y_um: float, z_um: Optional[float], dz_um: float,
                      config_dir: Optional[Path]):
     """A virtual microscope at (x, y, z + dz) with the motion layer on the stored stage profile."""
-    from retroscope.motion.controller import Motion
+    from retroscope.instrument import open_session
 
     inst, z = _sim_at(cfg, objective, x_um, y_um, z_um)
     if z_um is None and dz_um:
@@ -808,7 +859,7 @@ def _sim_with_motion(cfg, objective: str, x_um: float, y_um: float, z_um: Option
             inst.sim.stage.place_um(x_um, y_um, z)
         except ValueError as exc:
             fail(str(exc))
-    inst.motion = Motion(inst.stage, _stage_profile(config_dir), camera=inst.camera)
+    open_session(inst, config_dir=config_dir, stage_profile=_stage_profile(config_dir))
     return inst, z
 
 
@@ -892,7 +943,7 @@ def bench_autofocus_cmd(
 
     from retroscope.bench.autofocus import bench_autofocus
 
-    logging.getLogger("retroscope.acquisition.jobs").setLevel(logging.CRITICAL)
+    logging.getLogger("retroscope.jobs.runner").setLevel(logging.CRITICAL)
     cfg = _sim_config(sim_config)
     try:
         with _progress() as bar:
@@ -997,7 +1048,7 @@ def home_cmd(
     import logging
 
     from retroscope.devices.protocols import DeviceError
-    from retroscope.motion.controller import Motion
+    from retroscope.instrument import open_session
 
     if not sim_speed > 0:
         fail(f"--sim-speed: must be > 0 (got {sim_speed})")
@@ -1026,8 +1077,8 @@ def home_cmd(
         inst.stage.zero()
     logging.getLogger("retroscope.acquisition.homing").setLevel(logging.ERROR)  # its warnings: printed below
     try:
-        inst.motion = Motion(inst.stage, profile, camera=inst.camera)
-        params = {"axes": [a.strip() for a in axes.split(",") if a.strip()], "max_travel_um": max_travel_um,
+        open_session(inst, config_dir=config_dir, stage_profile=profile)
+        params = {"axes": _axes(axes), "max_travel_um": max_travel_um,
                   "backoff_um": backoff_um, "slow_step_um": slow_step_um, "final_backoff_um": final_backoff_um,
                   "return_to_start": return_to_start}
         result = _run_job_with_bar(inst, "home", {k: v for k, v in params.items() if v is not None},

@@ -1,6 +1,8 @@
-"""The composition root: builds the instrument from configuration, real drivers or the virtual microscope.
+"""The composition root: builds the instrument from configuration, real drivers or the virtual microscope,
+and the one session of a run over it (`open_session`: the one `Motion`, profile store and capture library).
 
-Nothing else in RetroScope asks whether it is simulated. Ground truth is reached only through
+Nothing else in RetroScope asks whether it is simulated, and nothing else constructs a `Motion`: the server,
+the CLI, the jobs and the benchmarks all receive the session's. Ground truth is reached only through
 `Instrument.sim` (tests, benchmarks and the sim-only server endpoint).
 """
 
@@ -14,6 +16,8 @@ from retroscope.devices.protocols import Camera, Endstop, Illumination, Stage
 
 if TYPE_CHECKING:
     from retroscope.instrument_config import HardwareConfig
+    from retroscope.motion.controller import Motion
+    from retroscope.motion.profiles import ObjectiveProfile, ProfileStore, StageProfile
     from retroscope.sim.clock import Clock
     from retroscope.sim.config import SimConfig
     from retroscope.sim.microscope import VirtualMicroscope
@@ -66,12 +70,101 @@ class Instrument:
     buttons: Any = None  # retroscope.devices.gpio.ButtonPanel
     power_sensor: Any = None  # retroscope.devices.ina219.INA219 on the motor supply
     hardware: "HardwareConfig | None" = None  # the configuration the hardware was built from
+    session: "Session | None" = None  # the run's one session over this instrument (`open_session`)
     closers: list = field(default_factory=list)  # called in order by close(): drivers, then emulators
 
     def close(self) -> None:
         for closer in self.closers:
             closer()
         self.closers = []
+
+
+class Session:
+    """One instrument session: the instrument and the one `Motion` (position, slack, "verified"), profile
+    store and capture library every job, route and verb of the run shares. Built by `open_session` only."""
+
+    def __init__(self, instrument: Instrument, store: "ProfileStore", motion: "Motion",
+                 nominal_objectives: "dict[str, ObjectiveProfile] | None" = None,
+                 library_root: Path | None = None) -> None:
+        self.instrument = instrument
+        self.store = store
+        self.motion = motion
+        # what a user knows before calibrating, for objectives without a stored profile (e.g. the simulator's)
+        self.nominal_objectives = dict(nominal_objectives or {})
+        self.library_root = library_root
+        self._library: Any = None
+
+    @property
+    def config_dir(self) -> Path:
+        return self.store.root
+
+    @property
+    def stage_profile(self) -> "StageProfile":
+        return self.motion.profile
+
+    @property
+    def library(self):
+        """The capture library (opened on first use; None when the session has no library root)."""
+        if self._library is None and self.library_root is not None:
+            from retroscope.storage import CaptureLibrary
+
+            self._library = CaptureLibrary(self.library_root)
+        return self._library
+
+    def objective_profile(self, name: str) -> "ObjectiveProfile":
+        """The stored profile of an objective; where none is stored, the nominal one or an uncalibrated one."""
+        if self.store.has_objective(name) or name not in self.nominal_objectives:
+            return self.store.load_objective(name)
+        return self.nominal_objectives[name]
+
+    def objective_source(self, name: str) -> str:
+        if self.store.has_objective(name):
+            return "profile"
+        return "sim-nominal" if name in self.nominal_objectives else "default"
+
+    def reload_profiles(self) -> None:
+        """The stored profiles changed (a calibration): the motion layer takes them up, slack and position kept."""
+        if self.store.stage_path.exists():
+            self.motion.set_profile(self.store.load_stage())
+        self.motion.objective = self.objective_profile(self.instrument.nosepiece.active)
+
+    def close(self) -> None:
+        if self._library is not None:
+            self._library.close()
+            self._library = None
+
+
+def open_session(inst: Instrument, *, config_dir: str | Path | None = None,
+                 stage_profile: "StageProfile | None" = None, objective: "ObjectiveProfile | None" = None,
+                 nominal_objectives: "dict[str, ObjectiveProfile] | None" = None,
+                 library_root: str | Path | None = None, camera: Camera | None = None) -> Session:
+    """The session of a run over `inst`: its one `Motion` on `stage_profile` (default: the stored one) with
+    `objective` (default: the active objective's profile), seeing through `camera` (default: the instrument's),
+    attached as `inst.session` and `inst.motion`.
+    A motion layer already on the instrument (a test's own) is kept rather than built again."""
+    from retroscope.motion.controller import Motion
+    from retroscope.motion.profiles import ProfileStore
+
+    if getattr(inst, "session", None) is not None:
+        raise RuntimeError("the instrument already has a session (one per run)")
+    store = ProfileStore(config_dir)
+    session = Session(inst, store, inst.motion, nominal_objectives,
+                      Path(library_root) if library_root is not None else None)
+    if inst.motion is None:
+        profile = stage_profile if stage_profile is not None else store.load_stage()
+        session.motion = inst.motion = Motion(
+            inst.stage, profile, camera=camera if camera is not None else inst.camera,
+            objective=objective if objective is not None else session.objective_profile(inst.nosepiece.active))
+    inst.session = session
+    inst.closers.insert(0, session.close)
+    return session
+
+
+def session_of(inst: Instrument, config_dir: str | Path | None = None) -> Session:
+    """The instrument's session; one is opened on the stored profiles of `config_dir` if it has none yet
+    (a job run on a bare instrument, as the tests and the CLI's one-shot verbs do)."""
+    session = getattr(inst, "session", None)
+    return session if session is not None else open_session(inst, config_dir=config_dir)
 
 
 def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
@@ -110,6 +203,54 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
         inst.stage = driver
         inst.closers = [driver.close, emulator.close]
     return inst
+
+
+def _sim_nominal_profiles(vm) -> dict:
+    """Objective profiles from the simulator's nominal optics, for objectives nobody calibrated yet."""
+    from retroscope.motion.profiles import ObjectiveProfile
+
+    out = {}
+    widths = {m.name: m.width for m in vm.camera.modes}
+    for name, o in vm.cfg.optics.objectives.items():
+        upp = {mode: o.um_per_px * widths["full"] / w for mode, w in widths.items()}
+        matrix = {mode: vm.truth_matrix(name, mode).tolist() for mode in widths}
+        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
+        out[name] = ObjectiveProfile(name=name, magnification=float(digits or 1), na=o.na, um_per_px=upp,
+                                     matrix=matrix, derived_from="simulator nominal optics (uncalibrated)")
+    return out
+
+
+def open_sim_session(cfg: "SimConfig", *, clock: "Clock", serial: bool, run_dir: Path, config_dir: Path,
+                     library_root: Path | None = None, nominal_profiles: bool = True) -> Session:
+    """The virtual microscope as `retroscope serve` runs it (behind the Sangaboard emulator and the real serial
+    driver when `serial`), on a fresh slide in focus at the origin, and its session; objectives and the stage
+    start from nominal profiles where nothing is stored."""
+    from retroscope.devices.protocols import AXES
+
+    inst = build_sim_instrument(cfg, clock=clock, serial=serial,
+                                link_path=run_dir / "sangaboard", state_path=run_dir / "sangaboard.json")
+    try:
+        vm = inst.sim
+        z = vm.truth_focus_z_um(0.0, 0.0)
+        vm.stage.place_um(0.0, 0.0, z)  # a fresh virtual slide: in focus at the centre ...
+        inst.stage.zero()  # ... and that is the origin (the position is then verified)
+        inst.camera.latest_frame()  # warm the specimen tiles: the first live frame comes at once
+        profiles = _sim_nominal_profiles(vm) if nominal_profiles else {}
+        stage_profile = None
+        from retroscope.motion.profiles import ProfileStore, StageProfile
+
+        store = ProfileStore(config_dir)
+        if not store.stage_path.exists() and nominal_profiles:
+            st = cfg.stage
+            base = StageProfile()
+            stage_profile = base.model_copy(update={
+                a: base.axis(a).model_copy(update={"um_per_step": getattr(st, a).um_per_step})
+                for a in AXES})
+        return open_session(inst, config_dir=config_dir, stage_profile=stage_profile, nominal_objectives=profiles,
+                            library_root=library_root)
+    except BaseException:
+        inst.close()
+        raise
 
 
 def build_hardware_instrument(cfg: "HardwareConfig", *, objective_na: dict[str, float] | None = None,

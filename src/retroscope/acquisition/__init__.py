@@ -1,36 +1,14 @@
 """Workflows as jobs: typed parameters, progress events, cancellation and a typed result.
 
-Importing this package registers the built-in jobs (`snapshot`, `autofocus`, `stack`, `home`).
+The runner and the registry of job kinds live in `retroscope.jobs`; their names are re-exported here.
 """
 
-from retroscope.acquisition.jobs import (
-    Job,
-    JobCancelled,
-    JobContext,
-    JobError,
-    JobEvent,
-    JobInfo,
-    JobNotFound,
-    JobParams,
-    JobParamsError,
-    JobRunner,
-    JobState,
-    MissingMotionLayer,
-    RunnerClosed,
-    UnknownJobKind,
-    describe_error,
-    job_class,
-    job_kinds,
-    register_job,
-)
+from retroscope import jobs as _jobs
+from retroscope.jobs import *  # noqa: F403
 from retroscope.acquisition.snapshot import SnapshotJob, SnapshotParams, SnapshotResult, write_png_atomic
-from retroscope.acquisition.autofocus import AutofocusJob  # noqa: E402  (registers "autofocus")
-from retroscope.acquisition.stack import StackJob  # noqa: E402  (registers "stack")
-from retroscope.acquisition.homing import HomeJob  # noqa: E402  (registers "home")
+from retroscope.acquisition.autofocus import AutofocusJob
+from retroscope.acquisition.stack import StackJob
+from retroscope.acquisition.homing import HomeJob
 
-__all__ = [
-    "Job", "JobCancelled", "JobContext", "JobError", "JobEvent", "JobInfo", "JobNotFound", "JobParams",
-    "JobParamsError", "JobRunner", "JobState", "MissingMotionLayer", "RunnerClosed", "UnknownJobKind", "describe_error", "job_class",
-    "job_kinds", "register_job",
-    "SnapshotJob", "SnapshotParams", "SnapshotResult", "write_png_atomic", "AutofocusJob", "StackJob", "HomeJob",
-]
+__all__ = [*_jobs.__all__, "SnapshotJob", "SnapshotParams", "SnapshotResult", "write_png_atomic", "AutofocusJob",
+           "StackJob", "HomeJob"]

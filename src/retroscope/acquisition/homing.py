@@ -19,7 +19,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.devices.homing import HomingError, HomingParams
 
 log = logging.getLogger(__name__)
@@ -97,6 +97,13 @@ class HomeJob(Job):
     kind = "home"
     Params = HomeParams
     Result = HomeResult
+
+    @classmethod
+    def on_completed(cls, result: dict, env) -> None:
+        """The motion layer (the session's) has the new frame; z moved far: watch the view again from here."""
+        env.position_set()
+        env.publish({"type": "homed", "axes": result.get("axes", []),
+                     "position_verified": bool(result.get("position_verified"))})
 
     def run(self, ctx: JobContext, params: HomeParams) -> HomeResult:
         inst = ctx.instrument

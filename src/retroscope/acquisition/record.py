@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
 MAX_DURATION_S = 600.0  # 10 min: ~100 MB at 1280×720, 10 fps

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.scan import ScanError, load_pair_journal, load_scan, predicted_positions_px, read_tile
 from retroscope.imaging.blend import mosaic_bounds, render_region
 from retroscope.imaging.focus import to_luma
@@ -152,6 +152,46 @@ class RelocalizeJob(Job):
     kind = "relocalize"
     Params = RelocalizeParams
     Result = RelocalizeResult
+
+    request_fields = {"capture_id": "a scan in the gallery to re-localize against (default: the newest)"}
+
+    @classmethod
+    def fill_defaults(cls, params: dict, env) -> dict:
+        """The overview: a scan capture's folder (`capture_id`), or the newest scan whose folder still exists;
+        the profiles of the objective in use and the overview's, as the session knows them."""
+        p = super().fill_defaults(params, env)
+        session = env.session
+        cid = p.pop("capture_id", None)
+        if "overview" not in p:
+            recs = [env.capture(cid)] if isinstance(cid, str) else \
+                session.library.query(type="scan", sort="-created", page_size=200).items
+            for rec in recs:
+                folder = (rec.params.get("params") or {}).get("folder") or (rec.params.get("params") or {}).get("out")
+                if folder and (Path(folder) / "scan.json").exists():
+                    p["overview"] = folder
+                    break
+            else:
+                raise ValueError("params.overview: no scan to re-localize against (scan an overview of the slide "
+                                 "first, at a low magnification)")
+        names = session.instrument.nosepiece.names
+        obj = session.objective_profile(p.setdefault("objective", session.instrument.nosepiece.active))
+        m = env.view_matrix(obj)
+        if m is not None:
+            p.setdefault("matrix", m.tolist())
+        p.setdefault("parcentric_um", list(obj.parcentric_um))
+        try:
+            ov_name = json.loads((Path(p["overview"]) / "scan.json").read_text(encoding="utf-8")).get("objective")
+        except (OSError, ValueError, TypeError):
+            ov_name = None
+        if ov_name in names:
+            p.setdefault("overview_parcentric_um", list(session.objective_profile(ov_name).parcentric_um))
+        return p
+
+    @classmethod
+    def on_completed(cls, result: dict, env) -> None:
+        """The position was set from the view: watch again from here."""
+        env.position_set()
+        env.publish({"type": "position_verified"})
 
     def run(self, ctx: JobContext, params: RelocalizeParams) -> RelocalizeResult:
         from retroscope.motion import ProfileStore, matrix_for_mode

@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
 SCAN_FORMAT = 1
@@ -552,8 +552,33 @@ class ScanJob(Job):
     Params = ScanParams
     Result = ScanResult
 
+    @classmethod
+    def fill_defaults(cls, params: dict, env) -> dict:
+        """The objective in use, an overview in the gallery, a fresh folder; and for an objective nobody
+        calibrated, the session's nominal matrix and stage scale."""
+        p = super().fill_defaults(params, env)
+        session = env.session
+        if "out" not in p:
+            p["out"] = str(env.new_folder("scans", "scan"))
+        obj = p["objective"]
+        if isinstance(obj, str) and obj in session.instrument.nosepiece.names \
+                and session.objective_source(obj) == "sim-nominal":
+            m = env.view_matrix(session.nominal_objectives[obj])
+            if m is not None:
+                p.setdefault("matrix", m.tolist())
+            p.setdefault("um_per_step", [session.stage_profile.axis(a).um_per_step for a in "xyz"])
+        return p
+
+    @classmethod
+    def fill_store(cls, params: dict, env) -> None:
+        active = env.session.instrument.nosepiece.active
+        params.setdefault("objective", active)
+        if params.setdefault("store", {}) is not None and isinstance(params["store"], dict) \
+                and params["objective"] == active:  # the overview lands in the gallery
+            params["store"] = env.store_defaults(params["store"])
+
     def run(self, ctx: JobContext, params: ScanParams) -> ScanResult:
-        from retroscope.motion import Motion, ProfileStore, matrix_for_mode
+        from retroscope.motion import ProfileStore, matrix_for_mode
 
         inst = ctx.instrument
         store = ProfileStore(params.config_dir)
@@ -580,8 +605,7 @@ class ScanJob(Job):
             if not chk.ok:
                 raise ScanError(f"health check before the scan: {chk.message}; no tile was taken")
         ctx.lock_camera()
-        motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=obj, wait=ctx.wait_stage,
-                        check_cancelled=ctx.check_cancelled)
+        motion = ctx.drive(ctx.session(params.config_dir), timeout_s=60.0, profile=stage_profile, objective=obj)
         res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
                        progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
                        check_cancelled=ctx.check_cancelled,

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.atomic import write_bytes_atomic
 from retroscope.storage.metadata import SlideInfo, StagePosition
 
@@ -103,6 +103,11 @@ class SnapshotJob(Job):
     kind = "snapshot"
     Params = SnapshotParams
     Result = SnapshotResult
+
+    @classmethod
+    def fill_store(cls, params: dict, env) -> None:
+        if params.get("out") is None or "store" in params:  # a snapshot to a file of its own stays out of the gallery
+            super().fill_store(params, env)
 
     def run(self, ctx: JobContext, params: SnapshotParams) -> SnapshotResult:
         ctx.progress(0.0, "snapping")

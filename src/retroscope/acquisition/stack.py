@@ -14,7 +14,7 @@ import time
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
 MAX_PLANES = 500

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 
 
 class StitchParams(JobParams):
@@ -45,6 +45,25 @@ class StitchJob(Job):
     kind = "stitch"
     Params = StitchParams
     Result = StitchResult
+
+    request_fields = {"capture_id": "a scan's overview in the gallery: its scan folder is stitched"}
+
+    @classmethod
+    def fill_defaults(cls, params: dict, env) -> dict:
+        """`capture_id`: a scan's overview in the gallery, whose folder is stitched (the mosaic its child)."""
+        p = super().fill_defaults(params, env)
+        cid = p.pop("capture_id", None)
+        if cid is not None:
+            if not isinstance(cid, str):
+                raise ValueError("params.capture_id: must be a capture id (a string)")
+            rec = env.capture(cid)
+            folder = (rec.params.get("params") or {}).get("folder") if rec.type == "scan" else None
+            if not folder:
+                raise ValueError(f"params.capture_id: capture {cid} is not a scan overview (it has no scan folder)")
+            p.setdefault("folder", folder)
+            p.setdefault("parent_id", cid)
+        p.setdefault("library", str(env.library_root))
+        return p
 
     def run(self, ctx: JobContext, params: StitchParams) -> StitchResult:
         from retroscope.acquisition.scan import load_scan, stitch_scan_folder

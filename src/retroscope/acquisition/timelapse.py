@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, job_class, register_job
+from retroscope.jobs import Job, JobContext, JobParams, job_class, register_job
 
 INNER_KINDS = ("snapshot", "stack", "scan")
 MAX_POINTS = 100_000
@@ -151,6 +151,20 @@ class TimelapseJob(Job):
     kind = "timelapse"
     Params = TimelapseParams
     Result = TimelapseResult
+
+    @classmethod
+    def fill_defaults(cls, params: dict, env) -> dict:
+        """The action's own defaults (each time point's scan gets a folder under the time-lapse's), a folder."""
+        p = super().fill_defaults(params, env)
+        action = p.get("action", "snapshot")
+        if isinstance(action, str) and action in ("snapshot", "stack", "scan"):
+            inner = p.get("params")
+            p["params"] = env.fill_defaults(action, inner if isinstance(inner, dict) else {})
+            if action == "scan":
+                p["params"].pop("out", None)
+        if "out" not in p:
+            p["out"] = str(env.new_folder("timelapses", "timelapse"))
+        return p
 
     def run(self, ctx: JobContext, params: TimelapseParams) -> TimelapseResult:
         out = Path(params.out)

@@ -18,6 +18,7 @@ import numpy as np
 
 from retroscope.acquisition import JobRunner, JobState
 from retroscope.instrument import build_sim_instrument
+from retroscope.instrument import open_session
 from retroscope.motion.controller import Motion
 from retroscope.motion.profiles import AxisProfile, StageProfile
 from retroscope.sim.clock import VirtualClock
@@ -31,15 +32,15 @@ def stage_profile_from_sim(cfg: SimConfig) -> StageProfile:
 
 
 def start_at(inst, cfg: SimConfig, x_um: float, y_um: float, z_um: float) -> Motion:
-    """Put the stage at a true (x, y, z) with a fresh motion layer whose z slack state is known, the way a
-    running instrument's is: placed b steps low, a raw move up and one down (longer than b) leave it at z
+    """Put the stage at a true (x, y, z) with the session's motion layer started afresh, then its z slack
+    state made known, the way a running instrument's is: placed b steps low, a raw move up and one down (longer than b) leave it at z
     with the slack taken up downwards and the motion layer knowing so."""
     b = int(round(cfg.stage.z.backlash_steps))
     inst.sim.stage.place_um(x_um, y_um, z_um - b * cfg.stage.z.um_per_step)
-    motion = Motion(inst.stage, stage_profile_from_sim(cfg), camera=inst.camera)
+    motion = (inst.session or open_session(inst, stage_profile=stage_profile_from_sim(cfg))).motion
+    motion.restart()  # a fresh start at each placement
     motion.move_raw_steps(dz=b + 10)
     motion.move_raw_steps(dz=-(b + 10))
-    inst.motion = motion
     return motion
 
 

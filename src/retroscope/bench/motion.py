@@ -26,7 +26,8 @@ import numpy as np
 from retroscope.acquisition import JobRunner, JobState
 from retroscope.imaging.registration import RegistrationError, register
 from retroscope.instrument import build_sim_instrument
-from retroscope.motion.controller import Motion, matrix_for_mode
+from retroscope.instrument import session_of
+from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import ProfileStore
 from retroscope.sim.clock import VirtualClock
 from retroscope.sim.config import SimConfig, load_sim_config
@@ -44,8 +45,6 @@ def _stats(v) -> dict:
 
 
 def _job(inst, kind: str, params: dict) -> dict:
-    import retroscope.calibration  # noqa: F401  (registers the jobs)
-
     with JobRunner(inst) as runner:
         info = runner.wait(runner.submit(kind, params))
     if info.state != JobState.completed:
@@ -108,6 +107,9 @@ def _run(trials, cfg, scale_n, config_dir, say) -> dict:
     store = ProfileStore(config_dir)
     stage_prof = store.load_stage()
     obj_prof = store.load_objective(objective)
+    motion = session_of(inst, config_dir).motion  # the session the calibrations drove
+    motion.set_profile(stage_prof)
+    motion.objective = obj_prof
     A = matrix_for_mode(obj_prof, "full")
     A_inv = np.linalg.inv(A)
     rows = []
@@ -120,7 +122,7 @@ def _run(trials, cfg, scale_n, config_dir, say) -> dict:
         fe, rr, fe_t, rr_t, its = [], [], [], [], []
         for _ in range(trials):
             vm.stage.place_um(*START_UM, z0)
-            motion = Motion(inst.stage, stage_prof, camera=inst.camera, objective=obj_prof)
+            motion.restart()  # each trial from a fresh start: the slack unknown
             motion.move_raw_steps(**{"d" + axis: -2 * b})
             p0 = np.array(vm.truth_stage_um())
             img_a = inst.camera.snap().image

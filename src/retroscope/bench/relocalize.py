@@ -83,8 +83,7 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
               progress=lambda f, m: None) -> dict:
     from retroscope.acquisition.relocalize import relocalize
     from retroscope.acquisition.watch import MotionWatcher
-    from retroscope.instrument import build_sim_instrument
-    from retroscope.motion import Motion
+    from retroscope.instrument import build_sim_instrument, open_session
     from retroscope.sim.clock import VirtualClock
     from retroscope.sim.config import load_sim_config
 
@@ -95,7 +94,7 @@ def run_bench(trials: int = 30, *, seed: int = 0, work: Path | None = None, sess
     inst = build_sim_instrument(cfg, clock, OVERVIEW_OBJECTIVE)
     vm = inst.sim
     stage_profile, objs = _profiles(cfg, vm)
-    motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=objs[OVERVIEW_OBJECTIVE])
+    motion = open_session(inst, stage_profile=stage_profile, objective=objs[OVERVIEW_OBJECTIVE]).motion
     size = inst.camera.resolution
     f4 = _field_um(objs, OVERVIEW_OBJECTIVE, size)
     rows, cols = 7, 5

@@ -61,8 +61,7 @@ def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float 
 
 def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map") -> dict:
     from retroscope.acquisition.scan import ScanParams, ScanPlan, FocusPlan, field_of_view_um, run_scan
-    from retroscope.instrument import build_sim_instrument
-    from retroscope.motion import Motion
+    from retroscope.instrument import build_sim_instrument, open_session
     from retroscope.sim.clock import VirtualClock
     from retroscope.sim.config import load_sim_config
 
@@ -87,7 +86,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     y0 = cy - fov[1] * f * (rows - 1) / 2 - 300.0
     vm.stage.place_um(x0, y0, vm.truth_focus_z_um(cx, cy, OBJECTIVE))
     cam = TruthCamera(inst.camera, vm)
-    motion = Motion(inst.stage, profile, camera=cam, objective=obj)
+    motion = open_session(inst, stage_profile=profile, objective=obj, camera=cam).motion
     params = ScanParams(plan=ScanPlan(kind="grid", rows=rows, cols=cols, center_um=(cx, cy), overlap_pct=overlap),
                         out=out, objective=OBJECTIVE, matrix=a_true.tolist(),
                         focus=FocusPlan(mode=focus))

@@ -11,9 +11,9 @@ from typing import Callable
 import numpy as np
 from pydantic import Field, field_validator
 
-from retroscope.acquisition.jobs import JobContext, JobParams
+from retroscope.jobs import JobContext, JobParams
 from retroscope.imaging.registration import Registration, RegistrationError, register
-from retroscope.motion.controller import Motion, matrix_for_mode
+from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import ObjectiveProfile, ProfileStore, StageProfile, write_text_atomic
 
 
@@ -34,7 +34,8 @@ class CalibrationParams(JobParams):
 
 
 class Session:
-    """What a calibration job works with: the store, the profiles, the camera mode and a Motion."""
+    """What a calibration job works with: the store, the profiles, the camera mode, and the instrument
+    session's one Motion (driven by the job, on the profiles as stored, until the job ends)."""
 
     def __init__(self, ctx: JobContext, params: CalibrationParams) -> None:
         inst = ctx.instrument
@@ -54,8 +55,8 @@ class Session:
             cam.set_mode(params.camera_mode)
         self.mode = cam.mode.name
         self.camera = cam
-        self.motion = Motion(inst.stage, self.stage_profile, camera=cam, objective=self.objective,
-                             wait=lambda: ctx.wait_stage(600.0), check_cancelled=ctx.check_cancelled)
+        self.motion = ctx.drive(ctx.session(params.config_dir), profile=self.stage_profile,
+                                objective=self.objective)
 
     @property
     def modes(self) -> dict[str, tuple[int, int]]:

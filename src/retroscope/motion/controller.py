@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -125,29 +126,67 @@ class Motion:
         self._wait = wait
         self._check_cancelled = check_cancelled or (lambda: None)
         self.profile = profile
-        counters = stage.position_steps()
-        self._counter = dict(zip(AXES, counters))
+        self.restart()
+        if store is not None:
+            self._restore(store.load_state())
+        self.set_profile(profile)
+
+    def restart(self) -> None:
+        """Start afresh from the stage's counters, as a newly started instrument does: the estimate at the
+        counters, the slack unknown, the position verified."""
+        self._counter = dict(zip(AXES, self.stage.position_steps()))
         self._q = {a: float(c) for a, c in self._counter.items()}  # position estimate, steps
         self._s = {a: 0.0 for a in AXES}  # slack estimate, steps
         self._last_dir = {a: 0 for a in AXES}
         self.slack_known = {a: False for a in AXES}
         self.position_verified = True
         self.unverified_reason = ""
-        if store is not None:
-            self._restore(store.load_state())
-        self.set_profile(profile)
+        self._apply_step_guard()
+
+    @contextmanager
+    def driven_by(self, *, wait: Callable[[], None] | None = None,
+                  check_cancelled: Callable[[], None] | None = None, profile: StageProfile | None = None,
+                  objective: ObjectiveProfile | None = None):
+        """For the duration of a job: its stage wait and cancel check, and (optionally) the profiles it
+        works on. The position, slack and "verified" carry on unchanged through it: they are the session's."""
+        saved = (self._wait, self._check_cancelled, self.profile, self.objective)
+        if wait is not None:
+            self._wait = wait
+        if check_cancelled is not None:
+            self._check_cancelled = check_cancelled
+        if profile is not None:
+            self.set_profile(profile)
+        if objective is not None:
+            self.objective = objective
+        try:
+            yield self
+        finally:
+            self._wait, self._check_cancelled = saved[0], saved[1]
+            if profile is not None:
+                self.set_profile(saved[2])
+            if objective is not None:
+                self.objective = saved[3]
 
     # --- profile, limits, state ---------------------------------------------------------------------
     def set_profile(self, profile: StageProfile) -> None:
-        """Use a (new) stage profile: slack estimates are clipped into the new widths, the guard updated."""
+        """Use a (new) stage profile: each slack estimate keeps its place in the band (taken up stays taken up
+        when a calibration changes the width), the guard is updated."""
+        old = getattr(self, "profile", None)
         self.profile = profile
         for a in AXES:
-            hb = self._half(a)
-            self._s[a] = min(max(self._s[a], -hb), hb)
+            hb_old = old.axis(a).backlash_steps / 2.0 if old is not None else 0.0
+            if hb_old > 0:
+                self._s[a] *= self._half(a) / hb_old
+            self._s[a] = self._slack_after(a, self._s[a], 0)
         self._apply_step_guard()
 
     def _half(self, a: str) -> float:
         return self.profile.axis(a).backlash_steps / 2.0
+
+    def _slack_after(self, a: str, s: float, m: float) -> float:
+        """The slack after a command of `m` steps from slack `s`: the model's clip into [−b/2, +b/2]."""
+        hb = self._half(a)
+        return min(max(s + m, -hb), hb)
 
     def _ups(self, a: str) -> float:
         return self.profile.axis(a).um_per_step
@@ -319,45 +358,42 @@ class Motion:
                 self._counter[a] = now[a]
 
     def _account(self, a: str, m: int) -> None:
-        hb = self._half(a)
-        s_new = min(max(self._s[a] + m, -hb), hb)
+        s_new = self._slack_after(a, self._s[a], m)
         self._q[a] += m - (s_new - self._s[a])
-        if abs(m) >= 2 * hb:
+        if abs(m) >= 2 * self._half(a):
             self.slack_known[a] = True
         self._s[a] = s_new
         self._last_dir[a] = _sign(m)
 
     def _predict(self, m: dict[str, int]) -> dict[str, float]:
         """Expected stage displacement (steps) of a command, by the slack model."""
-        out = {}
-        for a in AXES:
-            hb = self._half(a)
-            s_new = min(max(self._s[a] + m.get(a, 0), -hb), hb)
-            out[a] = m.get(a, 0) - (s_new - self._s[a])
-        return out
+        return {a: m.get(a, 0) - (self._slack_after(a, self._s[a], m.get(a, 0)) - self._s[a]) for a in AXES}
 
     # --- commands -----------------------------------------------------------------------------------
     def _check_limits(self, legs: list[dict[str, int]]) -> None:
-        lim = self.profile.limits
         q = dict(self._q)
         s = dict(self._s)
         for leg in legs:
             for a in AXES:
                 m = leg.get(a, 0)
-                hb = self._half(a)
-                s_new = min(max(s[a] + m, -hb), hb)
+                s_new = self._slack_after(a, s[a], m)
                 q[a] += m - (s_new - s[a])
                 s[a] = s_new
-            for a, rng in (("x", lim.x_um), ("y", lim.y_um)):
-                pos = q[a] * self._ups(a)
-                if not rng[0] - 1e-6 <= pos <= rng[1] + 1e-6:
-                    raise SoftLimitError(f"move refused: {a} would reach {pos:.1f} µm, outside the soft limit "
-                                         f"{a}_um = [{rng[0]:g}, {rng[1]:g}] µm; nothing was moved")
-            if lim.z_min_um is not None:
-                pos = q["z"] * self._ups("z")
-                if pos < lim.z_min_um - 1e-6:
-                    raise SoftLimitError(f"move refused: z would reach {pos:.1f} µm, below the soft limit "
-                                         f"z_min_um = {lim.z_min_um:g} µm (collision side); nothing was moved")
+            self._check_within_limits(q)
+
+    def _check_within_limits(self, q: dict[str, float]) -> None:
+        """`SoftLimitError` if the position estimate `q` (steps) lies outside a soft limit."""
+        lim = self.profile.limits
+        for a, rng in (("x", lim.x_um), ("y", lim.y_um)):
+            pos = q[a] * self._ups(a)
+            if not rng[0] - 1e-6 <= pos <= rng[1] + 1e-6:
+                raise SoftLimitError(f"move refused: {a} would reach {pos:.1f} µm, outside the soft limit "
+                                     f"{a}_um = [{rng[0]:g}, {rng[1]:g}] µm; nothing was moved")
+        if lim.z_min_um is not None:
+            pos = q["z"] * self._ups("z")
+            if pos < lim.z_min_um - 1e-6:
+                raise SoftLimitError(f"move refused: z would reach {pos:.1f} µm, below the soft limit "
+                                     f"z_min_um = {lim.z_min_um:g} µm (collision side); nothing was moved")
 
     def _command(self, m: dict[str, int], report: MoveReport | None, wait: bool = True) -> None:
         steps = {a: int(m.get(a, 0)) for a in AXES}
@@ -425,23 +461,13 @@ class Motion:
                 out.append(leg)
                 for a, m in leg.items():
                     if m:
-                        hb = self._half(a)
-                        slack[a] = min(max(slack[a] + m, -hb), hb)
+                        slack[a] = self._slack_after(a, slack[a], m)
                         last_dir[a] = _sign(m)
         return out
 
     def _check_target(self, d: dict[str, int]) -> None:
         """The end point of a requested displacement must lie within the soft limits."""
-        q = {a: self._q[a] + d.get(a, 0) for a in AXES}
-        lim = self.profile.limits
-        for a, rng in (("x", lim.x_um), ("y", lim.y_um)):
-            pos = q[a] * self._ups(a)
-            if not rng[0] - 1e-6 <= pos <= rng[1] + 1e-6:
-                raise SoftLimitError(f"move refused: {a} would reach {pos:.1f} µm, outside the soft limit "
-                                     f"{a}_um = [{rng[0]:g}, {rng[1]:g}] µm; nothing was moved")
-        if lim.z_min_um is not None and q["z"] * self._ups("z") < lim.z_min_um - 1e-6:
-            raise SoftLimitError(f"move refused: z would reach {q['z'] * self._ups('z'):.1f} µm, below the soft "
-                                 f"limit z_min_um = {lim.z_min_um:g} µm (collision side); nothing was moved")
+        self._check_within_limits({a: self._q[a] + d.get(a, 0) for a in AXES})
 
     # --- public moves -------------------------------------------------------------------------------
     def move_raw_steps(self, dx: int = 0, dy: int = 0, dz: int = 0, wait: bool = True) -> MoveReport:

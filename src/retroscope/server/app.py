@@ -17,11 +17,12 @@ from typing import Any, Literal, Optional
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi import Path as Path_
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from retroscope.acquisition import JobNotFound, JobParamsError, UnknownJobKind
+from retroscope.jobs import JobNotFound, JobParamsError, UnknownJobKind, job_classes
+from retroscope.server.jobroutes import _add_job_route, _job_title
 from retroscope.server.runtime import ServerError, ServerRuntime
 
 log = logging.getLogger(__name__)
@@ -156,6 +157,283 @@ def _err(status: int, message: str, field: str | None = None) -> JSONResponse:
     return JSONResponse({"detail": message, "field": field}, status_code=status)
 
 
+def _status_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: status."""
+
+    @api.get("/status")
+    def status():
+        return rt.status()
+
+
+
+
+def _stage_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: stage."""
+
+    @api.post("/stage/move")
+    def stage_move(body: MoveBody, client: str = Depends(client_id)):
+        if body.x_um is None and body.y_um is None and body.z_um is None:
+            raise ServerError(422, "x_um, y_um, z_um: give at least one", "x_um")
+        return rt.move(client, body.x_um, body.y_um, body.z_um, body.relative, body.compensation, body.closed_loop)
+
+    @api.post("/stage/move_image")
+    def stage_move_image(body: MoveImageBody, client: str = Depends(client_id)):
+        return rt.move_image(client, body.dx_px, body.dy_px)
+
+    @api.post("/stage/jog")
+    def stage_jog(body: JogBody, client: str = Depends(client_id)):
+        return rt.jog(client, body.vx_um_s, body.vy_um_s, body.vz_um_s)
+
+    @api.post("/stage/confirm_position")
+    def stage_confirm_position(client: str = Depends(client_id)):
+        """The operator vouches for the position (after a hand move was put back): absolute moves work again."""
+        return rt.confirm_position(client)
+
+    @api.post("/stage/stop")
+    async def stage_stop():
+        # async: runs on the event loop at once, never behind the thread pool that blocking routes use
+        return rt.emergency_stop()
+
+
+
+
+def _camera_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: camera."""
+
+    @api.get("/camera/stream.mjpg")
+    async def camera_stream(request: Request, fps: Optional[float] = Query(None, gt=0, le=60)):
+        async def parts():
+            rt.stream.add_viewer()
+            last, t_last = -1, 0.0
+            try:
+                while True:
+                    f = await rt.stream.next_frame(last)
+                    last = f.index
+                    head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(f.jpeg)}\r\n"
+                            f"X-Timestamp: {f.wall_s:.6f}\r\nX-Camera-Timestamp: {f.camera_s:.6f}\r\n"
+                            f"X-Frame-Index: {f.index}\r\n\r\n").encode()
+                    yield head + f.jpeg + b"\r\n"
+                    if fps:
+                        dt = 1.0 / fps - (time.monotonic() - t_last)
+                        if dt > 0:
+                            await asyncio.sleep(dt)
+                        t_last = time.monotonic()
+            finally:
+                rt.stream.remove_viewer()
+
+        return StreamingResponse(parts(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+                                 headers={"Cache-Control": "no-store"})
+
+    @api.get("/camera/snapshot.jpg")
+    async def camera_snapshot():
+        loop = asyncio.get_running_loop()
+        try:
+            f = await loop.run_in_executor(None, lambda: rt.stream.latest(-1, 10.0))
+        except TimeoutError as exc:
+            raise ServerError(503, str(exc)) from None
+        return Response(f.jpeg, media_type="image/jpeg",
+                        headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),
+                                 "Cache-Control": "no-store"})
+
+    @api.get("/camera/focus")
+    def camera_focus():
+        return rt.live_focus()
+
+    @api.get("/camera/settings")
+    def camera_settings():
+        return rt.camera_settings()
+
+    @api.put("/camera/settings")
+    def camera_settings_put(body: CameraSettingsBody, client: str = Depends(client_id)):
+        return rt.set_camera_settings(client, body.model_dump(exclude_none=True))
+
+
+
+
+def _settings_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: motion settings, storage, network, calibration reports."""
+
+    @api.get("/motion/settings")
+    def motion_settings():
+        return rt.motion_settings()
+
+    @api.put("/motion/settings")
+    def motion_settings_put(body: MotionSettingsBody, client: str = Depends(client_id)):
+        changes = body.model_dump(exclude_unset=True, exclude_none=True)
+        if body.limits is not None:
+            changes["limits"] = body.limits.model_dump(exclude_unset=True)  # z_min_um: null removes the bound
+        if not changes:
+            raise ServerError(422, "body: give at least one of compensation, closed_loop, tolerance_um, limits, "
+                                   "step_delay_us, release_after_s", "body")
+        return rt.set_motion_settings(client, changes)
+
+    @api.get("/storage")
+    def storage():
+        return rt.storage_info()
+
+    @api.get("/server")
+    def server_info(request: Request):
+        return rt.server_info(request.client.host if request.client else None)
+
+    @api.get("/calibration/reports")
+    def calibration_reports(kind: Optional[str] = Query(None, max_length=100),
+                            objective: Optional[str] = Query(None, max_length=100),
+                            limit: int = Query(50, ge=1, le=500)):
+        return rt.reports.calibration_reports(kind, objective, limit)
+
+    @api.get("/calibration/reports/{name}")
+    def calibration_report(name: str):
+        return rt.reports.calibration_report(name)
+
+    @api.get("/calibration/reports/{name}/{plot}.png")
+    def calibration_plot(name: str, plot: str):
+        return FileResponse(rt.reports.calibration_plot(name, plot), media_type="image/png")
+
+
+
+
+def _objective_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: objectives."""
+
+    @api.get("/objectives")
+    def objectives():
+        return rt.objectives()
+
+    @api.put("/objectives/{name}")
+    def objective_put(name: str, body: dict[str, Any], client: str = Depends(client_id)):
+        return rt.update_objective(client, name, body)
+
+    @api.post("/objectives/active")
+    def objective_active(body: ActiveObjectiveBody, client: str = Depends(client_id)):
+        return rt.set_active_objective(client, body.name)
+
+
+
+
+def _job_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: jobs."""
+
+    @api.post("/jobs", status_code=201)
+    def jobs_post(body: JobBody, client: str = Depends(client_id)):
+        job_id = rt.submit_job(client, body.kind, body.params)
+        info = rt.runner.info(job_id)
+        return {"id": job_id, "state": info.state.value, "kind": info.kind}
+
+    @api.get("/job_kinds")
+    def job_kinds_get():
+        """Every job kind with its parameters' JSON schema (the defaults live there only): what the UI's forms
+        are built from; `route` starts one."""
+        return {"items": [{"kind": cls.kind, "route": f"/api/v1/jobs/{cls.kind}", "title": _job_title(cls),
+                           "params_schema": cls.Params.model_json_schema()} for cls in job_classes()]}
+
+    for cls in job_classes():  # one route per kind, its body the job's own Params (as labthings-fastapi's actions)
+        _add_job_route(api, rt, cls, client_id)
+
+    @api.get("/jobs")
+    def jobs_list():
+        return {"items": [rt.job_json(i) for i in rt.runner.list()]}
+
+    @api.get("/jobs/{job_id}")
+    def jobs_get(job_id: str):
+        return rt.job_json(rt.runner.info(job_id))
+
+    @api.post("/jobs/{job_id}/finish")
+    def jobs_finish(job_id: str, client: str = Depends(client_id)):
+        """End a finishable job early and keep its result (a recording); others: 409 (cancel them)."""
+        return rt.finish_job(client, job_id)
+
+    @api.delete("/jobs/{job_id}")
+    def jobs_delete(job_id: str, client: str = Depends(client_id)):
+        rt.check_control(client)
+        return rt.job_json(rt.runner.cancel(job_id))
+
+
+
+
+def _capture_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: captures."""
+
+    @api.get("/captures")
+    def captures(type: Optional[str] = None, tag: list[str] = Query([]), slide_id: Optional[str] = None,
+                 specimen: Optional[str] = Query(None, max_length=200), stain: Optional[str] = Query(None, max_length=200),
+                 objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
+                 sort: str = "-created", page: int = Query(1, ge=1, le=100000),
+                 page_size: int = Query(50, ge=1, le=500)):
+        return rt.gallery.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
+                           objective=objective, text=text, sort=sort,
+                           page=page, page_size=page_size)
+
+    @api.get("/captures/{capture_id}")
+    def capture(capture_id: str):
+        return rt.gallery.capture(capture_id)
+
+    @api.get("/captures/{capture_id}/file")
+    def capture_file(capture_id: str):
+        path = rt.gallery.capture_file(capture_id)
+        return FileResponse(path, filename=path.name)
+
+    @api.get("/captures/{capture_id}/preview.jpg")
+    def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
+        return Response(rt.gallery.preview_jpeg(capture_id, size), media_type="image/jpeg")
+
+    @api.get("/captures/{capture_id}/tiles")
+    def capture_tiles(capture_id: str):
+        return rt.gallery.capture_tiles(capture_id)
+
+    @api.get("/captures/{capture_id}/tiles/{level}/{col}_{row}.jpg")
+    def capture_tile(capture_id: str, level: int = Path_(..., ge=0, le=64), col: int = Path_(..., ge=0, le=10**6),
+                     row: int = Path_(..., ge=0, le=10**6)):
+        return Response(rt.gallery.capture_tile_jpeg(capture_id, level, col, row), media_type="image/jpeg",
+                        headers={"Cache-Control": "max-age=3600"})
+
+    @api.patch("/captures/{capture_id}")
+    def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):
+        if body.tags is None and body.slide is None and body.name is None:
+            raise ServerError(422, "tags, slide, name: give at least one", "tags")
+        return rt.gallery.update_capture(client, capture_id, tags=body.tags, name=body.name,
+                                 slide=None if body.slide is None else body.slide.model_dump(exclude_unset=True))
+
+    @api.delete("/captures/{capture_id}", status_code=204)
+    def capture_delete(capture_id: str, client: str = Depends(client_id)):
+        rt.gallery.delete_capture(client, capture_id)
+        return Response(status_code=204)
+
+
+
+
+def _lease_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: lease."""
+
+    @api.get("/lease")
+    def lease_get():
+        return {"lease": rt.lease}
+
+    @api.post("/lease")
+    def lease_post(body: LeaseBody | None = None, client: str = Depends(client_id)):
+        body = body or LeaseBody()
+        return {"lease": rt.take_lease(client, body.name, body.take_over)}
+
+    @api.delete("/lease")
+    def lease_delete(client: str = Depends(client_id)):
+        rt.release_lease(client)
+        return {"lease": rt.lease}
+
+
+
+
+def _sim_routes(api: APIRouter, rt: ServerRuntime) -> None:
+    """Routes: sim."""
+
+    @api.get("/sim/truth")
+    def sim_truth():
+        return rt.sim_truth()
+
+    @api.post("/sim/hand_move")
+    def sim_hand_move(body: HandMoveBody, client: str = Depends(client_id)):
+        """Sim only: someone turns the knobs (the stage moves without motor commands)."""
+        return rt.sim_hand_move(client, body.dx_um, body.dy_um, body.dz_um)
+
+
 def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) -> FastAPI:
     from contextlib import asynccontextmanager
 
@@ -211,229 +489,16 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
                              "server's first start, stored in its config dir)")
         return await call_next(request)
 
-    # --- status -------------------------------------------------------------------------------------------
-    @api.get("/status")
-    def status():
-        return rt.status()
-
-    # --- stage --------------------------------------------------------------------------------------------
-    @api.post("/stage/move")
-    def stage_move(body: MoveBody, client: str = Depends(client_id)):
-        if body.x_um is None and body.y_um is None and body.z_um is None:
-            raise ServerError(422, "x_um, y_um, z_um: give at least one", "x_um")
-        return rt.move(client, body.x_um, body.y_um, body.z_um, body.relative, body.compensation, body.closed_loop)
-
-    @api.post("/stage/move_image")
-    def stage_move_image(body: MoveImageBody, client: str = Depends(client_id)):
-        return rt.move_image(client, body.dx_px, body.dy_px)
-
-    @api.post("/stage/jog")
-    def stage_jog(body: JogBody, client: str = Depends(client_id)):
-        return rt.jog(client, body.vx_um_s, body.vy_um_s, body.vz_um_s)
-
-    @api.post("/stage/confirm_position")
-    def stage_confirm_position(client: str = Depends(client_id)):
-        """The operator vouches for the position (after a hand move was put back): absolute moves work again."""
-        return rt.confirm_position(client)
-
-    @api.post("/stage/stop")
-    async def stage_stop():
-        # async: runs on the event loop at once, never behind the thread pool that blocking routes use
-        return rt.emergency_stop()
-
-    # --- camera -------------------------------------------------------------------------------------------
-    @api.get("/camera/stream.mjpg")
-    async def camera_stream(request: Request, fps: Optional[float] = Query(None, gt=0, le=60)):
-        async def parts():
-            rt.stream.add_viewer()
-            last, t_last = -1, 0.0
-            try:
-                while True:
-                    f = await rt.stream.next_frame(last)
-                    last = f.index
-                    head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(f.jpeg)}\r\n"
-                            f"X-Timestamp: {f.wall_s:.6f}\r\nX-Camera-Timestamp: {f.camera_s:.6f}\r\n"
-                            f"X-Frame-Index: {f.index}\r\n\r\n").encode()
-                    yield head + f.jpeg + b"\r\n"
-                    if fps:
-                        dt = 1.0 / fps - (time.monotonic() - t_last)
-                        if dt > 0:
-                            await asyncio.sleep(dt)
-                        t_last = time.monotonic()
-            finally:
-                rt.stream.remove_viewer()
-
-        return StreamingResponse(parts(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
-                                 headers={"Cache-Control": "no-store"})
-
-    @api.get("/camera/snapshot.jpg")
-    async def camera_snapshot():
-        loop = asyncio.get_running_loop()
-        try:
-            f = await loop.run_in_executor(None, lambda: rt.stream.latest(-1, 10.0))
-        except TimeoutError as exc:
-            raise ServerError(503, str(exc)) from None
-        return Response(f.jpeg, media_type="image/jpeg",
-                        headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),
-                                 "Cache-Control": "no-store"})
-
-    @api.get("/camera/focus")
-    def camera_focus():
-        return rt.live_focus()
-
-    @api.get("/camera/settings")
-    def camera_settings():
-        return rt.camera_settings()
-
-    @api.put("/camera/settings")
-    def camera_settings_put(body: CameraSettingsBody, client: str = Depends(client_id)):
-        return rt.set_camera_settings(client, body.model_dump(exclude_none=True))
-
-    # --- motion settings, storage, network, calibration reports ---------------------------------------------
-    @api.get("/motion/settings")
-    def motion_settings():
-        return rt.motion_settings()
-
-    @api.put("/motion/settings")
-    def motion_settings_put(body: MotionSettingsBody, client: str = Depends(client_id)):
-        changes = body.model_dump(exclude_unset=True, exclude_none=True)
-        if body.limits is not None:
-            changes["limits"] = body.limits.model_dump(exclude_unset=True)  # z_min_um: null removes the bound
-        if not changes:
-            raise ServerError(422, "body: give at least one of compensation, closed_loop, tolerance_um, limits, "
-                                   "step_delay_us, release_after_s", "body")
-        return rt.set_motion_settings(client, changes)
-
-    @api.get("/storage")
-    def storage():
-        return rt.storage_info()
-
-    @api.get("/server")
-    def server_info(request: Request):
-        return rt.server_info(request.client.host if request.client else None)
-
-    @api.get("/calibration/reports")
-    def calibration_reports(kind: Optional[str] = Query(None, max_length=100),
-                            objective: Optional[str] = Query(None, max_length=100),
-                            limit: int = Query(50, ge=1, le=500)):
-        return rt.calibration_reports(kind, objective, limit)
-
-    @api.get("/calibration/reports/{name}")
-    def calibration_report(name: str):
-        return rt.calibration_report(name)
-
-    @api.get("/calibration/reports/{name}/{plot}.png")
-    def calibration_plot(name: str, plot: str):
-        return FileResponse(rt.calibration_plot(name, plot), media_type="image/png")
-
-    # --- objectives ---------------------------------------------------------------------------------------
-    @api.get("/objectives")
-    def objectives():
-        return rt.objectives()
-
-    @api.put("/objectives/{name}")
-    def objective_put(name: str, body: dict[str, Any], client: str = Depends(client_id)):
-        return rt.update_objective(client, name, body)
-
-    @api.post("/objectives/active")
-    def objective_active(body: ActiveObjectiveBody, client: str = Depends(client_id)):
-        return rt.set_active_objective(client, body.name)
-
-    # --- jobs ---------------------------------------------------------------------------------------------
-    @api.post("/jobs", status_code=201)
-    def jobs_post(body: JobBody, client: str = Depends(client_id)):
-        job_id = rt.submit_job(client, body.kind, body.params)
-        info = rt.runner.info(job_id)
-        return {"id": job_id, "state": info.state.value, "kind": info.kind}
-
-    @api.get("/jobs")
-    def jobs_list():
-        return {"items": [rt.job_json(i) for i in rt.runner.list()]}
-
-    @api.get("/jobs/{job_id}")
-    def jobs_get(job_id: str):
-        return rt.job_json(rt.runner.info(job_id))
-
-    @api.post("/jobs/{job_id}/finish")
-    def jobs_finish(job_id: str, client: str = Depends(client_id)):
-        """End a finishable job early and keep its result (a recording); others: 409 (cancel them)."""
-        return rt.finish_job(client, job_id)
-
-    @api.delete("/jobs/{job_id}")
-    def jobs_delete(job_id: str, client: str = Depends(client_id)):
-        rt.check_control(client)
-        return rt.job_json(rt.runner.cancel(job_id))
-
-    # --- captures -----------------------------------------------------------------------------------------
-    @api.get("/captures")
-    def captures(type: Optional[str] = None, tag: list[str] = Query([]), slide_id: Optional[str] = None,
-                 specimen: Optional[str] = Query(None, max_length=200), stain: Optional[str] = Query(None, max_length=200),
-                 objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
-                 sort: str = "-created", page: int = Query(1, ge=1, le=100000),
-                 page_size: int = Query(50, ge=1, le=500)):
-        return rt.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
-                           objective=objective, text=text, sort=sort,
-                           page=page, page_size=page_size)
-
-    @api.get("/captures/{capture_id}")
-    def capture(capture_id: str):
-        return rt.capture(capture_id)
-
-    @api.get("/captures/{capture_id}/file")
-    def capture_file(capture_id: str):
-        path = rt.capture_file(capture_id)
-        return FileResponse(path, filename=path.name)
-
-    @api.get("/captures/{capture_id}/preview.jpg")
-    def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
-        return Response(rt.preview_jpeg(capture_id, size), media_type="image/jpeg")
-
-    @api.get("/captures/{capture_id}/tiles")
-    def capture_tiles(capture_id: str):
-        return rt.capture_tiles(capture_id)
-
-    @api.get("/captures/{capture_id}/tiles/{level}/{col}_{row}.jpg")
-    def capture_tile(capture_id: str, level: int = Path_(..., ge=0, le=64), col: int = Path_(..., ge=0, le=10**6),
-                     row: int = Path_(..., ge=0, le=10**6)):
-        return Response(rt.capture_tile_jpeg(capture_id, level, col, row), media_type="image/jpeg",
-                        headers={"Cache-Control": "max-age=3600"})
-
-    @api.patch("/captures/{capture_id}")
-    def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):
-        if body.tags is None and body.slide is None and body.name is None:
-            raise ServerError(422, "tags, slide, name: give at least one", "tags")
-        return rt.update_capture(client, capture_id, tags=body.tags, name=body.name,
-                                 slide=None if body.slide is None else body.slide.model_dump(exclude_unset=True))
-
-    @api.delete("/captures/{capture_id}", status_code=204)
-    def capture_delete(capture_id: str, client: str = Depends(client_id)):
-        rt.delete_capture(client, capture_id)
-        return Response(status_code=204)
-
-    # --- lease --------------------------------------------------------------------------------------------
-    @api.get("/lease")
-    def lease_get():
-        return {"lease": rt.lease}
-
-    @api.post("/lease")
-    def lease_post(body: LeaseBody | None = None, client: str = Depends(client_id)):
-        body = body or LeaseBody()
-        return {"lease": rt.take_lease(client, body.name, body.take_over)}
-
-    @api.delete("/lease")
-    def lease_delete(client: str = Depends(client_id)):
-        rt.release_lease(client)
-        return {"lease": rt.lease}
-
-    # --- sim ----------------------------------------------------------------------------------------------
-    @api.get("/sim/truth")
-    def sim_truth():
-        return rt.sim_truth()
-
-    @api.post("/sim/hand_move")
-    def sim_hand_move(body: HandMoveBody, client: str = Depends(client_id)):
-        """Sim only: someone turns the knobs (the stage moves without motor commands)."""
-        return rt.sim_hand_move(client, body.dx_um, body.dy_um, body.dz_um)
+    # --- the routes, one group per service -------------------------------------------------------------
+    _status_routes(api, rt)
+    _stage_routes(api, rt)
+    _camera_routes(api, rt)
+    _settings_routes(api, rt)
+    _objective_routes(api, rt)
+    _job_routes(api, rt)
+    _capture_routes(api, rt)
+    _lease_routes(api, rt)
+    _sim_routes(api, rt)
 
     # --- events -------------------------------------------------------------------------------------------
     @api.websocket("/events")

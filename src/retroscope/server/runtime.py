@@ -8,22 +8,22 @@ longer is a job. Missing hardware fails with a `ServerError` naming the device, 
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
-import math
 import secrets
 import tempfile
 import threading
 import time
-import tomllib
 import uuid
-from datetime import datetime
 from pathlib import Path
-from typing import Any
 
 from retroscope.acquisition import JobEvent, JobRunner, JobState
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
+from retroscope.server.captures import CaptureService
+from retroscope.server.errors import ServerError
+from retroscope.server.events import InstrumentEvents, event_json
+from retroscope.server.reports import ReportService
+from retroscope.server.jobsetup import JobSetup
 from retroscope.server.stream import FrameBroadcaster
 
 log = logging.getLogger(__name__)
@@ -35,26 +35,20 @@ POSITION_PERIOD_S = 0.25  # position events at most this often (and at least eve
 PANEL = "panel"  # the client id of the instrument's own joystick, focus knob and buttons
 
 
-class ServerError(Exception):
-    """A request the instrument cannot honour: HTTP status, a message naming the field, the field."""
-
-    def __init__(self, status: int, message: str, field: str | None = None) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
-        self.field = field
-
-
 # --- events ----------------------------------------------------------------------------------------------
 
 
 class EventHub:
-    """Fan-out of JSON events to WebSocket clients. Thread-safe publish; a slow client loses its oldest events."""
+    """Fan-out of JSON events to WebSocket clients: a subscriber of every declared event (`subscribe`).
+    Thread-safe publish; a slow client loses its oldest events."""
 
     def __init__(self, maxsize: int = 256) -> None:
         self._lock = threading.Lock()
         self._clients: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = {}
         self._maxsize = maxsize
+
+    def subscribe(self, events: InstrumentEvents) -> None:
+        events.all.connect(lambda info: self.publish(event_json(info.signal.name, info.args[0])))
 
     def add(self, loop: asyncio.AbstractEventLoop) -> tuple[str, asyncio.Queue]:
         cid = uuid.uuid4().hex[:8]
@@ -92,14 +86,14 @@ def _put_dropping_oldest(q: asyncio.Queue, item: dict) -> None:
 
 
 class _EventLogHandler(logging.Handler):
-    def __init__(self, hub: EventHub) -> None:
+    def __init__(self, events: InstrumentEvents) -> None:
         super().__init__(logging.INFO)
-        self.hub = hub
+        self.events = events
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            self.hub.publish({"type": "log", "level": record.levelname.lower(), "logger": record.name,
-                              "message": record.getMessage()})
+            self.events.log.emit({"level": record.levelname.lower(), "logger": record.name,
+                                  "message": record.getMessage()})
         except Exception:  # never let logging break the caller
             pass
 
@@ -111,17 +105,9 @@ class ServerRuntime:
     def __init__(self, inst, *, config_dir: Path, data_dir: Path, stream_fps: float | None = None,
                  objective_profiles: dict | None = None, stage_profile=None, host: str = "127.0.0.1",
                  token: str | None = None) -> None:
-        from retroscope.acquisition import scan as _scan  # noqa: F401  (registers "scan")
-        from retroscope.acquisition import timelapse as _timelapse  # noqa: F401  (registers "timelapse")
-        from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
-        from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
-        from retroscope.acquisition import relocalize as _relocalize  # noqa: F401  (registers "relocalize")
         from retroscope.acquisition.watch import MotionWatcher
-        from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
-        from retroscope.motion.controller import Motion
+        from retroscope.instrument import open_session
         from retroscope.motion.jog import Jogger
-        from retroscope.motion.profiles import ProfileStore
-        from retroscope.storage import CaptureLibrary
 
         self.inst = inst
         self.mode = inst.mode
@@ -129,28 +115,33 @@ class ServerRuntime:
         self.token = token
         self.config_dir = Path(config_dir)
         self.data_dir = Path(data_dir)
-        self.store = ProfileStore(self.config_dir)
-        self._profile_overrides = dict(objective_profiles or {})  # e.g. the simulator's nominal profiles
-        self.stage_profile = stage_profile or self.store.load_stage()
         self.library_root = self.data_dir / "library"
-        self.library = CaptureLibrary(self.library_root)
+        # the run's one session: the Motion every job and manual move shares, the profile store, the library
+        self.session = inst.session or open_session(
+            inst, config_dir=self.config_dir, stage_profile=stage_profile, nominal_objectives=objective_profiles,
+            library_root=self.library_root)
+        self.store = self.session.store
+        self.library = self.session.library
         self._mlock = threading.RLock()  # one manual motion command at a time (and no status sync during one)
-        inst.motion = Motion(inst.stage, self.stage_profile, camera=inst.camera,
-                             objective=self.objective_profile(inst.nosepiece.active))
-        self.motion = inst.motion
+        self.motion = self.session.motion
         self.jogger = Jogger(self.motion, chunk_s=JOG_CHUNK_S)
         self._jog_deadline = 0.0
         self._jog_owner: str | None = None
         self._jog_last_chunk = 0.0
         self._jog_last_warning: str | None = None
-        self.hub = EventHub()
+        self.events = InstrumentEvents()
+        self.hub = EventHub()  # the WebSocket clients: one subscriber of the events
+        self.hub.subscribe(self.events)
+        self.job_setup = JobSetup(self)
+        self.gallery = CaptureService(self.library, self.events, self.check_control)  # captures
+        self.reports = ReportService(self.store)  # calibration reports
         self.runner = JobRunner(inst, clock=inst.clock)
         self.runner.subscribe(self._on_job_event)
         self.stream = FrameBroadcaster(inst.camera, inst.clock, fps=stream_fps)
         self._lease: dict | None = None
         self._lease_lock = threading.Lock()
         self._closed = threading.Event()
-        self._log_handler = _EventLogHandler(self.hub)
+        self._log_handler = _EventLogHandler(self.events)
         logging.getLogger("retroscope").addHandler(self._log_handler)
         self._threads = [threading.Thread(target=self._jog_loop, name="retroscope-jog", daemon=True),
                          threading.Thread(target=self._position_loop, name="retroscope-position", daemon=True),
@@ -199,7 +190,7 @@ class ServerRuntime:
 
             self.objective_watch = ObjectiveChangeWatcher(
                 self._objective_scales, lambda: self.inst.nosepiece.active,
-                on_suggest=lambda s: self.hub.publish({"type": "objective_suggestion", **s})).start(self.inst.camera)
+                on_suggest=self.events.objective_suggestion.emit).start(self.inst.camera)
 
     def _objective_scales(self) -> dict[str, float]:
         """µm/px in the current camera mode of every objective that has one (calibrated or nominal)."""
@@ -253,22 +244,18 @@ class ServerRuntime:
         for t in self._threads:
             t.join(2.0)
         self.stream.close()
-        try:
-            self.library.close()
-        finally:
-            self.inst.close()
+        self.inst.close()  # the session (its library) first, then the drivers
 
     # --- profiles ---------------------------------------------------------------------------------------
+    @property
+    def stage_profile(self):
+        return self.session.stage_profile
+
     def objective_profile(self, name: str):
-        """The stored profile of an objective; where none is stored, the override (sim) or an uncalibrated one."""
-        if self.store.has_objective(name) or name not in self._profile_overrides:
-            return self.store.load_objective(name)
-        return self._profile_overrides[name]
+        return self.session.objective_profile(name)
 
     def objective_source(self, name: str) -> str:
-        if self.store.has_objective(name):
-            return "profile"
-        return "sim-nominal" if name in self._profile_overrides else "default"
+        return self.session.objective_source(name)
 
     def um_per_px(self) -> float:
         prof = self.objective_profile(self.inst.nosepiece.active)
@@ -295,7 +282,7 @@ class ServerRuntime:
                                        "send take_over: true to take it over")
             self._lease = {"client": client, "name": name or client, "since_s": time.time()}
             lease = dict(self._lease)
-        self.hub.publish({"type": "lease", "lease": lease})
+        self.events.lease.emit({"lease": lease})
         return lease
 
     def release_lease(self, client: str) -> None:
@@ -307,7 +294,7 @@ class ServerRuntime:
                 raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}), "
                                        "not by you")
             self._lease = None
-        self.hub.publish({"type": "lease", "lease": None})
+        self.events.lease.emit({"lease": None})
 
     def check_control(self, client: str) -> None:
         cur = self._lease
@@ -487,14 +474,14 @@ class ServerRuntime:
         self.runner.cancel_all(spare=kept)  # stops the stage first thing, also when nothing runs
         ms = (time.perf_counter() - t0) * 1000.0
         log.warning("emergency stop (%.1f ms); cancelled jobs: %s", ms, ", ".join(pending) or "none")
-        self.hub.publish({"type": "estop", "cancelled": pending, "finished": sorted(kept), "elapsed_ms": ms})
+        self.events.estop.emit({"cancelled": pending, "finished": sorted(kept), "elapsed_ms": ms})
         return {"stopped": True, "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2)}
 
     # --- position integrity ------------------------------------------------------------------------------
     def _on_manual_motion(self, ev) -> None:
         with self._mlock:
             self.motion.manual_motion(ev.reason)
-        self.hub.publish({"type": "position_unverified", "reason": ev.reason})
+        self.events.position_unverified.emit({"reason": ev.reason})
 
     def confirm_position(self, client: str) -> dict:
         """The operator vouches for the position as it stands (e.g. the hand move was put back)."""
@@ -546,12 +533,12 @@ class ServerRuntime:
                 st = {"error": str(exc)}
             now = time.monotonic()
             if st != last or now - last_t > 2.0:
-                self.hub.publish({"type": "position", "stage": st, "objective": self.inst.nosepiece.active})
+                self.events.position.emit({"stage": st, "objective": self.inst.nosepiece.active})
                 last, last_t = st, now
             cam = self.camera_health()
             if cam["state"] != self._camera_state:  # the live view says "camera lost" instead of freezing
                 self._camera_state = cam["state"]
-                self.hub.publish({"type": "camera", **cam})
+                self.events.camera.emit(cam)
 
     # --- objectives -------------------------------------------------------------------------------------
     def objectives(self) -> dict:
@@ -601,7 +588,7 @@ class ServerRuntime:
             self.motion.objective = self.objective_profile(name)
         if self.objective_watch is not None:
             self.objective_watch.clear()
-        self.hub.publish({"type": "objective", "objective": name})
+        self.events.objective.emit({"objective": name})
         return {"active": name}
 
     # --- motion settings ----------------------------------------------------------------------------------
@@ -651,11 +638,10 @@ class ServerRuntime:
                 self.store.save_stage(prof)
             except ProfileError as exc:
                 raise ServerError(409, str(exc)) from None
-            self.stage_profile = prof
             self.motion.set_profile(prof)
             if delay is not None:
                 self._motion_call(lambda: self.inst.stage.set_step_delay_us(delay))
-        self.hub.publish({"type": "settings", "what": "motion"})
+        self.events.settings.emit({"what": "motion"})
         return self.motion_settings()
 
     def _apply_stored_step_delay(self) -> None:
@@ -679,53 +665,6 @@ class ServerRuntime:
         local = client_host is not None and is_loopback(client_host)
         return {"host": self.host, "token_required": self.token is not None, "client_is_local": local,
                 "token": self.token if (local and self.token is not None) else None}
-
-    # --- calibration reports ------------------------------------------------------------------------------
-    def _report_dir(self, name: str) -> Path:
-        import re
-
-        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,200}", name):
-            raise ServerError(404, f"name: no calibration report {name!r}", "name")
-        folder = self.store.reports_dir / name
-        if not (folder / "report.json").is_file():
-            raise ServerError(404, f"name: no calibration report {name!r}", "name")
-        return folder
-
-    def calibration_reports(self, kind: str | None = None, objective: str | None = None, limit: int = 50) -> dict:
-        import json
-
-        items = []
-        root = self.store.reports_dir
-        folders = sorted((d for d in root.iterdir() if (d / "report.json").is_file()), reverse=True,
-                         key=lambda d: d.stat().st_mtime) if root.is_dir() else []
-        for d in folders:
-            try:
-                rep = json.loads((d / "report.json").read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                continue
-            if (kind and rep.get("kind") != kind) or (objective and rep.get("objective") != objective):
-                continue
-            items.append({"name": d.name, "kind": rep.get("kind"), "objective": rep.get("objective"),
-                          "when": rep.get("when"), "plots": rep.get("plots", [])})
-            if len(items) >= limit:
-                break
-        return {"items": items}
-
-    def calibration_report(self, name: str) -> dict:
-        import json
-
-        folder = self._report_dir(name)
-        rep = json.loads((folder / "report.json").read_text(encoding="utf-8"))
-        return {"name": name, **rep}
-
-    def calibration_plot(self, name: str, plot: str) -> Path:
-        folder = self._report_dir(name)
-        rep = self.calibration_report(name)
-        if f"{plot}.png" not in rep.get("plots", []):
-            raise ServerError(404, f"plot: report {name!r} has no plot {plot!r} (has: "
-                                   f"{', '.join(p.removesuffix('.png') for p in rep.get('plots', [])) or 'none'})",
-                              "plot")
-        return folder / f"{plot}.png"
 
     def finish_job(self, client: str, job_id: str) -> dict:
         self.check_control(client)
@@ -790,76 +729,9 @@ class ServerRuntime:
                                    f"it, or set um_per_px.{mode} with PUT /api/v1/objectives/{prof.name})")
         return float(prof.um_per_px[mode])
 
-    def _store_defaults(self, store: dict | None, stills: bool = False) -> dict:
-        store = dict(store or {})
-        store.setdefault("library", str(self.library_root))
-        if "um_per_px" not in store:
-            store["um_per_px"] = self.stills_um_per_px() if stills else self.um_per_px()
-        if "position_um" not in store:
-            st = self.stage_status()
-            store["position_um"] = {"x_um": st["x_um"], "y_um": st["y_um"], "z_um": st["z_um"]}
-        if "objective_na" not in store:
-            store["objective_na"] = self.objective_profile(self.inst.nosepiece.active).na
-        return store
-
     def prepare_params(self, kind: str, params: dict) -> dict:
-        """Fill what the client need not know from the server's profiles and folders (never a workflow)."""
-        p = dict(params or {})
-        if kind == "stitch":
-            cid = p.pop("capture_id", None)
-            if cid is not None:  # a scan's overview in the gallery: stitch its folder
-                if not isinstance(cid, str):
-                    raise ServerError(422, "params.capture_id: must be a capture id (a string)", "params.capture_id")
-                try:
-                    rec = self.library.get(cid)
-                except KeyError:
-                    raise ServerError(422, f"params.capture_id: no capture {cid!r}", "params.capture_id") from None
-                folder = (rec.params.get("params") or {}).get("folder") if rec.type == "scan" else None
-                if not folder:
-                    raise ServerError(422, f"params.capture_id: capture {cid} is not a scan overview (it has no scan "
-                                           "folder)", "params.capture_id")
-                p.setdefault("folder", folder)
-                p.setdefault("parent_id", cid)
-            p.setdefault("library", str(self.library_root))
-        elif kind == "record":
-            if p.get("store", {}) is not None:
-                p["store"] = self._store_defaults(p.get("store"))
-        elif kind in ("snapshot", "stack"):
-            if kind == "stack" or p.get("out") is None or "store" in p:
-                if p.get("store", {}) is not None:
-                    p["store"] = self._store_defaults(p.get("store"), stills=p.get("camera") == "stills")
-        elif kind == "scan":
-            active = self.inst.nosepiece.active
-            p.setdefault("objective", active)
-            if p.setdefault("store", {}) is not None and isinstance(p["store"], dict) \
-                    and p["objective"] == active:  # the overview lands in the gallery
-                p["store"] = self._store_defaults(p["store"])
-            p.setdefault("config_dir", str(self.config_dir))
-            if "out" not in p:
-                stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-                p["out"] = str(self.data_dir / "scans" / f"scan-{stamp}-{uuid.uuid4().hex[:6]}")
-            obj = p["objective"]
-            if isinstance(obj, str) and obj in self.inst.nosepiece.names and not self.store.has_objective(obj) \
-                    and obj in self._profile_overrides:
-                m = self._view_matrix(self._profile_overrides[obj])
-                if m is not None:
-                    p.setdefault("matrix", m.tolist())
-                p.setdefault("um_per_step", [self.stage_profile.axis(a).um_per_step for a in AXES])
-        elif kind.startswith("calibrate."):
-            p.setdefault("config_dir", str(self.config_dir))
-        elif kind == "relocalize":
-            self._relocalize_defaults(p)
-        elif kind == "timelapse":
-            action = p.get("action", "snapshot")
-            if isinstance(action, str) and action in ("snapshot", "stack", "scan"):
-                inner = p.get("params")
-                p["params"] = self.prepare_params(action, inner if isinstance(inner, dict) else {})
-                if action == "scan":
-                    p["params"].pop("out", None)  # each time point gets its own folder under the time-lapse's
-            if "out" not in p:
-                stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-                p["out"] = str(self.data_dir / "timelapses" / f"timelapse-{stamp}-{uuid.uuid4().hex[:6]}")
-        return p
+        """Fill what the client need not know from the session (the job declares what: `Job.fill_defaults`)."""
+        return self.job_setup.fill_defaults(kind, params)
 
     def submit_job(self, client: str, kind: str, params: dict) -> str:
         self.check_control(client)
@@ -877,12 +749,11 @@ class ServerRuntime:
         return self.runner.submit(kind, self.prepare_params(kind, params))
 
     def job_json(self, info) -> dict:
+        from retroscope.jobs import job_class
+
         d = info.model_dump(mode="json")
-        res = d.get("result")
-        if isinstance(res, dict) and res.get("capture_id") and "capture_ids" not in res:
-            d["result"] = res = {**res, "capture_ids": [res["capture_id"]]}
-        if isinstance(res, dict) and isinstance(res.get("report"), str) and info.kind.startswith("calibrate."):
-            d["result"] = {**res, "report_name": Path(res["report"]).parent.name}  # GET /calibration/reports/{name}
+        if isinstance(d.get("result"), dict):
+            d["result"] = job_class(info.kind).describe_result(d["result"])
         return d
 
     def _view_matrix(self, objective_profile):
@@ -892,177 +763,23 @@ class ServerRuntime:
         modes = {m.name: (m.width, m.height) for m in self.inst.camera.modes}
         return matrix_for_mode(objective_profile, self.inst.camera.mode.name, modes)
 
-    def _relocalize_defaults(self, p: dict) -> None:
-        """The overview: a scan capture's folder (`capture_id`), or the newest scan whose folder still exists;
-        the profiles of the objective in use and the overview's, as the server knows them."""
-        cid = p.pop("capture_id", None)
-        if "overview" not in p:
-            recs = [self._capture(cid)] if isinstance(cid, str) else \
-                self.library.query(type="scan", sort="-created", page_size=200).items
-            for rec in recs:
-                folder = (rec.params.get("params") or {}).get("folder") or (rec.params.get("params") or {}).get("out")
-                if folder and (Path(folder) / "scan.json").exists():
-                    p["overview"] = folder
-                    break
-            else:
-                raise ServerError(422, "params.overview: no scan to re-localize against (scan an overview of the "
-                                       "slide first, at a low magnification)", "params.overview")
-        obj = self.objective_profile(p.setdefault("objective", self.inst.nosepiece.active))
-        m = self._view_matrix(obj)
-        if m is not None:
-            p.setdefault("matrix", m.tolist())
-        p.setdefault("parcentric_um", list(obj.parcentric_um))
-        try:
-            ov_name = json.loads((Path(p["overview"]) / "scan.json").read_text(encoding="utf-8")).get("objective")
-        except (OSError, ValueError, TypeError):
-            ov_name = None
-        if ov_name in self.inst.nosepiece.names:
-            p.setdefault("overview_parcentric_um", list(self.objective_profile(ov_name).parcentric_um))
-        p.setdefault("config_dir", str(self.config_dir))
-
     def _on_job_event(self, ev: JobEvent) -> None:
-        out = {"type": "job", "id": ev.job_id, "kind": ev.kind, "event": ev.event, "state": ev.state.value,
+        from retroscope.jobs import job_class
+
+        out = {"id": ev.job_id, "kind": ev.kind, "event": ev.event, "state": ev.state.value,
                "progress": ev.progress, "message": ev.message}
         if ev.data is not None and ev.event == "progress":
             out["data"] = ev.data
-        self.hub.publish(out)
+        self.events.job.emit(out)
         if ev.event == "state" and ev.state is JobState.completed:
-            data = ev.data or {}
-            ids = list(data.get("capture_ids") or []) or ([data["capture_id"]] if data.get("capture_id") else [])
-            for cid in ids:  # a time-lapse makes several
-                self.hub.publish({"type": "capture_added", "id": cid, "job_id": ev.job_id})
-            if ev.kind == "relocalize":  # the position was set from the view: watch again from here
-                self.watcher.reset()
-                self.hub.publish({"type": "position_verified", "job_id": ev.job_id})
-            if ev.kind == "home":  # the motion layer (the job's, which is ours) has the new frame; z moved far
-                self.watcher.reset()
-                self.hub.publish({"type": "homed", "job_id": ev.job_id, "axes": data.get("axes", []),
-                                  "position_verified": bool(data.get("position_verified"))})
-            if ev.kind.startswith("calibrate."):  # the profiles may have changed under the motion layer
-                try:
-                    self.stage_profile = self.store.load_stage()
-                    with self._mlock:
-                        self.motion.set_profile(self.stage_profile)
-                        self.motion.objective = self.objective_profile(self.inst.nosepiece.active)
-                except Exception:
-                    log.exception("reloading the profiles after %s", ev.kind)
-
-    # --- captures ---------------------------------------------------------------------------------------
-    def capture_file(self, capture_id: str, role: str = "main") -> Path:
-        rec = self._capture(capture_id)
-        f = next((f for f in rec.files if f.role == role), None)
-        path = self.library.abspath(f.path if f is not None else rec.path)
-        if not path.exists():
-            raise ServerError(404, f"capture {capture_id}: its file {path} is missing")
-        return path
-
-    def _capture(self, capture_id: str):
-        try:
-            return self.library.get(capture_id)
-        except (KeyError, LookupError) as exc:
-            raise ServerError(404, f"id: no capture {capture_id!r}", "id") from exc
-        except Exception as exc:
-            if "no capture" in str(exc).lower() or "not found" in str(exc).lower():
-                raise ServerError(404, f"id: no capture {capture_id!r}", "id") from exc
-            raise
-
-    def capture(self, capture_id: str) -> dict:
-        return self._capture(capture_id).model_dump(mode="json")
-
-    def preview_jpeg(self, capture_id: str, max_px: int = 480) -> bytes:
-        import cv2
-        import numpy as np
-
-        rec = self._capture(capture_id)
-        img = self.library.read(capture_id, "poster" if rec.type == "video" else "main")
-        if img.ndim == 4:  # a stack: the middle plane
-            img = img[img.shape[0] // 2]
-        if img.ndim == 3 and img.shape[0] in (1, 3) and img.shape[-1] not in (1, 3):
-            img = np.moveaxis(img, 0, -1)
-        if img.dtype != np.uint8:
-            img = (img.astype(np.float64) / max(float(img.max()), 1.0) * 255).astype(np.uint8)
-        h, w = img.shape[:2]
-        s = min(1.0, max_px / max(h, w))
-        if s < 1.0:
-            img = cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)
-        if img.ndim == 3 and img.shape[2] == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
-        return buf.tobytes()
-
-    def _tiles(self, capture_id: str):
-        from retroscope.storage.tiles import image_tiles
-
-        rec = self._capture(capture_id)
-        return image_tiles(self.capture_file(capture_id, "poster" if rec.type == "video" else "main"))
-
-    def capture_tiles(self, capture_id: str) -> dict:
-        """The tile pyramid of a capture: tile size and levels (0 = full resolution, each next one halved)."""
-        rec = self._capture(capture_id)
-        info = self._tiles(capture_id).info()
-        return {**info, "um_per_px": rec.um_per_px}
-
-    def capture_tile_jpeg(self, capture_id: str, level: int, col: int, row: int) -> bytes:
-        from retroscope.storage.tiles import TileOutOfRange, encode_jpeg
-
-        tiles = self._tiles(capture_id)
-        try:
-            return encode_jpeg(tiles.tile(level, col, row))
-        except TileOutOfRange as exc:
-            raise ServerError(404, str(exc), str(exc).split(":")[0]) from None
-
-    def captures(self, **filters) -> dict:
-        try:
-            page = self.library.query(**filters)
-        except ValueError as exc:
-            raise ServerError(422, str(exc)) from None
-        return {"total": page.total, "page": page.page, "page_size": page.page_size,
-                "items": [r.model_dump(mode="json") for r in page.items]}
-
-    def update_capture(self, client: str, capture_id: str, *, tags: list[str] | None = None,
-                       slide: dict | None = None, name: str | None = None) -> dict:
-        """Tags, name and slide metadata (only the slide fields given change) of a capture, in the catalog."""
-        from pydantic import ValidationError
-
-        from retroscope.storage.metadata import SlideInfo
-
-        self.check_control(client)
-        rec = self._capture(capture_id)
-        cat = self.library.catalog
-        new_slide = None
-        if slide is not None:
+            cls = job_class(ev.kind)
+            data = cls.describe_result(ev.data or {})
+            for cid in data.get("capture_ids") or []:  # a time-lapse makes several
+                self.events.capture_added.emit({"id": cid, "job_id": ev.job_id})
             try:
-                given = {k: (v.strip() or None) if isinstance(v, str) else v for k, v in slide.items()}  # "" clears
-                new_slide = SlideInfo.model_validate({**rec.slide.model_dump(), **given})
-            except ValidationError as exc:
-                e = exc.errors()[0]
-                field = "slide." + ".".join(str(p) for p in e["loc"])
-                raise ServerError(422, f"{field}: {e['msg']}", field) from None
-        if tags is not None:
-            try:
-                cat.set_tags(capture_id, tags)
-            except ValueError as exc:
-                raise ServerError(422, f"tags: {exc}", "tags") from None
-        if name is not None:
-            try:
-                cat.set_name(capture_id, name)
-            except ValueError as exc:
-                raise ServerError(422, str(exc), "name") from None
-        if new_slide is not None:
-            cat.set_slide(capture_id, new_slide)
-        out = self.capture(capture_id)
-        self.hub.publish({"type": "capture_updated", "id": capture_id})
-        return out
-
-    def delete_capture(self, client: str, capture_id: str) -> None:
-        self.check_control(client)
-        rec = self._capture(capture_id)
-        self.library.catalog.delete(capture_id)
-        for f in rec.files:
-            try:
-                self.library.abspath(f.path).unlink()
-            except OSError:
-                pass
+                cls.on_completed(data, self.job_setup.for_job(ev.job_id))
+            except Exception:
+                log.exception("after the %s job %s completed", ev.kind, ev.job_id)
 
     # --- simulator truth ---------------------------------------------------------------------------------
     def sim_truth(self) -> dict:
@@ -1113,21 +830,6 @@ def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
     return tok, True
 
 
-def _sim_nominal_profiles(vm) -> dict:
-    """Objective profiles from the simulator's nominal optics, for objectives nobody calibrated yet."""
-    from retroscope.motion.profiles import ObjectiveProfile
-
-    out = {}
-    widths = {m.name: m.width for m in vm.camera.modes}
-    for name, o in vm.cfg.optics.objectives.items():
-        upp = {mode: o.um_per_px * widths["full"] / w for mode, w in widths.items()}
-        matrix = {mode: vm.truth_matrix(name, mode).tolist() for mode in widths}
-        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
-        out[name] = ObjectiveProfile(name=name, magnification=float(digits or 1), na=o.na, um_per_px=upp,
-                                     matrix=matrix, derived_from="simulator nominal optics (uncalibrated)")
-    return out
-
-
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
                   serial: bool = True, config_file: Path | None = None, config_dir: Path | None = None,
                   data_dir: Path | None = None, stream_fps: float | None = None, host: str = "127.0.0.1",
@@ -1138,7 +840,7 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
     from retroscope.storage import default_data_dir
 
     if sim:
-        from retroscope.instrument import build_sim_instrument
+        from retroscope.instrument import open_sim_session
         from retroscope.sim.clock import RealClock
         from retroscope.sim.config import SimConfigError, load_sim_config
 
@@ -1152,30 +854,16 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
         config_dir = Path(config_dir) if config_dir else default_config_dir() / "sim"
         data_dir = Path(data_dir) if data_dir else default_data_dir() / "sim"
         run_dir = Path(tempfile.mkdtemp(prefix="retroscope-serve-"))
-        inst = build_sim_instrument(cfg, clock=RealClock(sim_speed), serial=serial,
-                                    link_path=run_dir / "sangaboard", state_path=run_dir / "sangaboard.json")
+        session = open_sim_session(cfg, clock=RealClock(sim_speed), serial=serial, run_dir=run_dir,
+                                   config_dir=config_dir, library_root=data_dir / "library",
+                                   nominal_profiles=nominal_profiles)
+        inst = session.instrument
         try:
-            vm = inst.sim
-            z = vm.truth_focus_z_um(0.0, 0.0)
-            vm.stage.place_um(0.0, 0.0, z)  # a fresh virtual slide: in focus at the centre ...
-            inst.stage.zero()  # ... and that is the origin (the position is then verified)
-            inst.camera.latest_frame()  # warm the specimen tiles: the first live frame comes at once
-            profiles = _sim_nominal_profiles(vm) if nominal_profiles else {}
-            stage_profile = None
-            from retroscope.motion.profiles import ProfileStore, StageProfile
-
-            store = ProfileStore(config_dir)
-            if not store.stage_path.exists() and nominal_profiles:
-                st = cfg.stage
-                base = StageProfile()
-                stage_profile = base.model_copy(update={
-                    a: base.axis(a).model_copy(update={"um_per_step": getattr(st, a).um_per_step})
-                    for a in AXES})
             token = None
             if not is_loopback(host):
                 token, created = load_or_create_token(config_dir)
-            rt = ServerRuntime(inst, config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps,
-                               objective_profiles=profiles, stage_profile=stage_profile, host=host, token=token)
+            rt = ServerRuntime(inst, config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps, host=host,
+                               token=token)
         except BaseException:
             inst.close()
             raise

@@ -365,11 +365,84 @@ $("live-wrap").addEventListener("wheel", (e) => {
 }, { passive: false });
 
 // --- jobs ----------------------------------------------------------------------------------------------
-const JOB_PARAMS = { snapshot: {}, autofocus: {}, stack: { planes: 5 },
-                     scan: { plan: { kind: "grid", rows: 3, cols: 3, overlap_pct: 15 }, focus: { mode: "none" } } };
+// job kinds and their parameters' schemas (GET /job_kinds): a form's defaults come from there, never from here
+async function jobKind(kind) {
+  if (!state.jobKinds) {
+    state.jobKinds = Object.fromEntries((await api("GET", "/job_kinds")).items.map((k) => [k.kind, k]));
+  }
+  return state.jobKinds[kind];
+}
+function paramDefault(info, name) {
+  const p = info && info.params_schema.properties[name];
+  return p === undefined ? undefined : p.default;
+}
+
+// every job kind gets a form made from its Params schema (a new job kind appears here with no UI edit); fields
+// the server fills when left empty (folders, profiles, the position) are simply left empty
+function schemaInput(name, prop) {
+  const p = prop.anyOf ? (prop.anyOf.find((a) => a.type !== "null") || prop) : prop;
+  let input;
+  if (p.enum) {
+    input = document.createElement("select");
+    for (const v of p.enum) { const op = document.createElement("option"); op.value = op.textContent = v; input.append(op); }
+    if (prop.default !== undefined && prop.default !== null) input.value = prop.default;
+  } else if (p.type === "boolean") {
+    input = document.createElement("input"); input.type = "checkbox"; input.checked = !!prop.default;
+  } else {
+    input = document.createElement("input");
+    if (p.type === "integer" || p.type === "number") { input.type = "number"; input.step = p.type === "integer" ? "1" : "any"; }
+    const d = prop.default;
+    input.value = d === undefined || d === null ? "" : (typeof d === "object" ? JSON.stringify(d) : d);
+  }
+  input.name = name; input.dataset.kind = p.enum ? "enum" : (p.type || "json");
+  return input;
+}
+function schemaValue(input) {
+  const k = input.dataset.kind;
+  if (k === "boolean") return input.checked;
+  if (input.value === "") return undefined;
+  if (k === "integer" || k === "number") return parseFloat(input.value);
+  if (k === "string" || k === "enum") return input.value;
+  try { return JSON.parse(input.value); } catch (e) { return input.value; }
+}
+async function showJobForm(kind) {
+  const info = await jobKind(kind);
+  const form = $("job-form"); form.innerHTML = ""; form.dataset.kind = kind;
+  const props = info.params_schema.properties || {};
+  for (const [name, prop] of Object.entries(props)) {
+    const lab = document.createElement("label"); lab.textContent = name + " ";
+    if (prop.description) lab.title = prop.description;
+    lab.append(schemaInput(name, prop)); form.append(lab);
+  }
+  const start = document.createElement("button"); start.type = "submit"; start.textContent = "Start " + kind;
+  start.id = "job-form-start"; form.append(start);
+}
+$("job-forms").addEventListener("toggle", async () => {
+  if (!$("job-forms").open || $("job-kind").options.length) return;
+  await jobKind("snapshot");
+  for (const kind of Object.keys(state.jobKinds)) {
+    const op = document.createElement("option"); op.value = op.textContent = kind; $("job-kind").append(op);
+  }
+  showJobForm($("job-kind").value);
+});
+$("job-kind").addEventListener("change", (e) => showJobForm(e.target.value));
+$("job-form").addEventListener("submit", async (e) => {
+  e.preventDefault();
+  const form = $("job-form"), kind = form.dataset.kind, params = {};
+  for (const input of form.querySelectorAll("[name]")) {
+    const v = schemaValue(input);
+    const d = state.jobKinds[kind].params_schema.properties[input.name].default;
+    if (v !== undefined && JSON.stringify(v) !== JSON.stringify(d)) params[input.name] = v;  // the rest: its defaults
+  }
+  stopJog();
+  try { const r = await api("POST", "/jobs/" + kind, params);
+        showJob({ id: r.id, kind, state: r.state, progress: 0, message: "" }); } catch (err) {}
+});
+
+// the job buttons start a job with its own defaults (POST /jobs/{kind})
 document.querySelectorAll(".jobs button").forEach((b) => b.addEventListener("click", async () => {
   stopJog();
-  try { const r = await api("POST", "/jobs", { kind: b.dataset.kind, params: JOB_PARAMS[b.dataset.kind] });
+  try { const r = await api("POST", "/jobs/" + b.dataset.kind, {});
         showJob({ id: r.id, kind: b.dataset.kind, state: r.state, progress: 0, message: "" }); } catch (e) {}
 }));
 
@@ -392,7 +465,7 @@ function showRecording(ev) {
 $("record-btn").addEventListener("click", async () => {
   if (state.recordJob) { try { await api("POST", `/jobs/${state.recordJob}/finish`); } catch (e) {} return; }
   try {
-    const r = await api("POST", "/jobs", { kind: "record", params: { duration_s: parseFloat($("record-duration").value), fps: 10 } });
+    const r = await api("POST", "/jobs/record", { duration_s: parseFloat($("record-duration").value) });
     showJob({ id: r.id, kind: "record", state: r.state, progress: 0, message: "" });
   } catch (e) {}
 });

@@ -1,34 +1,35 @@
 // Calibration wizards: prepare (what to put under the objective, the few parameters), run (the calibrate.* job's
-// progress, cancel), result (its numbers and the report's plots). Each wizard only starts the job.
+// progress, cancel), result (its numbers and the report's plots). Each wizard only starts the job. A field's
+// starting value is the job's own default (its Params schema, GET /job_kinds) unless the wizard names a choice.
 "use strict";
 
 const WIZARDS = [
   { id: "pixel_scale", kind: "calibrate.pixel_scale", title: "Pixel scale", what: "µm per image pixel",
     prepare: "Put a stage micrometer under the objective and focus it (both rulers in view). Or measure by hand: " +
              "tap two points on the live image a known distance apart and give that distance.",
-    fields: [{ name: "division_um", label: "micrometer division (µm)", value: 10 }],
+    fields: [{ name: "division_um", label: "micrometer division (µm)" }],
     manual: true, done: (o) => o.calibrated.some((k) => k.startsWith("pixel_scale")) },
   { id: "camera_stage", kind: "calibrate.camera_stage", title: "Camera ↔ stage", what: "rotation, flips, px per step",
     prepare: "Focus a textured part of the slide (not blank glass). The stage makes small moves in x and y and " +
              "follows the image. Needs the pixel scale.",
-    fields: [{ name: "moves", label: "moves per axis", value: 4 }],
+    fields: [{ name: "moves", label: "moves per axis" }],
     done: (o) => o.calibrated.some((k) => k.startsWith("camera_stage")) },
   { id: "stage_scale", kind: "calibrate.stage_scale", title: "Stage scale", what: "µm per motor step, x and y",
     prepare: "Focus a textured area with room around it (a few hundred µm each way). Repeated moves are measured " +
              "in the image. Needs the camera ↔ stage calibration.",
-    fields: [{ name: "n", label: "trials per axis", value: 10 }, { name: "steps", label: "steps per move", value: 200 }],
+    fields: [{ name: "n", label: "trials per axis" }, { name: "steps", label: "steps per move" }],
     done: (o, m) => m && m.axes.x.calibrated.includes("stage_scale") },
   { id: "backlash", kind: "calibrate.backlash", title: "Backlash", what: "lost motion at reversals, x y z",
     prepare: "Focus a textured area. Each axis is reversed a few times and the lost motion is found from the " +
              "images (z uses the high-NA objective's focus curve).",
-    fields: [{ name: "axes", label: "axes", value: "x,y,z", list: true }, { name: "reversals", label: "reversals", value: 2 }],
+    fields: [{ name: "axes", label: "axes", list: true }, { name: "reversals", label: "reversals" }],
     done: (o, m) => m && m.axes.x.calibrated.includes("backlash") },
   { id: "offsets", kind: "calibrate.offsets", title: "Objective offsets", what: "parfocal z and parcentric xy",
     prepare: "Centre and focus a textured spot with the reference objective. The nosepiece is switched to the " +
              "objective to calibrate (on real hardware: turn it when asked) and the same spot is found again.",
     fields: [{ name: "reference", label: "reference objective", objective: true, value: "4x" },
              { name: "objective", label: "objective to calibrate", objective: true, value: "10x" },
-             { name: "z_range_um", label: "parfocal search (± µm)", value: 40 }],
+             { name: "z_range_um", label: "parfocal search (± µm)" }],
     done: (o) => o.calibrated.includes("offsets") },
 ];
 
@@ -69,8 +70,14 @@ function wizardShell(w, step) {
   return el;
 }
 
-function openWizard(w) {
+async function openWizard(w) {
   wiz.cur = w; wiz.job = null;
+  let info = null;
+  try { info = await jobKind(w.kind); } catch (e) {}
+  const initial = (f) => {
+    const v = f.value !== undefined ? f.value : paramDefault(info, f.name);
+    return Array.isArray(v) ? v.join(",") : (v === undefined || v === null ? "" : v);
+  };
   const el = wizardShell(w, "prepare");
   const p = document.createElement("p"); p.textContent = w.prepare; el.append(p);
   const form = document.createElement("form"); form.className = "settings"; form.id = "wizard-form";
@@ -82,9 +89,9 @@ function openWizard(w) {
       for (const o of (state.objectives ? state.objectives.items : [])) {
         const op = document.createElement("option"); op.value = op.textContent = o.name; input.append(op);
       }
-      input.value = f.value;
+      input.value = initial(f);
     } else {
-      input = document.createElement("input"); input.value = f.value;
+      input = document.createElement("input"); input.value = initial(f);
       if (!f.list) { input.type = "number"; input.step = "any"; }
     }
     input.name = f.name; lab.append(input); form.append(lab);
@@ -137,7 +144,7 @@ async function startWizard(w, form, msg) {
   try { params = wizardParams(w, form); } catch (e) { msg.textContent = e.message; return; }
   try {
     stopJog();
-    const r = await api("POST", "/jobs", { kind: w.kind, params });
+    const r = await api("POST", "/jobs/" + w.kind, params);
     if (w.manual) { liveMeasure.toggle(false); $("measure-btn").classList.remove("active"); }
     wiz.job = r.id;
     showJob({ id: r.id, kind: w.kind, state: r.state, progress: 0, message: "" });

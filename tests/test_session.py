@@ -1,0 +1,148 @@
+"""One instrument session: the jobs move the server's own Motion, so what they leave (position, slack) is the
+server's, and what a scan stores is where its tiles were taken.
+
+Through the API on a stand other than the reference (µm/step, backlash and camera rotation overridden), scored
+with the simulator's truth. Before the session existed, the first absolute move after a calibration job missed
+by 16–421 µm and after a re-localization by 82–154 µm, while moves between them were within a few µm.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from retroscope.acquisition.scan import load_scan, read_tile
+from retroscope.server import build_runtime, create_app
+
+STAND = """
+[stage.x]
+um_per_step = 1.9
+backlash_steps = 120
+[stage.y]
+um_per_step = 3.4
+backlash_steps = 60
+[optics]
+camera_rotation_deg = 3.0
+"""
+MOVE_UM = 100.0  # per axis; short, so the stage's 2 % scale noise stays ~2 µm
+MISS_UM = 10.0  # a move that meets the slack the server believes in; the fault missed by ≥ 16 µm
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    d = tmp_path_factory.mktemp("session")
+    (d / "stand.toml").write_text(STAND, encoding="utf-8")
+    rt = build_runtime(sim=True, sim_speed=50, sim_config=d / "stand.toml", config_dir=d / "cfg",
+                       data_dir=d / "data", stream_fps=5)
+    try:
+        with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
+            yield c
+    finally:
+        rt.close()
+
+
+def run_job(client, kind: str, params: dict, timeout_s: float = 900.0) -> dict:
+    r = client.post("/api/v1/jobs", json={"kind": kind, "params": params})
+    assert r.status_code in (200, 201, 202), r.text
+    job_id = r.json()["id"]
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        j = client.get(f"/api/v1/jobs/{job_id}").json()
+        if j["state"] in ("completed", "failed", "cancelled"):
+            assert j["state"] == "completed", j
+            return j
+        time.sleep(0.2)
+    raise AssertionError(f"{kind} still running after {timeout_s} s")
+
+
+def wait_idle(client, timeout_s: float = 120.0) -> dict:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        st = client.get("/api/v1/status").json()["stage"]
+        if not st["moving"]:
+            return st
+        time.sleep(0.05)
+    raise AssertionError("stage still moving")
+
+
+def truth_xy(client) -> np.ndarray:
+    t = client.get("/api/v1/sim/truth").json()
+    return np.array([t["stage_um"]["x"], t["stage_um"]["y"]])
+
+
+def first_absolute_move_miss(client) -> float:
+    """An absolute move of MOVE_UM per axis from where the server believes the stage is, each axis in the
+    direction its slack is truly taken up (truth, for scoring): a right slack estimate adds no take-up, a wrong
+    one adds up to the whole backlash. Returns |true displacement − asked displacement| (µm)."""
+    st = wait_idle(client)
+    truth = client.get("/api/v1/sim/truth").json()
+    d = np.array([MOVE_UM if truth["slack_steps"][a] >= 0 else -MOVE_UM for a in "xy"])
+    t0 = truth_xy(client)
+    r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"] + d[0], "y_um": st["y_um"] + d[1],
+                                                "relative": False, "closed_loop": False})
+    assert r.status_code == 200, r.text
+    wait_idle(client)
+    return float(np.hypot(*(truth_xy(client) - t0 - d)))
+
+
+@pytest.fixture(scope="module")
+def misses(client) -> dict:
+    """The calibrations a stand gets first, each followed by an absolute move: how far each move missed (µm)."""
+    base = {"objective": "4x"}
+    jobs = [("calibrate.camera_stage", {**base, "moves": 3, "um_per_px": 2.0}),  # 4x's nominal pixel scale
+            ("calibrate.stage_scale", {**base, "n": 4, "steps": 120}),
+            ("calibrate.backlash", {**base, "axes": ["x", "y"], "reversals": 1})]
+    # the slack starts mid-band (a fresh slide): a move first takes it up at one end, as any use of the stage does
+    assert client.post("/api/v1/stage/move", json={"x_um": 300, "y_um": 300, "relative": True}).status_code == 200
+    out = {"before": round(first_absolute_move_miss(client), 1)}  # the fixture: moves between jobs land
+    for kind, params in jobs:
+        run_job(client, kind, params)
+        out[kind] = round(first_absolute_move_miss(client), 1)
+    return out
+
+
+def test_the_first_absolute_move_after_each_calibration_lands_where_asked(misses):
+    assert all(m < MISS_UM for m in misses.values()), misses
+
+
+def ncc_peak(a: np.ndarray, b: np.ndarray, search_px: int = 12) -> float:
+    """Best normalized cross-correlation of `a`'s centre within ±search_px of the same place in `b`."""
+    ga = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gb = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    h, w = ga.shape
+    m = search_px
+    tpl = ga[h // 4:3 * h // 4, w // 4:3 * w // 4]
+    win = gb[h // 4 - m:3 * h // 4 + m, w // 4 - m:3 * w // 4 + m]
+    return float(cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED).max())
+
+
+def test_scan_tiles_are_stored_where_they_were_taken_and_relocalize_keeps_the_frame(client, misses):
+    # on the calibrated stand (`misses`): an uncalibrated backlash puts the same estimate at places that differ
+    # with the direction of approach, whoever stores the tiles
+    st = wait_idle(client)
+    # 85 % overlap: short moves between tiles, so the stage's own noise (2 % of a move, the backlash jitter)
+    # stays a few µm; a scan stored in another frame than the instrument's is off by ~100 µm or more
+    job = run_job(client, "scan", {"objective": "4x", "plan": {"kind": "grid", "rows": 2, "cols": 2,
+                                                                "center_um": [st["x_um"], st["y_um"]],
+                                                                "overlap_pct": 85},
+                                   "focus": {"mode": "none"}, "store": None})  # no gallery overview: not asked
+    folder = job["result"]["out"]
+    _, recs = load_scan(folder)
+    for rec in (recs[0], recs[-1]):  # the first and the last tile (a reversal between them)
+        r = client.post("/api/v1/stage/move", json={"x_um": rec.measured_um[0], "y_um": rec.measured_um[1],
+                                                    "relative": False, "closed_loop": True})
+        assert r.status_code == 200, r.text
+        wait_idle(client)
+        time.sleep(1.0)  # the live view's newest frame comes from after the move (5 fps stream, a busy machine)
+        jpeg = np.frombuffer(client.get("/api/v1/camera/snapshot.jpg").content, np.uint8)
+        live = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        tile = read_tile(Path(folder) / "tiles" / rec.file)
+        ncc = ncc_peak(tile, live)
+        assert ncc >= 0.8, (rec.index, ncc)
+    run_job(client, "relocalize", {"overview": folder})
+    assert first_absolute_move_miss(client) < MISS_UM
