@@ -3,7 +3,6 @@ cataloged the way the stitch job catalogs a mosaic (type "scan", workflow "stitc
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -11,7 +11,7 @@ import pytest
 from retroscope.storage.dicom import (
     NotASlide, WSI_SOP_CLASS, dciodvfy, read_back_diff, slide_study_uid, to_dicom, validate_file,
 )
-from slide_fixtures import library, make_slide  # noqa: F401  (library: a fixture)
+from slide_fixtures import make_slide
 
 JPEG90_MAX_ABS = 60  # q90 with 4:2:2 chroma on H&E edges: a few pixels differ this much
 JPEG90_MEAN_ABS = 4.0

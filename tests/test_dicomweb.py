@@ -11,7 +11,7 @@ from pydicom.encaps import generate_frames
 from orthanc_server import PASSWORD, USER, OrthancServer
 from retroscope.storage.dicom import to_dicom
 from retroscope.storage.dicomweb import DicomWebClient, PacsConfig, PacsRefused, PacsUnreachable, tag_value
-from slide_fixtures import library, make_slide  # noqa: F401  (library: a fixture)
+from slide_fixtures import make_slide
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from retroscope.storage import CaptureLibrary, Catalog
 from retroscope.storage.dicom import NotASlide
 from retroscope.storage.dicomweb import DicomWebClient, PacsConfig
 from retroscope.storage.outbox import Outbox, retry_delay_s
-from slide_fixtures import library, make_slide  # noqa: F401  (library: a fixture)
+from slide_fixtures import make_slide
 
 
 @pytest.fixture()

@@ -64,6 +64,12 @@ class PublishJob(Job):
     Params = PublishParams
     Result = PublishResult
 
+    @classmethod
+    def fill_defaults(cls, params: dict, env) -> dict:
+        """The session's library (its outbox) and the PACS of pacs.toml in its config dir."""
+        params.setdefault("library", str(env.library_root))
+        return super().fill_defaults(params, env)
+
     def run(self, ctx: JobContext, params: PublishParams) -> PublishResult:
         from retroscope.storage import CaptureLibrary
         from retroscope.storage.outbox import Outbox

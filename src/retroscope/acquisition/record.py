@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.atomic import disk_full_error, is_disk_full
-from retroscope.acquisition.jobs import Job, JobContext, JobParams, register_job
+from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
 MAX_DURATION_S = 600.0  # 10 min: ~100 MB at 1280×720, 10 fps

@@ -95,8 +95,7 @@ def _run_bench(trials, seed, work, session_s, progress, mode) -> dict:
         work = Path(work) / mode  # truth keeps the folders it always had
     from retroscope.acquisition.relocalize import relocalize
     from retroscope.acquisition.watch import MotionWatcher
-    from retroscope.instrument import build_sim_instrument
-    from retroscope.motion import Motion
+    from retroscope.instrument import build_sim_instrument, open_session
     from retroscope.sim.clock import VirtualClock
     from retroscope.sim.config import load_sim_config
 
@@ -107,7 +106,7 @@ def _run_bench(trials, seed, work, session_s, progress, mode) -> dict:
     inst = build_sim_instrument(cfg, clock, OVERVIEW_OBJECTIVE)
     vm = inst.sim
     stage_profile, objs = _profiles(cfg, vm, mode)
-    motion = Motion(inst.stage, stage_profile, camera=inst.camera, objective=objs[OVERVIEW_OBJECTIVE])
+    motion = open_session(inst, stage_profile=stage_profile, objective=objs[OVERVIEW_OBJECTIVE]).motion
     size = inst.camera.resolution
     f4 = _field_um(objs, OVERVIEW_OBJECTIVE, size)
     rows, cols = 7, 5

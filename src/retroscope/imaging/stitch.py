@@ -336,7 +336,7 @@ MIN_COMMON_PX = 32  # a candidate shift must leave the crops at least this much 
 
 
 def _masked_ncc_peak(a: np.ndarray, b: np.ndarray, prior: tuple[float, float], radius: tuple[float, float],
-                     min_common_px: int = MIN_COMMON_PX) -> tuple[int, int, float]:
+                     min_common_px: int = MIN_COMMON_PX) -> tuple[int, int, float, tuple[float, float, float]]:
     """Integer shift d of the content from a to b (b(x + d) = a(x)) maximising the normalised
     cross-correlation computed over the exact overlap of the two crops at d (masked NCC: Σab by one FFT
     correlation, the overlap sums Σa, Σa², Σb, Σb² from integral images; no window, so a shift that leaves only

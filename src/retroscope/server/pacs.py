@@ -131,7 +131,7 @@ class PacsService:
         from retroscope.storage.dicom import NotASlide
 
         self.rt.check_control(client)
-        self.rt._capture(capture_id)  # 404 when there is none
+        self.rt.gallery.capture(capture_id)  # 404 when there is none
         cfg = self.require_config()
         try:
             pub = self.outbox.enqueue(capture_id, cfg)
@@ -142,7 +142,7 @@ class PacsService:
         return {"job_id": self._submit(capture_id), "publication": pub.model_dump()}
 
     def publication(self, capture_id: str) -> dict:
-        self.rt._capture(capture_id)
+        self.rt.gallery.capture(capture_id)
         pub = self.outbox.get(capture_id)
         if pub is None:
             raise ServerError(404, f"capture {capture_id} was never published", "id")

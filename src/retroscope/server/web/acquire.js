@@ -1,6 +1,6 @@
 // Acquisition settings: scan size and overlap, how a scan focuses, stack planes and step. What the operator
 // sets is kept per objective (in this browser) and sent with the job; a field left empty sends nothing, so the
-// job's own default applies (shown as the placeholder): a default lives in one place.
+// job's own default applies (shown as the placeholder, read from the job's schema): a default lives in one place.
 "use strict";
 
 const ACQ_FIELDS = [
@@ -21,13 +21,24 @@ function setPath(o, path, value) {
   cur[path[path.length - 1]] = value;
 }
 
-// the params a job button sends: the page's own (JOB_PARAMS) with the operator's settings for this objective
+// the jobs' own defaults, from their Params schemas (GET /job_kinds)
+const ACQ_DEFAULTS = {};
+async function loadAcqDefaults() {
+  for (const kind of new Set(ACQ_FIELDS.map((f) => f.kind))) {
+    const info = await jobKind(kind);
+    ACQ_DEFAULTS[kind] = Object.fromEntries(Object.entries(info.params_schema.properties || {}).map(([k, p]) => [k, p.default]));
+  }
+}
+const acqDefault = (f) => getPath(ACQ_DEFAULTS[f.kind] || {}, f.path);
+
+// the params a job button sends: only the operator's settings for this objective (the rest: the job's defaults)
 function jobParams(kind) {
-  const params = JSON.parse(JSON.stringify(JOB_PARAMS[kind] || {}));
+  const params = {};
   const saved = acqSaved();
   for (const f of ACQ_FIELDS) if (f.kind === kind && saved[f.id] !== undefined) setPath(params, f.path, saved[f.id]);
   return params;
 }
+const acqValue = (f, saved) => (saved[f.id] !== undefined ? saved[f.id] : acqDefault(f));
 
 function buildAcqForm() {
   const form = $("acq-form"); form.innerHTML = "";
@@ -36,11 +47,11 @@ function buildAcqForm() {
     let input;
     if (f.options) {
       input = document.createElement("select");
-      const dflt = getPath(JOB_PARAMS[f.kind] || {}, f.path);
+      const dflt = acqDefault(f);
       for (const [v, text] of f.options) { const o = document.createElement("option"); o.value = v; o.textContent = text + (v === dflt ? " ·default" : ""); input.append(o); }
     } else {
       input = document.createElement("input"); input.type = "number"; input.step = "any";
-      const dflt = getPath(JOB_PARAMS[f.kind] || {}, f.path);
+      const dflt = acqDefault(f);
       input.placeholder = dflt !== undefined ? String(dflt) : (f.hint || "default");
     }
     input.name = f.id; lab.append(input); form.append(lab);
@@ -54,26 +65,31 @@ function showAcq() {
   const saved = acqSaved(), form = $("acq-form");
   for (const f of ACQ_FIELDS) {
     const el = form.elements[f.id];
-    el.value = saved[f.id] !== undefined ? saved[f.id] : (f.options ? getPath(JOB_PARAMS[f.kind] || {}, f.path) : "");
+    el.value = saved[f.id] !== undefined ? saved[f.id] : (f.options ? acqDefault(f) : "");
   }
-  const scan = jobParams("scan"), stack = jobParams("stack");
-  $("job-scan").textContent = `Scan ${scan.plan.rows}×${scan.plan.cols}`;
-  $("acq-summary").textContent = `${$("objective").value}: scan ${scan.plan.rows}×${scan.plan.cols}, ` +
-    `${scan.plan.overlap_pct}% overlap, focus ${scan.focus.mode}; stack ${stack.planes} planes` +
-    (stack.step_um ? ` × ${stack.step_um} µm` : "");
+  const v = Object.fromEntries(ACQ_FIELDS.map((f) => [f.id, acqValue(f, saved)]));
+  $("job-scan").textContent = `Scan ${v.rows}×${v.cols}`;
+  $("acq-summary").textContent = `${$("objective").value}: scan ${v.rows}×${v.cols}, ` +
+    `${v.overlap_pct}% overlap, focus ${v.focus_mode}; stack ${v.planes} planes` + (v.step_um ? ` × ${v.step_um} µm` : "");
 }
 function saveAcq() {
   const form = $("acq-form"), saved = {};
   for (const f of ACQ_FIELDS) {
     const v = form.elements[f.id].value;
     if (v === "") continue;
-    const dflt = getPath(JOB_PARAMS[f.kind] || {}, f.path);
+    const dflt = acqDefault(f);
     if (f.options) { if (v !== dflt) saved[f.id] = v; } else if (Number.isFinite(Number(v))) saved[f.id] = Number(v);
   }
   localStorage.setItem(acqKey(), JSON.stringify(saved));
   showAcq();
 }
-buildAcqForm();
-$("objective").addEventListener("change", showAcq);
-// the objective list arrives after the page: show this objective's settings once it is known
-(async () => { for (let i = 0; i < 50 && !$("objective").value; i++) await new Promise((r) => setTimeout(r, 200)); showAcq(); })();
+$("objective").addEventListener("change", () => { if (Object.keys(ACQ_DEFAULTS).length) showAcq(); });
+// the objective list and the jobs' schemas arrive after the page: show this objective's settings once known
+(async () => {
+  for (let i = 0; i < 100; i++) {
+    try { await loadAcqDefaults(); break; } catch (e) { await new Promise((r) => setTimeout(r, 300)); }
+  }
+  buildAcqForm();
+  for (let i = 0; i < 50 && !$("objective").value; i++) await new Promise((r) => setTimeout(r, 200));
+  showAcq();
+})();
