@@ -54,7 +54,7 @@ def run_job(client, kind: str, params: dict, timeout_s: float = 900.0) -> dict:
     while time.monotonic() < t_end:
         j = client.get(f"/api/v1/jobs/{job_id}").json()
         if j["state"] in ("completed", "failed", "cancelled"):
-            assert j["state"] == "completed", j
+            assert j["state"] == "completed", (j.get("error"), j.get("message"))
             return j
         time.sleep(0.2)
     raise AssertionError(f"{kind} still running after {timeout_s} s")
@@ -75,26 +75,37 @@ def truth_xy(client) -> np.ndarray:
     return np.array([t["stage_um"]["x"], t["stage_um"]["y"]])
 
 
-def first_absolute_move_miss(client) -> float:
-    """An absolute move of MOVE_UM per axis from where the server believes the stage is, each axis in the
-    direction its slack is truly taken up (truth, for scoring): a right slack estimate adds no take-up, a wrong
-    one adds up to the whole backlash. Returns |true displacement − asked displacement| (µm)."""
+def absolute_move(client, d: np.ndarray) -> np.ndarray:
+    """An absolute move by `d` (µm per axis) from where the server believes the stage is; its true displacement."""
     st = wait_idle(client)
-    truth = client.get("/api/v1/sim/truth").json()
-    d = np.array([MOVE_UM if truth["slack_steps"][a] >= 0 else -MOVE_UM for a in "xy"])
     t0 = truth_xy(client)
     r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"] + d[0], "y_um": st["y_um"] + d[1],
                                                 "relative": False, "closed_loop": False})
     assert r.status_code == 200, r.text
     wait_idle(client)
-    return float(np.hypot(*(truth_xy(client) - t0 - d)))
+    return truth_xy(client) - t0
+
+
+def first_absolute_move_miss(client) -> float:
+    """The first absolute move after a job against the move right after it, both of MOVE_UM per axis in the
+    direction each axis's slack is truly taken up (truth, for scoring): a right slack estimate adds no take-up
+    to the first, a wrong one up to the whole backlash. The second move carries the same scale error (the
+    instrument starts from nominal µm/step, a few % off until the stage scale is calibrated), so the difference
+    is what the job left wrong. Returns |first − second| true displacement (µm)."""
+    wait_idle(client)
+    truth = client.get("/api/v1/sim/truth").json()
+    d = np.array([MOVE_UM if truth["slack_steps"][a] >= 0 else -MOVE_UM for a in "xy"])
+    first = absolute_move(client, d)
+    second = absolute_move(client, d)
+    return float(np.hypot(*(first - second)))
 
 
 @pytest.fixture(scope="module")
 def misses(client) -> dict:
-    """The calibrations a stand gets first, each followed by an absolute move: how far each move missed (µm)."""
+    """The calibrations a stand gets first, each followed by two absolute moves: how far the first missed."""
     base = {"objective": "4x"}
-    jobs = [("calibrate.camera_stage", {**base, "moves": 3, "um_per_px": 2.0}),  # 4x's nominal pixel scale
+    nominal_upp = client.get("/api/v1/camera/settings").json()["um_per_px"]  # the stand description's, uncalibrated
+    jobs = [("calibrate.camera_stage", {**base, "moves": 3, "um_per_px": nominal_upp}),
             ("calibrate.stage_scale", {**base, "n": 4, "steps": 120}),
             ("calibrate.backlash", {**base, "axes": ["x", "y"], "reversals": 1})]
     # the slack starts mid-band (a fresh slide): a move first takes it up at one end, as any use of the stage does
