@@ -605,7 +605,10 @@ class ScanJob(Job):
             if not chk.ok:
                 raise ScanError(f"health check before the scan: {chk.message}; no tile was taken")
         ctx.lock_camera()
-        motion = ctx.drive(ctx.session(params.config_dir), timeout_s=60.0, profile=stage_profile, objective=obj)
+        # a scan around the current position needs no absolute position: it runs while a hand move has left the
+        # position unverified (its tiles then in the frame as it stands), as it always has
+        motion = ctx.drive(ctx.session(params.config_dir), timeout_s=60.0, profile=stage_profile, objective=obj,
+                           frame_as_it_stands=params.plan.kind == "grid" and params.plan.center_um is None)
         res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
                        progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
                        check_cancelled=ctx.check_cancelled,

@@ -50,7 +50,7 @@ class TimelapseParams(JobParams):
         for name in ("interval_s", "duration_s"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number")
-        if self.points > MAX_POINTS:
+        if not math.isfinite(self.duration_s / self.interval_s) or self.points > MAX_POINTS:
             raise ValueError(f"duration_s / interval_s gives {self.points} time points (at most {MAX_POINTS})")
         cls = job_class(self.action)
         try:
@@ -61,7 +61,8 @@ class TimelapseParams(JobParams):
 
     @property
     def points(self) -> int:
-        return int(math.floor(self.duration_s / self.interval_s + 1e-9)) + 1
+        ratio = self.duration_s / self.interval_s
+        return int(math.floor(ratio + 1e-9)) + 1 if math.isfinite(ratio) else MAX_POINTS + 1
 
     def _inner(self, k: int) -> dict:
         p = dict(self.params)

@@ -30,7 +30,10 @@ class CalibrationParams(JobParams):
     @field_validator("config_dir")
     @classmethod
     def _expand(cls, v):
-        return None if v is None else v.expanduser().absolute()
+        try:
+            return None if v is None else v.expanduser().absolute()
+        except RuntimeError as exc:  # "~someone" with no such user
+            raise ValueError(f"cannot expand {str(v)[:80]!r}: {exc}") from None
 
 
 class Session:

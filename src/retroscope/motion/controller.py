@@ -146,10 +146,15 @@ class Motion:
     @contextmanager
     def driven_by(self, *, wait: Callable[[], None] | None = None,
                   check_cancelled: Callable[[], None] | None = None, profile: StageProfile | None = None,
-                  objective: ObjectiveProfile | None = None):
+                  objective: ObjectiveProfile | None = None, frame_as_it_stands: bool = False):
         """For the duration of a job: its stage wait and cancel check, and (optionally) the profiles it
-        works on. The position, slack and "verified" carry on unchanged through it: they are the session's."""
+        works on. The position, slack and "verified" carry on unchanged through it: they are the session's.
+        `frame_as_it_stands`: a job whose moves are all relative to where it starts (a scan around the current
+        position) may run while the position is unverified; it stays unverified afterwards."""
         saved = (self._wait, self._check_cancelled, self.profile, self.objective)
+        unverified = None if self.position_verified or not frame_as_it_stands else self.unverified_reason
+        if unverified is not None:
+            self.position_verified = True
         if wait is not None:
             self._wait = wait
         if check_cancelled is not None:
@@ -161,6 +166,8 @@ class Motion:
         try:
             yield self
         finally:
+            if unverified is not None and self.position_verified:
+                self.position_verified, self.unverified_reason = False, unverified
             self._wait, self._check_cancelled = saved[0], saved[1]
             if profile is not None:
                 self.set_profile(saved[2])

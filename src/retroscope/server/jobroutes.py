@@ -7,7 +7,7 @@ from the session when left out (`Job.fill_defaults`) are optional in the route's
 from typing import Any, Callable, Optional
 
 from fastapi import APIRouter, Depends
-from pydantic import BaseModel, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model
 from pydantic.fields import FieldInfo
 
 
@@ -17,15 +17,18 @@ def _job_title(cls) -> str:
 
 
 def route_body(cls) -> type[BaseModel]:
-    """The job's Params with its required fields optional (the server may fill them); everything else — types,
-    bounds, defaults, descriptions — is the Params' own."""
-    optional: dict[str, Any] = {name: (Optional[f.annotation], FieldInfo.merge_field_infos(f, default=None))
-                                for name, f in cls.Params.model_fields.items() if f.is_required()}
+    """The job's Params fields — types, bounds, defaults, descriptions, as declared — with the required ones
+    optional (the server may fill them). The Params' own validators run when the job is submitted (a 422
+    naming `params.<field>`), on the parameters as the server completed them."""
+    fields: dict[str, Any] = {}
+    for name, f in cls.Params.model_fields.items():
+        fields[name] = (Optional[f.annotation], FieldInfo.merge_field_infos(f, default=None)) if f.is_required() \
+            else (f.annotation, f)
     for name, description in cls.request_fields.items():
-        optional[name] = (Optional[str], Field(None, description=description))
+        fields[name] = (Optional[str], Field(None, description=description))
     name = "".join(part.title() for part in cls.kind.replace(".", "_").split("_")) + "JobParams"
-    return create_model(name, __base__=cls.Params, __doc__=cls.Params.__doc__ or f"{cls.kind} parameters",
-                        **optional)  # type: ignore[call-overload]
+    return create_model(name, __config__=ConfigDict(extra="forbid"), __doc__=cls.Params.__doc__ or
+                        f"{cls.kind} parameters", **fields)  # type: ignore[call-overload]
 
 
 def _add_job_route(api: APIRouter, rt: Any, cls, client_id: Callable[..., str]) -> None:
