@@ -9,7 +9,9 @@ from below, the direction the fine pass took.
 **Sweep**: one frame at the start and one a short hop up tell which way focus lies; then z moves
 continuously that way while every frame is scored and placed at the z it was exposed at (from its
 timestamp and the known speed); the move stops once the score has clearly fallen past its peak (hill
-climbing: no blind full-range pass), and the peak is refined the same way.
+climbing: no blind full-range pass), and the peak is refined the same way; a peak still rising at the
+window's far edge carries the sweep on by one more window (at most `max_widen` times). Every loop is
+counted (a chain of chunks to absolute targets), so a move that rounds to no motor step cannot hold it.
 
 A flat curve (blank glass, a lumen) is refused: the stage goes back to where it started. The confidence
 is the peak's prominence over the curve's floor relative to the peak (1: a sharp, isolated peak).
@@ -241,40 +243,53 @@ def _sweep(axis, snap, latest, now, dof, params, start, score, exposure_s, progr
     axis.take_up(direction)
     z_from = axis.z_um()
     half = params.range_dof * dof / 2
-    end = _within(start + direction * half, limits)
     chunk = SWEEP_CHUNK_DOF * dof
     # z of the stage over time, recorded at every chunk boundary; a frame is placed at its mid-exposure
     track_t, track_z = [now()], [z_from]
     best_s, best_z = -1.0, z_from
     seen = latest().index
-    while (end - axis.z_um()) * direction > 1e-9:
-        check_cancelled()
-        axis.step_raw(direction * min(chunk, abs(end - axis.z_um())))
-        track_t.append(now())
-        track_z.append(axis.z_um())
-        f = latest()
-        if f.index == seen:
-            # the chunk took less than a frame period (high NA: a short DOF): wait for the next frame
-            # rather than run ahead of the camera; the stage stands still during its exposure
-            f = snap()
-        seen = f.index
-        t_mid = f.timestamp_s - exposure_s / 2
-        if t_mid - exposure_s / 2 < track_t[0]:
-            continue  # exposed before the sweep began
-        z = float(np.interp(t_mid, track_t, track_z))
-        s = score(f.image)
-        curve.add(z, s)
-        frames += 1
-        progress(min(0.8, 0.8 * abs(z - z_from) / max(half, 1e-9)), f"sweep: z {z:.2f} µm")
-        if s > best_s:
-            best_s, best_z = s, z
-        elif best_s > 0 and s < params.fall_fraction * best_s and abs(z - best_z) > dof / 3:
-            break  # past the peak: stop climbing
+    widened, passed = 0, False
+    leg_from, leg_to = z_from, _within(start + direction * half, limits)
+    while True:  # one leg per window: the first, then one more each time the peak is at its far edge
+        # A counted chain of chunks to absolute targets: a last partial chunk shorter than half a motor step
+        # rounds to no move, so "until the stage is at the end" would never end.
+        n_chunks = int(math.ceil(abs(leg_to - leg_from) / chunk - 1e-9))
+        for i in range(1, n_chunks + 1):
+            check_cancelled()
+            axis.step_raw(leg_from + (leg_to - leg_from) * i / n_chunks - axis.z_um())
+            track_t.append(now())
+            track_z.append(axis.z_um())
+            f = latest()
+            if f.index == seen:
+                # the chunk took less than a frame period (high NA: a short DOF): wait for the next frame
+                # rather than run ahead of the camera; the stage stands still during its exposure
+                f = snap()
+            seen = f.index
+            t_mid = f.timestamp_s - exposure_s / 2
+            if t_mid - exposure_s / 2 < track_t[0]:
+                continue  # exposed before the sweep began
+            z = float(np.interp(t_mid, track_t, track_z))
+            s = score(f.image)
+            curve.add(z, s)
+            frames += 1
+            progress(min(0.8, 0.8 * abs(z - z_from) / max(half * (1 + widened), 1e-9)), f"sweep: z {z:.2f} µm")
+            if s > best_s:
+                best_s, best_z = s, z
+            elif best_s > 0 and s < params.fall_fraction * best_s and abs(z - best_z) > dof / 3:
+                passed = True
+                break  # past the peak: stop climbing
+        rising_at_edge = not passed and abs(axis.z_um() - best_z) <= dof / 2
+        next_to = _within(leg_to + direction * 2 * half, limits)
+        if not rising_at_edge or widened >= params.max_widen or abs(next_to - leg_to) < chunk \
+                or curve.confidence() < params.min_confidence:
+            break
+        widened += 1
+        leg_from, leg_to = axis.z_um(), next_to
     _refuse_if_flat(axis, curve, start, params)
     z_best = _within(gaussian_peak(curve.samples, chunk), limits)
     axis.move_z_to(z_best)
     progress(1.0, f"focus at z {z_best:.2f} µm")
-    return AutofocusOutcome(z_best, start, curve.confidence(), frames, curve.samples, 0, "sweep")
+    return AutofocusOutcome(z_best, start, curve.confidence(), frames, curve.samples, widened, "sweep")
 
 
 class MotionFocusAxis:

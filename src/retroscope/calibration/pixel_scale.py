@@ -1,10 +1,12 @@
 """Pixel scale (µm/px) per objective and camera mode.
 
-Automatic: from an image of a stage micrometer. The division period is found by FFT (the strongest
-periodic component of the ruler's ticks, refined by maximising the windowed DFT magnitude at non-integer
-frequency), and the longer marks every 5 and 10 divisions fix the count: the comb at a tenth of the
-frequency must be there, and a strong component at half the frequency means the strongest one was a
-harmonic. Both rulers of a crossed micrometer are measured; they must agree.
+Automatic: from an image of a stage micrometer. The strongest periodic component of the ruler's ticks is
+found by FFT and refined by maximising the windowed DFT magnitude at non-integer frequency. It may be the
+division, a harmonic of it or of the 100 µm marks: each candidate is tested on the ruler's own pixels
+(`comb_evidence`: a tick at the same phase in every division, the longer marks every 5 and 10 divisions),
+and the first that is a ruler's division is kept; its period is then fitted to the ticks' positions. A
+field where no candidate passes (tissue, glass, dust) is refused with advice, never measured. Both rulers
+of a crossed micrometer are measured; they must cross at a right angle and agree.
 
 Manual fallback: two points on the image (px) and the known distance between them (µm).
 """
@@ -13,9 +15,11 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
 from scipy.optimize import minimize
+from scipy.stats import theilslopes
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
 from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, now_iso, write_report
@@ -23,6 +27,7 @@ from retroscope.imaging.focus import to_luma
 from retroscope.motion.profiles import Calibrated
 
 MIN_PERIOD_PX, MAX_PERIOD_PX = 2.2, 80.0
+TICK_FIT_MIN_PERIOD_PX = 8.0  # see _fit_ticks
 
 
 def _dft_mag(img: np.ndarray, kx: float, ky: float) -> float:
@@ -42,6 +47,93 @@ def _refine(gw: np.ndarray, k0: np.ndarray) -> tuple[np.ndarray, float]:
     return res.x, float(-res.fun)
 
 
+def _phase_map(shape: tuple[int, int], k: np.ndarray) -> np.ndarray:
+    h, w = shape
+    return np.arange(w)[None, :] * k[0] + np.arange(h)[:, None] * k[1]
+
+
+def _ruler_band(g: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """The pixels of the ruler whose ticks make the comb at frequency k: where the comb's local amplitude is
+    high, widened by six divisions so the longer marks every 5 and 10 divisions are inside."""
+    period = 1.0 / float(np.hypot(*k))
+    z = g * np.exp(-2j * np.pi * _phase_map(g.shape, k))
+    sigma = 1.5 * period
+    amp = np.hypot(cv2.GaussianBlur(z.real, (0, 0), sigma), cv2.GaussianBlur(z.imag, (0, 0), sigma))
+    core = (amp > 0.25 * float(np.percentile(amp, 99.5))).astype(np.uint8)
+    r = int(math.ceil(6 * period))
+    return cv2.dilate(core, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
+
+
+def comb_evidence(g: np.ndarray, k: np.ndarray, band: np.ndarray) -> dict:
+    """Is 1/|k| one division of a ruler? The ruler's pixels cut into divisions of period 1/|k|, ten slots in
+    turn, and each slot's tick measured as the slot's Fourier component at k (robust to the few phases a
+    fine comb's pixels sample).
+
+    On a micrometer every division has a tick at the same phase and the marks every 5 and 10 divisions are
+    longer. A period of two divisions holds two ticks half a period apart that cancel, half a division
+    leaves every other slot empty, and tissue's texture has no coherent comb: each is refused."""
+    u = _phase_map(g.shape, k)[band]
+    v = g[band] - g[band].mean()
+    z = v * np.exp(-2j * np.pi * u)
+    z0 = np.sum(z)
+    near = np.rint(u + np.angle(z0) / (2 * np.pi))  # ticks at integer phase
+    divisions = int(np.ptp(near)) + 1 if near.size else 0
+    slot = np.mod(near, 10).astype(int)
+    count = np.bincount(slot, minlength=10)
+    if divisions < 20 or (count == 0).any():
+        return {"ok": False, "divisions": divisions}
+    zs = (np.bincount(slot, weights=z.real, minlength=10) + 1j * np.bincount(slot, weights=z.imag, minlength=10))
+    zs = zs / count * np.exp(-1j * np.angle(z0))
+    tick = np.abs(zs)
+    n10 = int(np.argmax(tick))
+    # the minor ticks between the 5 and 10 marks; the numbers beside the 10 mark reach its neighbours
+    minor = float(np.median(tick[[(n10 + d) % 10 for d in (3, 4, 6, 7)]])) + 1e-12
+    ev = {"divisions": divisions,
+          "tick_contrast": float(np.median(tick) / (float(v.std()) + 1e-12)),
+          "coherence": float(abs(zs.sum()) / tick.sum()),  # every tick at the same phase: 1
+          "weakest_tick": float(tick.min() / minor),
+          "marks_10": float(tick[n10] / minor), "marks_5": float(tick[(n10 + 5) % 10] / minor)}
+    # Measured on drawn stands: a ruler's division 0.05-0.14 and 0.86-0.96, a wrong multiple of it or tissue
+    # ≤ 0.02 or ≤ 0.62 (coherence).
+    ev["ok"] = bool(ev["tick_contrast"] > 0.03 and ev["coherence"] > 0.8 and ev["marks_10"] > 1.3
+                    and ev["marks_5"] > 1.15)
+    return ev
+
+
+def _fit_ticks(g: np.ndarray, k: np.ndarray, band: np.ndarray) -> np.ndarray:
+    """k made exact from where each division's tick is: its phase measured division by division, and the
+    drift of those phases across the ruler fitted by a line (the period's error). The spectrum's peak alone
+    is pulled by the lines a tenth of a division away when few divisions are in view (0.2-0.3% at 40x).
+    Fine combs (many divisions, the pull negligible; few pixels a division to place a tick) keep k."""
+    if 1.0 / float(np.hypot(*k)) < TICK_FIT_MIN_PERIOD_PX:
+        return k
+    for _ in range(2):
+        u = _phase_map(g.shape, k)[band]
+        v = g[band] - g[band].mean()
+        z = v * np.exp(-2j * np.pi * u)
+        near = np.rint(u + np.angle(np.sum(z)) / (2 * np.pi))
+        idx = (near - near.min()).astype(int)
+        zn = np.bincount(idx, weights=z.real) + 1j * np.bincount(idx, weights=z.imag)
+        n = np.arange(zn.size) + near.min()
+        med = np.median(np.abs(zn[np.abs(zn) > 0]))
+        ok = (np.abs(zn) > 0.3 * med) & (np.abs(zn) < 4 * med)  # a tick, not the crossing ruler's base line
+        if ok.sum() < 10:
+            return k
+        d = np.mod(-np.angle(zn[ok]) / (2 * np.pi) + 0.5, 1.0) - 0.5  # tick offset from its integer
+        d = np.unwrap(d * 2 * np.pi) / (2 * np.pi)
+        eps = theilslopes(d, n[ok])[0]  # robust to a few divisions the numbers or dust disturb
+        if abs(eps) > 0.005:  # more than the spectrum's peak can be off: not a tick drift
+            return k
+        k = k / (1.0 + eps)
+    return k
+
+
+# The strongest comb line is one division's frequency, or its 2nd or 3rd harmonic (narrow ticks), or the 5th
+# harmonic of the 100 µm marks: the division is the first of these it passes `comb_evidence` as.
+DIVISION_CANDIDATES = (1.0, 0.5, 1.0 / 3.0, 2.0)
+NO_RULER_ADVICE = "put the stage micrometer in, centre its rulers and focus"
+
+
 def ruler_periods(image: np.ndarray, division_um: float = 10.0) -> dict:
     """Analyse a stage-micrometer image; returns µm/px and the evidence. Raises CalibrationError."""
     g = to_luma(image).astype(np.float64)
@@ -49,7 +141,7 @@ def ruler_periods(image: np.ndarray, division_um: float = 10.0) -> dict:
     g = g.max() - g  # ink high
     g -= g.mean()
     if g.std() < 1.0:
-        raise CalibrationError("pixel scale: the field is blank (no ruler visible)")
+        raise CalibrationError(f"pixel scale: the field is blank (no ruler found: {NO_RULER_ADVICE})")
     win = np.outer(np.hanning(h), np.hanning(w))
     gw = g * win
     spec = np.abs(np.fft.fft2(gw))
@@ -57,9 +149,11 @@ def ruler_periods(image: np.ndarray, division_um: float = 10.0) -> dict:
     fx = np.fft.fftfreq(w)[None, :]
     fr = np.hypot(fx, fy)
     valid = (fr >= 1.0 / MAX_PERIOD_PX) & (fr <= 1.0 / MIN_PERIOD_PX) & (fx >= 0)
-    found = []
+    found, rejected = [], []
     masked = np.where(valid, spec * fr, 0.0)  # whitened: the fine comb, not the broad structure, stands out
     background = float(np.median(masked[valid]))
+    tol = 2.0 / min(gw.shape)
+    ang = np.degrees(np.arctan2(fy, fx))
     for _ in range(2):  # the two rulers
         iy, ix = np.unravel_index(int(np.argmax(masked)), masked.shape)
         k0 = np.array([fx[0, ix], fy[iy, 0]])
@@ -67,41 +161,45 @@ def ruler_periods(image: np.ndarray, division_um: float = 10.0) -> dict:
         if peak < 8 * background:
             break
         background_raw = background / float(fr[iy, ix])
-        k, mag = _refine(gw, k0)
-        if np.hypot(*(k - k0)) > 2.0 / min(gw.shape):
-            k, mag = k0, _dft_mag(gw, *k0)
-        for _ in range(3):  # a harmonic? then half the frequency is strong too
-            kh, mh = _refine(gw, k / 2)
-            if np.hypot(*(kh - k / 2)) > 2.0 / min(gw.shape):  # wandered off to another peak
-                kh, mh = k / 2, _dft_mag(gw, *(k / 2))
-            if mh <= 0.5 * mag or np.hypot(*kh) < 1.0 / MAX_PERIOD_PX:
-                break
-            k, mag = kh, mh
-        tenth = _dft_mag(gw, *(k / 10))
-        fifth = _dft_mag(gw, *(k / 5))
-        period = 1.0 / float(np.hypot(*k))
-        found.append({"period_px": period, "angle_deg": math.degrees(math.atan2(k[1], k[0])),
-                      "peak_over_background": mag / (background_raw + 1e-12),
-                      "marks_10": tenth / (background_raw * 10 + 1e-12),
-                      "marks_5": fifth / (background_raw * 5 + 1e-12),
-                      "um_per_px": division_um / period})
-        # suppress this ruler's family (everything within 20° of its direction) and look for the other
-        ang = np.degrees(np.arctan2(fy, fx))
-        diff = np.abs(((ang - found[-1]["angle_deg"]) + 90) % 180 - 90)
+        k, _ = _refine(gw, k0)
+        if np.hypot(*(k - k0)) > tol:
+            k = k0
+        # suppress this comb's direction (everything within 20° of it) before looking for the other ruler
+        diff = np.abs(((ang - math.degrees(math.atan2(k[1], k[0]))) + 90) % 180 - 90)
         masked = np.where(diff < 20, 0.0, masked)
+        band = _ruler_band(g, k)
+        for m in DIVISION_CANDIDATES:
+            kd = k * m
+            if not 1.0 / MAX_PERIOD_PX <= np.hypot(*kd) <= 1.0 / MIN_PERIOD_PX:
+                continue
+            ev = comb_evidence(g, kd, band)
+            if ev["ok"]:
+                break
+        else:
+            rejected.append(1.0 / float(np.hypot(*k)))
+            continue
+        kd = _fit_ticks(g, kd, band)
+        mag = _dft_mag(gw, *kd)
+        period = 1.0 / float(np.hypot(*kd))
+        found.append({"period_px": period, "angle_deg": math.degrees(math.atan2(kd[1], kd[0])),
+                      "peak_over_background": mag / (background_raw + 1e-12), **ev,
+                      "um_per_px": division_um / period})
     if not found:
-        raise CalibrationError("pixel scale: no periodic ruler found in the field (is a stage micrometer "
-                               "in view and in focus?)")
-    good = [f for f in found if f["marks_10"] > 3 and f["marks_5"] > 3]
-    if not good:
-        raise CalibrationError("pixel scale: a periodic pattern was found but not the longer marks every 5 "
-                               "and 10 divisions, so the division count cannot be fixed (is it a micrometer?)")
-    scales = [f["um_per_px"] for f in good]
+        seen = (f" (a periodic pattern of {', '.join(f'{p:.1f}' for p in rejected)} px is not a ruler's divisions "
+                f"with longer marks every 5 and 10)") if rejected else ""
+        raise CalibrationError(f"pixel scale: no ruler found{seen}: {NO_RULER_ADVICE}")
+    if len(found) == 2:
+        between = abs(((found[0]["angle_deg"] - found[1]["angle_deg"]) + 90) % 180 - 90)
+        if abs(between - 90) > 3:
+            raise CalibrationError(f"pixel scale: the two rulers cross at {between:.1f}°, not 90°: a bad image "
+                                   f"or not a crossed micrometer; {NO_RULER_ADVICE}")
+    scales = [f["um_per_px"] for f in found]
     spread = (max(scales) - min(scales)) / np.mean(scales) if len(scales) > 1 else 0.0
     if spread > 0.01:
         raise CalibrationError(f"pixel scale: the two rulers disagree by {spread * 100:.1f}% "
                                f"({', '.join(f'{s:.4f}' for s in scales)} µm/px); pixels not square or a bad image")
-    return {"um_per_px": float(np.mean(scales)), "rulers": found, "spread": float(spread)}
+    weights = [f["divisions"] for f in found]  # the ruler across the longer side of the field holds more
+    return {"um_per_px": float(np.average(scales, weights=weights)), "rulers": found, "spread": float(spread)}
 
 
 class PixelScaleParams(CalibrationParams):
