@@ -133,22 +133,32 @@ def test_watcher_flags_a_hand_move_and_not_the_stages_own(rig):
     assert len(events) == 1 and "moved by" in events[0].reason and w.state == "alarm"
 
 
-def test_relocalize_job_recovers_a_hand_move_and_refuses_nowhere(rig, tmp_path):
-    from retroscope.acquisition import JobRunner, JobState
+def _relocalize_after_hand_move(rig, tmp_path, start_from_centre, hand_um):
+    """From centre + start, a hand move, then the relocalize job on the rig's overview; returns its info."""
+    from retroscope.acquisition import JobRunner
     import retroscope.acquisition.relocalize  # noqa: F401  (registers "relocalize")
     from retroscope.motion import ProfileStore
 
     inst, motion, objs, ov, offset, centre = rig
-    vm = inst.sim
     store = ProfileStore(tmp_path)
     for o in objs.values():
         store.save_objective(o)
     inst.motion = motion
-    motion.move_to_um(x_um=centre[0] + 300, y_um=centre[1] - 200)
-    vm.stage.move_by_hand(-700.0, 450.0)
+    if not motion.position_verified:  # left so by a test before
+        motion.confirm_position()
+    motion.move_to_um(x_um=centre[0] + start_from_centre[0], y_um=centre[1] + start_from_centre[1])
+    inst.sim.stage.move_by_hand(*hand_um)
     motion.manual_motion("test")
     with JobRunner(inst) as r:
-        info = r.wait(r.submit("relocalize", {"overview": str(ov.folder), "config_dir": str(tmp_path)}))
+        return r.wait(r.submit("relocalize", {"overview": str(ov.folder), "config_dir": str(tmp_path)}))
+
+
+def test_relocalize_job_recovers_a_hand_move_and_refuses_nowhere(rig, tmp_path):
+    from retroscope.acquisition import JobRunner, JobState
+
+    inst, motion, objs, ov, offset, centre = rig
+    vm = inst.sim
+    info = _relocalize_after_hand_move(rig, tmp_path, (300.0, -200.0), (-700.0, 450.0))
     assert info.state == JobState.completed, info.error
     tx, ty, _ = vm.stage.true_position_um()
     got = motion.position_um()
@@ -162,6 +172,27 @@ def test_relocalize_job_recovers_a_hand_move_and_refuses_nowhere(rig, tmp_path):
         info = r.wait(r.submit("relocalize", {"overview": str(ov.folder), "config_dir": str(tmp_path)}))
     assert info.state == JobState.failed and "not found" in info.error and "NCC" in info.error
     assert not motion.position_verified
+    vm.stage.move_by_hand(-6000.0, 0.0)  # back over the overview for the tests after (the rig is shared)
+
+
+@pytest.mark.parametrize("hand_um", [(-700.0, 450.0), (520.0, -380.0)])
+def test_the_first_move_after_a_relocalize_lands(rig, tmp_path, hand_um):
+    # a hand move leaves the slack anywhere in its band: a move planned on a forgotten slack missed by
+    # 82-134 µm (half the backlash; 181 and 62.5 µm here); relocalize takes the slack up before it looks, so
+    # the next move lands (30.4 and 11.6 µm)
+    from retroscope.acquisition import JobState
+
+    inst, motion, objs, ov, offset, centre = rig
+    vm = inst.sim
+    info = _relocalize_after_hand_move(rig, tmp_path, (-200.0, 150.0), hand_um)
+    assert info.state == JobState.completed, info.error
+    assert motion.slack_known["x"] and motion.slack_known["y"]
+    target = (centre[0] + 250.0, centre[1] - 300.0)  # against the take-up's direction on both axes
+    motion.move_to_um(x_um=target[0], y_um=target[1], mode="slack_state")
+    tx, ty, _ = vm.stage.true_position_um()
+    miss = math.hypot(tx - offset[0] - target[0], ty - offset[1] - target[1])
+    print(f"first move after relocalize misses by {miss:.1f} µm")
+    assert miss < 50.0, miss  # open loop: ~2% length noise, jitter and compliance, not half the backlash
 
 
 def test_watcher_sees_a_move_from_glass_onto_tissue(rig):

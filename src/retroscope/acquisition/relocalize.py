@@ -7,8 +7,10 @@ over the tiles — the overview's frame is the stage frame it was scanned in). T
 on the overview (`retroscope.imaging.localize.locate`: coarse over the whole map, fine around the hit),
 after mapping it into the overview's pixels with `A_overview · A_view⁻¹`; its centre `q` gives the stage
 position for the overview objective `s = −A⁻¹(q − centre − c)`, and for the objective in use that plus the
-difference of their parcentric offsets. The motion layer then takes that position (the slack of x and y
-forgotten: a hand move leaves it anywhere) and the position is verified again.
+difference of their parcentric offsets. A hand move leaves the slack of x and y anywhere, and a move
+planned with an unknown slack misses by up to half the backlash (82-134 µm on the reference): so before the
+view is taken, x and y are taken up by a raw move longer than their backlash (`take_up_slack`); the motion
+layer then takes the position found with that slack known, and the position is verified again.
 
 A view that matches nowhere (off the scanned region, blank glass, ambiguous) is reported "not found" with
 its best score, and the position is left as it was (unverified).
@@ -114,11 +116,32 @@ class RelocalizeResult(BaseModel):
     time_s: float
 
 
+TAKE_UP_BACKLASH_FACTOR = 1.5  # the raw take-up is this many backlash widths (+ 10 steps): an under-calibrated
+# width still leaves the slack fully taken up
+
+
+def take_up_slack(motion) -> None:
+    """Take up the x and y slack with a raw move (+ on each axis, − where + would cross a soft limit) longer
+    than the backlash, so the motion layer knows the slack whatever a hand move left."""
+    from retroscope.motion.controller import SoftLimitError
+
+    steps = {a: int(math.ceil(TAKE_UP_BACKLASH_FACTOR * motion.profile.axis(a).backlash_steps)) + 10 for a in "xy"}
+    for sx, sy in ((1, 1), (-1, 1), (1, -1), (-1, -1)):
+        try:
+            motion.move_raw_steps(dx=sx * steps["x"], dy=sy * steps["y"])
+            return
+        except SoftLimitError:
+            continue
+
+
 def relocalize(motion, camera, overview: Overview, view_matrix, *, parcentric_um=(0.0, 0.0),
                overview_parcentric_um=(0.0, 0.0), apply: bool = True) -> tuple[RelocalizeResult, Location]:
-    """Snap, find the view on the overview, and (`apply`) give the motion layer the position found."""
+    """Snap, find the view on the overview, and (`apply`) give the motion layer the position found, with the
+    x/y slack taken up before the snap (so the next move is planned on a known slack)."""
     t0 = time.perf_counter()
     a_view = np.asarray(view_matrix, float)
+    if apply:
+        take_up_slack(motion)
     frame = camera.snap()
     loc = locate(frame.image, overview.matrix @ np.linalg.inv(a_view), overview.coarse, overview.coarse_factor,
                  overview.window)
@@ -132,7 +155,7 @@ def relocalize(motion, camera, overview: Overview, view_matrix, *, parcentric_um
     x = sx + parcentric_um[0] - overview_parcentric_um[0]
     y = sy + parcentric_um[1] - overview_parcentric_um[1]
     if apply:
-        motion.set_position_um(x_um=x, y_um=y)
+        motion.set_position_um(x_um=x, y_um=y, keep_slack=True)
     return RelocalizeResult(found=True, x_um=x, y_um=y, time_s=time.perf_counter() - t0, **common), loc
 
 

@@ -112,6 +112,22 @@ def matrix_for_mode(objective: ObjectiveProfile, mode: str, modes: dict[str, tup
     return None
 
 
+def objective_offset_change(old: ObjectiveProfile, new: ObjectiveProfile) -> tuple[float, float, float] | None:
+    """(dx, dy, dz) µm from `old` to `new` by their calibrated offsets; None when they share no reference."""
+    def offsets(p: ObjectiveProfile, ref: str) -> np.ndarray | None:
+        if p.name == ref:
+            return np.zeros(3)
+        if p.offsets_reference == ref:
+            return np.array([p.parcentric_um[0], p.parcentric_um[1], p.parfocal_um], float)
+        return None
+
+    for ref in {old.offsets_reference, new.offsets_reference, old.name, new.name} - {""}:
+        a, b = offsets(old, ref), offsets(new, ref)
+        if a is not None and b is not None:
+            return tuple(float(v) for v in b - a)  # type: ignore[return-value]
+    return None
+
+
 class Motion:
     def __init__(self, stage: Stage, profile: StageProfile, *, camera=None,
                  objective: ObjectiveProfile | None = None, wait: Callable[[], None] | None = None,
@@ -221,9 +237,10 @@ class Motion:
         self.save_state()
 
     def set_position_um(self, x_um: float | None = None, y_um: float | None = None,
-                        z_um: float | None = None) -> None:
+                        z_um: float | None = None, *, keep_slack: bool = False) -> None:
         """The stage is at this position (µm; None: that axis unchanged), as measured (re-localization):
-        the estimate is set, the slack of those axes forgotten, the position verified."""
+        the estimate is set, the slack of those axes forgotten (`keep_slack`: kept, for a caller that took it
+        up before measuring), the position verified."""
         self._sync()
         for a, v in zip(AXES, (x_um, y_um, z_um)):
             if v is None:
@@ -231,7 +248,8 @@ class Motion:
             if not math.isfinite(v):
                 raise ValueError(f"{a}_um must be a finite number (got {v})")
             self._q[a] = v / self._ups(a)
-            self.forget_slack((a,))
+            if not keep_slack:
+                self.forget_slack((a,))
         self._apply_step_guard()
         self.confirm_position()
 
@@ -477,6 +495,19 @@ class Motion:
                 raise ValueError(f"{name} must be a finite number (got {v})")
         steps = [int(round(v / self._ups(a))) for a, v in zip(AXES, (dx_um, dy_um, dz_um))]
         return self.move_by_steps(*steps, **kw)
+
+    def change_objective(self, profile: ObjectiveProfile | None) -> MoveReport | None:
+        """The nosepiece now holds `profile`: use its matrix, and move by the difference of the two objectives'
+        parcentric and parfocal offsets so the same spot stays centred and in focus. Offsets count from a
+        reference objective (`offsets_reference`; the reference itself has none); when the two objectives do
+        not share one, nothing moves. A relative move, so it works while the position is unverified."""
+        old, self.objective = self.objective, profile
+        if old is None or profile is None or old.name == profile.name:
+            return None
+        d = objective_offset_change(old, profile)
+        if d is None or not any(d):
+            return None
+        return self.move_by_um(*d)
 
     def move_to_um(self, x_um: float | None = None, y_um: float | None = None, z_um: float | None = None,
                    **kw) -> MoveReport:
