@@ -182,3 +182,70 @@ def test_cli_autofocus_and_stack(tmp_path):
     st = _cli("stack", "--objective", "20x", "--planes", "4", "--data-dir", str(tmp_path / "data"), tmp_path=tmp_path)
     assert st["planes"] == 4 and st["capture_id"]
     assert (tmp_path / "data" / "library").is_dir()
+
+
+def test_sweep_ends_when_its_last_chunk_rounds_to_no_step():
+    # z moves in whole motor steps: a window that ends 0.2 step past a chunk boundary left a last chunk that
+    # rounded to no move, and "until the stage is at the end" never ended (the job held the stage)
+    from retroscope.acquisition.autofocus import run_autofocus
+
+    step = 0.0245
+    dof = 54.04 * step  # chunks of 9.007 steps: after 30 of them the window's end is 0.2 step away
+
+    class SteppedZ:  # the FocusAxis protocol over a stage that moves whole steps
+        def __init__(self):
+            self.steps, self.moves = 0, 0
+
+        def z_um(self):
+            return self.steps * step
+
+        def move_z_to(self, z_um):
+            self.step_raw(z_um - self.z_um())
+
+        def take_up(self, direction):
+            pass
+
+        def step_raw(self, dz_um):
+            self.moves += 1
+            assert self.moves < 1000, "the sweep does not end"
+            self.steps += int(round(dz_um / step))
+
+        def stop(self):
+            pass
+
+        def z_limits_um(self):
+            return None, None
+
+    axis, t, n = SteppedZ(), [0.0], [0]
+
+    class Frame:
+        def __init__(self):
+            n[0] += 1
+            t[0] += 0.05
+            self.index, self.timestamp_s, self.image = n[0], t[0], axis.z_um()
+
+    focus = 30 * dof  # far above the window: the score rises all the way, so the sweep reaches the edge
+    out = run_autofocus(axis, Frame, dof, AutofocusParams(mode="sweep", max_widen=0, min_confidence=0.0),
+                        latest=Frame, now=lambda: t[0], exposure_s=0.0,
+                        score=lambda z: float(np.exp(-((z - focus) / (10 * dof)) ** 2)))
+    assert axis.moves < 100 and out.frames <= 40
+
+
+@pytest.mark.parametrize("offset_dof", [-7.0, 6.5])
+def test_sweep_from_far_at_40x_widens_and_lands_on_a_drawn_stand(offset_dof):
+    # focus beyond the first window: the sweep carries on by a window (was: stopped at the edge, 1.1-1.5 DOF
+    # out); z µm/step 7% off the nominal profile's, whose slack is unknown, as a user starts (the backlash is
+    # the nominal one: the last approach meets it, and an uncalibrated width would be this test's error)
+    from retroscope.motion import Motion
+    from retroscope.motion.profiles import StageProfile
+
+    cfg, inst = instrument("40x", {"stage": {"z": {"um_per_step": 0.0262}}})
+    dof = cfg.dof_um("40x")
+    x, y = TISSUE
+    inst.sim.stage.place_um(x, y, inst.sim.truth_focus_z_um(x, y) + offset_dof * dof)
+    inst.motion = Motion(inst.stage, StageProfile(), camera=inst.camera)
+    info = run(inst, "autofocus", {"mode": "sweep"})
+    assert info.state == JobState.completed, info.error
+    tx, ty, tz = inst.sim.truth_stage_um()
+    assert abs(tz - inst.sim.truth_focus_z_um(tx, ty)) <= dof / 4
+    assert info.result["widened"] >= 1
