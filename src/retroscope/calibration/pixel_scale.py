@@ -129,8 +129,9 @@ def _fit_ticks(g: np.ndarray, k: np.ndarray, band: np.ndarray) -> np.ndarray:
 
 
 # The strongest comb line is one division's frequency, or its 2nd or 3rd harmonic (narrow ticks), or the 5th
-# harmonic of the 100 µm marks: the division is the first of these it passes `comb_evidence` as.
-DIVISION_CANDIDATES = (1.0, 0.5, 1.0 / 3.0, 2.0)
+# harmonic of the 100 µm marks: the division is the first of these, coarsest first, that passes
+# `comb_evidence` (a multiple of the division fails it; a third of one can pass, as a comb of its own).
+DIVISION_CANDIDATES = (1.0 / 3.0, 0.5, 1.0, 2.0)
 NO_RULER_ADVICE = "put the stage micrometer in, centre its rulers and focus"
 
 
