@@ -201,3 +201,46 @@ def test_bad_params_are_refused_with_the_field_named():
             r.submit("calibrate.pixel_scale", {"points_px": [[0, 0], [1, 1]]})
         with pytest.raises(JobParamsError, match="n"):
             r.submit("calibrate.stage_scale", {"n": 1})
+
+
+# --- drawn stands: the ruler analysis at any rotation and flip, and a refusal on tissue ------------------------
+
+@pytest.mark.parametrize("at,mode", [((0.0, 0.0), "full"), ((300.0, -200.0), "full"), ((300.0, -200.0), "half")])
+def test_pixel_scale_on_tissue_refuses_with_advice(at, mode):
+    # was accepted at 0.13-0.19 µm/px against a true 2.0 (2 of 3 fields of the reference)
+    inst = _inst(mode=mode, at=at)
+    with pytest.raises(CalibrationError, match="no ruler found.*stage micrometer"):
+        ruler_periods(inst.camera.snap().image)
+
+
+def test_pixel_scale_job_on_tissue_fails_and_leaves_the_profile(tmp_path):
+    store = ProfileStore(tmp_path)
+    store.save_objective(default_objective("4x"))
+    before = store.objective_path("4x").read_text()
+    info = _run(_inst(mode="full", at=(300.0, -200.0)), "calibrate.pixel_scale", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.failed and "no ruler found" in info.error
+    assert store.objective_path("4x").read_text() == before
+
+
+@pytest.mark.parametrize("rot,flip_x,flip_y,objective,mode,scale,at", [
+    (-1.2, False, False, "4x", "full", 1.0, (300.0, -200.0)),  # the issue's: "rulers disagree by ~155%"
+    (-170.0, False, True, "10x", "half", 0.93, (-40.0, 60.0)),
+    (44.5, True, False, "40x", "half", 1.01, (-3.0, -35.0)),  # full: −0.21% (25 divisions per ruler)
+])
+def test_pixel_scale_on_drawn_stands_within_0p2_percent(rot, flip_x, flip_y, objective, mode, scale, at):
+    upp = {"4x": 2.0, "10x": 0.8, "40x": 0.2}[objective] * scale
+    inst = _inst({"specimen": {"kind": "micrometer"},
+                  "optics": {"camera_rotation_deg": rot, "flip_x": flip_x, "flip_y": flip_y,
+                             "objectives": {objective: {"um_per_px": upp}}}}, objective, mode, at)
+    r = ruler_periods(inst.camera.snap().image)
+    assert r["um_per_px"] == pytest.approx(upp * (2 if mode == "half" else 1), rel=0.002)
+
+
+def test_backlash_z_when_the_z_objective_is_far_from_parfocal(tmp_path):
+    # a 20x focusing 20 µm from the 4x (±25 µm on drawn stands): a ±4 DOF (±14 µm) search found "no focus
+    # peak"; the search spans z_search_um (30 µm) around where the user focused
+    inst = _inst({"optics": {"objectives": {"20x": {"parfocal_um": 20.0}}}, "stage": {"z": {"backlash_steps": 60}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["z"], "reversals": 2})
+    assert info.state == JobState.completed, info.error
+    assert ProfileStore(tmp_path).load_stage().z.backlash_steps == pytest.approx(60, rel=0.2)

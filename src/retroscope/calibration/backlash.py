@@ -61,6 +61,9 @@ class BacklashParams(CalibrationParams):
     reversals: int = Field(4, ge=1, le=20, description="reversals measured per axis (alternating direction)")
     max_sweep_steps: int = Field(800, ge=20, description="give up when no motion within this many steps")
     z_objective: str = Field("20x", description="objective for z (high NA: a steep focus curve)")
+    z_search_um: float = Field(30.0, gt=0, le=500, description="z: focus of the z objective is searched "
+                               "within ± this (µm) of where the stage is: the switch from the objective the "
+                               "user focused with leaves it out by the parfocal offset, not yet calibrated")
 
 
 class AxisBacklash(BaseModel):
@@ -280,8 +283,11 @@ class BacklashJob(Job):
         ups = ax.um_per_step
         dof = ses_z.objective.dof_um
         m = ses.motion
-        step = max(1, int(round(0.5 * dof / ups)))
-        span = int(round(4 * dof / ups))
+        # ± the larger of 4 DOF and z_search_um (a fixed ±4 DOF is ±5 µm at 40x: a parfocal offset of 9 µm
+        # left the peak outside it), in at most ~80 frames
+        span_um = max(4 * dof, params.z_search_um)
+        step = max(1, int(round(max(0.5 * dof, span_um / 40) / ups)))
+        span = int(round(span_um / ups))
         take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 60))
         m.move_raw_steps(dz=-(span + take))
         m.move_raw_steps(dz=take)
@@ -293,7 +299,9 @@ class BacklashJob(Job):
             m.move_raw_steps(dz=step)
         scores = np.array(scores)
         if scores.max() <= 0 or scores.max() < 1.5 * np.median(scores):
-            raise CalibrationError("backlash: no focus peak found for z within ±4 DOF (blank field or far from focus)")
+            raise CalibrationError(f"backlash: no focus peak found for z within ±{span_um:.0f} µm with "
+                                   f"{params.z_objective} (blank field, or far from focus: focus on a textured "
+                                   "spot first, or raise z_search_um)")
         ipk = int(np.argmax(scores))
         # now at zs[-1] + step; the flank centre 1.5 DOF above the peak
         here = zs[-1] + step

@@ -91,11 +91,12 @@ class Session:
         return prof
 
 
-def measure(a: np.ndarray, b: np.ndarray, prior=None, min_check_quality: float | None = None) -> Registration | None:
-    """Registration A→B, or None when it fails or its two measurements disagree (a rejected trial);
-    `min_check_quality` as in `Registration.ok`."""
+def measure(a: np.ndarray, b: np.ndarray, prior=None, min_check_quality: float | None = None,
+            agree_px: float = 1.0) -> Registration | None:
+    """Registration A→B, or None when it fails or its two measurements disagree by more than `agree_px` (a
+    rejected trial); `min_check_quality` as in `Registration.ok`."""
     try:
-        r = register(a, b, prior=prior)
+        r = register(a, b, prior=prior, agree_px=agree_px)
     except RegistrationError:
         return None
     return r if r.ok(min_check_quality=min_check_quality) else None

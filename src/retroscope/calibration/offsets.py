@@ -21,6 +21,8 @@ from retroscope.imaging.focus import focus_score, gaussian_peak
 from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import Calibrated
 
+PHASE_PEAK_MIN = 0.2  # below this phase-correlation peak a magnified reference's shift is the template match's
+
 
 def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: float,
                 samples: list | None = None, direction: int = 1) -> float:
@@ -134,11 +136,16 @@ class OffsetsJob(Job):
                                   interpolation=cv2.INTER_LINEAR)
         else:
             img_t_lp = img_t
-        r = measure(predicted, img_t_lp, min_check_quality=0.8)
+        # The prediction is the reference view magnified 1/s times (5x for 20x vs 4x): its detail is 1/s px
+        # wide, the phase peak as broad and its sub-pixel place a few px off, so the two measurements agree
+        # only to about a reference pixel (1/s px here; a 1 px limit refused every 20x and most 40x views).
+        # Where the phase peak is flat, the template match (vouched for by its NCC) is the one used.
+        r = measure(predicted, img_t_lp, min_check_quality=0.8, agree_px=max(1.0, 1.0 / s))
         if r is None:
             raise CalibrationError("offsets: the two objectives' views cannot be registered (too little overlap or "
                                    "texture: centre a textured spot, or calibrate the matrices)")
-        parcentric = -(np.linalg.inv(A_t) @ r.vector)  # stage move bringing the reference centre back
+        shift = r.check.vector if (r.check is not None and r.quality < PHASE_PEAK_MIN) else r.vector
+        parcentric = -(np.linalg.inv(A_t) @ shift)  # stage move bringing the reference centre back
         parfocal = z_t - z_ref
 
         def plot(ax):
