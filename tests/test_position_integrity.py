@@ -179,7 +179,7 @@ def test_relocalize_job_recovers_a_hand_move_and_refuses_nowhere(rig, tmp_path):
 def test_the_first_move_after_a_relocalize_lands(rig, tmp_path, hand_um):
     # a hand move leaves the slack anywhere in its band: a move planned on a forgotten slack missed by
     # 82-134 µm (half the backlash; 181 and 62.5 µm here); relocalize takes the slack up before it looks, so
-    # the next move lands (30.4 and 11.6 µm)
+    # the next move lands (10.1 and 4.9 µm)
     from retroscope.acquisition import JobState
 
     inst, motion, objs, ov, offset, centre = rig

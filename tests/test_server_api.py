@@ -575,6 +575,7 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
         assert time.monotonic() < t_end, "the watcher never took its reference again"
         time.sleep(0.05)
     before = client.get("/api/v1/status").json()["stage"]
+    truth_before = rt.inst.sim.truth_stage_um()
     rt.inst.sim.stage.move_by_hand(400.0, -300.0)  # someone turns the knobs
     t_end = time.monotonic() + 10
     while (st := client.get("/api/v1/status").json()["stage"])["position_verified"]:
@@ -594,8 +595,11 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
     assert done["state"] == "completed", done["error"]
     st = client.get("/api/v1/status").json()["stage"]
     assert st["position_verified"] and st["unverified_reason"] == ""
-    assert st["x_um"] - before["x_um"] == pytest.approx(400.0, abs=2.0)
-    assert st["y_um"] - before["y_um"] == pytest.approx(-300.0, abs=2.0)
+    # the hand move and the slack relocalize took up on its way (unknown before; truth scores it)
+    truth_after = rt.inst.sim.truth_stage_um()
+    assert st["x_um"] - before["x_um"] == pytest.approx(truth_after[0] - truth_before[0], abs=2.0)
+    assert st["y_um"] - before["y_um"] == pytest.approx(truth_after[1] - truth_before[1], abs=2.0)
+    assert math.hypot(truth_after[0] - truth_before[0] - 400.0, truth_after[1] - truth_before[1] + 300.0) < 400.0
     r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"], "y_um": st["y_um"], "relative": False})
     assert r.status_code == 200, r.text
 

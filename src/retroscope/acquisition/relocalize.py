@@ -9,8 +9,10 @@ after mapping it into the overview's pixels with `A_overview · A_view⁻¹`; it
 position for the overview objective `s = −A⁻¹(q − centre − c)`, and for the objective in use that plus the
 difference of their parcentric offsets. A hand move leaves the slack of x and y anywhere, and a move
 planned with an unknown slack misses by up to half the backlash (82-134 µm on the reference): so before the
-view is taken, x and y are taken up by a raw move longer than their backlash (`take_up_slack`); the motion
-layer then takes the position found with that slack known, and the position is verified again.
+view is taken, x and y are taken up by a raw move longer than their backlash (`take_up_slack`), then a
+compensated move back by the same steps (near the view the user had: within the slack the take-up
+met, unknown before), all before the view is taken; the motion layer takes the position found with the
+slack known, and the position is verified again.
 
 A view that matches nowhere (off the scanned region, blank glass, ambiguous) is reported "not found" with
 its best score, and the position is left as it was (unverified).
@@ -120,18 +122,19 @@ TAKE_UP_BACKLASH_FACTOR = 1.5  # the raw take-up is this many backlash widths (+
 # width still leaves the slack fully taken up
 
 
-def take_up_slack(motion) -> None:
+def take_up_slack(motion) -> tuple[int, int]:
     """Take up the x and y slack with a raw move (+ on each axis, − where + would cross a soft limit) longer
-    than the backlash, so the motion layer knows the slack whatever a hand move left."""
+    than the backlash, so the motion layer knows the slack whatever a hand move left; returns the steps."""
     from retroscope.motion.controller import SoftLimitError
 
     steps = {a: int(math.ceil(TAKE_UP_BACKLASH_FACTOR * motion.profile.axis(a).backlash_steps)) + 10 for a in "xy"}
     for sx, sy in ((1, 1), (-1, 1), (1, -1), (-1, -1)):
         try:
             motion.move_raw_steps(dx=sx * steps["x"], dy=sy * steps["y"])
-            return
+            return sx * steps["x"], sy * steps["y"]
         except SoftLimitError:
             continue
+    return 0, 0
 
 
 def relocalize(motion, camera, overview: Overview, view_matrix, *, parcentric_um=(0.0, 0.0),
@@ -141,7 +144,9 @@ def relocalize(motion, camera, overview: Overview, view_matrix, *, parcentric_um
     t0 = time.perf_counter()
     a_view = np.asarray(view_matrix, float)
     if apply:
-        take_up_slack(motion)
+        taken = take_up_slack(motion)
+        if any(taken):  # back near the view the user had, compensated on the slack now known
+            motion.move_by_steps(dx=-taken[0], dy=-taken[1], mode="slack_state")
     frame = camera.snap()
     loc = locate(frame.image, overview.matrix @ np.linalg.inv(a_view), overview.coarse, overview.coarse_factor,
                  overview.window)
