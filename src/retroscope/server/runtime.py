@@ -598,7 +598,8 @@ class ServerRuntime:
         self._known_objective(name)
         with self._mlock:
             self.inst.nosepiece.set_active(name)
-            self.motion.objective = self.objective_profile(name)
+            prof = self.objective_profile(name)
+            self._motion_call(lambda: self.motion.change_objective(prof))  # its parfocal/parcentric offsets
         if self.objective_watch is not None:
             self.objective_watch.clear()
         self.hub.publish({"type": "objective", "objective": name})
