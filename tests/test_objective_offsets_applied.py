@@ -59,12 +59,12 @@ def test_switching_objective_keeps_the_spot_centred_and_in_focus(tmp_path):
     p4, p20 = store.load_objective("4x"), store.load_objective("20x")
     # the user, back at 4x, focuses a spot; the motion layer has moved since start-up (its slack is known)
     inst.nosepiece.set_active("4x")
-    vm.stage.place_um(AT[0] + 300, AT[1] + 300, vm.truth_focus_z_um(*AT) - 2.0)
+    vm.stage.place_um(AT[0] - 300, AT[1] + 300, vm.truth_focus_z_um(*AT) - 2.0)
     motion = Motion(inst.stage, StageProfile(), camera=inst.camera, objective=p4)
-    motion.move_raw_steps(dx=-200, dy=-200, dz=120)
-    # its last move up in y, as the parcentric move here (a short move that reverses y meets the 25-step
-    # compliance of its gearbox: ~35 µm short open loop, the stage's error, not the offsets')
-    motion.move_by_um(150.0, 150.0, -1.0)
+    motion.move_raw_steps(dx=200, dy=-200, dz=120)
+    # its last moves in the parcentric move's directions here (a short move that reverses meets the backlash
+    # jitter and compliance: 13 µm in x, ~35 µm in y open loop, the stage's error, not the offsets')
+    motion.move_by_um(-150.0, 150.0, -1.0)
 
     def view():  # the specimen point at the field centre and the defocus (truth: scoring only)
         x, y, z = vm.truth_stage_um()

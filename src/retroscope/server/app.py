@@ -10,6 +10,7 @@ import asyncio
 import json
 import logging
 import math
+import sqlite3
 import time
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -22,6 +23,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.acquisition import JobNotFound, JobParamsError, UnknownJobKind
+from retroscope.devices.protocols import DeviceError
 from retroscope.server.runtime import ServerError, ServerRuntime
 
 log = logging.getLogger(__name__)
@@ -113,6 +115,10 @@ class MotionSettingsBody(_Body):
     _f = field_validator("tolerance_um", "release_after_s")(lambda cls, v: _finite(v))
 
 
+class SlideBody(_Body):
+    kind: Literal["tissue", "micrometer"] = Field(description="the H&E tissue section or the stage micrometer")
+
+
 class HandMoveBody(_Body):
     dx_um: float = Field(0.0, ge=-30000, le=30000)
     dy_um: float = Field(0.0, ge=-30000, le=30000)
@@ -199,6 +205,28 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     async def _kind_error(request, exc: UnknownJobKind):
         return _err(422, f"kind: {exc}", "kind")
 
+    @app.exception_handler(OSError)
+    async def _os_error(request, exc: OSError):  # a full disk under a catalog write: said, never a 500
+        from retroscope.atomic import disk_full_message, is_disk_full
+
+        if is_disk_full(exc):
+            msg = str(exc) if str(exc).startswith("disk full:") else \
+                disk_full_message(rt.library_root / "catalog.sqlite", "the change was not stored")
+            return _err(507, msg)
+        return _err(500, f"{type(exc).__name__}: {exc}")
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _catalog_error(request, exc: sqlite3.OperationalError):
+        from retroscope.atomic import disk_full_message
+
+        if "full" in str(exc):  # "database or disk is full"
+            return _err(507, disk_full_message(rt.library_root / "catalog.sqlite", "the change was not stored"))
+        return _err(503, f"the capture catalog failed: {exc}")
+
+    @app.exception_handler(DeviceError)
+    async def _device_error(request, exc: DeviceError):  # a device that failed mid-request: never a 500
+        return _err(503, f"{type(exc).__name__}: {exc}")
+
     @app.exception_handler(JobNotFound)
     async def _job_missing(request, exc: JobNotFound):
         return _err(404, str(exc), "id")
@@ -237,9 +265,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
         return rt.confirm_position(client)
 
     @api.post("/stage/stop")
-    async def stage_stop():
+    async def stage_stop(request: Request, client: str = Depends(client_id)):
         # async: runs on the event loop at once, never behind the thread pool that blocking routes use
-        return rt.emergency_stop()
+        host = request.client.host if request.client else "unknown"
+        out = rt.emergency_stop(by=f"{client} from {host}")
+        return out if out["acknowledged"] else JSONResponse(out, status_code=503)  # never a success not had
 
     # --- camera -------------------------------------------------------------------------------------------
     @api.get("/camera/stream.mjpg")
@@ -435,6 +465,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
         """Sim only: someone turns the knobs (the stage moves without motor commands)."""
         return rt.sim_hand_move(client, body.dx_um, body.dy_um, body.dz_um)
 
+    @api.post("/sim/slide")
+    def sim_slide(body: SlideBody, client: str = Depends(client_id)):
+        """Sim only: swap the slide on the stage (tissue ↔ stage micrometer), as one would on a real stage."""
+        return rt.sim_load_slide(client, body.kind)
+
     # --- events -------------------------------------------------------------------------------------------
     @api.websocket("/events")
     async def events(ws: WebSocket):
@@ -478,6 +513,8 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
             rt.jog_release(client)
 
     app.include_router(api)
+    from retroscope.server.pacs import pacs_router  # telepathology: PACS settings, publish, PACS slides
+    app.include_router(pacs_router(rt))
 
     # --- the page -----------------------------------------------------------------------------------------
     @app.get("/", include_in_schema=False)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from retroscope.acquisition import JobEvent, JobRunner, JobState
+from retroscope.atomic import remove_stale_temps
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
 from retroscope.server.stream import FrameBroadcaster
@@ -116,6 +117,7 @@ class ServerRuntime:
         from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
         from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
         from retroscope.acquisition import relocalize as _relocalize  # noqa: F401  (registers "relocalize")
+        from retroscope.acquisition import publish as _publish  # noqa: F401  (registers "publish")
         from retroscope.acquisition.watch import MotionWatcher
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
@@ -133,6 +135,9 @@ class ServerRuntime:
         self._profile_overrides = dict(objective_profiles or {})  # e.g. the simulator's nominal profiles
         self.stage_profile = stage_profile or self.store.load_stage()
         self.library_root = self.data_dir / "library"
+        removed = remove_stale_temps(self.data_dir)  # a crash or a full disk left them (the library's own too)
+        if removed:
+            log.info("removed %d temp files of dead writers under %s", len(removed), self.data_dir)
         self.library = CaptureLibrary(self.library_root)
         self._mlock = threading.RLock()  # one manual motion command at a time (and no status sync during one)
         inst.motion = Motion(inst.stage, self.stage_profile, camera=inst.camera,
@@ -332,7 +337,40 @@ class ServerRuntime:
         job = self.running_job()
         return job is not None and job.holding
 
+    def _link(self) -> dict:
+        status = getattr(self.inst.stage, "link_status", None)
+        return status() if status is not None else {"state": "connected", "since_s": None}
+
+    def _require_link(self) -> None:
+        """Moves and jobs while the stage's link is down: 503 naming its state (never a misleading 409)."""
+        link = self._link()
+        if link["state"] != "connected":
+            since = datetime.fromtimestamp(link["since_s"]).strftime("%H:%M:%S") if link.get("since_s") else "?"
+            raise ServerError(503, f"the stage's serial link is {link['state']} (since {since}); moves and jobs "
+                                   "wait until it is back (the driver keeps reconnecting)")
+
     def stage_status(self) -> dict:
+        """Never raises: with the link down, the last known position and the link's state."""
+        link = self._link()
+        out = None
+        if link["state"] == "connected":
+            try:
+                out = self._stage_status_live()
+            except DeviceError as exc:
+                link = {**self._link(), "error": str(exc)}
+        if out is None:
+            m = self.motion
+            steps = link.get("last_position_steps") or [m._counter[a] for a in AXES]  # noqa: SLF001
+            pos = tuple(m._q[a] * m._ups(a) for a in AXES)  # noqa: SLF001  (the estimate as last accounted)
+            out = {"x_um": round(pos[0], 3), "y_um": round(pos[1], 3), "z_um": round(pos[2], 4),
+                   "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": None,
+                   "position_verified": False, "motors_released": self.motors_released, "watch": self.watcher.state,
+                   "unverified_reason": f"the stage's serial link is {link['state']}: the last known position"}
+        out["link"] = link
+        out["estop"] = self.motion.stop_latch.status()
+        return out
+
+    def _stage_status_live(self) -> dict:
         stage = self.inst.stage
         steps = stage.position_steps()
         moving = bool(stage.is_moving())
@@ -396,6 +434,8 @@ class ServerRuntime:
     def move(self, client: str, x_um, y_um, z_um, relative: bool, compensation: str | None,
              closed_loop: bool | None) -> dict:
         self._check_idle_for_manual(client)
+        self._require_link()
+        self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
             if self.inst.stage.is_moving():
@@ -415,6 +455,8 @@ class ServerRuntime:
             raise ServerError(422, f"dx_px, dy_px: ({dx_px:g}, {dy_px:g}) lies outside the {w}×{h} image "
                                    f"(|dx_px| ≤ {w}, |dy_px| ≤ {h})", "dx_px")
         self._check_idle_for_manual(client)
+        self._require_link()
+        self._clear_stop(client)
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
             if self.inst.stage.is_moving():
@@ -424,6 +466,9 @@ class ServerRuntime:
 
     def jog(self, client: str, vx: float, vy: float, vz: float) -> dict:
         self._check_idle_for_manual(client)
+        if (vx, vy, vz) != (0.0, 0.0, 0.0):
+            self._require_link()
+            self._clear_stop(client)
         self.jogger.set_velocity(vx, vy, vz)
         self._jog_owner = client
         self._jog_deadline = time.monotonic() + JOG_DEADMAN_S
@@ -463,17 +508,18 @@ class ServerRuntime:
             finally:
                 self._mlock.release()
 
-    def emergency_stop(self) -> dict:
+    def emergency_stop(self, by: str = "the control panel") -> dict:
         """Bypasses every queue: the jog ends, the stage stops, the running jobs are cancelled, the queue is
         cleared. A recording (which only reads the camera) is finished instead, keeping its video."""
         from retroscope.acquisition import job_class
 
         t0 = time.perf_counter()
         self.jogger.set_velocity(0, 0, 0)
-        try:
-            self.inst.stage.stop()  # first of all; cancel_all stops it again once the jobs are flagged
-        except Exception:  # noqa: BLE001  (cancel_all tries again and logs)
-            pass
+        try:  # first of all, latched: no job (nor its cancel handler) sends a motor command until a person acts
+            self.motion.emergency_stop(by)
+            unacknowledged = None
+        except Exception as exc:  # noqa: BLE001  (said in the reply: the board did not acknowledge)
+            unacknowledged = exc
 
         jobs = self.runner.list()
         # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
@@ -486,9 +532,30 @@ class ServerRuntime:
         pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
         self.runner.cancel_all(spare=kept)  # stops the stage first thing, also when nothing runs
         ms = (time.perf_counter() - t0) * 1000.0
-        log.warning("emergency stop (%.1f ms); cancelled jobs: %s", ms, ", ".join(pending) or "none")
-        self.hub.publish({"type": "estop", "cancelled": pending, "finished": sorted(kept), "elapsed_ms": ms})
-        return {"stopped": True, "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2)}
+        out = {"stopped": unacknowledged is None, "acknowledged": unacknowledged is None, "by": by,
+               "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2),
+               "link": getattr(self.inst.stage, "link_state", "connected")}
+        if unacknowledged is not None:
+            out["detail"] = (f"link down: the stage may still be moving ({unacknowledged}); the stop is sent "
+                             "again first thing when the link returns")
+            log.error("emergency stop by %s NOT acknowledged (%.1f ms): %s; cancelled jobs: %s", by, ms,
+                      unacknowledged, ", ".join(pending) or "none")
+        else:
+            log.warning("emergency stop by %s (%.1f ms); cancelled jobs: %s", by, ms, ", ".join(pending) or "none")
+        self.hub.publish({"type": "estop", **out, "elapsed_ms": ms})
+        return out
+
+    def _clear_stop(self, client: str) -> None:
+        """A person's action (a manual move or jog, a job they start) clears a latched emergency stop, once the
+        jobs it stopped have ended (their cancel handlers must still find it latched)."""
+        if not self.motion.stop_latch.latched:
+            return
+        t_end = time.monotonic() + 5.0
+        while any(i.state is JobState.running for i in self.runner.list()):
+            if time.monotonic() > t_end:
+                raise ServerError(409, "the jobs stopped by the emergency stop are still ending; try again")
+            time.sleep(0.02)
+        self.motion.clear_stop(client)
 
     # --- position integrity ------------------------------------------------------------------------------
     def _on_manual_motion(self, ev) -> None:
@@ -751,7 +818,9 @@ class ServerRuntime:
             upp = self.um_per_px()
         except ServerError:
             upp = None
-        return {"mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
+        prof = self.objective_profile(self.inst.nosepiece.active)
+        upp_calibrated = any(k.startswith("pixel_scale") for k in prof.calibration)
+        return {"um_per_px_calibrated": upp_calibrated, "mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
                                                   "fps": m.fps} for m in cam.modes],
                 "width": w, "height": h, "exposure_ms": s.exposure_ms, "gain": s.gain,
                 "white_balance": list(s.white_balance), "locked_by": cam.locked_by, "um_per_px": upp,
@@ -850,6 +919,9 @@ class ServerRuntime:
             p.setdefault("config_dir", str(self.config_dir))
         elif kind == "relocalize":
             self._relocalize_defaults(p)
+        elif kind == "publish":  # the library's outbox and the PACS of pacs.toml in the config dir
+            p.setdefault("library", str(self.library_root))
+            p.setdefault("config_dir", str(self.config_dir))
         elif kind == "timelapse":
             action = p.get("action", "snapshot")
             if isinstance(action, str) and action in ("snapshot", "stack", "scan"):
@@ -864,6 +936,7 @@ class ServerRuntime:
 
     def submit_job(self, client: str, kind: str, params: dict) -> str:
         self.check_control(client)
+        self._require_link()
         with self._mlock:
             self.jogger.set_velocity(0, 0, 0)
         try:
@@ -875,6 +948,7 @@ class ServerRuntime:
         if kind not in job_kinds():
             raise ServerError(422, f"kind: unknown job kind {kind!r}; known kinds: {', '.join(job_kinds())}",
                               "kind")
+        self._clear_stop(client)
         return self.runner.submit(kind, self.prepare_params(kind, params))
 
     def job_json(self, info) -> dict:
@@ -1018,7 +1092,8 @@ class ServerRuntime:
         except ValueError as exc:
             raise ServerError(422, str(exc)) from None
         return {"total": page.total, "page": page.page, "page_size": page.page_size,
-                "items": [r.model_dump(mode="json") for r in page.items]}
+                "items": [r.model_dump(mode="json") for r in page.items],
+                "all_tags": self.library.catalog.tags()}  # every tag in use, for the metadata form's choices
 
     def update_capture(self, client: str, capture_id: str, *, tags: list[str] | None = None,
                        slide: dict | None = None, name: str | None = None) -> dict:
@@ -1084,6 +1159,17 @@ class ServerRuntime:
         vm.stage.move_by_hand(dx_um, dy_um, dz_um)
         return self.sim_truth()["stage_um"]
 
+    def sim_load_slide(self, client: str, kind: str) -> dict:
+        """Another slide clipped onto the virtual stage (the tissue section or the stage micrometer), as a person
+        swaps slides on a real one: the stage, its counters and the optics stay; the view is the new slide's."""
+        vm = self.inst.sim
+        if vm is None:
+            raise ServerError(404, "/sim/slide exists only on the virtual microscope")
+        self.check_control(client)
+        vm.load_slide({"kind": kind})
+        self.watcher.reset()  # our own doing: the new picture is no hand move
+        return {"slide": kind}
+
 
 def _report(rep) -> dict:
     return {"requested_um": list(rep.requested_um), "mode": rep.mode, "closed_loop": rep.closed_loop,
@@ -1115,18 +1201,11 @@ def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
 
 
 def _sim_nominal_profiles(vm) -> dict:
-    """Objective profiles from the simulator's nominal optics, for objectives nobody calibrated yet."""
-    from retroscope.motion.profiles import ObjectiveProfile
+    """Objective profiles from the virtual stand's description (what its owner could type), for objectives
+    nobody calibrated yet. Nothing is read from the simulator but its camera modes."""
+    from retroscope.motion.nominal import camera_mode_widths, nominal_objective_profiles, packaged_stand
 
-    out = {}
-    widths = {m.name: m.width for m in vm.camera.modes}
-    for name, o in vm.cfg.optics.objectives.items():
-        upp = {mode: o.um_per_px * widths["full"] / w for mode, w in widths.items()}
-        matrix = {mode: vm.truth_matrix(name, mode).tolist() for mode in widths}
-        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
-        out[name] = ObjectiveProfile(name=name, magnification=float(digits or 1), na=o.na, um_per_px=upp,
-                                     matrix=matrix, derived_from="simulator nominal optics (uncalibrated)")
-    return out
+    return nominal_objective_profiles(packaged_stand(), camera_mode_widths(vm.camera))
 
 
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
@@ -1163,15 +1242,13 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
             inst.camera.latest_frame()  # warm the specimen tiles: the first live frame comes at once
             profiles = _sim_nominal_profiles(vm) if nominal_profiles else {}
             stage_profile = None
-            from retroscope.motion.profiles import ProfileStore, StageProfile
+            from retroscope.motion.profiles import ProfileStore
 
             store = ProfileStore(config_dir)
             if not store.stage_path.exists() and nominal_profiles:
-                st = cfg.stage
-                base = StageProfile()
-                stage_profile = base.model_copy(update={
-                    a: base.axis(a).model_copy(update={"um_per_step": getattr(st, a).um_per_step})
-                    for a in AXES})
+                from retroscope.motion.nominal import nominal_stage_profile, packaged_stand
+
+                stage_profile = nominal_stage_profile(packaged_stand())
             token = None
             if not is_loopback(host):
                 token, created = load_or_create_token(config_dir)
