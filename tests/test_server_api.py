@@ -581,6 +581,7 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
         assert time.monotonic() < t_end, "the watcher never took its reference again"
         time.sleep(0.05)
     before = client.get("/api/v1/status").json()["stage"]
+    truth_before = rt.inst.sim.truth_stage_um()
     rt.inst.sim.stage.move_by_hand(400.0, -300.0)  # someone turns the knobs
     t_end = time.monotonic() + 10
     while (st := client.get("/api/v1/status").json()["stage"])["position_verified"]:
@@ -600,16 +601,20 @@ def test_hand_move_makes_the_position_unverified_and_relocalize_recovers_it(clie
     assert done["state"] == "completed", done["error"]
     st = client.get("/api/v1/status").json()["stage"]
     assert st["position_verified"] and st["unverified_reason"] == ""
-    # the hand move as the instrument sees it: the view found on the overview, through its (here nominal,
-    # uncalibrated) camera↔stage matrix — a few % and a rotation away from the true 400, −300 µm
+    # the hand move and the slack relocalize took up on its way (unknown before; truth scores it), as the
+    # instrument sees it: the view found on the overview, through its (here nominal, uncalibrated)
+    # camera↔stage matrix — a few % and a rotation away from the true displacement
     import numpy as np
 
     from retroscope.motion.controller import matrix_for_mode
 
+    truth_after = rt.inst.sim.truth_stage_um()
+    moved = np.array([truth_after[0] - truth_before[0], truth_after[1] - truth_before[1]])
+    assert math.hypot(moved[0] - 400.0, moved[1] + 300.0) < 400.0
     mode = rt.inst.camera.mode.name
     a_prof = matrix_for_mode(rt.objective_profile(rt.inst.nosepiece.active), mode,
                              {m.name: (m.width, m.height) for m in rt.inst.camera.modes})
-    seen = np.linalg.inv(a_prof) @ rt.inst.sim.truth_matrix(None, mode) @ np.array([400.0, -300.0])
+    seen = np.linalg.inv(a_prof) @ rt.inst.sim.truth_matrix(None, mode) @ moved
     assert st["x_um"] - before["x_um"] == pytest.approx(seen[0], abs=2.0)
     assert st["y_um"] - before["y_um"] == pytest.approx(seen[1], abs=2.0)
     r = client.post("/api/v1/stage/move", json={"x_um": st["x_um"], "y_um": st["y_um"], "relative": False})
