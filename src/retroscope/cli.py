@@ -703,6 +703,8 @@ def calibrate_all_cmd(
 def bench_motion_cmd(
     trials: int = typer.Option(10, "--trials", min=1, help="Trials per axis × steps × mode."),
     scale_n: int = typer.Option(30, "--scale-n", min=2, help="Trials per stage-scale calibration."),
+    profiles: str = typer.Option("calibrated", "--profiles", help="Profiles of the motion trials: calibrated (what "
+                                 "the calibrations above measured from the nominal profiles), truth, or both."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
@@ -713,8 +715,11 @@ def bench_motion_cmd(
     cfg = _sim_config(sim_config)
     with _progress() as bar:
         task = bar.add_task("calibrating", total=100)
-        result = bench_motion(trials, cfg, scale_n=scale_n,
-                              progress=lambda msg, f: bar.update(task, completed=round(f * 100), description=msg))
+        try:
+            result = bench_motion(trials, cfg, scale_n=scale_n, profiles=profiles,
+                                  progress=lambda msg, f: bar.update(task, completed=round(f * 100), description=msg))
+        except ValueError as exc:
+            fail(str(exc))
     if as_json:
         typer.echo(json.dumps(result))
         return

@@ -51,7 +51,7 @@ RANGES = {
 }
 TARGETS = ("pixel_scale_0.2pct", "rotation_0.2deg", "stage_scale_1pct", "backlash_10pct", "closed_loop_2.5um",
            "autofocus_dof4", "stitch_0.5px", "relocalize_2um")
-CHAIN = {"stage_scale_n": 10, "z_n": 3, "backlash_reversals": 4}
+CHAIN = {"stage_scale_n": 10, "z_n": 3, "backlash_reversals": 4, "offsets_objectives": ["10x"]}  # 10x: the relocalize
 SIM_SPEED = 100.0
 
 

@@ -55,23 +55,33 @@ def _job(inst, kind: str, params: dict) -> dict:
 
 def bench_motion(trials: int = 10, cfg: SimConfig | None = None, scale_n: int = 30,
                  config_dir: str | Path | None = None,
-                 progress: Callable[[str, float], None] | None = None) -> dict:
+                 progress: Callable[[str, float], None] | None = None, profiles: str = "calibrated") -> dict:
+    """`profiles`: the motion trials with the profiles the calibrations (from the nominal ones) wrote
+    (`calibrated`), or with the simulator's mechanics and optics (`truth`), or both comma separated."""
+    from retroscope.bench.profiles import by_profiles, parse_profiles
+
+    modes = parse_profiles(profiles)
     if trials < 1:
         raise ValueError(f"trials must be >= 1 (got {trials})")
     cfg = cfg or load_sim_config(None)
-    tmp = None
-    if config_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="retroscope-bench-")
-        config_dir = tmp.name
     say = progress or (lambda msg, f: None)
-    try:
-        return _run(trials, cfg, scale_n, str(config_dir), say)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+
+    def one(mode: str) -> dict:
+        tmp = None
+        folder = config_dir
+        if folder is None:
+            tmp = tempfile.TemporaryDirectory(prefix="retroscope-bench-")
+            folder = tmp.name
+        try:
+            return _run(trials, cfg, scale_n, str(folder), say, mode)
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
+
+    return by_profiles(modes, one)
 
 
-def _run(trials, cfg, scale_n, config_dir, say) -> dict:
+def _run(trials, cfg, scale_n, config_dir, say, mode="calibrated") -> dict:
     objective = "4x"
     base = {"config_dir": config_dir, "objective": objective, "camera_mode": "full"}
     # 1. pixel scale on a stage micrometer (a slide change: same microscope, another specimen)
@@ -108,6 +118,11 @@ def _run(trials, cfg, scale_n, config_dir, say) -> dict:
     store = ProfileStore(config_dir)
     stage_prof = store.load_stage()
     obj_prof = store.load_objective(objective)
+    if mode == "truth":  # the same trials with perfect calibration, for comparison
+        from retroscope.bench.profiles import bench_profiles
+
+        stage_prof, objs = bench_profiles("truth", cfg, vm, objective)
+        obj_prof = objs[objective]
     A = matrix_for_mode(obj_prof, "full")
     A_inv = np.linalg.inv(A)
     rows = []

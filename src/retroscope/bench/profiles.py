@@ -23,7 +23,8 @@ from typing import Callable
 
 PROFILE_MODES = ("calibrated", "truth")
 DEFAULT_PROFILES = "calibrated,truth"
-CHAIN = {"stage_scale_n": 10, "z_n": 3, "backlash_reversals": 4}  # the chain's settings for every benchmark
+# The chain's settings for every benchmark; offsets only where a benchmark needs them (10x: stitch, relocalize)
+CHAIN = {"stage_scale_n": 10, "z_n": 3, "backlash_reversals": 4, "offsets_objectives": ["10x"]}
 _cache: dict[str, tuple] = {}
 _cache_lock = threading.Lock()
 

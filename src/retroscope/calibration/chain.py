@@ -57,6 +57,8 @@ class CalibrateAllParams(CalibrationParams):
     z_n: int = Field(3, ge=2, le=100, description="z stage scale: trials")
     backlash_reversals: int = Field(4, ge=1, le=20, description="backlash: reversals per axis")
     backlash_z_objective: str = Field("20x", description="objective for the z backlash (high NA)")
+    offsets_objectives: list[str] | None = Field(None, description="objectives whose offsets against the main "
+                                                                   "one are measured (default: every other one)")
 
 
 class StepOutcome(BaseModel):
@@ -103,6 +105,11 @@ class CalibrateAllJob(Job):
         base = {"config_dir": params.config_dir, "camera_mode": params.camera_mode,
                 "write_profile": params.write_profile}
         others = [o for o in nose.names if o != main]
+        offsets = others if params.offsets_objectives is None else params.offsets_objectives
+        for name in offsets:
+            if name not in others:
+                raise CalibrationError(f"calibrate.all: offsets_objectives: {name!r} is not one of {others} (the "
+                                       f"objectives other than the main one, {main!r})")
         plan = {
             "pixel_scale": [("calibrate.pixel_scale", {**base, "objective": o}) for o in [main] + others],
             "camera_stage": [("calibrate.camera_stage", {**base, "objective": main})],
@@ -113,7 +120,7 @@ class CalibrateAllJob(Job):
             "backlash": [("calibrate.backlash", {**base, "objective": main, "axes": ["x", "y", "z"],
                                                  "reversals": params.backlash_reversals,
                                                  "z_objective": params.backlash_z_objective})],
-            "offsets": [("calibrate.offsets", {**base, "objective": o, "reference": main}) for o in others],
+            "offsets": [("calibrate.offsets", {**base, "objective": o, "reference": main}) for o in offsets],
         }
         outcomes: list[StepOutcome] = []
         start, end = STEPS.index(params.from_step), STEPS.index(params.until_step)
