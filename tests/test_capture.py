@@ -271,7 +271,9 @@ def test_cli_snapshot_list_export(tmp_path: Path, monkeypatch):
     res = json.loads(r.output.strip().splitlines()[-1])
     assert res["corrections"] == ["flat"] and Path(res["ome_path"]).is_file() and Path(res["raw_path"]).is_file()
     assert str(tmp_path / "data" / "library") in res["ome_path"]
-    assert res["um_per_px"] == 2.0 and res["um_per_px_from"].startswith("nominal")
+    # no calibrated profile: the stand description's nominal µm/px (17.4 µm pitch / (4 × 2.1 relay)), not the
+    # simulator's true 2.0
+    assert res["um_per_px"] == pytest.approx(17.4 / 8.4) and res["um_per_px_from"].startswith("nominal")
     r = run(app, ["captures", "list", "--json", "--tag", "liver"])
     assert r.exit_code == 0, r.output
     listed = json.loads(r.output)

@@ -306,10 +306,15 @@ def snapshot_cmd(
     lib = _library(data_dir)
     root = lib.root
     lib.close()
-    ocfg = cfg.optics.objectives[objective]
-    # µm/px and NA: the calibrated objective profile when there is one, else the simulator's nominal values
-    um_per_px, na, scale_from = ocfg.um_per_px, ocfg.na, "nominal (no calibrated profile)"
-    from retroscope.motion.profiles import ProfileError, ProfileStore
+    # µm/px and NA: the calibrated objective profile when there is one, else the stand description's nominal
+    # values (never the simulator's truth)
+    from retroscope.motion.nominal import camera_mode_widths, nominal_objective_profiles, packaged_stand
+    from retroscope.motion.profiles import ProfileError, ProfileStore, default_objective
+
+    nominal = nominal_objective_profiles(packaged_stand(), camera_mode_widths(inst.camera)).get(objective) \
+        or default_objective(objective)
+    um_per_px, na, scale_from = nominal.um_per_px.get(inst.camera.mode.name), nominal.na, \
+        "nominal (no calibrated profile)"
 
     try:
         profiles = ProfileStore()
