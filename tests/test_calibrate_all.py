@@ -17,7 +17,7 @@ from retroscope.motion.profiles import ProfileStore
 from retroscope.sim.clock import VirtualClock
 from retroscope.sim.config import load_sim_config
 
-SHORT = {"stage_scale_n": 4, "z_n": 2, "backlash_reversals": 2}
+SHORT = {"stage_scale_n": 4, "z_n": 2, "backlash_reversals": 4}
 
 
 def _chain(tmp_path, cfg, params: dict):
