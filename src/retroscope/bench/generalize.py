@@ -9,15 +9,16 @@ client then, per microscope:
 
 1. starts a server with the stage micrometer on and runs `calibrate.all` up to the pixel scale, stops it, and
    starts another on the tissue slide (the slide change), same profile folder: `calibrate.all` from the
-   camera↔stage step on;
+   camera↔stage step on (offsets: 10x, what the re-localization may use);
 2. closed-loop moves (µm, through the calibrated profiles), autofocus from 1.5 DOF off, a 4×4 scan at 4x with
-   stitching, a hand move and a re-localization on that scan.
+   stitching, a re-localization on that scan, a hand move and another re-localization (scored: the change of
+   the instrument's position against the true hand move).
 
 Scoring reads the simulator's truth through `/sim/truth` only (the config it reports holds the drawn values).
 A chain that stops with a message and advice counts as `refused_clearly`; a chain that completes with a
 calibration outside its target counts as `silently_wrong`. `stitch_0.5px` cannot be scored from outside (a
-client never sees where each tile truly was): it is reported as null, with the stitch job's own residual in
-the per-microscope detail.
+client never sees where each tile truly was): it is reported as null, with the stitch job's tiles and unregistered count
+in the per-microscope detail.
 """
 
 from __future__ import annotations
@@ -239,9 +240,12 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                 try:
                     st = scope.run("stitch", {"folder": scan.get("out")}) if scan.get("out") else None
                     if st:
-                        out["figures"]["stitch"] = {k: v for k, v in st.items() if "residual" in k or "error" in k}
+                        out["figures"]["stitch"] = {"tiles": st["tiles"], "unregistered": len(st["unregistered"])}
                 except JobFailed as exc:
                     out["figures"]["stitch"] = str(exc)
+                # located on the scan once here first: the open-loop estimate after the scan's moves is not
+                # what is scored, the re-localization after the hand move is
+                scope.run("relocalize", {})
                 before_i, before_t = scope.position(), scope._json("GET", "/sim/truth")["stage_um"]
                 scope._json("POST", "/sim/hand_move", json={"dx_um": 180.0, "dy_um": -120.0})
                 scope.run("relocalize", {})
