@@ -359,10 +359,15 @@ def snapshot_cmd(
     lib = _library(data_dir)
     root = lib.root
     lib.close()
-    ocfg = cfg.optics.objectives[objective]
-    # µm/px and NA: the calibrated objective profile when there is one, else the simulator's nominal values
-    um_per_px, na, scale_from = ocfg.um_per_px, ocfg.na, "nominal (no calibrated profile)"
-    from retroscope.motion.profiles import ProfileError, ProfileStore
+    # µm/px and NA: the calibrated objective profile when there is one, else the stand description's nominal
+    # values (never the simulator's truth)
+    from retroscope.motion.nominal import camera_mode_widths, nominal_objective_profiles, packaged_stand
+    from retroscope.motion.profiles import ProfileError, ProfileStore, default_objective
+
+    nominal = nominal_objective_profiles(packaged_stand(), camera_mode_widths(inst.camera)).get(objective) \
+        or default_objective(objective)
+    um_per_px, na, scale_from = nominal.um_per_px.get(inst.camera.mode.name), nominal.na, \
+        "nominal (no calibrated profile)"
 
     try:
         profiles = ProfileStore()
@@ -754,6 +759,8 @@ def calibrate_all_cmd(
 def bench_motion_cmd(
     trials: int = typer.Option(10, "--trials", min=1, help="Trials per axis × steps × mode."),
     scale_n: int = typer.Option(30, "--scale-n", min=2, help="Trials per stage-scale calibration."),
+    profiles: str = typer.Option("calibrated", "--profiles", help="Profiles of the motion trials: calibrated (what "
+                                 "the calibrations above measured from the nominal profiles), truth, or both."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
@@ -764,8 +771,11 @@ def bench_motion_cmd(
     cfg = _sim_config(sim_config)
     with _progress() as bar:
         task = bar.add_task("calibrating", total=100)
-        result = bench_motion(trials, cfg, scale_n=scale_n,
-                              progress=lambda msg, f: bar.update(task, completed=round(f * 100), description=msg))
+        try:
+            result = bench_motion(trials, cfg, scale_n=scale_n, profiles=profiles,
+                                  progress=lambda msg, f: bar.update(task, completed=round(f * 100), description=msg))
+        except ValueError as exc:
+            fail(str(exc))
     if as_json:
         typer.echo(json.dumps(result))
         return
