@@ -10,6 +10,7 @@ import retroscope.calibration  # noqa: F401
 from retroscope.acquisition import JobRunner, JobState
 from retroscope.calibration.backlash import branch_model, fit_branch
 from retroscope.calibration.camera_stage import decompose
+from retroscope.calibration.common import CalibrationError
 from retroscope.calibration.pixel_scale import ruler_periods
 from retroscope.instrument import build_sim_instrument
 from retroscope.motion import ProfileStore, default_objective
