@@ -6,7 +6,9 @@
 appended, as raw rows, to a temporary file that is the source of the next level, and so on down to one
 tile. Peak memory: a strip per level, not the mosaic. The layout is the one `write_ome_tiff` writes (full
 resolution in the main IFD, halvings as SubIFDs, OME-XML from `build_ome`), so Bio-Formats/QuPath read it
-as resolution levels. Compression: `zlib` (lossless, default), `jpeg` or None. The file appears whole or not
+as resolution levels; the halvings are written again as top-level reduced-resolution pages, where OpenSlide
+looks for a generic TIFF's levels, and every level carries its microns per pixel in the TIFF resolution tags
+(OpenSlide and tiffslide read them). Compression: `zlib` (lossless, default), `jpeg` or None. The file appears whole or not
 at all (`atomic_file`).
 """
 
@@ -65,9 +67,11 @@ class _RawLevel:
 
 def write_pyramid_strips(path: Path, width: int, height: int, render: Callable[[int, int], np.ndarray],
                          meta: ImageMeta, *, tile: int = DEFAULT_TILE, compression: str | None = "zlib",
-                         jpeg_quality: int = 90, progress: Callable[[float], None] = lambda f: None) -> Path:
+                         jpeg_quality: int = 90, openslide_levels: bool = True,
+                         progress: Callable[[float], None] = lambda f: None) -> Path:
     """Write a pyramidal tiled OME-TIFF of size width × height whose rows [y0, y0 + n) are `render(y0, n)`
-    (RGB uint8, (n, width, 3))."""
+    (RGB uint8, (n, width, 3)). `openslide_levels`: the halvings also as top-level pages, where OpenSlide
+    looks for them (a third more data; False: Bio-Formats' layout alone)."""
     path = Path(path)
     if tile < 16 or tile % 16:
         raise ValueError(f"tile: must be a multiple of 16, at least 16 (got {tile})")
@@ -83,6 +87,15 @@ def write_pyramid_strips(path: Path, width: int, height: int, render: Callable[[
     if width < 1 or height < 1:
         raise ValueError(f"mosaic: width and height must be at least 1 (got {width}×{height})")
     n_sub = _levels(height, width, tile)
+
+    def resolution(downsample: int) -> dict:
+        # pixels per cm in the TIFF tags: OpenSlide and tiffslide take microns per pixel from them
+        if not meta.um_per_px:
+            return {}
+        return {"resolution": (1e4 / (meta.um_per_px * downsample),
+                               1e4 / ((meta.um_per_px_y or meta.um_per_px) * downsample)),
+                "resolutionunit": "CENTIMETER"}
+
     xml = build_ome(meta, (1, height, width, 3)).to_xml().encode("utf-8")
     bigtiff = width * height * 3 * 4 // 3 > 2 ** 31 - 2 ** 26
     common = dict(photometric="rgb", planarconfig="contig", compression=comp, metadata=None, dtype=np.uint8)
@@ -96,7 +109,7 @@ def write_pyramid_strips(path: Path, width: int, height: int, render: Callable[[
             w0, h0 = sizes[-1]
             sizes.append(((w0 + 1) // 2, (h0 + 1) // 2))
         levels = [_RawLevel(w, h, folder) for (w, h) in sizes[1:]]
-        total_rows = sum(h for _, h in sizes)
+        total_rows = sum(h for _, h in sizes) + (sum(h for _, h in sizes[1:]) if openslide_levels else 0)
         done = [0]
 
         def tiles_of(get_strip: Callable[[int, int], np.ndarray], w: int, h: int, child: _RawLevel | None
@@ -117,12 +130,18 @@ def write_pyramid_strips(path: Path, width: int, height: int, render: Callable[[
             with tifffile.TiffWriter(f, bigtiff=bigtiff, ome=False) as tif:
                 w, h = sizes[0]
                 tif.write(tiles_of(render, w, h, levels[0] if levels else None), shape=(h, w, 3),
-                          description=xml, subifds=n_sub, tile=(tile, tile), **common)
+                          description=xml, subifds=n_sub, tile=(tile, tile), **common, **resolution(1))
                 for k, lvl in enumerate(levels):
                     child = levels[k + 1] if k + 1 < len(levels) else None
                     lvl.f.flush()
                     tif.write(tiles_of(lvl.read, lvl.width, lvl.height, child), shape=(lvl.height, lvl.width, 3),
-                              subfiletype=1, tile=(tile, tile), **common)
+                              subfiletype=1, tile=(tile, tile), **common, **resolution(2 ** (k + 1)))
+                # OpenSlide reads a generic TIFF's levels from its top-level directories only (SubIFDs, where
+                # Bio-Formats looks, it does not see): the halvings again, as reduced-resolution pages after
+                # the OME image (Bio-Formats reads only the directories the OME-XML names)
+                for k, lvl in enumerate(levels if openslide_levels else []):
+                    tif.write(tiles_of(lvl.read, lvl.width, lvl.height, None), shape=(lvl.height, lvl.width, 3),
+                              subfiletype=1, tile=(tile, tile), **common, **resolution(2 ** (k + 1)))
     finally:
         for lvl in levels:
             lvl.close()
