@@ -47,6 +47,15 @@ def _crop(level: int):
     return (57, 41, 300, 200) if level == 0 else (31, 23, 250, 180)  # x, y, w, h in that level's pixels
 
 
+def _same_pixels_at_two_levels(slide, expected, level1):
+    """An OpenSlide-like reader's `read_region` (level-0 location) against the written levels."""
+    for level, ref in ((0, expected), (1, level1)):
+        x, y, w, h = _crop(level)
+        d = slide.level_downsamples[level]
+        got = np.asarray(slide.read_region((int(round(x * d)), int(round(y * d))), level, (w, h)))[..., :3]
+        assert np.array_equal(got, ref[y:y + h, x:x + w]), level
+
+
 def test_written_levels_are_the_blend_and_its_halving(mosaic):
     _, expected, level1 = mosaic
     with tifffile.TiffFile(mosaic[0]) as tf:
@@ -63,11 +72,7 @@ def test_openslide_reads_levels_and_mpp(mosaic):
         assert float(s.properties["openslide.mpp-x"]) == pytest.approx(UM_PER_PX, rel=1e-6)
         assert float(s.properties["openslide.mpp-y"]) == pytest.approx(UM_PER_PX, rel=1e-6)
         assert s.level_count >= 2 and s.dimensions == (expected.shape[1], expected.shape[0])
-        for level, ref in ((0, expected), (1, level1)):
-            x, y, w, h = _crop(level)
-            d = s.level_downsamples[level]
-            got = np.asarray(s.read_region((int(round(x * d)), int(round(y * d))), level, (w, h)))[..., :3]
-            assert np.array_equal(got, ref[y:y + h, x:x + w]), level
+        _same_pixels_at_two_levels(s, expected, level1)
 
 
 def test_tiffslide_reads_levels_and_mpp(mosaic):
@@ -76,11 +81,7 @@ def test_tiffslide_reads_levels_and_mpp(mosaic):
     with tiffslide.TiffSlide(str(path)) as s:
         assert float(s.properties["tiffslide.mpp-x"]) == pytest.approx(UM_PER_PX, rel=1e-6)
         assert float(s.properties["tiffslide.mpp-y"]) == pytest.approx(UM_PER_PX, rel=1e-6)
-        for level, ref in ((0, expected), (1, level1)):
-            x, y, w, h = _crop(level)
-            d = s.level_downsamples[level]
-            got = np.asarray(s.read_region((int(round(x * d)), int(round(y * d))), level, (w, h)))[..., :3]
-            assert np.array_equal(got, ref[y:y + h, x:x + w]), level
+        _same_pixels_at_two_levels(s, expected, level1)
 
 
 @pytest.mark.skipif(not TOOL.exists() or shutil.which("java") is None, reason="bioformats-info or java missing")
