@@ -72,3 +72,30 @@ def test_tile_on_one_weak_pair_is_placed_by_the_stage_and_listed():
     # the same pair, strong, places the tile
     good = PairShift(1, 2, (540.0, 0.0), (541.0, 0.5), 0.95, True, 0.0, True, "", 30.0, 0.2)
     assert solve_positions(pred, [strong, good]).stage_placed == []
+
+
+def test_sparse_resistances_and_their_update_match_the_dense_inverse():
+    from retroscope.imaging.stitch import _normal_equations, _resistances, _resistances_without
+
+    rng = np.random.default_rng(7)
+    rows, cols = 6, 7
+    n = rows * cols
+    edges = []
+    for r in range(rows):
+        for c in range(cols):
+            k = r * cols + c
+            if c + 1 < cols:
+                edges.append((k, k + 1, 540.0, 0.0, float(rng.uniform(20, 100))))
+            if r + 1 < rows:
+                edges.append((k, k + cols, 0.0, 300.0, float(rng.uniform(20, 100))))
+    w_prior = 1 / 900.0
+
+    def dense(es):
+        inv = np.linalg.inv(_normal_equations(n, es, np.zeros((n, 2)), w_prior)[0].toarray())
+        return np.array([inv[i, i] + inv[j, j] - 2 * inv[i, j] for i, j, *_ in es])
+
+    got = _resistances(n, edges, w_prior)
+    assert np.allclose(got, dense(edges), rtol=1e-9, atol=1e-12)
+    drop = 17
+    after = _resistances_without(n, edges, got, drop, w_prior)
+    assert np.allclose(after, dense(edges[:drop] + edges[drop + 1:]), rtol=1e-8, atol=1e-12)

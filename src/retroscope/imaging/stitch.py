@@ -57,6 +57,7 @@ import numpy as np
 from scipy.fft import irfft2, next_fast_len, rfft2
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import splu
 
 from retroscope.imaging.focus import to_luma
 from retroscope.imaging.registration import RegistrationError, parabola_vertex
@@ -709,43 +710,87 @@ class PairRegistrar:
 
 def _solve(n: int, edges: list[tuple[int, int, float, float, float]], predicted: np.ndarray,
            w_prior: float) -> np.ndarray:
-    return np.linalg.solve(*_normal_equations(n, edges, predicted, w_prior))
+    L, b = _normal_equations(n, edges, predicted, w_prior)
+    return _factor(L).solve(b)
 
 
 def _normal_equations(n: int, edges: list[tuple[int, int, float, float, float]], predicted: np.ndarray,
-                      w_prior: float) -> tuple[np.ndarray, np.ndarray]:
-    L = np.zeros((n, n))
-    b = np.zeros((n, 2))
+                      w_prior: float):
+    """The weighted graph Laplacian plus the stage prior (sparse, CSC: a grid's tiles have four neighbours,
+    and a 50 × 50 scan's dense matrix and its inverse per rejection round would be 50 MB and seconds each),
+    and the right-hand side (n, 2)."""
+    from scipy.sparse import csc_matrix
+
+    b = w_prior * np.asarray(predicted, float).copy()
+    if not edges:
+        return csc_matrix((np.full(n, w_prior), (np.arange(n), np.arange(n))), shape=(n, n)), b
+    e = np.asarray(edges, float)
+    i, j, w = e[:, 0].astype(int), e[:, 1].astype(int), e[:, 4]
     idx = np.arange(n)
-    L[idx, idx] = w_prior
-    b += w_prior * predicted
-    for i, j, mx, my, w in edges:
-        L[i, i] += w
-        L[j, j] += w
-        L[i, j] -= w
-        L[j, i] -= w
-        b[j, 0] += w * mx
-        b[j, 1] += w * my
-        b[i, 0] -= w * mx
-        b[i, 1] -= w * my
+    rows = np.concatenate([idx, i, j, i, j])
+    cols = np.concatenate([idx, i, j, j, i])
+    vals = np.concatenate([np.full(n, w_prior), w, w, -w, -w])
+    L = csc_matrix((vals, (rows, cols)), shape=(n, n))  # duplicates summed
+    m = e[:, 2:4] * w[:, None]
+    np.add.at(b, j, m)
+    np.subtract.at(b, i, m)
     return L, b
 
 
 MIN_REDUNDANCY = 1e-3  # below: a pair no other pair checks (a bridge: only the stage prior is in parallel)
+LOO_BATCH = 256  # pairs whose effective resistance is solved for at once (memory: n × LOO_BATCH floats)
 
 
-def _loo_residuals(n: int, edges: list[tuple[int, int, float, float, float]], res: np.ndarray,
-                   w_prior: float) -> np.ndarray:
+def _factor(L):
+    # tile order (raster or snake) keeps the grid's Laplacian banded; SuperLU's solve with a fill-reducing
+    # column permutation is 7× slower per right-hand side here than without one
+    return splu(L, permc_spec="NATURAL")
+
+
+def _resistances(n: int, edges: list[tuple[int, int, float, float, float]], w_prior: float) -> np.ndarray:
+    """Each pair's effective resistance in the weighted pair graph with the stage prior, (e_i − e_j)ᵀ L⁻¹
+    (e_i − e_j), from one sparse factorisation solved for batches of pairs (never a dense inverse)."""
+    if not edges:
+        return np.zeros(0)
+    lu = _factor(_normal_equations(n, edges, np.zeros((n, 2)), w_prior)[0])
+    e = np.asarray(edges, float)
+    i, j = e[:, 0].astype(int), e[:, 1].astype(int)
+    out = np.empty(len(e))
+    for k0 in range(0, len(e), LOO_BATCH):
+        k = np.arange(k0, min(len(e), k0 + LOO_BATCH))
+        rhs = np.zeros((n, len(k)), order="F")
+        rhs[i[k], k - k0] = 1.0
+        rhs[j[k], k - k0] = -1.0
+        x = lu.solve(rhs)
+        out[k] = x[i[k], k - k0] - x[j[k], k - k0]
+    return out
+
+
+def _resistances_without(n: int, edges: list[tuple[int, int, float, float, float]], resistance: np.ndarray,
+                         drop: int, w_prior: float) -> np.ndarray:
+    """The other pairs' effective resistances once pair `drop` is left out (Sherman–Morrison: one solve, not
+    a new factorisation per pair): R'_ab = R_ab + w (x_a − x_b)² / (1 − w R_drop), x = L⁻¹(e_i − e_j)."""
+    e = np.asarray(edges, float)
+    i, j = e[:, 0].astype(int), e[:, 1].astype(int)
+    w = e[drop, 4]
+    u = np.zeros(n)
+    u[i[drop]], u[j[drop]] = 1.0, -1.0
+    x = _factor(_normal_equations(n, edges, np.zeros((n, 2)), w_prior)[0]).solve(u)
+    denom = max(1.0 - w * resistance[drop], 1e-12)
+    updated = resistance + w * (x[i] - x[j]) ** 2 / denom
+    return np.delete(updated, drop)
+
+
+def _loo_residuals(edges: list[tuple[int, int, float, float, float]], res: np.ndarray,
+                   resistance: np.ndarray) -> np.ndarray:
     """Each pair's residual were it left out of the solve, in closed form: r / (1 − h), with h its leverage
     (w · effective resistance between its tiles). A wrong pair in a loop of pairs shares its misfit with the
     loop's other pairs (a 4-loop: a quarter each, under any residual threshold); left out, it shows it whole.
     Pairs no other pair checks get 0: their misfit is only the stage's error."""
     if not edges:
         return np.zeros(0)
-    inv = np.linalg.inv(_normal_equations(n, edges, np.zeros((n, 2)), w_prior)[0])
-    e = np.array([(i, j, w) for i, j, _, _, w in edges])
-    i, j, w = e[:, 0].astype(int), e[:, 1].astype(int), e[:, 2]
-    redundancy = 1.0 - w * (inv[i, i] + inv[j, j] - 2 * inv[i, j])
+    w = np.asarray(edges, float)[:, 4]
+    redundancy = 1.0 - w * resistance
     return np.where(redundancy > MIN_REDUNDANCY, res / np.maximum(redundancy, MIN_REDUNDANCY), 0.0)
 
 
@@ -776,8 +821,9 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
 
     pos = _solve(n, edges_of(active), pred, w_prior)
     res = residuals(pos, active)
+    resistance = _resistances(n, edges_of(active), w_prior)
     while len(active) and len(outliers) < limit:
-        loo = _loo_residuals(n, edges_of(active), res, w_prior)
+        loo = _loo_residuals(edges_of(active), res, resistance)
         top = float(loo.max())
         if top <= outlier_px:
             break
@@ -798,6 +844,7 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
             sigma = 1.4826 * float(np.median(res_rest)) if len(res_rest) else 0.0
             if r_loo > max(outlier_px, outlier_k * sigma):
                 outliers.append(active[worst])
+                resistance = _resistances_without(n, edges_of(active), resistance, worst, w_prior)
                 active, pos, res = rest, pos_loo, res_rest
                 dropped = True
                 break
