@@ -751,6 +751,9 @@ def bench_stitch_cmd(
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the scans (default: a temp folder)."),
     focus: str = typer.Option("auto", "--focus", help="Scan focus mode: auto (a focus map above 9 tiles, as "
                                                      "a scan does by default), map, every or none."),
+    large: bool = typer.Option(False, "--large/--no-large", help="Also the variant `large`: a 50×50 scan "
+                                                                "(solve, mosaic, memory and CPU per tile)."),
+    large_size: int = typer.Option(50, "--large-size", min=2, max=100, help="Rows and columns of `large`."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Scan, stitch and compare with the truth on the reference virtual microscope at 10x (3 variants)."""
@@ -760,7 +763,8 @@ def bench_stitch_cmd(
         fail(f"--focus: must be auto, map, every or none (got {focus!r})")
     with _progress() as bar:
         task = bar.add_task("bench stitch", total=100)
-        result = run_bench(rows, cols, overlap, work=work, peers=peers, focus=focus,
+        result = run_bench(rows, cols, overlap, work=work, peers=peers, focus=focus, large=large,
+                           large_size=large_size,
                            progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=1))
 

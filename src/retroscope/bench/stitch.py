@@ -401,8 +401,36 @@ def slide_quality(folder: Path, al, recs, meta) -> dict:
 
 # --- the benchmark ------------------------------------------------------------------------------------------
 
+def register_child(folder: Path) -> dict:
+    """Every pair of the scan registered again from disk and the global solve, in a process of its own: its
+    CPU time per tile (what registration while scanning must keep pace with) and its peak memory."""
+    import resource
+
+    al, recs, _, _, stitch_s = stitch_folder(folder, reuse_pairs=False)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"tiles": len(recs), "stitch_s": stitch_s, "solve_s": al.solve_s, "cpu_s": ru.ru_utime + ru.ru_stime,
+            "peak_rss_mb": peak_rss_mb(), "positions": np.asarray(al.positions).tolist()}
+
+
+def run_large(folder: Path, size: int, overlap: float) -> dict:
+    """Variant `large`: a size × size scan at 10x on tissue; `solve_s` (the global solve with outlier
+    rejection), `mosaic_s` (blending and the pyramid), `peak_rss_mb` (the larger of the registering and the
+    mosaic processes) and `cpu_s_per_tile` (registration and solve, CPU seconds per tile)."""
+    info = acquire("large", folder, size, size, overlap)
+    reg = _child(["register", str(folder)])
+    child = _child(["mosaic", str(folder), str(folder.parent / "large.ome.tif")])
+    truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+    mean, mx = _errors(np.array(reg["positions"]), truth)
+    return {"tiles": reg["tiles"], "solve_s": round(reg["solve_s"], 2), "mosaic_s": round(child["mosaic_s"], 2),
+            "peak_rss_mb": round(max(reg["peak_rss_mb"], child["peak_rss_mb"]), 1),
+            "cpu_s_per_tile": round(reg["cpu_s"] / max(reg["tiles"], 1), 3), "stitch_s": round(reg["stitch_s"], 2),
+            "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
+            "scan_s": round(info["scan_s"], 1)}
+
+
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
-              peers: bool = True, progress=lambda f, m: None, focus: str = "auto") -> dict:
+              peers: bool = True, progress=lambda f, m: None, focus: str = "auto", large: bool = False,
+              large_size: int = 50) -> dict:
     work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="retroscope-bench-stitch-"))
     variants = {}
     totals = {}
@@ -459,6 +487,9 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
             child = _child(["mosaic", str(folder), str(work / "reference.ome.tif")])
             totals["mosaic_s"] = round(child["mosaic_s"], 2)
             totals["peak_rss_mb"] = round(child["peak_rss_mb"], 1)
+    if large:
+        progress(0.95, f"large: scanning {large_size}×{large_size}")
+        variants["large"] = run_large(work / "large", large_size, overlap)
     progress(1.0, "done")
     return {"variants": variants, "mosaic_s": totals.get("mosaic_s"), "peak_rss_mb": totals.get("peak_rss_mb"),
             "scan_s": totals.get("scan_s"), "motor_bound_s": totals.get("motor_bound_s"),
@@ -473,10 +504,14 @@ def main(argv: list[str]) -> int:
         fn = {"openflexure": peer_openflexure, "m2stitch": peer_m2stitch}[argv[1]]
         print(json.dumps(fn(Path(argv[2]))))
         return 0
+    if len(argv) >= 2 and argv[0] == "register":
+        print(json.dumps(register_child(Path(argv[1]))))
+        return 0
     if len(argv) >= 3 and argv[0] == "mosaic":
         print(json.dumps(mosaic_child(Path(argv[1]), Path(argv[2]))))
         return 0
-    print("usage: python -m retroscope.bench.stitch peer NAME FOLDER | mosaic FOLDER OUT", file=sys.stderr)
+    print("usage: python -m retroscope.bench.stitch peer NAME FOLDER | mosaic FOLDER OUT | register FOLDER",
+          file=sys.stderr)
     return 2
 
 

@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.acquisition import JobNotFound, JobParamsError, UnknownJobKind
 from retroscope.server.runtime import ServerError, ServerRuntime
+from retroscope.server.tiles import dzi_router
 
 log = logging.getLogger(__name__)
 
@@ -478,6 +479,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
             rt.jog_release(client)
 
     app.include_router(api)
+    app.include_router(dzi_router(rt))  # the slide viewer's Deep Zoom tiles (server/tiles.py)
 
     # --- the page -----------------------------------------------------------------------------------------
     @app.get("/", include_in_schema=False)
