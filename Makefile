@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: run test install clean java chromium
+.PHONY: run test install clean java chromium bench-peers
 
 $(PY):
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -35,5 +35,13 @@ chromium:
 	@command -v chromium >/dev/null || { echo "installing chromium for the browser tests (needs root)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
 
+# Peers of `retroscope bench stitch` whose pins clash with ours, each in its own environment: BaSiCPy 1.2
+# (jax CPU wheels; 2.0 pulls torch; its hyperactive must stay on 4.4) and ASHLAR (pyjnius wheel + java).
+bench-peers: java
+	@test -x .venv-basicpy/bin/python || $(PYTHON) -m venv .venv-basicpy
+	.venv-basicpy/bin/pip install -q 'basicpy>=1.2,<1.3' 'hyperactive>=4.4,<4.5' 'gradient-free-optimizers<1.3' tifffile
+	@test -x .venv-ashlar/bin/python || $(PYTHON) -m venv .venv-ashlar
+	.venv-ashlar/bin/pip install -q 'ashlar>=1.20,<2' tifffile
+
 clean:
-	rm -rf $(VENV) build src/*.egg-info
+	rm -rf $(VENV) .venv-basicpy .venv-ashlar build src/*.egg-info

@@ -249,6 +249,49 @@ def peer_m2stitch(folder: Path) -> dict:
     return {"positions": pos.tolist(), "stitch_s": dt}
 
 
+ASHLAR_MAX_SHIFT_PX = 250.0  # its search around the nominal grid (default 15 µm): our stage's error and more
+
+
+def peer_ashlar(folder: Path, timeout_s: float = 1800) -> dict:
+    """ASHLAR in its own environment on the same tiles: grey tiles named by row and column (numbered the way
+    the mosaic's x and y run, as for m2stitch), the nominal overlap and µm/px (bench/peers/ashlar_positions.py).
+    The time counts ASHLAR's own reading and aligning, not our writing of its input."""
+    import cv2
+    from retroscope.acquisition.scan import read_tile
+
+    py = peer_python("ashlar")
+    if not py.exists():
+        return {"error": f"{py} missing: run 'make bench-peers'"}
+    meta, recs, pred = _peer_inputs(folder, folder)
+    rows = np.array([r.row for r in recs])
+    cols = np.array([r.col for r in recs])
+    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
+        cols = cols.max() - cols
+    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
+        rows = rows.max() - rows
+    work = Path(tempfile.mkdtemp(prefix="ashlar-", dir=folder))
+    try:
+        for rec, r, c in zip(recs, rows, cols):
+            g = cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2GRAY)
+            cv2.imwrite(str(work / f"r{r:03d}_c{c:03d}.tif"), g)
+        layout = {"overlap": float(meta["plan"]["overlap_pct"]) / 100.0, "um_per_px": float(meta["um_per_px"]),
+                  "max_shift_um": ASHLAR_MAX_SHIFT_PX * float(meta["um_per_px"]),
+                  "order": [[int(r), int(c)] for r, c in zip(rows, cols)]}
+        (work / "layout.json").write_text(json.dumps(layout), encoding="utf-8")
+        p = subprocess.run([str(py), str(Path(__file__).parent / "peers" / "ashlar_positions.py"), str(work)],
+                           capture_output=True, text=True, timeout=timeout_s)
+        if p.returncode != 0:
+            return {"error": " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])}
+        data = json.loads(p.stdout.strip().splitlines()[-1])
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout_s:.0f} s"}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+    mean, mx = _errors(np.array(data["positions"]), truth)
+    return {"mean_px": round(mean, 3), "max_px": round(mx, 3), "time_s": round(data["stitch_s"], 2)}
+
+
 def run_peer(name: str, folder: Path, timeout_s: float = 1200) -> dict:
     """Run a peer in a subprocess; its positions compared with the truth here."""
     cmd = [sys.executable, "-m", "retroscope.bench.stitch", "peer", name, str(folder)]
@@ -393,10 +436,44 @@ def slide_quality(folder: Path, al, recs, meta) -> dict:
     strips = strip_metrics(m, t, covered, p, shape, sides=sides)
     residual = shading_residual(tiles, twin, gain)
     del m, t
-    return {"colour": colour, "strips": strips,
-            "flatfield": {"ours_residual": round(residual, 5), "uncorrected_residual": round(
-                shading_residual(tiles, twin, None), 5), "ours_s": round(ours_s, 3)},
-            "background_fill_rgb": list(fill)}
+    flatfield = {"ours_residual": round(residual, 5), "ours_s": round(ours_s, 3),
+                 "uncorrected_residual": round(shading_residual(tiles, twin, None), 5)}
+    basic = peer_basicpy(folder)
+    if "flat" in basic:
+        flatfield.update(basic_residual=round(shading_residual(tiles, twin, 1.0 / basic["flat"]), 5),
+                         basic_s=round(basic["basic_s"], 2))
+    else:
+        flatfield.update(basic_residual=None, basic_s=None, basic_error=basic["error"])
+    return {"colour": colour, "strips": strips, "flatfield": flatfield, "background_fill_rgb": list(fill)}
+
+
+REPO = Path(__file__).resolve().parents[3]  # src/retroscope/bench/ → the checkout (`make bench-peers`)
+
+
+def peer_python(name: str) -> Path:
+    """The interpreter of a peer that lives in its own environment (`make bench-peers` builds them; a peer's
+    pins clash with ours): `RETROSCOPE_PEER_<NAME>` or `.venv-<name>` in the checkout."""
+    env = os.environ.get(f"RETROSCOPE_PEER_{name.upper()}")
+    return Path(env) if env else REPO / f".venv-{name}" / "bin" / "python"
+
+
+def peer_basicpy(folder: Path, timeout_s: float = 1800) -> dict:
+    """BaSiCPy's flat field of the scan's tiles, fitted in its own environment (bench/peers/basic_flatfield.py)."""
+    py = peer_python("basicpy")
+    if not py.exists():
+        return {"error": f"{py} missing: run 'make bench-peers'"}
+    out = Path(tempfile.mkdtemp(prefix="basic-", dir=folder)) / "flat.npy"
+    try:
+        p = subprocess.run([str(py), str(Path(__file__).parent / "peers" / "basic_flatfield.py"), str(folder),
+                            str(out)], capture_output=True, text=True, timeout=timeout_s)
+        if p.returncode != 0:
+            return {"error": " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])}
+        info = json.loads(p.stdout.strip().splitlines()[-1])
+        return {"flat": np.load(out), "basic_s": info["basic_s"]}
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout_s:.0f} s"}
+    finally:
+        shutil.rmtree(out.parent, ignore_errors=True)
 
 
 # --- the benchmark ------------------------------------------------------------------------------------------
@@ -476,6 +553,8 @@ def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path
                 for j, peer in enumerate(("openflexure", "m2stitch")):
                     progress((k + 0.5 + 0.2 * j) / 3, f"{v}: peer {peer}")
                     entry["peers"][peer] = run_peer(peer, folder)
+                progress((k + 0.7) / 3, f"{v}: peer ashlar")
+                entry["peers"]["ashlar"] = peer_ashlar(folder)
         progress((k + 0.8) / 3, f"{v}: colour, strips, flat field")
         entry.update(slide_quality(folder, al, recs, meta))
         variants[v] = entry
