@@ -175,6 +175,18 @@ def _peer_inputs(folder: Path, work: Path):
     return meta, recs, pred
 
 
+def _mosaic_grid(recs, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tiles' rows and columns numbered the way the mosaic's y and x run (with a stage moving +x,
+    p = −A·s runs the other way), for peers that place tiles on a grid of row and column numbers."""
+    rows = np.array([r.row for r in recs])
+    cols = np.array([r.col for r in recs])
+    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
+        cols = cols.max() - cols
+    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
+        rows = rows.max() - rows
+    return rows, cols
+
+
 OFS_CSM = [[0.0, 1.0], [1.0, 0.0]]
 
 
@@ -231,15 +243,9 @@ def peer_m2stitch(folder: Path) -> dict:
         g = cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2GRAY).astype(np.float32)
         imgs.append(g - g.mean())
     imgs = np.array(imgs)
-    rows = np.array([r.row for r in recs])
-    cols = np.array([r.col for r in recs])
     # its grid model wants the "left" neighbour (col − 1) on the left and the "top" one (row − 1) above, in
-    # the frame of the positions it is given: number rows and columns the way our mosaic x and y run (with a
-    # stage moving +x, p = −A·s runs the other way)
-    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
-        cols = cols.max() - cols
-    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
-        rows = rows.max() - rows
+    # the frame of the positions it is given
+    rows, cols = _mosaic_grid(recs, pred)
     guess = pred - pred.min(axis=0)
     grid, _ = m2stitch.stitch_images(imgs, rows.tolist(), cols.tolist(), row_col_transpose=False,
                                      position_initial_guess=guess[:, ::-1],  # (y, x)
@@ -263,12 +269,7 @@ def peer_ashlar(folder: Path, timeout_s: float = 1800) -> dict:
     if not py.exists():
         return {"error": f"{py} missing: run 'make bench-peers'"}
     meta, recs, pred = _peer_inputs(folder, folder)
-    rows = np.array([r.row for r in recs])
-    cols = np.array([r.col for r in recs])
-    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
-        cols = cols.max() - cols
-    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
-        rows = rows.max() - rows
+    rows, cols = _mosaic_grid(recs, pred)
     work = Path(tempfile.mkdtemp(prefix="ashlar-", dir=folder))
     try:
         for rec, r, c in zip(recs, rows, cols):
