@@ -896,6 +896,9 @@ def bench_stitch_cmd(
     focus: str = typer.Option("auto", "--focus", help="Scan focus mode: auto (a focus map above 9 tiles, as "
                                                      "a scan does by default), map, every or none."),
     profiles: str = ProfilesOpt,
+    large: bool = typer.Option(False, "--large/--no-large", help="Also the variant `large`: a 50×50 scan "
+                                                                "(solve, mosaic, memory and CPU per tile)."),
+    large_size: int = typer.Option(50, "--large-size", min=2, max=100, help="Rows and columns of `large`."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Scan, stitch and compare with the truth on the reference virtual microscope at 10x (3 variants)."""
@@ -907,6 +910,7 @@ def bench_stitch_cmd(
         task = bar.add_task("bench stitch", total=100)
         try:
             result = run_bench(rows, cols, overlap, work=work, peers=peers, focus=focus, profiles=profiles,
+                               large=large, large_size=large_size,
                                progress=lambda f, m: bar.update(task, completed=round(f * 100), description=m))
         except ValueError as exc:
             fail(str(exc))

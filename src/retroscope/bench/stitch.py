@@ -178,6 +178,18 @@ def _peer_inputs(folder: Path, work: Path):
     return meta, recs, pred
 
 
+def _mosaic_grid(recs, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tiles' rows and columns numbered the way the mosaic's y and x run (with a stage moving +x,
+    p = −A·s runs the other way), for peers that place tiles on a grid of row and column numbers."""
+    rows = np.array([r.row for r in recs])
+    cols = np.array([r.col for r in recs])
+    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
+        cols = cols.max() - cols
+    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
+        rows = rows.max() - rows
+    return rows, cols
+
+
 OFS_CSM = [[0.0, 1.0], [1.0, 0.0]]
 
 
@@ -234,15 +246,9 @@ def peer_m2stitch(folder: Path) -> dict:
         g = cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2GRAY).astype(np.float32)
         imgs.append(g - g.mean())
     imgs = np.array(imgs)
-    rows = np.array([r.row for r in recs])
-    cols = np.array([r.col for r in recs])
     # its grid model wants the "left" neighbour (col − 1) on the left and the "top" one (row − 1) above, in
-    # the frame of the positions it is given: number rows and columns the way our mosaic x and y run (with a
-    # stage moving +x, p = −A·s runs the other way)
-    if np.corrcoef(cols, pred[:, 0])[0, 1] < 0:
-        cols = cols.max() - cols
-    if np.corrcoef(rows, pred[:, 1])[0, 1] < 0:
-        rows = rows.max() - rows
+    # the frame of the positions it is given
+    rows, cols = _mosaic_grid(recs, pred)
     guess = pred - pred.min(axis=0)
     grid, _ = m2stitch.stitch_images(imgs, rows.tolist(), cols.tolist(), row_col_transpose=False,
                                      position_initial_guess=guess[:, ::-1],  # (y, x)
@@ -250,6 +256,44 @@ def peer_m2stitch(folder: Path) -> dict:
     dt = time.perf_counter() - t0
     pos = np.stack([grid["x_pos"].to_numpy(float), grid["y_pos"].to_numpy(float)], axis=1)
     return {"positions": pos.tolist(), "stitch_s": dt}
+
+
+ASHLAR_MAX_SHIFT_PX = 250.0  # its search around the nominal grid (default 15 µm): our stage's error and more
+
+
+def peer_ashlar(folder: Path, timeout_s: float = 1800) -> dict:
+    """ASHLAR in its own environment on the same tiles: grey tiles named by row and column (numbered the way
+    the mosaic's x and y run, as for m2stitch), the nominal overlap and µm/px (bench/peers/ashlar_positions.py).
+    The time counts ASHLAR's own reading and aligning, not our writing of its input."""
+    import cv2
+    from retroscope.acquisition.scan import read_tile
+
+    py = peer_python("ashlar")
+    if not py.exists():
+        return {"error": f"{py} missing: run 'make bench-peers'"}
+    meta, recs, pred = _peer_inputs(folder, folder)
+    rows, cols = _mosaic_grid(recs, pred)
+    work = Path(tempfile.mkdtemp(prefix="ashlar-", dir=folder))
+    try:
+        for rec, r, c in zip(recs, rows, cols):
+            g = cv2.cvtColor(read_tile(folder / "tiles" / rec.file), cv2.COLOR_RGB2GRAY)
+            cv2.imwrite(str(work / f"r{r:03d}_c{c:03d}.tif"), g)
+        layout = {"overlap": float(meta["plan"]["overlap_pct"]) / 100.0, "um_per_px": float(meta["um_per_px"]),
+                  "max_shift_um": ASHLAR_MAX_SHIFT_PX * float(meta["um_per_px"]),
+                  "order": [[int(r), int(c)] for r, c in zip(rows, cols)]}
+        (work / "layout.json").write_text(json.dumps(layout), encoding="utf-8")
+        p = subprocess.run([str(py), str(Path(__file__).parent / "peers" / "ashlar_positions.py"), str(work)],
+                           capture_output=True, text=True, timeout=timeout_s)
+        if p.returncode != 0:
+            return {"error": " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])}
+        data = json.loads(p.stdout.strip().splitlines()[-1])
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout_s:.0f} s"}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+    mean, mx = _errors(np.array(data["positions"]), truth)
+    return {"mean_px": round(mean, 3), "max_px": round(mx, 3), "time_s": round(data["stitch_s"], 2)}
 
 
 def run_peer(name: str, folder: Path, timeout_s: float = 1200) -> dict:
@@ -396,27 +440,90 @@ def slide_quality(folder: Path, al, recs, meta) -> dict:
     strips = strip_metrics(m, t, covered, p, shape, sides=sides)
     residual = shading_residual(tiles, twin, gain)
     del m, t
-    return {"colour": colour, "strips": strips,
-            "flatfield": {"ours_residual": round(residual, 5), "uncorrected_residual": round(
-                shading_residual(tiles, twin, None), 5), "ours_s": round(ours_s, 3)},
-            "background_fill_rgb": list(fill)}
+    flatfield = {"ours_residual": round(residual, 5), "ours_s": round(ours_s, 3),
+                 "uncorrected_residual": round(shading_residual(tiles, twin, None), 5)}
+    basic = peer_basicpy(folder)
+    if "flat" in basic:
+        flatfield.update(basic_residual=round(shading_residual(tiles, twin, 1.0 / basic["flat"]), 5),
+                         basic_s=round(basic["basic_s"], 2))
+    else:
+        flatfield.update(basic_residual=None, basic_s=None, basic_error=basic["error"])
+    return {"colour": colour, "strips": strips, "flatfield": flatfield, "background_fill_rgb": list(fill)}
+
+
+REPO = Path(__file__).resolve().parents[3]  # src/retroscope/bench/ → the checkout (`make bench-peers`)
+
+
+def peer_python(name: str) -> Path:
+    """The interpreter of a peer that lives in its own environment (`make bench-peers` builds them; a peer's
+    pins clash with ours): `RETROSCOPE_PEER_<NAME>` or `.venv-<name>` in the checkout."""
+    env = os.environ.get(f"RETROSCOPE_PEER_{name.upper()}")
+    return Path(env) if env else REPO / f".venv-{name}" / "bin" / "python"
+
+
+def peer_basicpy(folder: Path, timeout_s: float = 1800) -> dict:
+    """BaSiCPy's flat field of the scan's tiles, fitted in its own environment (bench/peers/basic_flatfield.py)."""
+    py = peer_python("basicpy")
+    if not py.exists():
+        return {"error": f"{py} missing: run 'make bench-peers'"}
+    out = Path(tempfile.mkdtemp(prefix="basic-", dir=folder)) / "flat.npy"
+    try:
+        p = subprocess.run([str(py), str(Path(__file__).parent / "peers" / "basic_flatfield.py"), str(folder),
+                            str(out)], capture_output=True, text=True, timeout=timeout_s)
+        if p.returncode != 0:
+            return {"error": " | ".join((p.stderr or p.stdout).strip().splitlines()[-3:])}
+        info = json.loads(p.stdout.strip().splitlines()[-1])
+        return {"flat": np.load(out), "basic_s": info["basic_s"]}
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout_s:.0f} s"}
+    finally:
+        shutil.rmtree(out.parent, ignore_errors=True)
 
 
 # --- the benchmark ------------------------------------------------------------------------------------------
 
+def register_child(folder: Path) -> dict:
+    """Every pair of the scan registered again from disk and the global solve, in a process of its own: its
+    CPU time per tile (what registration while scanning must keep pace with) and its peak memory."""
+    import resource
+
+    al, recs, _, _, stitch_s = stitch_folder(folder, reuse_pairs=False)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"tiles": len(recs), "stitch_s": stitch_s, "solve_s": al.solve_s, "cpu_s": ru.ru_utime + ru.ru_stime,
+            "peak_rss_mb": peak_rss_mb(), "positions": np.asarray(al.positions).tolist()}
+
+
+def run_large(folder: Path, size: int, overlap: float) -> dict:
+    """Variant `large`: a size × size scan at 10x on tissue; `solve_s` (the global solve with outlier
+    rejection), `mosaic_s` (blending and the pyramid), `peak_rss_mb` (the larger of the registering and the
+    mosaic processes) and `cpu_s_per_tile` (registration and solve, CPU seconds per tile)."""
+    info = acquire("large", folder, size, size, overlap)
+    reg = _child(["register", str(folder)])
+    child = _child(["mosaic", str(folder), str(folder.parent / "large.ome.tif")])
+    truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+    mean, mx = _errors(np.array(reg["positions"]), truth)
+    return {"tiles": reg["tiles"], "solve_s": round(reg["solve_s"], 2), "mosaic_s": round(child["mosaic_s"], 2),
+            "peak_rss_mb": round(max(reg["peak_rss_mb"], child["peak_rss_mb"]), 1),
+            "cpu_s_per_tile": round(reg["cpu_s"] / max(reg["tiles"], 1), 3), "stitch_s": round(reg["stitch_s"], 2),
+            "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
+            "scan_s": round(info["scan_s"], 1)}
+
+
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
               peers: bool = True, progress=lambda f, m: None, focus: str = "auto", profiles: str = "truth",
-              variants: tuple[str, ...] = ("reference", "rough", "sparse")) -> dict:
-    """`profiles`: `calibrated`, `truth` or both comma separated (bench.profiles.by_profiles)."""
+              variants: tuple[str, ...] = ("reference", "rough", "sparse"), large: bool = False,
+              large_size: int = 50) -> dict:
+    """`profiles`: `calibrated`, `truth` or both comma separated (bench.profiles.by_profiles); the variant
+    `large` (with `large`) runs once, with the first of them."""
     from retroscope.bench.profiles import by_profiles, parse_profiles
 
     modes = parse_profiles(profiles)
     work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="retroscope-bench-stitch-"))
     return by_profiles(modes, lambda mode: _run_bench(rows, cols, overlap, work, peers, progress, focus, mode,
-                                                      list(variants)))
+                                                      list(variants), large and mode == modes[0], large_size))
 
 
-def _run_bench(rows, cols, overlap, work, peers, progress, focus, mode, names) -> dict:
+def _run_bench(rows, cols, overlap, work, peers, progress, focus, mode, names, large, large_size) -> dict:
     variants = {}
     totals = {}
     for k, v in enumerate(names):
@@ -460,6 +567,8 @@ def _run_bench(rows, cols, overlap, work, peers, progress, focus, mode, names) -
                 for j, peer in enumerate(("openflexure", "m2stitch")):
                     progress((k + 0.5 + 0.2 * j) / 3, f"{v}: peer {peer}")
                     entry["peers"][peer] = run_peer(peer, folder)
+                progress((k + 0.7) / 3, f"{v}: peer ashlar")
+                entry["peers"]["ashlar"] = peer_ashlar(folder)
         progress((k + 0.8) / 3, f"{v}: colour, strips, flat field")
         entry.update(slide_quality(folder, al, recs, meta))
         variants[v] = entry
@@ -471,6 +580,9 @@ def _run_bench(rows, cols, overlap, work, peers, progress, focus, mode, names) -
             child = _child(["mosaic", str(folder), str(work / "reference.ome.tif")])
             totals["mosaic_s"] = round(child["mosaic_s"], 2)
             totals["peak_rss_mb"] = round(child["peak_rss_mb"], 1)
+    if large:
+        progress(0.95, f"large: scanning {large_size}×{large_size}")
+        variants["large"] = run_large(work / "large", large_size, overlap)
     progress(1.0, "done")
     return {"variants": variants, "mosaic_s": totals.get("mosaic_s"), "peak_rss_mb": totals.get("peak_rss_mb"),
             "scan_s": totals.get("scan_s"), "motor_bound_s": totals.get("motor_bound_s"),
@@ -485,10 +597,14 @@ def main(argv: list[str]) -> int:
         fn = {"openflexure": peer_openflexure, "m2stitch": peer_m2stitch}[argv[1]]
         print(json.dumps(fn(Path(argv[2]))))
         return 0
+    if len(argv) >= 2 and argv[0] == "register":
+        print(json.dumps(register_child(Path(argv[1]))))
+        return 0
     if len(argv) >= 3 and argv[0] == "mosaic":
         print(json.dumps(mosaic_child(Path(argv[1]), Path(argv[2]))))
         return 0
-    print("usage: python -m retroscope.bench.stitch peer NAME FOLDER | mosaic FOLDER OUT", file=sys.stderr)
+    print("usage: python -m retroscope.bench.stitch peer NAME FOLDER | mosaic FOLDER OUT | register FOLDER",
+          file=sys.stderr)
     return 2
 
 

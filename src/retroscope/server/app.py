@@ -26,6 +26,7 @@ from retroscope.devices.protocols import DeviceError
 from retroscope.jobs import JobNotFound, JobParamsError, UnknownJobKind, job_classes
 from retroscope.server.jobroutes import _add_job_route, _job_title
 from retroscope.server.runtime import ServerError, ServerRuntime
+from retroscope.server.tiles import dzi_router
 
 log = logging.getLogger(__name__)
 
@@ -580,6 +581,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     app.include_router(api)
     from retroscope.server.pacs import pacs_router  # telepathology: PACS settings, publish, PACS slides
     app.include_router(pacs_router(rt))
+    app.include_router(dzi_router(rt))  # the slide viewer's Deep Zoom tiles (server/tiles.py)
 
     # --- the page -----------------------------------------------------------------------------------------
     @app.get("/", include_in_schema=False)
