@@ -11,14 +11,11 @@ from __future__ import annotations
 import os
 import sqlite3
 import subprocess
-import time
 import uuid
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
-
-from retroscope.server import build_runtime, create_app
+from safety_support import sim_server, wait_job
 
 SIZE_MB = 24
 
@@ -34,17 +31,19 @@ def small_fs(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def rt(small_fs, tmp_path_factory):
-    cfg = tmp_path_factory.mktemp("cfg")
-    runtime = build_runtime(sim=True, sim_speed=20, config_dir=cfg, data_dir=small_fs / "data", stream_fps=5)
-    yield runtime
-    runtime.close()
+def server(small_fs, tmp_path_factory):
+    with sim_server(tmp_path_factory.mktemp("cfg"), small_fs / "data", 20) as (runtime, client):
+        yield runtime, client
 
 
 @pytest.fixture(scope="module")
-def client(rt):
-    with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
-        yield c
+def rt(server):
+    return server[0]
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    return server[1]
 
 
 def free_bytes(path: Path) -> int:
@@ -77,16 +76,6 @@ class Ballast:
         self.path.unlink(missing_ok=True)
 
 
-def wait_job(client, job_id, timeout_s=120):
-    t_end = time.monotonic() + timeout_s
-    while True:
-        j = client.get(f"/api/v1/jobs/{job_id}").json()
-        if j["state"] in ("completed", "failed", "cancelled"):
-            return j
-        assert time.monotonic() < t_end, f"job {job_id} still {j['state']}"
-        time.sleep(0.1)
-
-
 def temp_files(root: Path) -> list[Path]:
     return [p for p in root.rglob("*") if p.is_file() and (p.name.endswith(".tmp") or "-journal" in p.name)]
 
@@ -102,7 +91,7 @@ def _run_full(client, rt, small_fs, kind, params, leave):
     with Ballast(small_fs, leave):
         r = client.post("/api/v1/jobs", json={"kind": kind, "params": params})
         assert r.status_code == 201, r.text
-        j = wait_job(client, r.json()["id"])
+        j = wait_job(client, r.json()["id"], timeout_s=120)
         assert j["state"] == "failed", j
         assert "disk full:" in j["error"] and "MB free on" in j["error"], j["error"]
         assert client.get("/api/v1/status").status_code == 200  # the server is up

@@ -10,16 +10,10 @@ from __future__ import annotations
 import time
 
 import pytest
-from fastapi.testclient import TestClient
-
-from retroscope.server import build_runtime, create_app
+from safety_support import emulator_of, sim_server, wait_job
 from retroscope.sim.sangaboard_emulator import SangaboardEmulator
 
 MOTOR_VERBS = ("mr", "move_rel", "home_min", "home_max")
-
-
-def emulator_of(rt) -> SangaboardEmulator:
-    return next(c.__self__ for c in rt.inst.closers if isinstance(getattr(c, "__self__", None), SangaboardEmulator))
 
 
 def motor_commands(em: SangaboardEmulator, since: int) -> list[str]:
@@ -27,29 +21,22 @@ def motor_commands(em: SangaboardEmulator, since: int) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def rt(tmp_path_factory):
+def server(tmp_path_factory):
     d = tmp_path_factory.mktemp("estop")
-    runtime = build_runtime(sim=True, sim_speed=4, config_dir=d / "cfg", data_dir=d / "data", stream_fps=5)
-    for name in ("4x", "10x"):  # the calibration jobs measure with the camera↔stage matrix: the sim's nominal
-        runtime.store.save_objective(runtime.objective_profile(name))
-    yield runtime
-    runtime.close()
+    with sim_server(d / "cfg", d / "data", 4) as (runtime, client):
+        for name in ("4x", "10x"):  # the calibration jobs measure with the camera↔stage matrix: the sim's nominal
+            runtime.store.save_objective(runtime.objective_profile(name))
+        yield runtime, client
 
 
 @pytest.fixture(scope="module")
-def client(rt):
-    with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
-        yield c
+def rt(server):
+    return server[0]
 
 
-def wait_job(client, job_id, timeout_s=60):
-    t_end = time.monotonic() + timeout_s
-    while True:
-        j = client.get(f"/api/v1/jobs/{job_id}").json()
-        if j["state"] in ("completed", "failed", "cancelled"):
-            return j
-        assert time.monotonic() < t_end, f"job {job_id} still {j['state']} after {timeout_s} s"
-        time.sleep(0.05)
+@pytest.fixture(scope="module")
+def client(server):
+    return server[1]
 
 
 # job kinds that drive the stage, with parameters that keep them moving for a while

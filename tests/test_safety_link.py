@@ -12,24 +12,24 @@ from __future__ import annotations
 import time
 
 import pytest
-from fastapi.testclient import TestClient
-
-from retroscope.server import build_runtime, create_app
-from test_safety_estop import emulator_of
+from safety_support import emulator_of, sim_server
 
 
 @pytest.fixture(scope="module")
-def rt(tmp_path_factory):
+def server(tmp_path_factory):
     d = tmp_path_factory.mktemp("link")
-    runtime = build_runtime(sim=True, sim_speed=4, config_dir=d / "cfg", data_dir=d / "data", stream_fps=5)
-    yield runtime
-    runtime.close()
+    with sim_server(d / "cfg", d / "data", 4) as (runtime, client):
+        yield runtime, client
 
 
 @pytest.fixture(scope="module")
-def client(rt):
-    with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
-        yield c
+def rt(server):
+    return server[0]
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    return server[1]
 
 
 def _drop_and_return(client, rt, down_s: float) -> None:

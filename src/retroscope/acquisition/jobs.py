@@ -37,6 +37,7 @@ Rules the runner enforces (and the tests check):
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -329,6 +330,8 @@ class _Record:
         self.id = job_id
         self.cls = cls
         self.params = params
+        self.params_json = params.model_dump(mode="json")  # once: infos cost the same whatever the params hold
+        self.params_bytes = len(json.dumps(self.params_json, default=str))
         self.state = JobState.pending
         self.progress = 0.0
         self.message = ""
@@ -343,12 +346,16 @@ class _Record:
         self.holding = False  # drives the hardware now (the runner's one holder)
         self.finish_event = threading.Event()  # finish(): end early, keeping the result
 
-    def info(self) -> JobInfo:
-        return JobInfo(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
-                       message=self.message, result=self.result_json, error=self.error,
-                       params=self.params.model_dump(mode="json"), cancel_requested=self.cancel_event.is_set(),
-                       holding=self.holding,
-                       created_s=self.created_s, started_s=self.started_s, finished_s=self.finished_s)
+    def info(self, max_params_bytes: int | None = None) -> JobInfo:
+        """`max_params_bytes`: params larger than this are left out (`{"omitted_bytes": n}`): a list or a status
+        poll then costs the same whatever a job holds (a 200 k point scan made every /status take 2 s)."""
+        params = self.params_json if max_params_bytes is None or self.params_bytes <= max_params_bytes \
+            else {"omitted_bytes": self.params_bytes}
+        return JobInfo.model_construct(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
+                                       message=self.message, result=self.result_json, error=self.error,
+                                       params=params, cancel_requested=self.cancel_event.is_set(),
+                                       holding=self.holding, created_s=self.created_s, started_s=self.started_s,
+                                       finished_s=self.finished_s)
 
     def event(self, kind: Literal["state", "progress"], data: dict | None = None) -> JobEvent:
         return JobEvent(job_id=self.id, kind=self.cls.kind, event=kind, state=self.state,
@@ -419,9 +426,9 @@ class JobRunner:
         with self._cond:
             return self._get(job_id).result
 
-    def list(self) -> list[JobInfo]:
+    def list(self, max_params_bytes: int | None = None) -> list[JobInfo]:
         with self._cond:
-            return [r.info() for r in self._jobs.values()]
+            return [r.info(max_params_bytes) for r in self._jobs.values()]
 
     def cancel(self, job_id: str) -> JobInfo:
         """Pending: cancelled at once, never runs. Running: flag set and the stage stopped now; the job ends

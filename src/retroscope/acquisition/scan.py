@@ -46,6 +46,23 @@ class ScanError(ValueError):
     """A scan cannot be planned or started as asked; the message names the problem."""
 
 
+MAX_TILES = 10_000  # a plan beyond this is refused before anything is planned (±1e300 vertices planned forever)
+MAX_POLYGON_VERTICES = 1_000
+MAX_COORD_UM = 100_000.0  # 10 cm: beyond any stage's travel; the soft limits are checked before the first move
+
+
+def _check_coords(points) -> None:
+    for p in points:
+        if not all(math.isfinite(c) and abs(c) <= MAX_COORD_UM for c in p):
+            raise ValueError(f"coordinates must be finite and within ±{MAX_COORD_UM:g} µm (got {list(p)})")
+
+
+def _check_tile_count(rows: int, cols: int) -> None:
+    if rows * cols > MAX_TILES:
+        raise ScanError(f"plan: {rows} × {cols} = {rows * cols} tiles, more than the maximum {MAX_TILES}; "
+                        "scan a smaller area or use a lower magnification")
+
+
 class ScanPlan(JobParams):
     kind: Literal["grid", "corners", "polygon", "points"] = "grid"
     rows: int = Field(3, ge=1, le=500)
@@ -53,10 +70,23 @@ class ScanPlan(JobParams):
     center_um: tuple[float, float] | None = None  # grid: centre (default: the current position)
     corner1_um: tuple[float, float] | None = None  # corners: two opposite field centres
     corner2_um: tuple[float, float] | None = None
-    polygon_um: list[tuple[float, float]] = Field(default_factory=list)  # polygon: vertices (stage µm)
-    points_um: list[tuple[float, float]] = Field(default_factory=list)  # points: field centres (multi-point)
+    polygon_um: list[tuple[float, float]] = Field(default_factory=list, max_length=MAX_POLYGON_VERTICES)
+    points_um: list[tuple[float, float]] = Field(default_factory=list, max_length=MAX_TILES)  # multi-point centres
     overlap_pct: float = 15.0
     order: Literal["snake", "raster"] = "snake"
+
+    @field_validator("center_um", "corner1_um", "corner2_um")
+    @classmethod
+    def _point(cls, v):
+        if v is not None:
+            _check_coords([v])
+        return v
+
+    @field_validator("polygon_um", "points_um")
+    @classmethod
+    def _points(cls, v):
+        _check_coords(v)
+        return v
 
     @field_validator("overlap_pct")
     @classmethod
@@ -73,6 +103,9 @@ class ScanPlan(JobParams):
             raise ValueError("a 'polygon' plan needs at least 3 vertices in polygon_um")
         if self.kind == "points" and not self.points_um:
             raise ValueError("a 'points' plan needs at least one point in points_um")
+        if self.kind == "grid" and self.rows * self.cols > MAX_TILES:
+            raise ValueError(f"a grid of {self.rows} × {self.cols} = {self.rows * self.cols} tiles is more than "
+                             f"the maximum {MAX_TILES}")
         return self
 
 
@@ -175,6 +208,7 @@ def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tupl
     if plan.kind == "points":
         return [(0, k, float(x), float(y)) for k, (x, y) in enumerate(plan.points_um)]
     if plan.kind == "grid":
+        _check_tile_count(plan.rows, plan.cols)
         cx, cy = plan.center_um if plan.center_um is not None else current_um
         return _grid(plan.rows, plan.cols, cx - sx * (plan.cols - 1) / 2, cy - sy * (plan.rows - 1) / 2, sx, sy,
                      plan.order)
@@ -182,11 +216,13 @@ def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tupl
         (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
         nc = max(1, int(math.ceil(abs(x2 - x1) / sx - 1e-9)) + 1)
         nr = max(1, int(math.ceil(abs(y2 - y1) / sy - 1e-9)) + 1)
+        _check_tile_count(nr, nc)
         return _grid(nr, nc, min(x1, x2), min(y1, y2), sx, sy, plan.order)
     poly = np.asarray(plan.polygon_um, float)
     (xa, ya), (xb, yb) = poly.min(axis=0), poly.max(axis=0)
     nc = max(1, int(math.ceil((xb - xa) / sx - 1e-9)) + 1)
     nr = max(1, int(math.ceil((yb - ya) / sy - 1e-9)) + 1)
+    _check_tile_count(nr, nc)
     out = []
     for r, c, x, y in _grid(nr, nc, xa, ya, sx, sy, plan.order):
         corners = [(x + dx * fov_um[0] / 2, y + dy * fov_um[1] / 2) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]

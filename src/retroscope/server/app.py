@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.acquisition import JobNotFound, JobParamsError, UnknownJobKind
 from retroscope.devices.protocols import DeviceError
+from retroscope.server.guard import RequestGuard
 from retroscope.server.runtime import ServerError, ServerRuntime
 
 log = logging.getLogger(__name__)
@@ -31,6 +32,8 @@ log = logging.getLogger(__name__)
 WEB_DIR = Path(__file__).parent / "web"
 BOUNDARY = "retroscopeframe"
 MAX_SPEED_UM_S = 20000.0
+MAX_TAG_FILTERS = 50
+LIST_PARAMS_BYTES = 16_384  # GET /jobs leaves out params larger than this (GET /jobs/{id} has them)
 PUBLIC_PATHS = ("/", "/index.html", "/api/v1/status", "/favicon.ico")
 
 
@@ -170,6 +173,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     app = FastAPI(title="RetroScope instrument server", version="1", lifespan=lifespan,
                   description="REST API, live stream and events of a RetroScope microscope.")
     app.state.runtime = rt
+    app.add_middleware(RequestGuard, bound_host=rt.host, allow=getattr(rt, "allowed_hosts", ()))  # issue 16
     api = APIRouter(prefix="/api/v1")
 
     # --- errors -------------------------------------------------------------------------------------------
@@ -374,7 +378,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
 
     @api.get("/jobs")
     def jobs_list():
-        return {"items": [rt.job_json(i) for i in rt.runner.list()]}
+        return {"items": [rt.job_json(i) for i in rt.runner.list(max_params_bytes=LIST_PARAMS_BYTES)]}
 
     @api.get("/jobs/{job_id}")
     def jobs_get(job_id: str):
@@ -397,6 +401,8 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
                  objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
                  sort: str = "-created", page: int = Query(1, ge=1, le=100000),
                  page_size: int = Query(50, ge=1, le=500)):
+        if len(tag) > MAX_TAG_FILTERS:  # ≥ 999 made SQLite fail (a 500)
+            raise ServerError(422, f"tag: at most {MAX_TAG_FILTERS} tag filters (got {len(tag)})", "tag")
         return rt.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
                            objective=objective, text=text, sort=sort,
                            page=page, page_size=page_size)
@@ -524,4 +530,4 @@ def _authorized(conn, token: str) -> bool:
     auth = conn.headers.get("authorization", "")
     given = auth[7:].strip() if auth.lower().startswith("bearer ") else None
     given = given or conn.cookies.get("retroscope_token") or conn.query_params.get("token")
-    return bool(given) and hmac.compare_digest(given, token)
+    return bool(given) and given.isascii() and hmac.compare_digest(given, token)  # non-ASCII: refused, not a 500

@@ -11,7 +11,9 @@ import asyncio
 import json
 import logging
 import math
+import os
 import secrets
+import shutil
 import tempfile
 import threading
 import time
@@ -23,6 +25,7 @@ from typing import Any
 
 from retroscope.acquisition import JobEvent, JobRunner, JobState
 from retroscope.atomic import remove_stale_temps
+from retroscope.server.guard import objective_error, param_path_error, resolve_param_paths
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
 from retroscope.server.stream import FrameBroadcaster
@@ -322,12 +325,12 @@ class ServerRuntime:
     # --- status -----------------------------------------------------------------------------------------
     def running_job(self):
         """The running job that holds the hardware, else any running one (a time-lapse between points, a recording)."""
-        running = [i for i in self.runner.list() if i.state is JobState.running]
+        running = [i for i in self.runner.list(max_params_bytes=0) if i.state is JobState.running]
         return next((i for i in running if i.holding), running[0] if running else None)
 
     def _job_active(self):
         """The job that drives the hardware now, or will: a pending job, or a running one that holds it."""
-        for info in self.runner.list():
+        for info in self.runner.list(max_params_bytes=0):
             if info.state is JobState.pending or (info.state is JobState.running and info.holding):
                 return info
         return None
@@ -650,6 +653,10 @@ class ServerRuntime:
             e = exc.errors()[0]
             field = ".".join(str(p) for p in e["loc"])
             raise ServerError(422, f"{field}: {e['msg']}", field) from None
+        cams = [c for c in (self.inst.camera, self.inst.stills) if c is not None]
+        bad = objective_error(changes, prof, [m.name for c in cams for m in c.modes])
+        if bad is not None:
+            raise ServerError(422, bad[1], bad[0])
         try:
             self.store.save_objective(prof)
         except ProfileError as exc:
@@ -941,6 +948,10 @@ class ServerRuntime:
         if kind not in job_kinds():
             raise ServerError(422, f"kind: unknown job kind {kind!r}; known kinds: {', '.join(job_kinds())}",
                               "kind")
+        bad_path = param_path_error(params, self.data_dir, self.config_dir)
+        if bad_path is not None:
+            raise ServerError(422, bad_path[1], bad_path[0])
+        params = resolve_param_paths(params, self.data_dir)
         self._clear_stop(client)
         return self.runner.submit(kind, self.prepare_params(kind, params))
 
@@ -1161,8 +1172,24 @@ def _report(rep) -> dict:
 # --- building ----------------------------------------------------------------------------------------------
 
 
+def sim_run_dir() -> Path:
+    """A fresh `retroscope-serve-<pid>-*` folder in the temp dir; the folders of servers no longer running go."""
+    from retroscope.atomic import pid_alive
+
+    tmp = Path(tempfile.gettempdir())
+    for old in tmp.glob("retroscope-serve-*"):
+        parts = old.name.split("-")
+        pid = parts[2] if len(parts) > 3 else ""
+        if old.is_dir() and pid.isdigit() and not pid_alive(int(pid)):  # without a pid: maybe alive, kept
+            shutil.rmtree(old, ignore_errors=True)
+    return Path(tempfile.mkdtemp(prefix=f"retroscope-serve-{os.getpid()}-"))
+
+
 def is_loopback(host: str) -> bool:
-    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
+    """Whether `host` is loopback by the addresses it resolves to (not by how its name looks)."""
+    from retroscope.server.guard import is_loopback_bind
+
+    return is_loopback_bind(host)
 
 
 def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
@@ -1219,9 +1246,11 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
         # the virtual instrument keeps its calibrations apart from the real microscope's
         config_dir = Path(config_dir) if config_dir else default_config_dir() / "sim"
         data_dir = Path(data_dir) if data_dir else default_data_dir() / "sim"
-        run_dir = Path(tempfile.mkdtemp(prefix="retroscope-serve-"))
-        inst = build_sim_instrument(cfg, clock=RealClock(sim_speed), serial=serial,
-                                    link_path=run_dir / "sangaboard", state_path=run_dir / "sangaboard.json")
+        run_dir = sim_run_dir()  # the emulator's link; removed at close (and a dead server's at start)
+        # the persisted position lives with the profiles, so it survives a restart (it was in the run folder)
+        inst = build_sim_instrument(cfg, clock=RealClock(sim_speed), serial=serial, link_path=run_dir / "sangaboard",
+                                    state_path=config_dir / "sangaboard-sim.json")
+        inst.closers.append(lambda: shutil.rmtree(run_dir, ignore_errors=True))
         try:
             vm = inst.sim
             z = vm.truth_focus_z_um(0.0, 0.0)
