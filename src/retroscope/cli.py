@@ -142,8 +142,10 @@ def sim_sangaboard_cmd(
     endstops: bool = typer.Option(False, "--endstops/--no-endstops", help="Compile in the min-endstops module."),
     illumination: bool = typer.Option(False, "--illumination/--no-illumination", help="Compile in the LED module."),
     sim_config: str = typer.Option("", "--sim-config", help="TOML file overriding keys of the reference microscope."),
+    log: str = typer.Option("", "--log", help="Append every command received to this file ('<unix time> <line>')."),
 ) -> None:
-    """Run the Sangaboard firmware emulator on a pty: prints the /dev/pts/N path, then the symlink; Ctrl-C ends."""
+    """Run the Sangaboard firmware emulator on a pty: prints the /dev/pts/N path, then the symlink; Ctrl-C ends.
+    SIGUSR1 pulls the cable (the pty vanishes), SIGUSR2 plugs it back in (as a USB cable fails)."""
     import signal
     import threading
 
@@ -160,7 +162,7 @@ def sim_sangaboard_cmd(
         fail(f"sim sangaboard --personality: {personality!r} is not one of 'v1.0.4', 'v0.5'")
     try:
         em = make_emulator(speed=speed, link_path=link or default_link_path(), config=cfg,
-                           sim_config_path=sim_config or None)
+                           sim_config_path=sim_config or None, command_log=log or None)
     except SimConfigError as exc:
         fail(str(exc))
     try:
@@ -171,6 +173,8 @@ def sim_sangaboard_cmd(
     typer.echo(em.path)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
+    signal.signal(signal.SIGUSR1, lambda *_: em.drop_connection())
+    signal.signal(signal.SIGUSR2, lambda *_: em.restore_connection())
     try:
         while not done.wait(0.5):
             pass
@@ -202,6 +206,30 @@ def bench_serial_cmd(
                    "                 (target <= 2 s)")
         typer.echo(f"roundtrip_ms  median {result['roundtrip_ms']['median']:8.3f}  p95 "
                    f"{result['roundtrip_ms']['p95']:8.3f}   (target <= 5 ms)")
+
+
+@bench_app.command("faults")
+def bench_faults_cmd(
+    drops: str = typer.Option("2,40,120", "--drops", help="Link drop lengths, seconds, comma-separated."),
+    soak_minutes: float = typer.Option(20.0, "--soak-minutes", min=0, help="Mixed API use with stream clients."),
+    quick: bool = typer.Option(False, "--quick", help="CI's short corpus: 3 job kinds, one 2 s drop, a 0.2-min "
+                               "soak (outcomes, not times)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Issue 16's fault corpus against a real server with the emulator in its own process: e-stop in every job
+    kind, link drops, disk full under every writer, 500+ bad requests, a soak with 3 stream clients."""
+    import json as _json
+
+    from retroscope.bench.faults import ESTOP_JOBS, QUICK_ESTOP_JOBS, bench_faults
+
+    try:
+        drops_s = tuple(float(d) for d in drops.split(",") if d.strip())
+    except ValueError:
+        fail(f"--drops: give seconds separated by commas (got {drops!r})")
+    kw = dict(drops_s=(2.0,), estop_kinds=QUICK_ESTOP_JOBS, soak_minutes=0.2) if quick else \
+        dict(drops_s=drops_s, estop_kinds=tuple(ESTOP_JOBS), soak_minutes=soak_minutes)
+    result = bench_faults(**kw, say=lambda m: typer.echo(m, err=True))
+    typer.echo(_json.dumps(result) if as_json else _json.dumps(result, indent=1))
 
 
 # --- Captures: snapshot into the capture library, captures list|export|reference (issue 5, storage) --------
@@ -1061,6 +1089,11 @@ def serve_cmd(
                                             help="Data folder (capture library, scans)."),
     stream_fps: Optional[float] = typer.Option(None, "--stream-fps", help="Live view frame rate (default: the "
                                                "camera mode's)."),
+    serial: Optional[str] = typer.Option(None, "--serial", help="Virtual microscope: attach to a Sangaboard (or "
+                                         "'retroscope sim sangaboard' in its own process) on this port instead of "
+                                         "an emulator inside the server."),
+    allow_host: list[str] = typer.Option([], "--allow-host", help="Another name this server answers to (Host and "
+                                         "Origin checks); repeat for several. Also RETROSCOPE_ALLOWED_HOSTS=a,b."),
 ) -> None:
     """Run the instrument server: REST API at /api/v1 (OpenAPI at /docs), live stream, events, touch UI at /."""
     import socket
@@ -1077,9 +1110,11 @@ def serve_cmd(
     use_sim = sim and config is None
     try:
         rt = build_runtime(sim=use_sim, sim_config=sim_config, sim_speed=sim_speed, config_file=config,
-                           config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps, host=host)
+                           config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps, host=host,
+                           serial_port=serial)
     except ServerError as exc:
         fail(exc.message)
+    rt.allowed_hosts = list(allow_host)
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:

@@ -77,7 +77,7 @@ class Instrument:
 def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
                          clock: "Clock | None" = None, objective: str | None = None, *,
                          serial: bool = False, link_path: str | Path | None = None,
-                         state_path: str | Path | None = None) -> Instrument:
+                         state_path: str | Path | None = None, serial_port: str | None = None) -> Instrument:
     """The virtual microscope behind the device protocols.
 
     `serial=False`: the stage is driven in-process. `serial=True`: the way it runs on a Pi — the Sangaboard
@@ -96,7 +96,16 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
                           na={k: o.na for k, o in cfg.optics.objectives.items()})
     inst = Instrument(mode="sim", stage=vm.stage, camera=vm.camera, nosepiece=nosepiece,
                       endstop=vm.endstop, illumination=vm.illumination, sim=vm, clock=vm.clock)
-    if serial:
+    if serial and serial_port:
+        # the emulator runs as its own process (`retroscope sim sangaboard`), so it can be killed or unplugged; the
+        # camera then shows the virtual slide where this process's virtual stage is (it does not follow the board)
+        from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
+
+        driver = SangaboardStage(SangaboardConfig(port=serial_port,
+                                                  state_path=Path(state_path) if state_path else None))
+        inst.stage = driver
+        inst.closers = [driver.close]
+    elif serial:
         from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
         from retroscope.sim.sangaboard_emulator import SangaboardEmulator
 

@@ -1226,7 +1226,7 @@ def _sim_nominal_profiles(vm) -> dict:
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
                   serial: bool = True, config_file: Path | None = None, config_dir: Path | None = None,
                   data_dir: Path | None = None, stream_fps: float | None = None, host: str = "127.0.0.1",
-                  nominal_profiles: bool = True) -> ServerRuntime:
+                  nominal_profiles: bool = True, serial_port: str | None = None) -> ServerRuntime:
     """The instrument for `retroscope serve`: the virtual microscope behind the Sangaboard emulator and the real
     serial driver (`sim`), or the hardware named in `config_file`. Raises `ServerError` naming what is missing."""
     from retroscope.motion.profiles import default_config_dir
@@ -1249,7 +1249,7 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
         run_dir = sim_run_dir()  # the emulator's link; removed at close (and a dead server's at start)
         # the persisted position lives with the profiles, so it survives a restart (it was in the run folder)
         inst = build_sim_instrument(cfg, clock=RealClock(sim_speed), serial=serial, link_path=run_dir / "sangaboard",
-                                    state_path=config_dir / "sangaboard-sim.json")
+                                    state_path=config_dir / "sangaboard-sim.json", serial_port=serial_port)
         inst.closers.append(lambda: shutil.rmtree(run_dir, ignore_errors=True))
         try:
             vm = inst.sim

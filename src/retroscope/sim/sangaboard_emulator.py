@@ -114,7 +114,7 @@ class SangaboardEmulator:
 
     def __init__(self, stage: SimStage, config: EmulatorConfig | None = None, *,
                  link_path: str | Path | None = None, endstop: SimEndstop | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, command_log: str | Path | None = None) -> None:
         from retroscope.sim.clock import VirtualClock
 
         if isinstance(stage.clock, VirtualClock):
@@ -162,6 +162,8 @@ class SangaboardEmulator:
         self.connected = threading.Event()
         self.stops_applied_wall_s: list[float] = []  # when each `stop` reached the motors (time.monotonic)
         self.commands_seen: list[str] = []
+        # every command as `<time.time()> <line>`: what a test or bench in another process counts (issue 16)
+        self._command_log = open(command_log, "a", encoding="utf-8", buffering=1) if command_log else None
 
     # --- lifecycle ----------------------------------------------------------------------------------
     def start(self) -> "SangaboardEmulator":
@@ -185,6 +187,9 @@ class SangaboardEmulator:
                 os.close(fd)
             except OSError:
                 pass
+        if self._command_log is not None:
+            self._command_log.close()
+            self._command_log = None
 
     def __enter__(self) -> "SangaboardEmulator":
         return self.start()
@@ -516,6 +521,8 @@ class SangaboardEmulator:
     # --- the command table ------------------------------------------------------------------------------
     def _handle(self, line: str) -> None:
         self.commands_seen.append(line)
+        if self._command_log is not None:
+            self._command_log.write(f"{time.time():.6f} {line}\n")
         cmd = line
         if self.personality.protocol == "v0.5":
             return self._handle_v05(cmd)
@@ -758,7 +765,7 @@ def default_link_path() -> Path:
 
 def make_emulator(*, speed: float = 1.0, link_path: str | Path | None = None,
                   config: EmulatorConfig | None = None, sim_config_path: str | Path | None = None,
-                  sim_overrides: dict | None = None) -> SangaboardEmulator:
+                  sim_overrides: dict | None = None, command_log: str | Path | None = None) -> SangaboardEmulator:
     """An emulator on the reference virtual stage, its clock running `speed` times faster than the wall."""
     import numpy as np
 
@@ -767,4 +774,4 @@ def make_emulator(*, speed: float = 1.0, link_path: str | Path | None = None,
 
     cfg = load_sim_config(sim_config_path, sim_overrides)
     stage = SimStage(cfg.stage, RealClock(speed), np.random.default_rng(cfg.seed))
-    return SangaboardEmulator(stage, config, link_path=link_path, seed=cfg.seed)
+    return SangaboardEmulator(stage, config, link_path=link_path, seed=cfg.seed, command_log=command_log)
