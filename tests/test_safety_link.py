@@ -85,3 +85,17 @@ def test_a_40_s_drop_recovers_on_its_own(client, rt):
 @pytest.mark.slow
 def test_a_2_min_drop_recovers_on_its_own(client, rt):
     _drop_and_return(client, rt, 120.0)
+
+
+def test_a_relative_move_costs_one_query_and_one_mr(client, rt):
+    """Issue 14/16: a relative move paid ≥ 3 serial round trips before `mr` (`moving?`, `p?`, `moving?`/`p?`)."""
+    em = emulator_of(rt)
+    rt.inst.stage.wait_until_idle(30)
+    assert client.post("/api/v1/stage/move", json={"x_um": 10, "relative": True}).status_code == 200
+    rt.inst.stage.wait_until_idle(30)
+    client.get("/api/v1/status")  # the last move's end is seen (its deadline cleared)
+    with rt._mlock:  # noqa: SLF001  (no status poll or watcher query in between)
+        n = len(em.commands_seen)
+        rt.motion.move_by_um(-10, 0, 0, mode="raw", closed_loop=False, wait=False)
+        seen = em.commands_seen[n:]
+    assert [c.split(" ", 1)[0] for c in seen] == ["p?", "mr"], seen

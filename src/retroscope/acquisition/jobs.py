@@ -461,7 +461,7 @@ class JobRunner:
             self._cond.notify_all()
             return rec.info()
 
-    def cancel_all(self, spare: set[str] | frozenset[str] = frozenset()) -> None:
+    def cancel_all(self, spare: set[str] | frozenset[str] = frozenset(), stop_stage: bool = True) -> None:
         """Cancel the running jobs (stopping the stage) and every queued one. For the emergency stop. `spare`:
         ids of running jobs that do not hold the hardware and are left to end by themselves (a recording that
         was asked to finish keeps its video); a job holding the hardware is never spared."""
@@ -471,7 +471,8 @@ class JobRunner:
                     continue
                 running.cancel_event.set()
             self._cond.notify_all()
-            self._stop_stage()  # always, and first: the stage may be moving without a job, too
+            if stop_stage:  # the e-stop stops it itself (latched, acknowledged or not)
+                self._stop_stage()  # always, and first: the stage may be moving without a job, too
             dropped = [self._jobs[i] for i in self._queue]
             for rec in dropped:
                 self._cancel_pending(rec)

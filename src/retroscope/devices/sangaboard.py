@@ -158,6 +158,7 @@ VERSION_RE = re.compile(r"^(Sangaboard Firmware|OpenFlexure Motor Board) v(\d+)\
 _INT = r"([-+]?\d{1,11})"
 _THREE_INTS = re.compile(rf"^{_INT} {_INT} {_INT}$")
 _LONG = 2**31  # the firmware's counters are C longs
+IDLE_POSITION_FRESH_S = 1.0  # a `p?` read while idle stands for the next move's start this long
 
 
 @dataclass(frozen=True)
@@ -392,6 +393,7 @@ class SangaboardStage:
         self._move_target: tuple[int, int, int] | None = None
         self._blocking_move: _Request | None = None  # v0.5: the outstanding `mr`
         self._stop_owed = False  # an emergency stop that found the link down
+        self._idle_pos: tuple[float, tuple[int, int, int]] | None = None  # (monotonic, counters) read while idle
         self.position_verified = False
         self.unverified_reason = "not connected yet"
         if connect:
@@ -609,6 +611,7 @@ class SangaboardStage:
 
     def _teardown_link(self, error: Exception | None) -> None:
         self._ready.clear()
+        self._idle_pos = None
         self._link_gen += 1
         ser, self._ser = self._ser, None
         if ser is not None:
@@ -693,6 +696,7 @@ class SangaboardStage:
         self._start_supervisor(reopen=True)
 
     def _on_board_reset(self, banner: str) -> None:
+        self._idle_pos = None
         self._event("reset", banner)
         self.position_verified = False
         self.unverified_reason = "the board reset"
@@ -861,6 +865,7 @@ class SangaboardStage:
 
     def query(self, command: str, *, timeout_s: float | None = None) -> str:
         """Send any one-line command and return its reply line (errors still raise). For tools and tests."""
+        self._idle_pos = None  # it may move or re-zero the board
         return self._guarded(lambda: self._query(command, timeout_s=timeout_s, parse=False))
 
     def set_step_delay_us(self, us: int) -> int:
@@ -897,7 +902,12 @@ class SangaboardStage:
         with self._cmd_lock:
             if self._maybe_moving():
                 raise DeviceError(f"Sangaboard on {self.port}: a move is in progress; wait for it or stop it first")
-            pos = self._query("p?")
+            idle, self._idle_pos = self._idle_pos, None
+            if idle is not None and self.protocol == "v1" and self._move_deadline is None \
+                    and time.monotonic() - idle[0] < IDLE_POSITION_FRESH_S:
+                pos = idle[1]  # read just now while idle (Motion's sync before every command): no second `p?`
+            else:
+                pos = self._query("p?")
             self._last_pos = pos
             target = tuple(p + v for p, v in zip(pos, d))
             for a, delta, t in zip(AXES, d, target):
@@ -983,6 +993,8 @@ class SangaboardStage:
     def position_steps(self) -> tuple[int, int, int]:
         pos = self._guarded(lambda: self._query("p?"), stop_on_error=False)
         self._last_pos = pos
+        if self._move_deadline is None and self._blocking_move is None:  # idle: the counters stay until a move
+            self._idle_pos = (time.monotonic(), pos)
         return pos
 
     def is_moving(self) -> bool:
@@ -1090,6 +1102,7 @@ class SangaboardStage:
                     self._estop_write_and_wait()
                     self._move_deadline = None
                 self._query("zero")
+                self._idle_pos = None
                 self._last_pos = (0, 0, 0)
                 self.position_verified = True
                 self.unverified_reason = ""
@@ -1129,6 +1142,7 @@ class SangaboardStage:
 
         def do() -> tuple[int, int, int]:
             with self._cmd_lock:
+                self._idle_pos = None
                 self._query(f"home_min {mask}", timeout_s=self.config.home_timeout_s)
                 pos = self._query("p?")
                 self._last_pos = pos

@@ -439,9 +439,7 @@ class ServerRuntime:
         self._require_link()
         self._clear_stop(client)
         with self._mlock:
-            self.jogger.set_velocity(0, 0, 0)
-            if self.inst.stage.is_moving():
-                raise ServerError(409, "the stage is still moving; wait for it or stop it (POST /stage/stop)")
+            self.jogger.set_velocity(0, 0, 0)  # a move in flight: the driver refuses the next one (409)
             wait = bool(closed_loop)
             kw = {"mode": compensation, "closed_loop": closed_loop, "wait": wait}
             if relative:
@@ -517,22 +515,22 @@ class ServerRuntime:
 
         t0 = time.perf_counter()
         self.jogger.set_velocity(0, 0, 0)
-        try:  # first of all, latched: no job (nor its cancel handler) sends a motor command until a person acts
+        jobs = self.runner.list(max_params_bytes=0)
+        # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
+        kept = {i.id for i in jobs if i.state is JobState.running and not i.holding and job_class(i.kind).finishable}
+        pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
+        # the jobs are flagged first (in memory: microseconds), so one that meets the latch ends cancelled
+        self.runner.cancel_all(spare=kept, stop_stage=False)
+        try:  # then latched: no job (nor its cancel handler) sends a motor command until a person acts
             self.motion.emergency_stop(by)
             unacknowledged = None
         except Exception as exc:  # noqa: BLE001  (said in the reply: the board did not acknowledge)
             unacknowledged = exc
-
-        jobs = self.runner.list()
-        # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
-        kept = {i.id for i in jobs if i.state is JobState.running and not i.holding and job_class(i.kind).finishable}
         for jid in kept:
             try:
                 self.runner.finish(jid)
             except ValueError:  # it ended meanwhile
                 pass
-        pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
-        self.runner.cancel_all(spare=kept)  # stops the stage first thing, also when nothing runs
         ms = (time.perf_counter() - t0) * 1000.0
         out = {"stopped": unacknowledged is None, "acknowledged": unacknowledged is None, "by": by,
                "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2),
