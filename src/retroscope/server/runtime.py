@@ -120,6 +120,7 @@ class ServerRuntime:
         from retroscope.acquisition import record as _record  # noqa: F401  (registers "record")
         from retroscope.acquisition import stitching as _stitching  # noqa: F401  (registers "stitch")
         from retroscope.acquisition import relocalize as _relocalize  # noqa: F401  (registers "relocalize")
+        from retroscope.acquisition import publish as _publish  # noqa: F401  (registers "publish")
         from retroscope.acquisition.watch import MotionWatcher
         from retroscope import calibration as _cal  # noqa: F401  (registers "calibrate.*")
         from retroscope.motion.controller import Motion
@@ -821,7 +822,9 @@ class ServerRuntime:
             upp = self.um_per_px()
         except ServerError:
             upp = None
-        return {"mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
+        prof = self.objective_profile(self.inst.nosepiece.active)
+        upp_calibrated = any(k.startswith("pixel_scale") for k in prof.calibration)
+        return {"um_per_px_calibrated": upp_calibrated, "mode": cam.mode.name, "modes": [{"name": m.name, "width": m.width, "height": m.height,
                                                   "fps": m.fps} for m in cam.modes],
                 "width": w, "height": h, "exposure_ms": s.exposure_ms, "gain": s.gain,
                 "white_balance": list(s.white_balance), "locked_by": cam.locked_by, "um_per_px": upp,
@@ -920,6 +923,9 @@ class ServerRuntime:
             p.setdefault("config_dir", str(self.config_dir))
         elif kind == "relocalize":
             self._relocalize_defaults(p)
+        elif kind == "publish":  # the library's outbox and the PACS of pacs.toml in the config dir
+            p.setdefault("library", str(self.library_root))
+            p.setdefault("config_dir", str(self.config_dir))
         elif kind == "timelapse":
             action = p.get("action", "snapshot")
             if isinstance(action, str) and action in ("snapshot", "stack", "scan"):
@@ -1094,7 +1100,8 @@ class ServerRuntime:
         except ValueError as exc:
             raise ServerError(422, str(exc)) from None
         return {"total": page.total, "page": page.page, "page_size": page.page_size,
-                "items": [r.model_dump(mode="json") for r in page.items]}
+                "items": [r.model_dump(mode="json") for r in page.items],
+                "all_tags": self.library.catalog.tags()}  # every tag in use, for the metadata form's choices
 
     def update_capture(self, client: str, capture_id: str, *, tags: list[str] | None = None,
                        slide: dict | None = None, name: str | None = None) -> dict:
@@ -1207,18 +1214,11 @@ def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
 
 
 def _sim_nominal_profiles(vm) -> dict:
-    """Objective profiles from the simulator's nominal optics, for objectives nobody calibrated yet."""
-    from retroscope.motion.profiles import ObjectiveProfile
+    """Objective profiles from the virtual stand's description (what its owner could type), for objectives
+    nobody calibrated yet. Nothing is read from the simulator but its camera modes."""
+    from retroscope.motion.nominal import camera_mode_widths, nominal_objective_profiles, packaged_stand
 
-    out = {}
-    widths = {m.name: m.width for m in vm.camera.modes}
-    for name, o in vm.cfg.optics.objectives.items():
-        upp = {mode: o.um_per_px * widths["full"] / w for mode, w in widths.items()}
-        matrix = {mode: vm.truth_matrix(name, mode).tolist() for mode in widths}
-        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
-        out[name] = ObjectiveProfile(name=name, magnification=float(digits or 1), na=o.na, um_per_px=upp,
-                                     matrix=matrix, derived_from="simulator nominal optics (uncalibrated)")
-    return out
+    return nominal_objective_profiles(packaged_stand(), camera_mode_widths(vm.camera))
 
 
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
@@ -1257,15 +1257,13 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
             inst.camera.latest_frame()  # warm the specimen tiles: the first live frame comes at once
             profiles = _sim_nominal_profiles(vm) if nominal_profiles else {}
             stage_profile = None
-            from retroscope.motion.profiles import ProfileStore, StageProfile
+            from retroscope.motion.profiles import ProfileStore
 
             store = ProfileStore(config_dir)
             if not store.stage_path.exists() and nominal_profiles:
-                st = cfg.stage
-                base = StageProfile()
-                stage_profile = base.model_copy(update={
-                    a: base.axis(a).model_copy(update={"um_per_step": getattr(st, a).um_per_step})
-                    for a in AXES})
+                from retroscope.motion.nominal import nominal_stage_profile, packaged_stand
+
+                stage_profile = nominal_stage_profile(packaged_stand())
             token = None
             if not is_loopback(host):
                 token, created = load_or_create_token(config_dir)
