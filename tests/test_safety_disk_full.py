@@ -109,7 +109,7 @@ def test_snapshot_and_stack_on_a_full_disk(client, rt, small_fs, kind, params):
 
 def test_record_on_a_full_disk_leaves_the_server_up(client, rt, small_fs):
     """It crashed the server (segfault): `Mp4Writer.close` was called again from `abort` after it failed."""
-    j = _run_full(client, rt, small_fs, "record", {"duration_s": 3, "fps": 10}, leave=150_000)
+    j = _run_full(client, rt, small_fs, "record", {"duration_s": 3, "fps": 10}, leave=50_000)
     assert "video" in j["error"] or "recording" in j["error"]
     # and the server still records once there is room
     r = client.post("/api/v1/jobs", json={"kind": "record", "params": {"duration_s": 0.5, "fps": 10}})

@@ -315,7 +315,7 @@ def _disk_full(rig: _Rig, mounted: bool, say) -> dict:
     writers = [("snapshot", {}, 200_000), ("stack", {"planes": 5}, 200_000),
                ("scan", {"plan": {"rows": 3, "cols": 3}, "objective": "4x", "focus": {"mode": "none"},
                          "register_while_scanning": False, "store": None}, int(2.5 * tile)),
-               ("record", {"duration_s": 3, "fps": 10}, 150_000)]
+               ("record", {"duration_s": 3, "fps": 10}, 50_000)]  # less than one keyframe: fails on a loaded machine too
     for kind, params, leave in writers:
         rig.wait_idle()
         ballast = _fill(rig.data_dir, leave)
