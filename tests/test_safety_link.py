@@ -34,6 +34,7 @@ def client(server):
 
 def _drop_and_return(client, rt, down_s: float) -> None:
     em = emulator_of(rt)
+    rt.inst.stage.wait_until_idle(30)  # the last test's move ends first
     assert client.post("/api/v1/stage/move", json={"x_um": 20, "relative": True}).status_code == 200
     rt.inst.stage.wait_until_idle(30)
     before = client.get("/api/v1/status").json()["stage"]

@@ -39,7 +39,7 @@ def _wait(client, job_id, pred, timeout_s=60):
 
 
 def test_timelapse_frees_the_hardware_between_points_and_returns(client, rt, tmp_path):
-    out = tmp_path / "tl"
+    out = rt.data_dir / "tl"  # job params' paths lie in the data dir (issue 16)
     r = client.post("/api/v1/jobs", json={"kind": "timelapse", "params": {
         "action": "snapshot", "interval_s": 2.0, "duration_s": 4.0, "out": str(out)}})
     assert r.status_code == 201, r.text
@@ -63,8 +63,8 @@ def test_timelapse_frees_the_hardware_between_points_and_returns(client, rt, tmp
     assert len(state["done"]) == 3
 
 
-def test_timelapse_resumes_without_repeating_points(client, tmp_path):
-    out = tmp_path / "tl2"
+def test_timelapse_resumes_without_repeating_points(client, rt, tmp_path):
+    out = rt.data_dir / "tl2"
     body = {"kind": "timelapse", "params": {"action": "snapshot", "interval_s": 1.5, "duration_s": 4.5,
                                             "out": str(out)}}
     jid = client.post("/api/v1/jobs", json=body).json()["id"]
@@ -92,8 +92,8 @@ def test_bad_timelapse_params_are_422_naming_the_field(client, params, field):
     assert r.json()["field"].startswith(field), r.json()
 
 
-def test_other_jobs_run_between_time_points_and_the_series_resumes(client, tmp_path):
-    out = tmp_path / "tl3"
+def test_other_jobs_run_between_time_points_and_the_series_resumes(client, rt, tmp_path):
+    out = rt.data_dir / "tl3"
     jid = client.post("/api/v1/jobs", json={"kind": "timelapse", "params": {
         "action": "snapshot", "interval_s": 3.0, "duration_s": 3.0, "out": str(out)}}).json()["id"]
     j = _wait(client, jid, lambda j: re.fullmatch(r"t2/2 in \d+ s", j["message"]))
