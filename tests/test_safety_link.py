@@ -12,28 +12,29 @@ from __future__ import annotations
 import time
 
 import pytest
-from fastapi.testclient import TestClient
-
-from retroscope.server import build_runtime, create_app
-from test_safety_estop import emulator_of
+from safety_support import emulator_of, sim_server
 
 
 @pytest.fixture(scope="module")
-def rt(tmp_path_factory):
+def server(tmp_path_factory):
     d = tmp_path_factory.mktemp("link")
-    runtime = build_runtime(sim=True, sim_speed=4, config_dir=d / "cfg", data_dir=d / "data", stream_fps=5)
-    yield runtime
-    runtime.close()
+    with sim_server(d / "cfg", d / "data", 4) as (runtime, client):
+        yield runtime, client
 
 
 @pytest.fixture(scope="module")
-def client(rt):
-    with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
-        yield c
+def rt(server):
+    return server[0]
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    return server[1]
 
 
 def _drop_and_return(client, rt, down_s: float) -> None:
     em = emulator_of(rt)
+    rt.inst.stage.wait_until_idle(30)  # the last test's move ends first
     assert client.post("/api/v1/stage/move", json={"x_um": 20, "relative": True}).status_code == 200
     rt.inst.stage.wait_until_idle(30)
     before = client.get("/api/v1/status").json()["stage"]
@@ -85,3 +86,17 @@ def test_a_40_s_drop_recovers_on_its_own(client, rt):
 @pytest.mark.slow
 def test_a_2_min_drop_recovers_on_its_own(client, rt):
     _drop_and_return(client, rt, 120.0)
+
+
+def test_a_relative_move_costs_one_query_and_one_mr(client, rt):
+    """Issue 14/16: a relative move paid ≥ 3 serial round trips before `mr` (`moving?`, `p?`, `moving?`/`p?`)."""
+    em = emulator_of(rt)
+    rt.inst.stage.wait_until_idle(30)
+    assert client.post("/api/v1/stage/move", json={"x_um": 10, "relative": True}).status_code == 200
+    rt.inst.stage.wait_until_idle(30)
+    client.get("/api/v1/status")  # the last move's end is seen (its deadline cleared)
+    with rt._mlock:  # noqa: SLF001  (no status poll or watcher query in between)
+        n = len(em.commands_seen)
+        rt.motion.move_by_um(-10, 0, 0, mode="raw", closed_loop=False, wait=False)
+        seen = em.commands_seen[n:]
+    assert [c.split(" ", 1)[0] for c in seen] == ["p?", "mr"], seen

@@ -170,7 +170,7 @@ def session_of(inst: Instrument, config_dir: str | Path | None = None) -> Sessio
 def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
                          clock: "Clock | None" = None, objective: str | None = None, *,
                          serial: bool = False, link_path: str | Path | None = None,
-                         state_path: str | Path | None = None) -> Instrument:
+                         state_path: str | Path | None = None, serial_port: str | None = None) -> Instrument:
     """The virtual microscope behind the device protocols.
 
     `serial=False`: the stage is driven in-process. `serial=True`: the way it runs on a Pi — the Sangaboard
@@ -189,7 +189,16 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
                           na={k: o.na for k, o in cfg.optics.objectives.items()})
     inst = Instrument(mode="sim", stage=vm.stage, camera=vm.camera, nosepiece=nosepiece,
                       endstop=vm.endstop, illumination=vm.illumination, sim=vm, clock=vm.clock)
-    if serial:
+    if serial and serial_port:
+        # the emulator runs as its own process (`retroscope sim sangaboard`), so it can be killed or unplugged; the
+        # camera then shows the virtual slide where this process's virtual stage is (it does not follow the board)
+        from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
+
+        driver = SangaboardStage(SangaboardConfig(port=serial_port,
+                                                  state_path=Path(state_path) if state_path else None))
+        inst.stage = driver
+        inst.closers = [driver.close]
+    elif serial:
         from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
         from retroscope.sim.sangaboard_emulator import SangaboardEmulator
 
@@ -214,12 +223,17 @@ def _sim_nominal_profiles(vm) -> dict:
 
 
 def open_sim_session(cfg: "SimConfig", *, clock: "Clock", serial: bool, run_dir: Path, config_dir: Path,
-                     library_root: Path | None = None, nominal_profiles: bool = True) -> Session:
+                     library_root: Path | None = None, nominal_profiles: bool = True,
+                     serial_port: str | None = None) -> Session:
     """The virtual microscope as `retroscope serve` runs it (behind the Sangaboard emulator and the real serial
     driver when `serial`), on a fresh slide in focus at the origin, and its session; objectives and the stage
     start from nominal profiles where nothing is stored."""
-    inst = build_sim_instrument(cfg, clock=clock, serial=serial,
-                                link_path=run_dir / "sangaboard", state_path=run_dir / "sangaboard.json")
+    import shutil
+
+    # the persisted position lives with the profiles, so it survives a restart (it was in the run folder)
+    inst = build_sim_instrument(cfg, clock=clock, serial=serial, link_path=run_dir / "sangaboard",
+                                state_path=Path(config_dir) / "sangaboard-sim.json", serial_port=serial_port)
+    inst.closers.append(lambda: shutil.rmtree(run_dir, ignore_errors=True))  # the emulator's link folder
     try:
         vm = inst.sim
         z = vm.truth_focus_z_um(0.0, 0.0)

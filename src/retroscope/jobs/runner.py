@@ -38,6 +38,7 @@ Rules the runner enforces (and the tests check):
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import threading
 import time
@@ -365,6 +366,8 @@ class _Record:
         self.id = job_id
         self.cls = cls
         self.params = params
+        self.params_json = params.model_dump(mode="json")  # once: infos cost the same whatever the params hold
+        self.params_bytes = len(json.dumps(self.params_json, default=str))
         self.state = JobState.pending
         self.progress = 0.0
         self.message = ""
@@ -379,12 +382,16 @@ class _Record:
         self.holding = False  # drives the hardware now (the runner's one holder)
         self.finish_event = threading.Event()  # finish(): end early, keeping the result
 
-    def info(self) -> JobInfo:
-        return JobInfo(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
-                       message=self.message, result=self.result_json, error=self.error,
-                       params=self.params.model_dump(mode="json"), cancel_requested=self.cancel_event.is_set(),
-                       holding=self.holding,
-                       created_s=self.created_s, started_s=self.started_s, finished_s=self.finished_s)
+    def info(self, max_params_bytes: int | None = None) -> JobInfo:
+        """`max_params_bytes`: params larger than this are left out (`{"omitted_bytes": n}`): a list or a status
+        poll then costs the same whatever a job holds (a 200 k point scan made every /status take 2 s)."""
+        params = self.params_json if max_params_bytes is None or self.params_bytes <= max_params_bytes \
+            else {"omitted_bytes": self.params_bytes}
+        return JobInfo.model_construct(id=self.id, kind=self.cls.kind, state=self.state, progress=self.progress,
+                                       message=self.message, result=self.result_json, error=self.error,
+                                       params=params, cancel_requested=self.cancel_event.is_set(),
+                                       holding=self.holding, created_s=self.created_s, started_s=self.started_s,
+                                       finished_s=self.finished_s)
 
     def event(self, kind: Literal["state", "progress"], data: dict | None = None) -> JobEvent:
         return JobEvent(job_id=self.id, kind=self.cls.kind, event=kind, state=self.state,
@@ -455,9 +462,9 @@ class JobRunner:
         with self._cond:
             return self._get(job_id).result
 
-    def list(self) -> list[JobInfo]:
+    def list(self, max_params_bytes: int | None = None) -> list[JobInfo]:
         with self._cond:
-            return [r.info() for r in self._jobs.values()]
+            return [r.info(max_params_bytes) for r in self._jobs.values()]
 
     def cancel(self, job_id: str) -> JobInfo:
         """Pending: cancelled at once, never runs. Running: flag set and the stage stopped now; the job ends
@@ -490,7 +497,7 @@ class JobRunner:
             self._cond.notify_all()
             return rec.info()
 
-    def cancel_all(self, spare: set[str] | frozenset[str] = frozenset()) -> None:
+    def cancel_all(self, spare: set[str] | frozenset[str] = frozenset(), stop_stage: bool = True) -> None:
         """Cancel the running jobs (stopping the stage) and every queued one. For the emergency stop. `spare`:
         ids of running jobs that do not hold the hardware and are left to end by themselves (a recording that
         was asked to finish keeps its video); a job holding the hardware is never spared."""
@@ -500,7 +507,8 @@ class JobRunner:
                     continue
                 running.cancel_event.set()
             self._cond.notify_all()
-            self._stop_stage()  # always, and first: the stage may be moving without a job, too
+            if stop_stage:  # the e-stop stops it itself (latched, acknowledged or not)
+                self._stop_stage()  # always, and first: the stage may be moving without a job, too
             dropped = [self._jobs[i] for i in self._queue]
             for rec in dropped:
                 self._cancel_pending(rec)

@@ -24,11 +24,15 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.devices.protocols import DeviceError
 from retroscope.jobs import JobNotFound, JobParamsError, UnknownJobKind, job_classes
+from retroscope.server.guard import RequestGuard
 from retroscope.server.jobroutes import _add_job_route, _job_title
 from retroscope.server.runtime import ServerError, ServerRuntime
 from retroscope.server.tiles import dzi_router
 
 log = logging.getLogger(__name__)
+
+MAX_TAG_FILTERS = 50
+LIST_PARAMS_BYTES = 16_384  # GET /jobs leaves out params larger than this (GET /jobs/{id} has them)
 
 WEB_DIR = Path(__file__).parent / "web"
 BOUNDARY = "retroscopeframe"
@@ -340,7 +344,7 @@ def _job_routes(api: APIRouter, rt: ServerRuntime) -> None:
 
     @api.get("/jobs")
     def jobs_list():
-        return {"items": [rt.job_json(i) for i in rt.runner.list()]}
+        return {"items": [rt.job_json(i) for i in rt.runner.list(max_params_bytes=LIST_PARAMS_BYTES)]}
 
     @api.get("/jobs/{job_id}")
     def jobs_get(job_id: str):
@@ -368,6 +372,8 @@ def _capture_routes(api: APIRouter, rt: ServerRuntime) -> None:
                  objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
                  sort: str = "-created", page: int = Query(1, ge=1, le=100000),
                  page_size: int = Query(50, ge=1, le=500)):
+        if len(tag) > MAX_TAG_FILTERS:  # ≥ 999 made SQLite fail (a 500)
+            raise ServerError(422, f"tag: at most {MAX_TAG_FILTERS} tag filters (got {len(tag)})", "tag")
         return rt.gallery.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
                            objective=objective, text=text, sort=sort,
                            page=page, page_size=page_size)
@@ -460,6 +466,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     app = FastAPI(title="RetroScope instrument server", version="1", lifespan=lifespan,
                   description="REST API, live stream and events of a RetroScope microscope.")
     app.state.runtime = rt
+    app.add_middleware(RequestGuard, bound_host=rt.host, allow=getattr(rt, "allowed_hosts", ()))  # issue 16
     api = APIRouter(prefix="/api/v1")
 
     # --- errors -------------------------------------------------------------------------------------------
@@ -602,4 +609,4 @@ def _authorized(conn, token: str) -> bool:
     auth = conn.headers.get("authorization", "")
     given = auth[7:].strip() if auth.lower().startswith("bearer ") else None
     given = given or conn.cookies.get("retroscope_token") or conn.query_params.get("token")
-    return bool(given) and hmac.compare_digest(given, token)
+    return bool(given) and given.isascii() and hmac.compare_digest(given, token)  # non-ASCII: refused, not a 500

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import secrets
+import shutil
 import tempfile
 import threading
 import time
@@ -20,6 +22,7 @@ from datetime import datetime
 
 from retroscope.acquisition import JobEvent, JobRunner, JobState
 from retroscope.atomic import remove_stale_temps
+from retroscope.server.guard import objective_error, param_path_error, resolve_param_paths
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
 from retroscope.server.captures import CaptureService
@@ -311,12 +314,12 @@ class ServerRuntime:
     # --- status -----------------------------------------------------------------------------------------
     def running_job(self):
         """The running job that holds the hardware, else any running one (a time-lapse between points, a recording)."""
-        running = [i for i in self.runner.list() if i.state is JobState.running]
+        running = [i for i in self.runner.list(max_params_bytes=0) if i.state is JobState.running]
         return next((i for i in running if i.holding), running[0] if running else None)
 
     def _job_active(self):
         """The job that drives the hardware now, or will: a pending job, or a running one that holds it."""
-        for info in self.runner.list():
+        for info in self.runner.list(max_params_bytes=0):
             if info.state is JobState.pending or (info.state is JobState.running and info.holding):
                 return info
         return None
@@ -425,9 +428,7 @@ class ServerRuntime:
         self._require_link()
         self._clear_stop(client)
         with self._mlock:
-            self.jogger.set_velocity(0, 0, 0)
-            if self.inst.stage.is_moving():
-                raise ServerError(409, "the stage is still moving; wait for it or stop it (POST /stage/stop)")
+            self.jogger.set_velocity(0, 0, 0)  # a move in flight: the driver refuses the next one (409)
             wait = bool(closed_loop)
             kw = {"mode": compensation, "closed_loop": closed_loop, "wait": wait}
             if relative:
@@ -503,22 +504,22 @@ class ServerRuntime:
 
         t0 = time.perf_counter()
         self.jogger.set_velocity(0, 0, 0)
-        try:  # first of all, latched: no job (nor its cancel handler) sends a motor command until a person acts
+        jobs = self.runner.list(max_params_bytes=0)
+        # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
+        kept = {i.id for i in jobs if i.state is JobState.running and not i.holding and job_class(i.kind).finishable}
+        pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
+        # the jobs are flagged first (in memory: microseconds), so one that meets the latch ends cancelled
+        self.runner.cancel_all(spare=kept, stop_stage=False)
+        try:  # then latched: no job (nor its cancel handler) sends a motor command until a person acts
             self.motion.emergency_stop(by)
             unacknowledged = None
         except Exception as exc:  # noqa: BLE001  (said in the reply: the board did not acknowledge)
             unacknowledged = exc
-
-        jobs = self.runner.list()
-        # a recording reads the camera only: it ends and keeps its video (the moment of the stop is in it)
-        kept = {i.id for i in jobs if i.state is JobState.running and not i.holding and job_class(i.kind).finishable}
         for jid in kept:
             try:
                 self.runner.finish(jid)
             except ValueError:  # it ended meanwhile
                 pass
-        pending = [i.id for i in jobs if i.state in (JobState.pending, JobState.running) and i.id not in kept]
-        self.runner.cancel_all(spare=kept)  # stops the stage first thing, also when nothing runs
         ms = (time.perf_counter() - t0) * 1000.0
         out = {"stopped": unacknowledged is None, "acknowledged": unacknowledged is None, "by": by,
                "cancelled": pending, "finished": sorted(kept), "elapsed_ms": round(ms, 2),
@@ -639,6 +640,10 @@ class ServerRuntime:
             e = exc.errors()[0]
             field = ".".join(str(p) for p in e["loc"])
             raise ServerError(422, f"{field}: {e['msg']}", field) from None
+        cams = [c for c in (self.inst.camera, self.inst.stills) if c is not None]
+        bad = objective_error(changes, prof, [m.name for c in cams for m in c.modes])
+        if bad is not None:
+            raise ServerError(422, bad[1], bad[0])
         try:
             self.store.save_objective(prof)
         except ProfileError as exc:
@@ -819,6 +824,10 @@ class ServerRuntime:
         if kind not in job_kinds():
             raise ServerError(422, f"kind: unknown job kind {kind!r}; known kinds: {', '.join(job_kinds())}",
                               "kind")
+        bad_path = param_path_error(params, self.data_dir, self.config_dir)
+        if bad_path is not None:
+            raise ServerError(422, bad_path[1], bad_path[0])
+        params = resolve_param_paths(params, self.data_dir)
         self._clear_stop(client)
         return self.runner.submit(kind, self.prepare_params(kind, params))
 
@@ -895,8 +904,24 @@ def _report(rep) -> dict:
 # --- building ----------------------------------------------------------------------------------------------
 
 
+def sim_run_dir() -> Path:
+    """A fresh `retroscope-serve-<pid>-*` folder in the temp dir; the folders of servers no longer running go."""
+    from retroscope.atomic import pid_alive
+
+    tmp = Path(tempfile.gettempdir())
+    for old in tmp.glob("retroscope-serve-*"):
+        parts = old.name.split("-")
+        pid = parts[2] if len(parts) > 3 else ""
+        if old.is_dir() and pid.isdigit() and not pid_alive(int(pid)):  # without a pid: maybe alive, kept
+            shutil.rmtree(old, ignore_errors=True)
+    return Path(tempfile.mkdtemp(prefix=f"retroscope-serve-{os.getpid()}-"))
+
+
 def is_loopback(host: str) -> bool:
-    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
+    """Whether `host` is loopback by the addresses it resolves to (not by how its name looks)."""
+    from retroscope.server.guard import is_loopback_bind
+
+    return is_loopback_bind(host)
 
 
 def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
@@ -918,7 +943,7 @@ def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,
                   serial: bool = True, config_file: Path | None = None, config_dir: Path | None = None,
                   data_dir: Path | None = None, stream_fps: float | None = None, host: str = "127.0.0.1",
-                  nominal_profiles: bool = True) -> ServerRuntime:
+                  nominal_profiles: bool = True, serial_port: str | None = None) -> ServerRuntime:
     """The instrument for `retroscope serve`: the virtual microscope behind the Sangaboard emulator and the real
     serial driver (`sim`), or the hardware named in `config_file`. Raises `ServerError` naming what is missing."""
     from retroscope.motion.profiles import default_config_dir
@@ -938,10 +963,10 @@ def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed
         # the virtual instrument keeps its calibrations apart from the real microscope's
         config_dir = Path(config_dir) if config_dir else default_config_dir() / "sim"
         data_dir = Path(data_dir) if data_dir else default_data_dir() / "sim"
-        run_dir = Path(tempfile.mkdtemp(prefix="retroscope-serve-"))
+        run_dir = sim_run_dir()  # the emulator's link; removed at close (and a dead server's at start)
         session = open_sim_session(cfg, clock=RealClock(sim_speed), serial=serial, run_dir=run_dir,
                                    config_dir=config_dir, library_root=data_dir / "library",
-                                   nominal_profiles=nominal_profiles)
+                                   nominal_profiles=nominal_profiles, serial_port=serial_port)
         inst = session.instrument
         try:
             token = None
