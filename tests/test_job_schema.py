@@ -82,7 +82,7 @@ def test_the_ui_forms_take_their_defaults_from_the_schema():
     assert "JOB_PARAMS" not in app_js  # the job buttons send {}: the job's own defaults
     cal = (WEB / "calibrate.js").read_text(encoding="utf-8")
     wizards = re.findall(r'kind: "(calibrate\.\w+)".*?fields: \[(.*?)\]\s*,\s*\n', cal, re.S)
-    assert len(wizards) == 5
+    assert len(wizards) == 6  # the five steps and the whole chain (calibrate.all)
     for kind, fields in wizards:
         params = job_class(kind).Params.model_fields
         for name, rest in re.findall(r'\{ name: "(\w+)"([^}]*)\}', fields):

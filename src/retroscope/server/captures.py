@@ -57,7 +57,8 @@ class CaptureService:
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
         return buf.tobytes()
 
-    def _tiles(self, capture_id: str):
+    def tiles(self, capture_id: str):
+        """The capture's tile pyramid (a video's: its poster's)."""
         from retroscope.storage.tiles import image_tiles
 
         rec = self._capture(capture_id)
@@ -66,13 +67,13 @@ class CaptureService:
     def capture_tiles(self, capture_id: str) -> dict:
         """The tile pyramid of a capture: tile size and levels (0 = full resolution, each next one halved)."""
         rec = self._capture(capture_id)
-        info = self._tiles(capture_id).info()
+        info = self.tiles(capture_id).info()
         return {**info, "um_per_px": rec.um_per_px}
 
     def capture_tile_jpeg(self, capture_id: str, level: int, col: int, row: int) -> bytes:
         from retroscope.storage.tiles import TileOutOfRange, encode_jpeg
 
-        tiles = self._tiles(capture_id)
+        tiles = self.tiles(capture_id)
         try:
             return encode_jpeg(tiles.tile(level, col, row))
         except TileOutOfRange as exc:

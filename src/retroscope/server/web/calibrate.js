@@ -36,7 +36,7 @@ const WIZARDS = [
              "job asks for the tissue slide: put it on, centre and focus a textured area, and tap \u201cSlide " +
              "changed\u201d. Camera ↔ stage, stage scale (x, y, z), backlash and offsets follow. A step that fails " +
              "stops the chain with what to do; what was measured before it is kept.",
-    fields: [{ name: "stage_scale_n", label: "stage scale: moves per axis", value: 10 }],
+    fields: [{ name: "stage_scale_n", label: "stage scale: moves per axis" }],
     done: (o) => o.calibrated.includes("offsets") && o.calibrated.some((k) => k.startsWith("camera_stage")) },
 ];
 
