@@ -428,7 +428,9 @@ class ServerRuntime:
         self._require_link()
         self._clear_stop(client)
         with self._mlock:
-            self.jogger.set_velocity(0, 0, 0)  # a move in flight: the driver refuses the next one (409)
+            self.jogger.set_velocity(0, 0, 0)
+            if self.inst.stage.is_moving():  # a move in flight: refused at once, never queued behind it
+                raise ServerError(409, "the stage is still moving; wait for it or stop it (POST /stage/stop)")
             wait = bool(closed_loop)
             kw = {"mode": compensation, "closed_loop": closed_loop, "wait": wait}
             if relative:
