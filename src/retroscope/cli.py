@@ -1088,6 +1088,39 @@ def bench_stream_cmd(
                f"with {[round(s, 2) for s in details['scan_s_with']]} s")
 
 
+@bench_app.command("workflow")
+def bench_workflow_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    runs: int = typer.Option(1, "--runs", min=1, max=20, help="Fresh sessions, one after the other."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for the screenshots (one per step)."),
+    sim_speed: float = typer.Option(5.0, "--sim-speed", help="Simulated mechanics N times faster (1: real)."),
+    hogs: int = typer.Option(4, "--hogs", min=0, max=32, help="Busy-loop processes kept running (load ≥ 4)."),
+    sim_config: Optional[Path] = SimConfigOpt,
+) -> None:
+    """A newcomer's session through the UI in chromium: wizards, autofocus, 5×5 scan, stitch, go to, snapshot."""
+    from rich.console import Console
+
+    from retroscope.bench.workflow import WorkflowBenchError, bench_workflow
+
+    if not sim_speed > 0:
+        fail(f"--sim-speed: must be > 0 (got {sim_speed})")
+    if sim_config is not None:
+        _sim_config(sim_config)
+    console = Console(stderr=True)
+    try:
+        result = bench_workflow(runs, out=out, sim_speed=sim_speed, sim_config=sim_config, hogs=hogs,
+                                progress=lambda m: console.print(f"bench workflow: {m}"))
+    except WorkflowBenchError as exc:
+        fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    for k in ("steps", "failed_steps", "retries", "wall_s", "taps_per_run", "go_to_tile_ncc_min", "false_unverified"):
+        typer.echo(f"  {k:20s} {result[k]}")
+    for f in result["failures"]:
+        typer.echo(f"  run {f['run']} {f['step']}: {f['message']}")
+
+
 # --- the instrument server (issue 7) -----------------------------------------------------------------------
 
 # --- homing -------------------------------------------------------------------------------------------------

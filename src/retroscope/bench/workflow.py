@@ -1,0 +1,527 @@
+"""`retroscope bench workflow`: a scripted newcomer's session through the UI only, beside a CPU hog.
+
+Each run: a fresh `retroscope serve` on the virtual microscope (its own config and data dir), Debian's chromium
+(headless, Playwright, never a downloaded browser) at 800×480, and only what a person does on the page: the
+stage micrometer on (the Calibrate tab's slide swap), autofocus, the pixel-scale wizard, the tissue slide on,
+autofocus, the camera ↔ stage, stage-scale, backlash and offsets wizards in their order, autofocus, a 5×5 scan
+with a focus map (the Control tab's acquisition settings), stitch it (the gallery viewer), open the mosaic, go
+to its position, snapshot. A step that fails is recorded with its message and is tried once more (a newcomer
+taps "Run again"; counted in `retries`); the run goes on where it can. A screenshot is kept per step.
+
+Scoring only (never set-up): after "Go to position" on the mosaic, `go_to_tile_ncc` is the normalised
+cross-correlation of the live frame (`/camera/snapshot.jpg`) and the scan's tile nearest that position (read
+from the scan folder on disk); the simulator's truth (`/sim/truth`) is recorded beside it. `false_unverified`
+counts the times the server (and so the header) turned to 'position unverified': the script never moves the
+stage by hand, so each one is false. `taps` are the clicks, fills and selections the script makes.
+
+The CPU hog: `hogs` busy-loop processes started here and stopped at the end whatever happens, so the load
+average is ≥ 4 (sampled during the run: `load_min`, `load_max`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--disable-quic"]
+VIEWPORT = {"width": 800, "height": 480}  # the Pi touchscreen
+TARGETS = {"failed_steps": 0, "go_to_tile_ncc_min": 0.8, "false_unverified": 0, "taps_per_run": 60}
+TERMINAL = ("completed", "failed", "cancelled")
+
+
+class WorkflowBenchError(RuntimeError):
+    pass
+
+
+class StepFailed(Exception):
+    pass
+
+
+# --- the CPU hog -----------------------------------------------------------------------------------------------
+
+class CpuHog:
+    """`n` busy-loop processes, each in its own session, stopped by their pids."""
+
+    def __init__(self, n: int):
+        self.n, self.procs = n, []
+
+    def __enter__(self) -> "CpuHog":
+        for _ in range(self.n):
+            self.procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
+                                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+# --- the server ------------------------------------------------------------------------------------------------
+
+def _http(base: str, method: str, path: str, timeout: float = 30.0) -> dict:
+    req = urllib.request.Request(base + path, method=method, headers={"X-Client-Id": "bench-workflow-scorer"})
+    with urllib.request.urlopen(req, timeout=timeout) as r:
+        return json.loads(r.read() or b"null")
+
+
+def _http_bytes(base: str, path: str, timeout: float = 30.0) -> bytes:
+    with urllib.request.urlopen(base + path, timeout=timeout) as r:
+        return r.read()
+
+
+def _start_server(work: Path, sim_speed: float, sim_config: Path | None) -> tuple[subprocess.Popen, str]:
+    log_path = work / "serve.log"
+    cmd = [sys.executable, "-m", "retroscope.cli", "serve", "--port", "0", "--sim-speed", f"{sim_speed:g}",
+           "--config-dir", str(work / "cfg"), "--data-dir", str(work / "data")]
+    if sim_config is not None:
+        cmd += ["--sim-config", str(sim_config)]
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
+    t_end = time.monotonic() + 180
+    while time.monotonic() < t_end:
+        text = log_path.read_text(errors="replace") if log_path.exists() else ""
+        m = re.search(r"at http://([\d.]+):(\d+)/", text)
+        if m:
+            base = f"http://{m.group(1)}:{m.group(2)}"
+            try:
+                _http(base, "GET", "/api/v1/status", timeout=5)
+                return proc, base
+            except OSError:
+                pass
+        if proc.poll() is not None:
+            raise WorkflowBenchError(f"retroscope serve exited ({proc.returncode}): {text[-2000:]}")
+        time.sleep(0.3)
+    _stop_server(proc)
+    raise WorkflowBenchError("retroscope serve did not come up within 180 s")
+
+
+def _stop_server(proc: subprocess.Popen) -> None:
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(20)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
+
+
+class _UnverifiedWatch:
+    """Polls /status: every turn from verified to unverified is counted (with its reason)."""
+
+    def __init__(self, base: str):
+        self.base, self.events, self.loads = base, [], []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-workflow-watch", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        verified = True
+        while not self._stop.wait(0.5):
+            self.loads.append(os.getloadavg()[0])
+            try:
+                st = _http(self.base, "GET", "/api/v1/status", timeout=10)
+            except (OSError, ValueError):
+                continue
+            now = bool(st.get("position_verified", True))
+            if verified and not now:
+                self.events.append(str(st.get("unverified_reason")))
+            verified = now
+
+
+# --- one run ---------------------------------------------------------------------------------------------------
+
+@dataclass
+class _Run:
+    index: int
+    out: Path
+    steps: list[dict] = field(default_factory=list)
+    taps: int = 0
+    retries: int = 0
+    ncc: float | None = None
+    goto: dict = field(default_factory=dict)
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    a = a.astype(np.float64) - a.mean()
+    b = b.astype(np.float64) - b.mean()
+    d = np.sqrt((a * a).sum() * (b * b).sum())
+    return float((a * b).sum() / d) if d > 0 else 0.0
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY) if img.shape[2] >= 3 else img[..., 0]
+    return img.astype(np.float32)
+
+
+class _Newcomer:
+    """The page and what a person does on it; every tap counted."""
+
+    def __init__(self, page, base: str, run: _Run, progress: Callable[[str], None]):
+        self.page, self.base, self.run, self.progress = page, base, run, progress
+
+    # taps
+    def click(self, sel: str, **kw) -> None:
+        self.run.taps += 1
+        self.page.click(sel, **kw)
+
+    def fill(self, sel: str, value: str) -> None:
+        self.run.taps += 1
+        self.page.fill(sel, value)
+
+    def select(self, sel: str, value: str) -> None:
+        self.run.taps += 1
+        self.page.select_option(sel, value)
+
+    def tab(self, name: str) -> None:
+        if self.page.evaluate("window.retroscope.tab") == name and \
+                self.page.locator(f"#tab-{name}").is_visible():
+            return
+        self.click(f"#tab-btn-{name}")
+        self.page.wait_for_selector(f"#tab-{name}:not([hidden])")
+
+    # waits
+    def job_ids(self) -> set[str]:
+        return set(self.page.evaluate("Object.keys(window.retroscope.jobs)"))
+
+    def wait_new_job(self, kind: str, before: set[str], timeout_s: float) -> dict:
+        """The job of `kind` the last tap started, once finished (the page's own job list, from its events)."""
+        js = ("([kind, before]) => Object.values(window.retroscope.jobs).find(j => j.kind === kind && "
+              "!before.includes(j.id) && ['completed', 'failed', 'cancelled'].includes(j.state)) || null")
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            j = self.page.evaluate(js, [kind, sorted(before)])
+            if j:
+                full = _http(self.base, "GET", f"/api/v1/jobs/{j['id']}")  # its error text, for the report
+                return full
+            self.page.wait_for_timeout(500)
+        raise StepFailed(f"no {kind} job finished within {timeout_s:.0f} s of the tap")
+
+    def stage_idle(self, timeout_s: float = 60) -> None:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if not _http(self.base, "GET", "/api/v1/status")["stage"]["moving"]:
+                return
+            time.sleep(0.2)
+        raise StepFailed(f"the stage still moving after {timeout_s:.0f} s")
+
+
+def _step(nc: _Newcomer, name: str, fn: Callable[[], str | None], retry: bool = True) -> bool:
+    run = nc.run
+    t0 = time.monotonic()
+    attempts, msg, ok = 0, "", False
+    while True:
+        attempts += 1
+        try:
+            msg = fn() or ""
+            ok = True
+        except Exception as exc:  # noqa: BLE001  (a failed step is a finding: recorded, the run goes on)
+            msg = f"{type(exc).__name__}: {exc}".splitlines()[0][:400] if not isinstance(exc, StepFailed) \
+                else str(exc)[:600]
+        if ok or not retry or attempts >= 2:
+            break
+        run.retries += 1
+        nc.progress(f"run {run.index + 1}: {name} failed ({msg[:80]}); once more")
+    shot = run.out / f"run{run.index + 1}-{len(run.steps) + 1:02d}-{name}.png"
+    try:
+        nc.page.screenshot(path=str(shot))
+    except Exception:  # noqa: BLE001  (a page that is gone has no screenshot)
+        shot = None
+    run.steps.append({"step": name, "ok": ok, "s": round(time.monotonic() - t0, 1), "attempts": attempts,
+                      "message": msg, "screenshot": shot.name if shot else None})
+    nc.progress(f"run {run.index + 1}: {name} {'ok' if ok else 'FAILED'} ({time.monotonic() - t0:.0f} s)")
+    return ok
+
+
+def _job_button(nc: _Newcomer, button: str, kind: str, timeout_s: float) -> str:
+    nc.tab("control")
+    before = nc.job_ids()
+    nc.click(f"#{button}")
+    j = nc.wait_new_job(kind, before, timeout_s)
+    if j["state"] != "completed":
+        raise StepFailed(f"{kind} {j['state']}: {j.get('error') or j.get('message') or ''}")
+    return j.get("message") or ""
+
+
+def _slide(nc: _Newcomer, kind: str) -> str:
+    nc.tab("calibrate")
+    nc.page.wait_for_selector("#sim-slide:not([hidden])")
+    nc.click(f"#sim-slide button[data-slide={kind}]")
+    nc.page.wait_for_function(f"document.querySelector('#sim-slide button[data-slide={kind}]')"
+                              ".classList.contains('active')")
+    return ""
+
+
+def _wizard(nc: _Newcomer, wid: str, timeout_s: float) -> str:
+    nc.tab("calibrate")
+    page = nc.page
+    if page.locator("#wizard").is_visible():  # a wizard left open by a step before: close it as a person would
+        if page.locator("#wizard-done").is_visible():
+            nc.click("#wizard-done")
+        elif page.locator("#wizard-cancel").is_visible():
+            nc.click("#wizard-cancel")
+            page.wait_for_selector("#wizard-done", timeout=120_000)
+            nc.click("#wizard-done")
+        else:
+            nc.run.taps += 1
+            page.locator("#wizard button.small", has_text="Back").first.click()
+    page.wait_for_selector(f"#wizard-{wid}")
+    nc.click(f"#wizard-{wid}")
+    page.wait_for_selector(f"#wizard[data-wizard='{wid}'][data-step='prepare']")
+    nc.click("#wizard-start")
+    try:
+        page.wait_for_selector("#wizard[data-step='result'] #wizard-result", timeout=timeout_s * 1000)
+    except Exception:
+        raise StepFailed(f"wizard {wid}: no result within {timeout_s:.0f} s; it shows: "
+                         + page.locator("#wizard").inner_text().strip().replace("\n", " | ")[:300]) from None
+    text = page.locator("#wizard-result").inner_text().strip()
+    bad = "bad" in (page.locator("#wizard-result").get_attribute("class") or "")
+    nc.click("#wizard-done")
+    if bad:
+        raise StepFailed(f"wizard {wid}: {text}")
+    return " | ".join(text.splitlines())
+
+
+def _scan(nc: _Newcomer, rows: int, cols: int, timeout_s: float) -> str:
+    nc.tab("control")
+    page = nc.page
+    if not page.locator("#acq-form").is_visible():
+        nc.click("#acq summary")
+    nc.fill("#acq-form [name=rows]", str(rows))
+    nc.fill("#acq-form [name=cols]", str(cols))
+    nc.select("#acq-form [name=focus_mode]", "map")  # the change event saves the settings
+    page.wait_for_function(f"document.getElementById('job-scan').textContent === 'Scan {rows}×{cols}'")
+    nc.click("#acq summary")  # folded again: the job buttons stay in view
+    return _job_button(nc, "job-scan", "scan", timeout_s)
+
+
+def _open_scan(nc: _Newcomer) -> dict:
+    nc.tab("gallery")
+    page = nc.page
+    thumb = page.locator("#gallery a.capture[data-type='scan']").first
+    thumb.wait_for()
+    nc.run.taps += 1
+    thumb.click()
+    page.wait_for_function("window.retroscope.viewer.cap && window.retroscope.tileViewer.info && "
+                           "window.retroscope.tileViewer.loaded > 0")
+    return page.evaluate("window.retroscope.viewer.cap")
+
+
+def _stitch(nc: _Newcomer, overview: dict, timeout_s: float) -> dict:
+    page = nc.page
+    page.wait_for_selector("#viewer-stitch:not([hidden])")
+    nc.click("#viewer-stitch")
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        cap = page.evaluate("window.retroscope.viewer.cap")
+        if cap and cap.get("parent_id") == overview["id"] and page.evaluate(
+                "!!(window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0)"):
+            return cap
+        err = page.locator("#viewer-stitch-msg.bad")
+        if err.count() and err.inner_text().strip():
+            raise StepFailed("stitch: " + err.inner_text().strip())
+        page.wait_for_timeout(500)
+    raise StepFailed(f"the stitched mosaic did not open within {timeout_s:.0f} s "
+                     f"({page.locator('#viewer-stitch-msg').inner_text()})")
+
+
+def _tile_nearest(folder: Path, x: float, y: float) -> tuple[dict, Path]:
+    recs = [json.loads(line) for line in (folder / "tiles.jsonl").read_text().splitlines() if line.strip()]
+    if not recs:
+        raise StepFailed(f"no tiles in {folder}/tiles.jsonl")
+
+    def xy(r: dict) -> tuple[float, float]:
+        for k in ("commanded_um", "commanded", "target_um", "x_um"):
+            if k in r:
+                v = r[k]
+                return (float(v[0]), float(v[1])) if isinstance(v, (list, tuple)) else (float(r["x_um"]),
+                                                                                         float(r["y_um"]))
+        raise StepFailed(f"tiles.jsonl: no commanded position in {sorted(r)}")
+    rec = min(recs, key=lambda r: (xy(r)[0] - x) ** 2 + (xy(r)[1] - y) ** 2)
+    name = rec.get("file") or rec.get("path") or f"tiles/tile_{int(rec['index']):04d}.tif"
+    path = folder / name if not Path(name).is_absolute() else Path(name)
+    return {**rec, "tile_xy_um": xy(rec)}, path
+
+
+def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> str:
+    import cv2
+    import tifffile
+
+    page = nc.page
+    page.wait_for_selector("#viewer-goto:not([disabled])")
+    nc.click("#viewer-goto")
+    page.wait_for_selector("#viewer", state="hidden")
+    time.sleep(1.0)  # the move is queued behind any still running
+    nc.stage_idle(120)
+    time.sleep(1.0)  # a fresh frame after the stop
+    st = _http(nc.base, "GET", "/api/v1/status")["stage"]
+    truth = _http(nc.base, "GET", "/api/v1/sim/truth")["stage_um"]  # scoring only
+    folder = Path(((overview.get("params") or {}).get("params") or {}).get("folder") or "")
+    if not folder.is_absolute():
+        folder = data_dir / folder
+    rec, tile_path = _tile_nearest(folder, mosaic["x_um"], mosaic["y_um"])
+    tile = _gray(tifffile.imread(tile_path))
+    live = cv2.imdecode(np.frombuffer(_http_bytes(nc.base, "/api/v1/camera/snapshot.jpg"), np.uint8),
+                        cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    if live.shape != tile.shape:
+        live = cv2.resize(live, (tile.shape[1], tile.shape[0]), interpolation=cv2.INTER_AREA)
+    nc.run.ncc = _ncc(live, tile)
+    nc.run.goto = {"target_um": [mosaic["x_um"], mosaic["y_um"], mosaic.get("z_um")],
+                   "stage_um": [st["x_um"], st["y_um"], st["z_um"]],
+                   "truth_um": [truth["x"], truth["y"], truth["z"]],
+                   "tile": {k: rec[k] for k in ("index", "row", "col") if k in rec},
+                   "tile_xy_um": list(rec["tile_xy_um"]), "ncc": round(nc.run.ncc, 4)}
+    cv2.imwrite(str(nc.run.out / f"run{nc.run.index + 1}-goto-live-vs-tile.png"),
+                np.hstack([np.clip(live, 0, 255), np.clip(tile * (255.0 / max(tile.max(), 1)) if tile.max() > 255
+                                                          else tile, 0, 255)]).astype(np.uint8))
+    msg = f"NCC {nc.run.ncc:.3f} with tile {rec.get('index')} (row {rec.get('row')}, col {rec.get('col')})"
+    if nc.run.ncc < TARGETS["go_to_tile_ncc_min"]:
+        raise StepFailed(msg + f" < {TARGETS['go_to_tile_ncc_min']}; stage {st['x_um']:.1f}, {st['y_um']:.1f}; "
+                               f"target {mosaic['x_um']:.1f}, {mosaic['y_um']:.1f}")
+    return msg
+
+
+def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path | None, rows: int, cols: int,
+             progress: Callable[[str], None]) -> tuple[_Run, list[str]]:
+    run = _Run(index, out)
+    work = Path(tempfile.mkdtemp(prefix=f"bench-workflow-{index + 1}-"))
+    proc, base = _start_server(work, sim_speed, sim_config)
+    watch = _UnverifiedWatch(base)
+    watch.start()
+    ctx = browser.new_context(viewport=VIEWPORT)
+    try:
+        page = ctx.new_page()
+        page.set_default_timeout(60_000)
+        nc = _Newcomer(page, base, run, progress)
+        long = 900.0
+
+        def start() -> str:
+            page.goto(base + "/")
+            page.wait_for_function("window.retroscope && window.retroscope.frames >= 3")
+            page.wait_for_selector("#calib-hint:not([hidden])")
+            return page.locator("#calib-hint span").inner_text()
+
+        if not _step(nc, "fresh-start", start, retry=False):
+            return run, watch.events
+        _step(nc, "slide-micrometer", lambda: _slide(nc, "micrometer"))
+        _step(nc, "autofocus-micrometer", lambda: _job_button(nc, "job-autofocus", "autofocus", 300))
+        _step(nc, "wizard-pixel_scale", lambda: _wizard(nc, "pixel_scale", long))
+        _step(nc, "slide-tissue", lambda: _slide(nc, "tissue"))
+        _step(nc, "autofocus-tissue", lambda: _job_button(nc, "job-autofocus", "autofocus", 300))
+        for wid in ("camera_stage", "stage_scale", "backlash", "offsets"):
+            _step(nc, f"wizard-{wid}", lambda wid=wid: _wizard(nc, wid, long))
+
+        def after_calibration() -> str:
+            nc.tab("control")
+            page.wait_for_timeout(1500)
+            hint = page.locator("#calib-hint")
+            if hint.is_visible():
+                raise StepFailed("the Control tab still says: " + hint.inner_text().strip())
+            return "no 'not calibrated' hint"
+
+        _step(nc, "calibrated", after_calibration, retry=False)
+        _step(nc, "autofocus", lambda: _job_button(nc, "job-autofocus", "autofocus", 300))
+        _step(nc, f"scan-{rows}x{cols}-focus-map", lambda: _scan(nc, rows, cols, 1800))
+        opened: dict = {}
+
+        def open_scan() -> str:
+            opened["overview"] = _open_scan(nc)
+            return f"{opened['overview']['name']}: {opened['overview']['width']}×{opened['overview']['height']} px"
+
+        if _step(nc, "open-scan", open_scan):
+            def stitch() -> str:
+                opened["mosaic"] = _stitch(nc, opened["overview"], long)
+                m = opened["mosaic"]
+                return f"{m['name']}: {m['width']}×{m['height']} px"
+
+            if _step(nc, "stitch-and-open-mosaic", stitch):
+                _step(nc, "go-to-tile", lambda: _go_to_tile(nc, opened["mosaic"], opened["overview"],
+                                                            work / "data"), retry=False)
+        if not page.locator("#viewer").is_hidden():
+            nc.click("#viewer-close")
+        _step(nc, "snapshot", lambda: _job_button(nc, "job-snapshot", "snapshot", 120))
+    finally:
+        watch.stop()
+        ctx.close()
+        _stop_server(proc)
+        run.loads = watch.loads  # type: ignore[attr-defined]
+    return run, watch.events
+
+
+def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.0, sim_config: Path | None = None,
+                   hogs: int = 4, rows: int = 5, cols: int = 5,
+                   progress: Callable[[str], None] = lambda m: None) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    if not Path(CHROMIUM).exists():
+        raise WorkflowBenchError(f"Debian's chromium is not at {CHROMIUM} (apt-get install chromium)")
+    out = Path(out or tempfile.mkdtemp(prefix="bench-workflow-shots-"))
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    results: list[_Run] = []
+    unverified: list[list[str]] = []
+    with CpuHog(hogs), sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, timeout=120_000, args=CHROMIUM_ARGS)
+        try:
+            for i in range(runs):
+                progress(f"run {i + 1}/{runs}")
+                run, events = _one_run(browser, i, out, sim_speed, sim_config, rows, cols, progress)
+                results.append(run)
+                unverified.append(events)
+        finally:
+            browser.close()
+    steps = [s for r in results for s in r.steps]
+    nccs = [r.ncc for r in results if r.ncc is not None]
+    loads = [v for r in results for v in getattr(r, "loads", [])]
+    return {
+        "steps": len(steps),
+        "failed_steps": sum(not s["ok"] for s in steps),
+        "retries": sum(r.retries for r in results),
+        "wall_s": round(time.monotonic() - t0, 1),
+        "taps_per_run": max((r.taps for r in results), default=0),
+        "go_to_tile_ncc_min": round(min(nccs), 4) if nccs else None,
+        "false_unverified": sum(len(e) for e in unverified),
+        "runs": runs, "sim_speed": sim_speed, "hogs": hogs, "scan": f"{rows}x{cols}",
+        "load_min": round(min(loads), 2) if loads else None, "load_max": round(max(loads), 2) if loads else None,
+        "screenshots": str(out),
+        "failures": [{"run": r.index + 1, "step": s["step"], "message": s["message"]}
+                     for r in results for s in r.steps if not s["ok"]],
+        "unverified_reasons": [e for ev in unverified for e in ev],
+        "per_run": [{"taps": r.taps, "retries": r.retries, "go_to": r.goto,
+                     "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message")} for s in r.steps]}
+                    for r in results],
+    }
