@@ -359,22 +359,15 @@ def _stitch(nc: _Newcomer, overview: dict, timeout_s: float) -> dict:
                      f"({page.locator('#viewer-stitch-msg').inner_text()})")
 
 
-def _tile_nearest(folder: Path, x: float, y: float) -> tuple[dict, Path]:
-    recs = [json.loads(line) for line in (folder / "tiles.jsonl").read_text().splitlines() if line.strip()]
-    if not recs:
-        raise StepFailed(f"no tiles in {folder}/tiles.jsonl")
+def _tile_nearest(folder: Path, x: float, y: float):
+    """The scan's tile whose commanded centre is nearest (x, y), and its file."""
+    from retroscope.acquisition.scan import load_scan
 
-    def xy(r: dict) -> tuple[float, float]:
-        for k in ("commanded_um", "commanded", "target_um", "x_um"):
-            if k in r:
-                v = r[k]
-                return (float(v[0]), float(v[1])) if isinstance(v, (list, tuple)) else (float(r["x_um"]),
-                                                                                         float(r["y_um"]))
-        raise StepFailed(f"tiles.jsonl: no commanded position in {sorted(r)}")
-    rec = min(recs, key=lambda r: (xy(r)[0] - x) ** 2 + (xy(r)[1] - y) ** 2)
-    name = rec.get("file") or rec.get("path") or f"tiles/tile_{int(rec['index']):04d}.tif"
-    path = folder / name if not Path(name).is_absolute() else Path(name)
-    return {**rec, "tile_xy_um": xy(rec)}, path
+    _, recs = load_scan(folder)
+    if not recs:
+        raise StepFailed(f"no tiles in {folder}")
+    rec = min(recs, key=lambda r: (r.commanded_um[0] - x) ** 2 + (r.commanded_um[1] - y) ** 2)
+    return rec, folder / "tiles" / rec.file
 
 
 def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> str:
@@ -403,12 +396,12 @@ def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> 
     nc.run.goto = {"target_um": [mosaic["x_um"], mosaic["y_um"], mosaic.get("z_um")],
                    "stage_um": [st["x_um"], st["y_um"], st["z_um"]],
                    "truth_um": [truth["x"], truth["y"], truth["z"]],
-                   "tile": {k: rec[k] for k in ("index", "row", "col") if k in rec},
-                   "tile_xy_um": list(rec["tile_xy_um"]), "ncc": round(nc.run.ncc, 4)}
+                   "tile": {"index": rec.index, "row": rec.row, "col": rec.col},
+                   "tile_commanded_um": list(rec.commanded_um), "ncc": round(nc.run.ncc, 4)}
     cv2.imwrite(str(nc.run.out / f"run{nc.run.index + 1}-goto-live-vs-tile.png"),
                 np.hstack([np.clip(live, 0, 255), np.clip(tile * (255.0 / max(tile.max(), 1)) if tile.max() > 255
                                                           else tile, 0, 255)]).astype(np.uint8))
-    msg = f"NCC {nc.run.ncc:.3f} with tile {rec.get('index')} (row {rec.get('row')}, col {rec.get('col')})"
+    msg = f"NCC {nc.run.ncc:.3f} with tile {rec.index} (row {rec.row}, col {rec.col})"
     if nc.run.ncc < TARGETS["go_to_tile_ncc_min"]:
         raise StepFailed(msg + f" < {TARGETS['go_to_tile_ncc_min']}; stage {st['x_um']:.1f}, {st['y_um']:.1f}; "
                                f"target {mosaic['x_um']:.1f}, {mosaic['y_um']:.1f}")
