@@ -23,11 +23,10 @@ def _alive(pid: int) -> bool:
 
 def test_cpu_hog_runs_busy_loops_and_stops_them_even_on_an_error():
     pids = []
-    with pytest.raises(RuntimeError):
-        with CpuHog(2) as hog:
-            pids = [p.pid for p in hog.procs]
-            assert len(pids) == 2 and all(_alive(p) for p in pids)
-            raise RuntimeError("a step blew up")
+    with pytest.raises(RuntimeError), CpuHog(2) as hog:
+        pids = [p.pid for p in hog.procs]
+        assert len(pids) == 2 and all(_alive(p) for p in pids)
+        raise RuntimeError("a step blew up")
     assert pids and not any(_alive(p) for p in pids)
 
 

@@ -31,9 +31,10 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
+from typing import Self
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -61,7 +62,7 @@ class CpuHog:
     def __init__(self, n: int):
         self.n, self.procs = n, []
 
-    def __enter__(self) -> "CpuHog":
+    def __enter__(self) -> Self:
         for _ in range(self.n):
             self.procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
                                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
@@ -303,9 +304,11 @@ def _wizard(nc: _Newcomer, wid: str, timeout_s: float) -> str:
     nc.click(f"#wizard-{wid}")
     page.wait_for_selector(f"#wizard[data-wizard='{wid}'][data-step='prepare']")
     nc.click("#wizard-start")
+    from playwright.sync_api import TimeoutError as PageTimeout
+
     try:
         page.wait_for_selector("#wizard[data-step='result'] #wizard-result", timeout=timeout_s * 1000)
-    except Exception:
+    except PageTimeout:
         raise StepFailed(f"wizard {wid}: no result within {timeout_s:.0f} s; it shows: "
                          + page.locator("#wizard").inner_text().strip().replace("\n", " | ")[:300]) from None
     text = page.locator("#wizard-result").inner_text().strip()
