@@ -32,9 +32,9 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable
-from typing import Self
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 
