@@ -259,6 +259,7 @@ def _step(nc: _Newcomer, name: str, fn: Callable[[], str | None], retry: bool = 
         nc.progress(f"run {run.index + 1}: {name} failed ({msg[:80]}); once more")
     shot = run.out / f"run{run.index + 1}-{len(run.steps) + 1:02d}-{name}.png"
     try:
+        nc.page.wait_for_timeout(700)  # the page's own refresh after the step (lists re-read, ticks) is in the shot
         nc.page.screenshot(path=str(shot))
     except Exception:  # noqa: BLE001  (a page that is gone has no screenshot)
         shot = None
