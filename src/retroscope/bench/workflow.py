@@ -12,7 +12,9 @@ Scoring only (never set-up): after "Go to position" on the mosaic, `go_to_tile_n
 cross-correlation of the live frame (`/camera/snapshot.jpg`) and the scan's tile nearest that position (read
 from the scan folder on disk); the simulator's truth (`/sim/truth`) is recorded beside it. `false_unverified`
 counts the times the server (and so the header) turned to 'position unverified': the script never moves the
-stage by hand, so each one is false. `taps` are the clicks, fills and selections the script makes.
+stage by hand, so each one is false. `taps` are the clicks, fills and selections the script makes. Each step
+also records `drift_um`: how far the instrument's believed x, y has moved from the simulator's true stage
+position since the fresh start (a job that loses position without noticing shows here).
 
 The CPU hog: `hogs` busy-loop processes started here and stopped at the end whatever happens, so the load
 average is ≥ 4 (sampled during the run: `load_min`, `load_max`).
@@ -172,6 +174,20 @@ class _Run:
     retries: int = 0
     ncc: float | None = None
     goto: dict = field(default_factory=dict)
+    frame0: tuple[float, float] | None = None  # believed − true stage x, y at the fresh start
+
+
+def _drift_um(base: str, run: _Run) -> list[float] | None:
+    """Scoring only: how far the instrument's belief of x, y has moved from the stage's truth since the start."""
+    try:
+        st = _http(base, "GET", "/api/v1/status")["stage"]
+        t = _http(base, "GET", "/api/v1/sim/truth")["stage_um"]
+    except (OSError, ValueError, KeyError):
+        return None
+    d = (st["x_um"] - t["x"], st["y_um"] - t["y"])
+    if run.frame0 is None:
+        run.frame0 = d
+    return [round(d[0] - run.frame0[0], 1), round(d[1] - run.frame0[1], 1)]
 
 
 def _ncc(a: np.ndarray, b: np.ndarray) -> float:
@@ -264,7 +280,8 @@ def _step(nc: _Newcomer, name: str, fn: Callable[[], str | None], retry: bool = 
     except Exception:  # noqa: BLE001  (a page that is gone has no screenshot)
         shot = None
     run.steps.append({"step": name, "ok": ok, "s": round(time.monotonic() - t0, 1), "attempts": attempts,
-                      "message": msg, "screenshot": shot.name if shot else None})
+                      "message": msg, "screenshot": shot.name if shot else None,
+                      "drift_um": _drift_um(nc.base, run)})
     nc.progress(f"run {run.index + 1}: {name} {'ok' if ok else 'FAILED'} ({time.monotonic() - t0:.0f} s)")
     return ok
 
@@ -519,6 +536,7 @@ def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.
                      for r in results for s in r.steps if not s["ok"]],
         "unverified_reasons": [e for ev in unverified for e in ev],
         "per_run": [{"taps": r.taps, "retries": r.retries, "go_to": r.goto,
-                     "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message")} for s in r.steps]}
+                     "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message", "drift_um")}
+                               for s in r.steps]}
                     for r in results],
     }
