@@ -175,6 +175,8 @@ class _Run:
     ncc: float | None = None
     goto: dict = field(default_factory=dict)
     frame0: tuple[float, float] | None = None  # believed − true stage x, y at the fresh start
+    unverified: list[str] = field(default_factory=list)  # the reasons, one per turn to unverified
+    loads: list[float] = field(default_factory=list)
 
 
 def _drift_um(base: str, run: _Run) -> list[float] | None:
@@ -430,11 +432,13 @@ def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> 
 
 
 def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path | None, rows: int, cols: int,
-             progress: Callable[[str], None]) -> tuple[_Run, list[str]]:
+             progress: Callable[[str], None], results: list[_Run]) -> None:
     run = _Run(index, out)
+    results.append(run)  # an interrupted run still counts what it did
     work = Path(tempfile.mkdtemp(prefix=f"bench-workflow-{index + 1}-"))
     proc, base = _start_server(work, sim_speed, sim_config)
     watch = _UnverifiedWatch(base)
+    run.unverified = watch.events
     watch.start()
     ctx = browser.new_context(viewport=VIEWPORT)
     try:
@@ -450,7 +454,7 @@ def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path 
             return page.locator("#calib-hint span").inner_text()
 
         if not _step(nc, "fresh-start", start, retry=False):
-            return run, watch.events
+            return
         _step(nc, "slide-micrometer", lambda: _slide(nc, "micrometer"))
         _step(nc, "autofocus-micrometer", lambda: _job_button(nc, "job-autofocus", "autofocus", 300))
         _step(nc, "wizard-pixel_scale", lambda: _wizard(nc, "pixel_scale", long))
@@ -492,8 +496,7 @@ def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path 
         watch.stop()
         ctx.close()
         _stop_server(proc)
-        run.loads = watch.loads  # type: ignore[attr-defined]
-    return run, watch.events
+        run.loads = watch.loads
 
 
 def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.0, sim_config: Path | None = None,
@@ -507,20 +510,29 @@ def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     results: list[_Run] = []
-    unverified: list[list[str]] = []
-    with CpuHog(hogs), sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, timeout=120_000, args=CHROMIUM_ARGS)
-        try:
-            for i in range(runs):
-                progress(f"run {i + 1}/{runs}")
-                run, events = _one_run(browser, i, out, sim_speed, sim_config, rows, cols, progress)
-                results.append(run)
-                unverified.append(events)
-        finally:
-            browser.close()
+    interrupted = False
+
+    def on_term(signum, frame):  # SIGTERM as Ctrl-C: the hog, the server and the browser are stopped all the same
+        raise KeyboardInterrupt
+
+    old_term = signal.signal(signal.SIGTERM, on_term)
+    try:
+        with CpuHog(hogs), sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, timeout=120_000,
+                                        args=CHROMIUM_ARGS)
+            try:
+                for i in range(runs):
+                    progress(f"run {i + 1}/{runs}")
+                    _one_run(browser, i, out, sim_speed, sim_config, rows, cols, progress, results)
+            except KeyboardInterrupt:
+                interrupted = True
+            finally:
+                browser.close()
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     steps = [s for r in results for s in r.steps]
     nccs = [r.ncc for r in results if r.ncc is not None]
-    loads = [v for r in results for v in getattr(r, "loads", [])]
+    loads = [v for r in results for v in r.loads]
     return {
         "steps": len(steps),
         "failed_steps": sum(not s["ok"] for s in steps),
@@ -528,13 +540,13 @@ def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.
         "wall_s": round(time.monotonic() - t0, 1),
         "taps_per_run": max((r.taps for r in results), default=0),
         "go_to_tile_ncc_min": round(min(nccs), 4) if nccs else None,
-        "false_unverified": sum(len(e) for e in unverified),
-        "runs": runs, "sim_speed": sim_speed, "hogs": hogs, "scan": f"{rows}x{cols}",
+        "false_unverified": sum(len(r.unverified) for r in results),
+        "runs": len(results), "interrupted": interrupted, "sim_speed": sim_speed, "hogs": hogs, "scan": f"{rows}x{cols}",
         "load_min": round(min(loads), 2) if loads else None, "load_max": round(max(loads), 2) if loads else None,
         "screenshots": str(out),
         "failures": [{"run": r.index + 1, "step": s["step"], "message": s["message"]}
                      for r in results for s in r.steps if not s["ok"]],
-        "unverified_reasons": [e for ev in unverified for e in ev],
+        "unverified_reasons": [e for r in results for e in r.unverified],
         "per_run": [{"taps": r.taps, "retries": r.retries, "go_to": r.goto,
                      "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message", "drift_um")}
                                for s in r.steps]}
