@@ -102,22 +102,25 @@ def _start_server(work: Path, sim_speed: float, sim_config: Path | None) -> tupl
         cmd += ["--sim-config", str(sim_config)]
     with open(log_path, "wb") as logf:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
-    t_end = time.monotonic() + 180
-    while time.monotonic() < t_end:
-        text = log_path.read_text(errors="replace") if log_path.exists() else ""
-        m = re.search(r"at http://([\d.]+):(\d+)/", text)
-        if m:
-            base = f"http://{m.group(1)}:{m.group(2)}"
-            try:
-                _http(base, "GET", "/api/v1/status", timeout=5)
-                return proc, base
-            except OSError:
-                pass
-        if proc.poll() is not None:
-            raise WorkflowBenchError(f"retroscope serve exited ({proc.returncode}): {text[-2000:]}")
-        time.sleep(0.3)
-    _stop_server(proc)
-    raise WorkflowBenchError("retroscope serve did not come up within 180 s")
+    try:
+        t_end = time.monotonic() + 180
+        while time.monotonic() < t_end:
+            text = log_path.read_text(errors="replace") if log_path.exists() else ""
+            m = re.search(r"at http://([\d.]+):(\d+)/", text)
+            if m:
+                base = f"http://{m.group(1)}:{m.group(2)}"
+                try:
+                    _http(base, "GET", "/api/v1/status", timeout=5)
+                    return proc, base
+                except OSError:
+                    pass
+            if proc.poll() is not None:
+                raise WorkflowBenchError(f"retroscope serve exited ({proc.returncode}): {text[-2000:]}")
+            time.sleep(0.3)
+        raise WorkflowBenchError("retroscope serve did not come up within 180 s")
+    except BaseException:  # an interrupt while it starts too: never leave it running
+        _stop_server(proc)
+        raise
 
 
 def _stop_server(proc: subprocess.Popen) -> None:
@@ -147,7 +150,8 @@ class _UnverifiedWatch:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(10)
+        if self._thread.is_alive():
+            self._thread.join(10)
 
     def _run(self) -> None:
         verified = True
@@ -439,9 +443,10 @@ def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path 
     proc, base = _start_server(work, sim_speed, sim_config)
     watch = _UnverifiedWatch(base)
     run.unverified = watch.events
-    watch.start()
-    ctx = browser.new_context(viewport=VIEWPORT)
+    ctx = None
     try:
+        watch.start()
+        ctx = browser.new_context(viewport=VIEWPORT)
         page = ctx.new_page()
         page.set_default_timeout(60_000)
         nc = _Newcomer(page, base, run, progress)
@@ -494,7 +499,8 @@ def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path 
         _step(nc, "snapshot", lambda: _job_button(nc, "job-snapshot", "snapshot", 120))
     finally:
         watch.stop()
-        ctx.close()
+        if ctx is not None:
+            ctx.close()
         _stop_server(proc)
         run.loads = watch.loads
 
