@@ -14,7 +14,8 @@ from the scan folder on disk); the simulator's truth (`/sim/truth`) is recorded 
 counts the times the server (and so the header) turned to 'position unverified': the script never moves the
 stage by hand, so each one is false. `taps` are the clicks, fills and selections the script makes. Each step
 also records `drift_um`: how far the instrument's believed x, y has moved from the simulator's true stage
-position since the fresh start (a job that loses position without noticing shows here).
+position since the fresh start (a job that loses position without noticing shows here). `live_fps_scan` is the
+page's own count of live frames received while the scan ran ÷ the scan's time (this one client).
 
 The CPU hog: `hogs` busy-loop processes started here and stopped at the end whatever happens, so the load
 average is ≥ 4 (sampled during the run: `load_min`, `load_max`).
@@ -181,6 +182,7 @@ class _Run:
     frame0: tuple[float, float] | None = None  # believed − true stage x, y at the fresh start
     unverified: list[str] = field(default_factory=list)  # the reasons, one per turn to unverified
     loads: list[float] = field(default_factory=list)
+    scan_fps: float | None = None
 
 
 def _drift_um(base: str, run: _Run) -> list[float] | None:
@@ -353,7 +355,11 @@ def _scan(nc: _Newcomer, rows: int, cols: int, timeout_s: float) -> str:
     nc.select("#acq-form [name=focus_mode]", "map")  # the change event saves the settings
     page.wait_for_function(f"document.getElementById('job-scan').textContent === 'Scan {rows}×{cols}'")
     nc.click("#acq summary")  # folded again: the job buttons stay in view
-    return _job_button(nc, "job-scan", "scan", timeout_s)
+    frames0, t0 = page.evaluate("window.retroscope.frames"), time.monotonic()
+    try:
+        return _job_button(nc, "job-scan", "scan", timeout_s)
+    finally:  # the live view's frame rate in this one client while the scan ran (the issue's ≥ 15 fps)
+        nc.run.scan_fps = round((page.evaluate("window.retroscope.frames") - frames0) / (time.monotonic() - t0), 2)
 
 
 def _open_scan(nc: _Newcomer) -> dict:
@@ -548,12 +554,13 @@ def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.
         "go_to_tile_ncc_min": round(min(nccs), 4) if nccs else None,
         "false_unverified": sum(len(r.unverified) for r in results),
         "runs": len(results), "interrupted": interrupted, "sim_speed": sim_speed, "hogs": hogs, "scan": f"{rows}x{cols}",
+        "live_fps_scan_min": min((r.scan_fps for r in results if r.scan_fps is not None), default=None),
         "load_min": round(min(loads), 2) if loads else None, "load_max": round(max(loads), 2) if loads else None,
         "screenshots": str(out),
         "failures": [{"run": r.index + 1, "step": s["step"], "message": s["message"]}
                      for r in results for s in r.steps if not s["ok"]],
         "unverified_reasons": [e for r in results for e in r.unverified],
-        "per_run": [{"taps": r.taps, "retries": r.retries, "go_to": r.goto,
+        "per_run": [{"taps": r.taps, "retries": r.retries, "go_to": r.goto, "live_fps_scan": r.scan_fps,
                      "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message", "drift_um")}
                                for s in r.steps]}
                     for r in results],
