@@ -140,6 +140,23 @@ def test_scan_acquires_resumes_and_refuses_another_plan(sim_scan_setup, tmp_path
     assert grid["mosaic"].endswith("grid.ome.tif")
 
 
+def test_focus_map_phase_shows_its_progress(sim_scan_setup, tmp_path):
+    """The focus map's autofocus points take minutes on a Pi: each one is reported, and the bar moves on."""
+    inst, motion, clock, a, (x0, y0) = sim_scan_setup
+    params = ScanParams(plan=ScanPlan(rows=2, cols=2, center_um=(x0, y0), overlap_pct=20), out=tmp_path / "scan",
+                        matrix=a.tolist(), focus=FocusPlan(mode="map", map_points=2))
+    calls: list[tuple[float, str]] = []
+    run_scan(motion, inst.camera, params, clock=clock, dof_um=8.0,
+             progress=lambda f, m, d=None: calls.append((f, m)))
+    map_msgs = [m for _, m in calls if m.startswith("focus map")]
+    assert map_msgs == [f"focus map: point {n} of 4" for n in (1, 2, 3, 4)]
+    fractions = [f for f, _ in calls]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    # the tiles start where the map's share ends, not back at 0
+    first_tile = next(f for f, m in calls if m.startswith("tile"))
+    assert first_tile > fractions[len(map_msgs) - 1] > 0
+
+
 def test_scan_without_calibration_is_refused_before_moving(sim_scan_setup, tmp_path):
     inst, motion, clock, a, _ = sim_scan_setup
     before = inst.sim.truth_stage_um()

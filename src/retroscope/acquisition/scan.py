@@ -48,6 +48,7 @@ class ScanError(ValueError):
 
 MAX_TILES = 10_000  # a plan beyond this is refused before anything is planned (±1e300 vertices planned forever)
 MAX_POLYGON_VERTICES = 1_000
+MAP_POINT_TILES = 4  # an autofocus of the focus map costs about as much as this many tiles (moves, frames)
 MAX_COORD_UM = 100_000.0  # 10 cm: beyond any stage's travel; the soft limits are checked before the first move
 
 
@@ -434,17 +435,22 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                 motor[0] = before + (now() - t)
             return res.z_um if res.confidence >= 0.3 else None
 
-    if focus_mode == "map" and len(done) < len(plan):
+    # the focus map's share of the progress bar: an autofocus costs about as much as MAP_POINT_TILES tiles
+    n_map = params.focus.map_points ** 2 if focus_mode == "map" and len(done) < len(plan) else 0
+    map_share = n_map * MAP_POINT_TILES / (n_map * MAP_POINT_TILES + len(plan)) if n_map else 0.0
+    if n_map:
         xs = np.array([p[2] for p in plan])
         ys = np.array([p[3] for p in plan])
         k = params.focus.map_points
-        for gy in np.linspace(ys.min(), ys.max(), k):
-            for gx in (np.linspace(xs.min(), xs.max(), k)):
-                check_cancelled()
-                timed_move(x_um=float(gx), y_um=float(gy))
-                z = autofocus_here()
-                if z is not None:
-                    af_points.append((float(gx), float(gy), z))
+        grid_points = [(float(gx), float(gy)) for gy in np.linspace(ys.min(), ys.max(), k)
+                       for gx in np.linspace(xs.min(), xs.max(), k)]
+        for n, (gx, gy) in enumerate(grid_points):
+            check_cancelled()
+            progress(map_share * n / n_map, f"focus map: point {n + 1} of {n_map}")
+            timed_move(x_um=gx, y_um=gy)
+            z = autofocus_here()
+            if z is not None:
+                af_points.append((gx, gy, z))
         z_of = fit_focus_map(af_points) if af_points else None
         meta["focus_map_points"] = af_points
 
@@ -498,7 +504,8 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                                               f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
-                progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",
+                progress(map_share + (1 - map_share) * len(records) / len(plan),
+                         f"tile {len(records)}/{len(plan)}",
                          {"index": index, "row": r, "col": c, "empty": empty})
         if journal is not None:
             journal.finish()
