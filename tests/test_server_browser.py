@@ -102,6 +102,22 @@ def test_page_shows_live_frames(page):
     page.screenshot(path=str(ARTIFACTS / "ui-live.png"))
 
 
+def test_control_buttons_are_in_view_at_800x480(page):
+    """The jog pad, focus and job buttons are on screen without scrolling the panel, their words whole."""
+    _tab(page, "control")
+    ids = ["jog-up", "jog-left", "jog-right", "jog-down", "z-up-coarse", "z-up", "z-down", "z-down-coarse",
+           "home-z", "job-snapshot", "job-autofocus", "job-stack", "job-scan"]
+    boxes = page.evaluate("""(ids) => { const t = document.getElementById('tab-control'); t.scrollTop = 0;
+        const tab = t.getBoundingClientRect();
+        return ids.map(id => { const e = document.getElementById(id), r = e.getBoundingClientRect();
+          return {id, top: r.top, bottom: r.bottom, tabBottom: tab.bottom,
+                  fits: e.scrollWidth <= e.clientWidth}; }); }""", ids)
+    page.screenshot(path=str(ARTIFACTS / "ui-control-800x480.png"))
+    for b in boxes:
+        assert b["top"] >= 0 and b["bottom"] <= min(480, b["tabBottom"]) + 0.5, f"{b['id']} needs scrolling: {b}"
+        assert b["fits"], f"{b['id']}: its label does not fit the button"
+
+
 def test_jog_pad_moves_the_stage_and_the_image(page, server):
     page.wait_for_function("window.retroscope.frames >= 3")
     before_img = _frame_png(page)
