@@ -280,6 +280,16 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
             break
         time.sleep(0.1)
     assert abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5, (before, st, cap)
+    # then it focuses there (never the stored z, which may be of another z frame): an autofocus job, in focus
+    page.wait_for_function("Object.values(window.retroscope.jobs).some(j => j.kind === 'autofocus' && "
+                           "['completed', 'failed', 'cancelled'].includes(j.state))", timeout=120_000)
+    states = page.evaluate("Object.values(window.retroscope.jobs).filter(j => j.kind === 'autofocus')"
+                           ".map(j => j.state)")
+    assert "completed" in states, states
+    truth = httpx.get(server + "/api/v1/sim/truth", timeout=10).json()
+    objectives = httpx.get(server + "/api/v1/objectives", timeout=10).json()
+    dof = next(o["dof_um"] for o in objectives["items"] if o["active"])
+    assert abs(truth["stage_um"]["z"] - truth["focus_z_um"]) < dof, (truth, dof)
     _tab(page, "control")
 
 

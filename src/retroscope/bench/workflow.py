@@ -409,9 +409,12 @@ def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> 
 
     page = nc.page
     page.wait_for_selector("#viewer-goto:not([disabled])")
+    before = nc.job_ids()
     nc.click("#viewer-goto")
     page.wait_for_selector("#viewer", state="hidden")
-    time.sleep(1.0)  # the move is queued behind any still running
+    focused = nc.wait_new_job("autofocus", before, 180)  # go to position moves x/y, then focuses there
+    if focused.get("state") != "completed":
+        raise StepFailed(f"the autofocus after go to position: {focused.get('state')} {focused.get('error') or ''}")
     nc.stage_idle(120)
     time.sleep(1.0)  # a fresh frame after the stop
     st = _http(nc.base, "GET", "/api/v1/status")["stage"]

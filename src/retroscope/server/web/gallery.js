@@ -150,9 +150,15 @@ $("viewer-delete").addEventListener("click", async () => {
 });
 $("viewer-goto").addEventListener("click", async () => {
   const c = viewer.cap; if (!c) return;
+  // x/y only, then focus there: a stored z may belong to another z frame (Home Z re-zeroes z) and would leave a
+  // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide
   const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
-  if (c.z_um !== null && c.z_um !== undefined) body.z_um = c.z_um;
-  try { await queueMove("/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm`); closeViewer(); } catch (e) {}
+  try {
+    await queueMove("/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm, then focusing`);
+    closeViewer(); await stageIdle();
+    const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
+    showJob({ id: r.id, kind: "autofocus", state: r.state, progress: 0, message: "" });
+  } catch (e) {}
 });
 
 // --- stitch: a scan overview → the full-resolution mosaic (a job; the viewer opens the result) --------------
