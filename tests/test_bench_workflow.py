@@ -9,7 +9,8 @@ import os
 import numpy as np
 import pytest
 
-from retroscope.bench.workflow import CpuHog, _ncc
+from retroscope.bench.harness import CpuHog
+from retroscope.bench.workflow import _ncc
 
 
 def _alive(pid: int) -> bool:

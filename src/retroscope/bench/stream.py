@@ -17,13 +17,8 @@ reading `GET /api/v1/camera/stream.mjpg` as bytes and part headers only (no JPEG
 from __future__ import annotations
 
 import json
-import os
-import re
-import signal
 import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -32,6 +27,8 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+
+from retroscope.bench.harness import start_sim_server, stop_server
 
 STREAM_PATH = "/api/v1/camera/stream.mjpg"
 TARGETS = {"fps_min": 25.0, "latency_ms_p95": 150.0, "scan_slowdown": 1.05}
@@ -121,44 +118,6 @@ def _http(base: str, method: str, path: str, body: dict | None = None, timeout: 
             from None
 
 
-def _start_server(work: Path, sim_config: Path | None, sim_speed: float) -> tuple[subprocess.Popen, str]:
-    log_path = work / "serve.log"
-    cmd = [sys.executable, "-m", "retroscope.cli", "serve", "--port", "0", "--sim-speed", f"{sim_speed:g}",
-           "--config-dir", str(work / "cfg"), "--data-dir", str(work / "data")]
-    if sim_config is not None:
-        cmd += ["--sim-config", str(sim_config)]
-    logf = open(log_path, "wb")  # noqa: SIM115  (the child owns it)
-    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
-    logf.close()
-    t_end = time.monotonic() + 120
-    while time.monotonic() < t_end:
-        text = log_path.read_text(errors="replace") if log_path.exists() else ""
-        m = re.search(r"at http://([\d.]+):(\d+)/", text)
-        if m:
-            base = f"http://{m.group(1)}:{m.group(2)}"
-            try:
-                _http(base, "GET", "/api/v1/status", timeout=5)
-                return proc, base
-            except (OSError, StreamBenchError):
-                pass
-        if proc.poll() is not None:
-            raise StreamBenchError(f"retroscope serve exited ({proc.returncode}): {text[-2000:]}")
-        time.sleep(0.2)
-    _stop_server(proc)
-    raise StreamBenchError("retroscope serve did not come up within 120 s")
-
-
-def _stop_server(proc: subprocess.Popen) -> None:
-    if proc.poll() is not None:
-        return
-    os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        proc.wait(20)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-
-
 def _scan(base: str, rows: int, cols: int, timeout_s: float) -> tuple[float, float, float]:
     """Run one scan job to completion; (wall time of the job, its start, its end) on the wall clock."""
     params = {"plan": {"kind": "grid", "rows": rows, "cols": cols, "overlap_pct": 15, "center_um": [0.0, 0.0]},
@@ -196,7 +155,8 @@ def bench_stream(clients: int = 3, rows: int = 3, cols: int = 3, *, pairs: int =
     with tempfile.TemporaryDirectory(prefix="retroscope-bench-stream-") as tmp:
         work = Path(tmp)
         progress("starting retroscope serve")
-        proc, base = _start_server(work, sim_config, sim_speed)
+        proc, base = start_sim_server(work, sim_speed=sim_speed, sim_config=sim_config, timeout_s=120,
+                                      error=StreamBenchError)
         try:
             cam = _http(base, "GET", "/api/v1/camera/settings")
             host, port = base.removeprefix("http://").rsplit(":", 1)
@@ -233,7 +193,7 @@ def bench_stream(clients: int = 3, rows: int = 3, cols: int = 3, *, pairs: int =
                     lat.extend((p[0] - p[1]) * 1000.0 for p in inside)
         finally:
             progress("stopping the server")
-            _stop_server(proc)
+            stop_server(proc)
     slowdown = statistics.median(loaded) / statistics.median(bare)
     result = {"clients": clients, "fps_min": round(min(fps), 1), "latency_ms_p95": round(_p95(lat), 1),
               "scan_slowdown": round(slowdown, 3)}

@@ -25,10 +25,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -37,9 +34,10 @@ import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Self
 
 import numpy as np
+
+from retroscope.bench.harness import CpuHog, start_sim_server, stop_server
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -57,31 +55,6 @@ class StepFailed(Exception):
     pass
 
 
-# --- the CPU hog -----------------------------------------------------------------------------------------------
-
-class CpuHog:
-    """`n` busy-loop processes, each in its own session, stopped by their pids."""
-
-    def __init__(self, n: int):
-        self.n, self.procs = n, []
-
-    def __enter__(self) -> Self:
-        for _ in range(self.n):
-            self.procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
-                                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-        for p in self.procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                pass
-
-
 # --- the server ------------------------------------------------------------------------------------------------
 
 def _http(base: str, method: str, path: str, timeout: float = 30.0) -> dict:
@@ -93,49 +66,6 @@ def _http(base: str, method: str, path: str, timeout: float = 30.0) -> dict:
 def _http_bytes(base: str, path: str, timeout: float = 30.0) -> bytes:
     with urllib.request.urlopen(base + path, timeout=timeout) as r:
         return r.read()
-
-
-def _start_server(work: Path, sim_speed: float, sim_config: Path | None) -> tuple[subprocess.Popen, str]:
-    log_path = work / "serve.log"
-    cmd = [sys.executable, "-m", "retroscope.cli", "serve", "--port", "0", "--sim-speed", f"{sim_speed:g}",
-           "--config-dir", str(work / "cfg"), "--data-dir", str(work / "data")]
-    if sim_config is not None:
-        cmd += ["--sim-config", str(sim_config)]
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        t_end = time.monotonic() + 180
-        while time.monotonic() < t_end:
-            text = log_path.read_text(errors="replace") if log_path.exists() else ""
-            m = re.search(r"at http://([\d.]+):(\d+)/", text)
-            if m:
-                base = f"http://{m.group(1)}:{m.group(2)}"
-                try:
-                    _http(base, "GET", "/api/v1/status", timeout=5)
-                    return proc, base
-                except OSError:
-                    pass
-            if proc.poll() is not None:
-                raise WorkflowBenchError(f"retroscope serve exited ({proc.returncode}): {text[-2000:]}")
-            time.sleep(0.3)
-        raise WorkflowBenchError("retroscope serve did not come up within 180 s")
-    except BaseException:  # an interrupt while it starts too: never leave it running
-        _stop_server(proc)
-        raise
-
-
-def _stop_server(proc: subprocess.Popen) -> None:
-    if proc.poll() is not None:
-        return
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(20)
-    except (ProcessLookupError, subprocess.TimeoutExpired):
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            pass
 
 
 class _UnverifiedWatch:
@@ -449,7 +379,7 @@ def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path 
     run = _Run(index, out)
     results.append(run)  # an interrupted run still counts what it did
     work = Path(tempfile.mkdtemp(prefix=f"bench-workflow-{index + 1}-"))
-    proc, base = _start_server(work, sim_speed, sim_config)
+    proc, base = start_sim_server(work, sim_speed=sim_speed, sim_config=sim_config, error=WorkflowBenchError)
     watch = _UnverifiedWatch(base)
     run.unverified = watch.events
     ctx = None
@@ -510,7 +440,7 @@ def _one_run(browser, index: int, out: Path, sim_speed: float, sim_config: Path 
         watch.stop()
         if ctx is not None:
             ctx.close()
-        _stop_server(proc)
+        stop_server(proc)
         run.loads = watch.loads
 
 
