@@ -11,7 +11,7 @@ import tifffile
 
 from retroscope.acquisition.scan import (FocusPlan, ScanError, ScanParams, ScanPlan, check_limits,
                                          field_of_view_um, fit_focus_map, load_scan, plan_from_useq,
-                                         plan_positions, run_scan, stitch_scan_folder)
+                                         plan_positions, run_scan, stitch_scan_folder, to_useq)
 from retroscope.motion import Limits
 
 A10 = np.array([[1.2499, -0.0153], [0.0153, 1.2499]])
@@ -38,6 +38,24 @@ def test_corners_polygon_points_plans():
     assert 0 < len(tri) < len(full)
     pts = plan_positions(ScanPlan(kind="points", points_um=[(1, 2), (3, 4)]), fov)
     assert [(x, y) for _, _, x, y in pts] == [(1, 2), (3, 4)]
+
+
+def test_plans_are_planned_by_useq_and_cover_their_area():
+    import useq
+
+    fov = (1000.0, 600.0)
+    grid = to_useq(ScanPlan(rows=2, cols=3, overlap_pct=10), fov)
+    assert isinstance(grid, useq.GridRowsColumns) and grid.num_positions() == 6
+    # a drawn area: every point of the polygon lies in some field of the plan
+    tri = [(0.0, 0.0), (4000.0, 0.0), (0.0, 3000.0)]
+    pos = plan_positions(ScanPlan(kind="polygon", polygon_um=tri, overlap_pct=10), fov)
+    rng = np.random.default_rng(0)
+    a, b = rng.random((2, 500))
+    inside = [(4000 * u, 3000 * v) for u, v in zip(a, b) if u + v <= 1]
+    for x, y in inside:
+        assert any(abs(x - px) <= fov[0] / 2 and abs(y - py) <= fov[1] / 2 for _, _, px, py in pos), (x, y)
+    with pytest.raises(ScanError, match="simple polygon"):
+        plan_positions(ScanPlan(kind="polygon", polygon_um=[(0, 0), (1000, 1000), (1000, 0), (0, 1000)]), fov)
 
 
 def test_useq_sequence_is_accepted():

@@ -182,54 +182,54 @@ def field_of_view_um(matrix: np.ndarray, width: int, height: int) -> tuple[float
     return float(fx), float(fy)
 
 
-def _grid(nr: int, nc: int, x0: float, y0: float, sx: float, sy: float, order: str) -> list[tuple[int, int, float, float]]:
-    out = []
-    for r in range(nr):
-        cols = range(nc) if order == "raster" or r % 2 == 0 else range(nc - 1, -1, -1)
-        for c in cols:
-            out.append((r, c, x0 + c * sx, y0 + r * sy))
-    return out
+def to_useq(plan: ScanPlan, fov_um: tuple[float, float]):
+    """The plan as useq-schema data: a grid plan (GridRowsColumns, GridFromEdges, GridFromPolygon) for the field
+    size, or the positions of a multi-point plan. useq's y axis points up (row 0 at the top); ours points down
+    (row 0 at the smallest y), so the grid is given in the mirrored frame y' = −y (see `plan_positions`)."""
+    import useq
+
+    mode = "row_wise_snake" if plan.order == "snake" else "row_wise"
+    grid = {"overlap": plan.overlap_pct, "fov_width": fov_um[0], "fov_height": fov_um[1], "mode": mode}
+    if plan.kind == "points":
+        return [useq.AbsolutePosition(x=float(x), y=float(y)) for x, y in plan.points_um]
+    if plan.kind == "grid":
+        return useq.GridRowsColumns(rows=plan.rows, columns=plan.cols, relative_to="center", **grid)
+    if plan.kind == "corners":  # two opposite field centres → the edges of the area the fields cover
+        (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
+        hw, hh = fov_um[0] / 2, fov_um[1] / 2
+        return useq.GridFromEdges(left=min(x1, x2) - hw, right=max(x1, x2) + hw, top=-min(y1, y2) + hh,
+                                  bottom=-max(y1, y2) - hh, **grid)
+    try:
+        return useq.GridFromPolygon(vertices=[(float(x), -float(y)) for x, y in plan.polygon_um], **grid)
+    except ValueError as exc:
+        raise ScanError("plan: polygon_um must be a simple polygon (its edges may not cross): "
+                        f"{str(exc).splitlines()[-1].strip()}") from None
 
 
-def _inside(poly: np.ndarray, x: float, y: float) -> bool:
-    inside = False
-    n = len(poly)
-    for k in range(n):
-        (x1, y1), (x2, y2) = poly[k], poly[(k + 1) % n]
-        if (y1 > y) != (y2 > y) and x < (x2 - x1) * (y - y1) / (y2 - y1) + x1:
-            inside = not inside
-    return inside
+def _check_area(plan: ScanPlan, fov_um: tuple[float, float]) -> None:
+    """Refuse an area of more than MAX_TILES fields before useq plans it (its planning is not cancellable)."""
+    if plan.kind == "grid":
+        _check_tile_count(plan.rows, plan.cols)
+    elif plan.kind in ("corners", "polygon"):
+        pts = np.asarray([plan.corner1_um, plan.corner2_um] if plan.kind == "corners" else plan.polygon_um, float)
+        f = 1.0 - plan.overlap_pct / 100.0
+        (xa, ya), (xb, yb) = pts.min(axis=0), pts.max(axis=0)
+        nc = max(1, int(math.ceil((xb - xa) / (fov_um[0] * f) - 1e-9)) + 1)
+        nr = max(1, int(math.ceil((yb - ya) / (fov_um[1] * f) - 1e-9)) + 1)
+        _check_tile_count(nr, nc)
 
 
 def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tuple[float, float] = (0.0, 0.0)
                    ) -> list[tuple[int, int, float, float]]:
-    """(row, col, x_um, y_um) of every field centre in acquisition order."""
-    f = 1.0 - plan.overlap_pct / 100.0
-    sx, sy = fov_um[0] * f, fov_um[1] * f
+    """(row, col, x_um, y_um) of every field centre in acquisition order, planned by useq-schema."""
     if plan.kind == "points":
         return [(0, k, float(x), float(y)) for k, (x, y) in enumerate(plan.points_um)]
-    if plan.kind == "grid":
-        _check_tile_count(plan.rows, plan.cols)
+    _check_area(plan, fov_um)
+    grid = to_useq(plan, fov_um)
+    if plan.kind == "grid":  # relative to the centre: around the given one or the current position
         cx, cy = plan.center_um if plan.center_um is not None else current_um
-        return _grid(plan.rows, plan.cols, cx - sx * (plan.cols - 1) / 2, cy - sy * (plan.rows - 1) / 2, sx, sy,
-                     plan.order)
-    if plan.kind == "corners":
-        (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
-        nc = max(1, int(math.ceil(abs(x2 - x1) / sx - 1e-9)) + 1)
-        nr = max(1, int(math.ceil(abs(y2 - y1) / sy - 1e-9)) + 1)
-        _check_tile_count(nr, nc)
-        return _grid(nr, nc, min(x1, x2), min(y1, y2), sx, sy, plan.order)
-    poly = np.asarray(plan.polygon_um, float)
-    (xa, ya), (xb, yb) = poly.min(axis=0), poly.max(axis=0)
-    nc = max(1, int(math.ceil((xb - xa) / sx - 1e-9)) + 1)
-    nr = max(1, int(math.ceil((yb - ya) / sy - 1e-9)) + 1)
-    _check_tile_count(nr, nc)
-    out = []
-    for r, c, x, y in _grid(nr, nc, xa, ya, sx, sy, plan.order):
-        corners = [(x + dx * fov_um[0] / 2, y + dy * fov_um[1] / 2) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
-        if any(_inside(poly, px, py) for px, py in corners):
-            out.append((r, c, x, y))
-    return out
+        return [(p.grid_row, p.grid_col, cx + (p.x or 0.0), cy - (p.y or 0.0)) for p in grid]
+    return [(p.grid_row, p.grid_col, p.x or 0.0, -(p.y or 0.0)) for p in grid]
 
 
 def plan_from_useq(seq, objective: str = "10x") -> ScanPlan:
