@@ -27,6 +27,7 @@ missing calibration (no µm/step, no `A` for the camera mode).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -38,6 +39,8 @@ from pydantic import BaseModel, Field, field_validator, model_validator
 from retroscope.atomic import disk_full_error, is_disk_full
 from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
+
+log = logging.getLogger(__name__)
 
 SCAN_FORMAT = 1
 
@@ -610,6 +613,8 @@ class ScanJob(Job):
     def fill_defaults(cls, params: dict, env) -> dict:
         """The objective in use, an overview in the gallery, a fresh folder; and for an objective nobody
         calibrated, the session's nominal matrix and stage scale."""
+        if "out" in params and "plan" not in params and (Path(params["out"]) / "scan.json").is_file():
+            params = {**resume_params(Path(params["out"])), **params}  # resume a scan folder as it was planned
         p = super().fill_defaults(params, env)
         session = env.session
         if "out" not in p:
@@ -663,13 +668,29 @@ class ScanJob(Job):
         # position unverified (its tiles then in the frame as it stands), as it always has
         motion = ctx.drive(ctx.session(params.config_dir), timeout_s=60.0, profile=stage_profile, objective=obj,
                            frame_as_it_stands=params.plan.kind == "grid" and params.plan.center_um is None)
-        res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
-                       progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
-                       check_cancelled=ctx.check_cancelled,
-                       dof_um=obj.dof_um)
+        try:
+            res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
+                           progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
+                           check_cancelled=ctx.check_cancelled,
+                           dof_um=obj.dof_um)
+        except BaseException:  # cancelled, stopped or failed: the tiles taken show in the gallery, to resume
+            self._store_partial(Path(params.out), params, obj, ctx.job_id)
+            raise
         if params.store is not None and params.matrix is not None:
             res.capture_id = store_overview(Path(params.out), params, obj, ctx.job_id).id
         return res
+
+    @staticmethod
+    def _store_partial(folder: Path, params: ScanParams, obj, job_id: str | None) -> None:
+        """Never moves anything (this runs after an e-stop too); a failure here must not hide the scan's own."""
+        if params.store is None or not (folder / "tiles.jsonl").is_file():
+            return
+        try:
+            meta, recs = load_scan(folder)
+            if recs and len(recs) < int(meta.get("tiles", 0)):
+                store_overview(folder, params, obj, job_id, partial=(len(recs), int(meta["tiles"])))
+        except Exception as exc:  # noqa: BLE001 - e.g. the disk that failed the scan is still full
+            log.warning("scan %s: its partial overview was not stored: %s", folder, exc)
 
 
 def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, float, tuple[float, float, float]]:
@@ -701,24 +722,60 @@ def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, floa
     return out, f, centre  # type: ignore[return-value]
 
 
-def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: str | None = None):
-    """Catalog the scan's overview (type "scan") with the grid centre as its position; returns the record."""
+PARTIAL_MARK = ".partial-capture"  # in a scan folder: the catalog id of its partial overview
+
+
+def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: str | None = None, *,
+                   partial: tuple[int, int] | None = None):
+    """Catalog the scan's overview (type "scan") with the grid centre as its position; returns the record.
+    `partial` (acquired, tiles): a scan cut short, shown in the gallery to resume or delete; the complete
+    overview of a resumed scan replaces it."""
     from retroscope.storage import CaptureLibrary
     from retroscope.storage.metadata import ObjectiveInfo, StagePosition
 
     st = params.store
     img, f, (x, y, z) = overview(folder, params.matrix)
     lib = CaptureLibrary(st.library) if st.library is not None else CaptureLibrary()
+    mark = folder / PARTIAL_MARK
     try:
         obj = ObjectiveInfo(name=objective_profile.name, magnification=objective_profile.magnification,
                             na=st.objective_na or objective_profile.na)
-        return lib.save_snapshot(img, um_per_px=st.um_per_px * f, position=StagePosition(x_um=x, y_um=y, z_um=z),
-                                 objective=obj, slide=st.slide, name=st.name or f"scan {params.plan.rows}×"
-                                 f"{params.plan.cols} {folder.name}", tags=st.tags, job_id=job_id,
-                                 workflow="scan", params={"folder": str(folder), "downsample": f},
-                                 capture_type="scan", pyramid=True)  # tiled levels for the zoomable viewer
+        name = st.name or f"scan {params.plan.rows}×{params.plan.cols} {folder.name}"
+        extra = {}
+        if partial is not None:
+            name += f" (partial {partial[0]}/{partial[1]})"
+            extra = {"partial": {"acquired": partial[0], "tiles": partial[1]}}
+        rec = lib.save_snapshot(img, um_per_px=st.um_per_px * f, position=StagePosition(x_um=x, y_um=y, z_um=z),
+                                objective=obj, slide=st.slide, name=name, tags=st.tags, job_id=job_id,
+                                workflow="scan", params={"folder": str(folder), "downsample": f, **extra},
+                                capture_type="scan", pyramid=True)  # tiled levels for the zoomable viewer
+        old = mark.read_text(encoding="utf-8").strip() if mark.exists() else None
+        if old:  # the scan's earlier partial overview: this one replaces it
+            _forget_capture(lib, old)
+        if partial is not None:
+            mark.write_text(rec.id, encoding="utf-8")
+        else:
+            mark.unlink(missing_ok=True)
+        return rec
     finally:
         lib.close()
+
+
+def _forget_capture(lib, capture_id: str) -> None:
+    """A capture's catalog entry and its own files gone (not the scan folder it points to)."""
+    try:
+        rec = lib.get(capture_id)
+    except KeyError:
+        return
+    lib.catalog.delete(capture_id)
+    for f in rec.files:
+        lib.abspath(f.path).unlink(missing_ok=True)
+
+
+def resume_params(folder: Path) -> dict:
+    """What a scan folder says of its scan (plan, objective, focus, matrix): the params that resume it."""
+    meta = json.loads((folder / "scan.json").read_text(encoding="utf-8"))
+    return {k: meta[k] for k in ("plan", "objective", "focus", "matrix") if k in meta}
 
 
 # --- entry points for the CLI -----------------------------------------------------------------------------

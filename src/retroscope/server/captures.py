@@ -3,6 +3,7 @@ catalog fields (tags, name, slide), deletion."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -132,4 +133,22 @@ class CaptureService:
                 self.library.abspath(f.path).unlink()
             except OSError:
                 pass
+        folder = _partial_scan_folder(rec)
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)  # a partial scan's tiles go with it (nothing else shows them)
+
+
+def _partial_scan_folder(rec) -> Path | None:
+    """The scan folder of a partial scan's overview (a scan cut short), else None: only a folder that names this
+    capture as its partial overview (its mark file), so no other folder is ever removed."""
+    from retroscope.acquisition.scan import PARTIAL_MARK
+
+    inner = (rec.params or {}).get("params")  # {"workflow": "scan", "params": {"folder", "partial", …}}
+    if rec.type != "scan" or not isinstance(inner, dict) or not inner.get("partial") or not inner.get("folder"):
+        return None
+    folder = Path(inner["folder"])
+    try:
+        return folder if (folder / PARTIAL_MARK).read_text(encoding="utf-8").strip() == rec.id else None
+    except OSError:
+        return None
 

@@ -14,6 +14,11 @@ function galleryQuery() {
   return q.toString();
 }
 
+// a scan cut short (cancelled, stopped, failed): {acquired, tiles}, else null
+function scanPartial(c) {
+  return (c.type === "scan" && c.params && c.params.workflow === "scan" && (c.params.params || {}).partial) || null;
+}
+
 async function loadGallery() {
   const r = await api("GET", "/captures?" + galleryQuery());
   gallery.total = r.total;
@@ -24,7 +29,10 @@ async function loadGallery() {
     a.className = "capture"; a.dataset.id = c.id; a.dataset.type = c.type;
     const im = document.createElement("img"); im.loading = "lazy"; im.src = `${API}/captures/${c.id}/preview.jpg?size=160`;
     const lab = document.createElement("span");
-    lab.textContent = (c.type === "video" ? "▶ " : "") + (c.slide && c.slide.slide_id ? c.slide.slide_id : c.type);
+    const part = scanPartial(c);
+    lab.textContent = (c.type === "video" ? "▶ " : "") + (c.slide && c.slide.slide_id ? c.slide.slide_id : c.type) +
+                      (part ? ` · partial ${part.acquired}/${part.tiles}` : "");
+    if (part) a.classList.add("partial");
     a.append(im, lab); g.append(a);
     a.addEventListener("click", (e) => { e.preventDefault(); openViewer(c.id); });
   }
@@ -65,7 +73,10 @@ async function openViewer(id) {
   $("viewer-download").href = `${API}/captures/${id}/file`;
   fillMeta(c);
   const folder = c.type === "scan" && c.params && c.params.workflow === "scan" && (c.params.params || {}).folder;
-  $("viewer-stitch").hidden = !folder; $("viewer-stitch").disabled = false; $("viewer-stitch-msg").textContent = "";
+  const part = scanPartial(c);
+  $("viewer-stitch").hidden = !folder || !!part; $("viewer-stitch").disabled = false; $("viewer-stitch-msg").textContent = "";
+  $("viewer-resume").hidden = !part; $("viewer-resume").disabled = false;
+  if (part) $("viewer-stitch-msg").textContent = `partial scan: ${part.acquired} of ${part.tiles} tiles; resume it or delete it`;
   if (video) {
     tileViewer.close();
     $("viewer-video").poster = `${API}/captures/${id}/preview.jpg?size=1024`;
@@ -145,7 +156,9 @@ function closeViewer() { $("viewer").hidden = true; $("viewer-video").pause(); t
 $("viewer-close").addEventListener("click", closeViewer);
 $("viewer-delete").addEventListener("click", async () => {
   const c = viewer.cap; if (!c) return;
-  if (!confirm(`Delete ${c.type} "${c.name}" and its files?`)) return;
+  const part = scanPartial(c);
+  if (!confirm(part ? `Delete the partial scan "${c.name}" and its ${part.acquired} tiles?`
+                    : `Delete ${c.type} "${c.name}" and its files?`)) return;
   try { await api("DELETE", `/captures/${c.id}`); closeViewer(); loadGallery().catch(() => {}); log(`deleted ${c.name}`); } catch (e) {}
 });
 $("viewer-goto").addEventListener("click", async () => {
@@ -159,6 +172,18 @@ $("viewer-goto").addEventListener("click", async () => {
     const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
     showJob({ id: r.id, kind: "autofocus", state: r.state, progress: 0, message: "" });
   } catch (e) {}
+});
+
+// --- resume a partial scan: the scan job on its own folder (the folder says its plan); the complete overview
+// replaces the partial one in the gallery
+$("viewer-resume").addEventListener("click", async () => {
+  const c = viewer.cap; if (!c || !scanPartial(c)) return;
+  try {
+    const r = await api("POST", "/jobs/scan", { out: c.params.params.folder });
+    $("viewer-resume").disabled = true; closeViewer(); switchTab("control");
+    showJob({ id: r.id, kind: "scan", state: r.state, progress: 0, message: "" });
+    log(`resuming ${c.name}`);
+  } catch (e) { $("viewer-stitch-msg").textContent = e.message; }
 });
 
 // --- stitch: a scan overview → the full-resolution mosaic (a job; the viewer opens the result) --------------
