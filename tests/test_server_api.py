@@ -40,7 +40,8 @@ def client(rt):
 def _idle(rt):
     yield
     rt.emergency_stop()
-    rt._lease = None
+    if rt.lease is not None:
+        rt.release_lease(rt.lease["client"])
     rt.inst.stage.wait_until_idle(5)
 
 
@@ -196,14 +197,15 @@ def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):
 
 def test_lease_holder_only_moves(client):
     r = client.post("/api/v1/lease", json={"name": "bench pi"})
-    assert r.status_code == 200 and r.json()["lease"]["client"] == "tester"
-    other = {"X-Client-Id": "intruder"}
-    r = client.post("/api/v1/stage/move", json={"x_um": 5}, headers=other)
+    assert r.status_code == 200 and r.json()["lease"]["client"] == r.json()["client"]  # its public id
+    other = TestClient(client.app, headers={"X-Client-Id": "intruder"})  # another client: no secret of the holder's
+    r = other.post("/api/v1/stage/move", json={"x_um": 5})
     assert r.status_code == 409 and "bench pi" in r.json()["detail"]
-    assert client.post("/api/v1/lease", json={}, headers=other).status_code == 409
-    assert client.post("/api/v1/lease", json={"take_over": True}, headers=other).status_code == 200
+    assert other.post("/api/v1/lease", json={}).status_code == 409
+    r = other.post("/api/v1/lease", json={"take_over": True})
+    assert r.status_code == 200 and r.json()["lease"]["name"] == "intruder"
     assert client.post("/api/v1/stage/move", json={"x_um": 5}).status_code == 409
-    assert client.get("/api/v1/status").json()["lease"]["client"] == "intruder"
+    assert client.get("/api/v1/status").json()["lease"]["client"] == r.json()["client"]
 
 
 def test_objectives_and_camera_settings(client):

@@ -50,11 +50,13 @@ class JobFailed(MicroscopeError):
 class Microscope:
     def __init__(self, url: str = "http://127.0.0.1:8000", token: str | None = None, *,
                  client_id: str | None = None, timeout_s: float = 30.0) -> None:
+        # `client_id` is the label the server shows beside this client's public id; the credential is the secret
+        # the server issues with the lease (`take_lease`), sent back as `X-Client-Secret`
         headers = {"X-Client-Id": client_id or f"py-{uuid.uuid4().hex[:8]}"}
         if token:
             headers["Authorization"] = f"Bearer {token}"
         self.url = url.rstrip("/")
-        self.client_id = headers["X-Client-Id"]
+        self.client_id = headers["X-Client-Id"]  # the public id once the server has issued a secret
         self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout_s)
 
     # --- plumbing ---------------------------------------------------------------------------------------
@@ -152,10 +154,15 @@ class Microscope:
         return self._json("POST", "/objectives/active", json={"name": name})
 
     def take_lease(self, name: str | None = None, take_over: bool = False) -> dict:
+        """Take the control lease; the server issues this client's secret with it (kept for every next call)."""
         body: dict[str, Any] = {"take_over": take_over}
         if name:
             body["name"] = name
-        return self._json("POST", "/lease", json=body)["lease"]
+        out = self._json("POST", "/lease", json=body)
+        if out.get("secret"):
+            self._http.headers["X-Client-Secret"] = out["secret"]
+        self.client_id = out.get("client", self.client_id)
+        return out["lease"]
 
     def release_lease(self) -> None:
         self._json("DELETE", "/lease")

@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.devices.protocols import DeviceError
 from retroscope.jobs import JobNotFound, JobParamsError, UnknownJobKind, job_classes
+from retroscope.server.clients import Caller, ClientKeys, client_id, current_caller, set_secret_cookie
 from retroscope.server.guard import RequestGuard
 from retroscope.server.jobroutes import _add_job_route, _job_title
 from retroscope.server.runtime import ServerError, ServerRuntime
@@ -154,16 +155,6 @@ class CapturePatchBody(_Body):
     name: Optional[str] = Field(None, min_length=1, max_length=500)
 
 
-def client_id(request: Request) -> str:
-    """Who is asking: the page's `X-Client-Id` header (or `client` query / cookie); else its address."""
-    cid = request.headers.get("x-client-id") or request.query_params.get("client") \
-        or request.cookies.get("retroscope_client")
-    if cid:
-        return cid[:64]
-    host = request.client.host if request.client else "unknown"
-    return f"addr:{host}"
-
-
 def _err(status: int, message: str, field: str | None = None) -> JSONResponse:
     return JSONResponse({"detail": message, "field": field}, status_code=status)
 
@@ -201,10 +192,10 @@ def _stage_routes(api: APIRouter, rt: ServerRuntime) -> None:
         return rt.confirm_position(client)
 
     @api.post("/stage/stop")
-    async def stage_stop(request: Request, client: str = Depends(client_id)):
-        # async: runs on the event loop at once, never behind the thread pool that blocking routes use
-        host = request.client.host if request.client else "unknown"
-        out = rt.emergency_stop(by=f"{client} from {host}")
+    async def stage_stop(request: Request):
+        # async: runs on the event loop at once, never behind the thread pool that blocking routes use; any
+        # client may stop (a bad secret too), logged with who it is
+        out = rt.emergency_stop(by=rt.clients.caller(request, strict=False).who())
         return out if out["acknowledged"] else JSONResponse(out, status_code=503)  # never a success not had
 
 
@@ -417,16 +408,37 @@ def _capture_routes(api: APIRouter, rt: ServerRuntime) -> None:
 
 
 def _lease_routes(api: APIRouter, rt: ServerRuntime) -> None:
-    """Routes: lease."""
+    """Routes: the client handshake and the lease (`retroscope.server.clients`, `retroscope.server.lease`)."""
+
+    def _secret_for(caller: Caller, response: Response) -> tuple[str, str | None]:
+        """The caller's public id; an anonymous caller is issued a secret first (returned, and set as cookie)."""
+        if not caller.anonymous:
+            return caller.id, None
+        secret = rt.clients.issue()
+        set_secret_cookie(response, secret)
+        return ClientKeys.public_id(secret), secret
+
+    @api.post("/client")
+    def client_post(response: Response, caller: Caller = Depends(current_caller)):
+        """First contact: a client without a secret is issued one (HttpOnly cookie, and `secret` here for API
+        clients, to send back as `X-Client-Secret`); `client` is its public id (never a credential)."""
+        cid, secret = _secret_for(caller, response)
+        return {"client": cid, "secret": secret, "issued": secret is not None, "header": "X-Client-Secret",
+                "lease": rt.lease}
 
     @api.get("/lease")
     def lease_get():
         return {"lease": rt.lease}
 
     @api.post("/lease")
-    def lease_post(body: LeaseBody | None = None, client: str = Depends(client_id)):
+    def lease_post(response: Response, body: LeaseBody | None = None, caller: Caller = Depends(current_caller)):
+        """Take the lease; a client without a secret is issued one (`secret`, and the cookie) and holds it."""
         body = body or LeaseBody()
-        return {"lease": rt.take_lease(client, body.name, body.take_over)}
+        cid, secret = _secret_for(caller, response)
+        out: dict[str, Any] = {"lease": rt.take_lease(cid, body.name or caller.label, body.take_over), "client": cid}
+        if secret is not None:
+            out["secret"] = secret
+        return out
 
     @api.delete("/lease")
     def lease_delete(client: str = Depends(client_id)):
@@ -466,6 +478,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
     app = FastAPI(title="RetroScope instrument server", version="1", lifespan=lifespan,
                   description="REST API, live stream and events of a RetroScope microscope.")
     app.state.runtime = rt
+    app.state.clients = rt.clients  # who is asking (`client_id`)
     app.add_middleware(RequestGuard, bound_host=rt.host, allow=getattr(rt, "allowed_hosts", ()))  # issue 16
     api = APIRouter(prefix="/api/v1")
 
@@ -550,7 +563,7 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
             await ws.close(code=4401)
             return
         await ws.accept()
-        client = ws.query_params.get("client") or f"ws:{ws.client.host if ws.client else '?'}"
+        client = rt.clients.caller(ws, strict=False).id  # its secret cookie or header, as a request's
         hub_id, queue = rt.hub.add(asyncio.get_running_loop())
         loop = asyncio.get_running_loop()
 
@@ -592,8 +605,11 @@ def create_app(rt: ServerRuntime, *, close_runtime_on_shutdown: bool = False) ->
 
     # --- the page -----------------------------------------------------------------------------------------
     @app.get("/", include_in_schema=False)
-    def index():
-        return FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+    def index(request: Request):
+        page = FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+        if rt.clients.caller(request, strict=False).anonymous:  # first contact: the page's secret
+            set_secret_cookie(page, rt.clients.issue())
+        return page
 
     app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
     return app

@@ -341,7 +341,7 @@ def orthanc_series_id(study_uid: str, series_uid: str) -> str:
 
 
 def pacs_router(rt) -> APIRouter:
-    from retroscope.server.app import client_id
+    from retroscope.server.clients import client_id
 
     svc = PacsService(rt)
     rt.pacs = svc

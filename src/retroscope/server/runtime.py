@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
-import secrets
 import shutil
 import tempfile
 import threading
@@ -26,6 +25,8 @@ from retroscope.server.guard import objective_error, param_path_error, resolve_p
 from retroscope.devices.protocols import AXES, CameraLockedError, DeviceError
 from retroscope.motion.controller import MotionError, SoftLimitError
 from retroscope.server.captures import CaptureService
+from retroscope.server.clients import ClientKeys, load_or_create_secret
+from retroscope.server.lease import LeaseService
 from retroscope.server.errors import ServerError
 from retroscope.server.events import InstrumentEvents, event_json
 from retroscope.server.reports import ReportService
@@ -147,8 +148,8 @@ class ServerRuntime:
         self.runner = JobRunner(inst, clock=inst.clock)
         self.runner.subscribe(self._on_job_event)
         self.stream = FrameBroadcaster(inst.camera, inst.clock, fps=stream_fps)
-        self._lease: dict | None = None
-        self._lease_lock = threading.Lock()
+        self.clients = ClientKeys(self.config_dir)  # who is asking: secrets and public ids
+        self.leases = LeaseService(self.config_dir, self.events)  # the control lease, bound to a secret
         self._closed = threading.Event()
         self._log_handler = _EventLogHandler(self.events)
         logging.getLogger("retroscope").addHandler(self._log_handler)
@@ -278,38 +279,19 @@ class ServerRuntime:
         raise ServerError(409, f"objective {prof.name!r} has no pixel-scale calibration (run the "
                                "calibrate.pixel_scale job)")
 
-    # --- lease ------------------------------------------------------------------------------------------
+    # --- lease ---------------------------------------------------------------------------------------
     @property
     def lease(self) -> dict | None:
-        return dict(self._lease) if self._lease else None
+        return self.leases.lease
 
     def take_lease(self, client: str, name: str | None, take_over: bool) -> dict:
-        with self._lease_lock:
-            cur = self._lease
-            if cur is not None and cur["client"] != client and not take_over:
-                raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}); "
-                                       "send take_over: true to take it over")
-            self._lease = {"client": client, "name": name or client, "since_s": time.time()}
-            lease = dict(self._lease)
-        self.events.lease.emit({"lease": lease})
-        return lease
+        return self.leases.take(client, name, take_over)
 
     def release_lease(self, client: str) -> None:
-        with self._lease_lock:
-            cur = self._lease
-            if cur is None:
-                return
-            if cur["client"] != client:
-                raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}), "
-                                       "not by you")
-            self._lease = None
-        self.events.lease.emit({"lease": None})
+        self.leases.release(client)
 
     def check_control(self, client: str) -> None:
-        cur = self._lease
-        if cur is not None and cur["client"] != client:
-            raise ServerError(409, f"the control lease is held by {cur['name']!r} (client {cur['client']}); "
-                                   "only it may move or start jobs (take it over with POST /api/v1/lease)")
+        self.leases.check(client)
 
     # --- status -----------------------------------------------------------------------------------------
     def running_job(self):
@@ -928,18 +910,7 @@ def is_loopback(host: str) -> bool:
 
 def load_or_create_token(config_dir: Path) -> tuple[str, bool]:
     """The server token (created on first start with mode 0600); returns (token, created)."""
-    path = Path(config_dir) / "server-token"
-    if path.exists():
-        tok = path.read_text(encoding="utf-8").strip()
-        if tok:
-            return tok, False
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tok = secrets.token_hex(24)  # never starts with "-" (a command line would read it as an option)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(tok + "\n", encoding="utf-8")
-    tmp.chmod(0o600)
-    tmp.replace(path)
-    return tok, True
+    return load_or_create_secret(Path(config_dir) / "server-token")
 
 
 def build_runtime(*, sim: bool = True, sim_config: Path | None = None, sim_speed: float = 1.0,

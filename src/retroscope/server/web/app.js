@@ -1,6 +1,9 @@
 // RetroScope touch UI: plain JS, no build step. Every action is an API call; workflows are jobs on the server.
 "use strict";
 const API = "/api/v1";
+// The page's credential is the secret the server set as an HttpOnly cookie (the page load, or the handshake
+// below): scripts never see it and every same-site request carries it. `clientId` is only a label shown beside
+// the page's public id (`state.client`); naming someone else's id gives no control.
 const clientId = localStorage.getItem("retroscope_client") ||
   (() => { const id = "ui-" + Math.random().toString(36).slice(2, 10); localStorage.setItem("retroscope_client", id); return id; })();
 const $ = (id) => document.getElementById(id);
@@ -563,6 +566,7 @@ setInterval(async () => {
   }
 }, 2000);
 (async () => {
+  try { state.client = (await api("POST", "/client")).client; } catch (e) {}  // the secret cookie, if not yet set
   connectEvents();
   liveLoop();
   try { await loadObjectives(); await loadCamera(); showStatus(await api("GET", "/status")); await loadGallery(); } catch (e) { log(String(e)); }
