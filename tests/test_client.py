@@ -62,12 +62,12 @@ def test_token_is_required_and_accepted(server):
 
 def test_move_and_position(scope, server):
     _, rt = server
-    p0, t0 = scope.position(), rt.sim_truth()["stage_um"]
+    p0, t0 = scope.position(), rt.sim.truth()["stage_um"]
     p1 = scope.move(x_um=200, y_um=-100)
     assert not p1["moving"]
     assert p1["x_um"] - p0["x_um"] == pytest.approx(200, abs=5)
     assert p1["y_um"] - p0["y_um"] == pytest.approx(-100, abs=5)
-    t1 = rt.sim_truth()["stage_um"]  # open loop on the reference mechanics (backlash): the direction, not µm
+    t1 = rt.sim.truth()["stage_um"]  # open loop on the reference mechanics (backlash): the direction, not µm
     assert t1["x"] > t0["x"] and t1["y"] < t0["y"]
     with pytest.raises(MicroscopeError) as e:
         scope.move(x_um=float("1e9"))
@@ -125,7 +125,7 @@ def test_example_remote_scan(server, tmp_path, capsys):
     assert rc == 0, text
     assert "4 tiles" in text and "focus at z" in text
     assert out.stat().st_size > 1000
-    assert rt.lease is None  # released
+    assert rt.leases.lease is None  # released
 
 
 def test_server_info_shows_the_token_only_to_local_clients(server):

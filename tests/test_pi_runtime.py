@@ -98,7 +98,7 @@ def test_hardware_runtime_with_every_device(tmp_path, bench, pins, i2c):  # noqa
         assert st["camera"]["state"] == "ok"
         assert st["power"]["state"] == "ok" and st["power"]["voltage_v"] == pytest.approx(5.05, abs=0.005)
         assert set(st["inputs"]) >= {"joystick", "encoder", "buttons"}
-        assert st["objective_suggestion"] is None and rt.objective_watch is not None
+        assert st["objective_suggestion"] is None and rt.settings.objective_watch is not None
         assert (tmp_path / "cfg" / "joystick.toml").exists()  # centre measured at start and persisted
         assert rt.inst.endstop.triggered("z") is False
         # the joystick jogs the stage through the server's jog (the panel is client "panel")
@@ -106,7 +106,7 @@ def test_hardware_runtime_with_every_device(tmp_path, bench, pins, i2c):  # noqa
         joy.volts[0] = 3.3
         assert wait_for(lambda: rt.inst.stage.position_steps()[0] > x0 + 20)
         joy.volts[0] = 1.65
-        assert wait_for(lambda: rt.jogger.velocity_um_s == (0.0, 0.0, 0.0))
+        assert wait_for(lambda: rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0))
         rt.inst.stage.wait_until_idle(5)
         # one encoder detent: z moves by 0.5 DOF of the 4x objective (NA 0.10: 27.5 µm)
         z0 = rt.inst.stage.position_steps()[2]
@@ -184,9 +184,9 @@ def test_dslr_stills_through_the_server(tmp_path, bench, pins, i2c, fake_gphoto2
     try:
         assert rt.status()["stills"]["state"] == "ok"
         with pytest.raises(ServerError, match=r"no um_per_px for the stills mode 'still'"):
-            rt.submit_job("me", "snapshot", {"camera": "stills"})
-        rt.update_objective("me", "4x", {"um_per_px": {"full": 2.0, "still": 0.4}})
-        job = rt.submit_job("me", "snapshot", {"camera": "stills"})
+            rt.jobs.submit("me", "snapshot", {"camera": "stills"})
+        rt.settings.update_objective("me", "4x", {"um_per_px": {"full": 2.0, "still": 0.4}})
+        job = rt.jobs.submit("me", "snapshot", {"camera": "stills"})
         info = rt.runner.wait(job, timeout_s=30)
         assert info.state.value == "completed", info.message
         assert info.result["width"] == 120 and info.result["capture_id"]

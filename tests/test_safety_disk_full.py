@@ -15,7 +15,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from safety_support import sim_server, wait_job
+from safety_support import server_fixtures, wait_job
 
 SIZE_MB = 24
 
@@ -30,20 +30,8 @@ def small_fs(tmp_path_factory):
     subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
-@pytest.fixture(scope="module")
-def server(small_fs, tmp_path_factory):
-    with sim_server(tmp_path_factory.mktemp("cfg"), small_fs / "data", 20) as (runtime, client):
-        yield runtime, client
-
-
-@pytest.fixture(scope="module")
-def rt(server):
-    return server[0]
-
-
-@pytest.fixture(scope="module")
-def client(server):
-    return server[1]
+server, rt, client = server_fixtures("disk", sim_speed=20,
+                                     data_dir=lambda request: request.getfixturevalue("small_fs") / "data")
 
 
 def free_bytes(path: Path) -> int:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from safety_support import emulator_of, sim_server, wait_job
+from safety_support import emulator_of, server_fixtures, wait_job
 from retroscope.sim.sangaboard_emulator import SangaboardEmulator
 
 MOTOR_VERBS = ("mr", "move_rel", "home_min", "home_max")
@@ -20,23 +20,12 @@ def motor_commands(em: SangaboardEmulator, since: int) -> list[str]:
     return [c for c in em.commands_seen[since:] if c.split(" ", 1)[0] in MOTOR_VERBS]
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    d = tmp_path_factory.mktemp("estop")
-    with sim_server(d / "cfg", d / "data", 4) as (runtime, client):
-        for name in ("4x", "10x"):  # the calibration jobs measure with the camera↔stage matrix: the sim's nominal
-            runtime.store.save_objective(runtime.objective_profile(name))
-        yield runtime, client
+def _nominal_objectives_saved(runtime) -> None:
+    for name in ("4x", "10x"):  # the calibration jobs measure with the camera↔stage matrix: the sim's nominal
+        runtime.store.save_objective(runtime.objective_profile(name))
 
 
-@pytest.fixture(scope="module")
-def rt(server):
-    return server[0]
-
-
-@pytest.fixture(scope="module")
-def client(server):
-    return server[1]
+server, rt, client = server_fixtures("estop", sim_speed=4, setup=_nominal_objectives_saved)
 
 
 # job kinds that drive the stage, with parameters that keep them moving for a while

@@ -19,24 +19,10 @@ from starlette.websockets import WebSocketDisconnect
 
 from retroscope.server import build_runtime
 from retroscope.server.guard import HostPolicy, is_loopback_bind
-from safety_support import sim_server, wait_job
+from safety_support import server_fixtures, wait_job
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    d = tmp_path_factory.mktemp("guard")
-    with sim_server(d / "cfg", d / "data", 20) as (runtime, client):
-        yield runtime, client
-
-
-@pytest.fixture(scope="module")
-def rt(server):
-    return server[0]
-
-
-@pytest.fixture(scope="module")
-def client(server):
-    return server[1]
+server, rt, client = server_fixtures("guard", sim_speed=20)
 
 
 # --- bodies -----------------------------------------------------------------------------------------------
@@ -83,7 +69,7 @@ def test_websocket_from_a_foreign_origin_cannot_jog(client, rt):
             ws.send_text(json.dumps({"type": "jog", "vx_um_s": 500}))
             ws.receive_text()
     assert e.value.code == 4403
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
     with client.websocket_connect("/api/v1/events", headers={"Origin": "http://127.0.0.1:8000"}) as ws:
         assert json.loads(ws.receive_text())["type"] == "hello"
 

@@ -12,24 +12,10 @@ from __future__ import annotations
 import time
 
 import pytest
-from safety_support import emulator_of, sim_server
+from safety_support import emulator_of, server_fixtures
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    d = tmp_path_factory.mktemp("link")
-    with sim_server(d / "cfg", d / "data", 4) as (runtime, client):
-        yield runtime, client
-
-
-@pytest.fixture(scope="module")
-def rt(server):
-    return server[0]
-
-
-@pytest.fixture(scope="module")
-def client(server):
-    return server[1]
+server, rt, client = server_fixtures("link", sim_speed=4)
 
 
 def _drop_and_return(client, rt, down_s: float) -> None:
@@ -95,7 +81,7 @@ def test_a_relative_move_costs_one_query_and_one_mr(client, rt):
     assert client.post("/api/v1/stage/move", json={"x_um": 10, "relative": True}).status_code == 200
     rt.inst.stage.wait_until_idle(30)
     client.get("/api/v1/status")  # the last move's end is seen (its deadline cleared)
-    with rt._mlock:  # noqa: SLF001  (no status poll or watcher query in between)
+    with rt.control.lock:  # (no status poll or watcher query in between)
         n = len(em.commands_seen)
         rt.motion.move_by_um(-10, 0, 0, mode="raw", closed_loop=False, wait=False)
         seen = em.commands_seen[n:]

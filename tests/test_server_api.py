@@ -39,9 +39,9 @@ def client(rt):
 @pytest.fixture(autouse=True)
 def _idle(rt):
     yield
-    rt.emergency_stop()
-    if rt.lease is not None:
-        rt.release_lease(rt.lease["client"])
+    rt.control.emergency_stop()
+    if rt.leases.lease is not None:
+        rt.leases.release(rt.leases.lease["client"])
     rt.inst.stage.wait_until_idle(5)
 
 
@@ -122,7 +122,7 @@ def test_jog_dead_man_expires_without_renewal(client, rt):
     assert r.status_code == 200
     x0 = client.get("/api/v1/status").json()["stage"]["x_steps"]
     time.sleep(1.2)  # never renewed: expires 0.5 s after, the chunk in flight ends it
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
     st = wait_idle(client)
     x1 = st["x_steps"]
     time.sleep(0.4)
@@ -171,11 +171,11 @@ def test_jog_over_the_socket_stops_when_the_socket_closes(client, rt):
         ws.receive_text()
         ws.send_text(json.dumps({"type": "jog", "vx_um_s": -600}))
         time.sleep(0.15)
-        assert rt.jogger.velocity_um_s[0] == -600
+        assert rt.control.jogger.velocity_um_s[0] == -600
     t_end = time.monotonic() + 2
-    while rt.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
+    while rt.control.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
         time.sleep(0.02)
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
 
 
 def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):

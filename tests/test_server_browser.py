@@ -466,7 +466,7 @@ def test_record_a_video_while_jogging_and_play_it(page, server):
     page.wait_for_function("document.getElementById('viewer-video').readyState >= 2 && "
                            "document.getElementById('viewer-video').videoWidth > 0", timeout=TIMEOUT_MS)
     dur = page.evaluate("document.getElementById('viewer-video').duration")
-    assert dur == pytest.approx(res["frames"] / res["fps"], abs=0.25)
+    assert dur == pytest.approx(res["duration_s"], abs=0.25)  # real time: slots left empty under load count
     page.screenshot(path=str(ARTIFACTS / "ui-video-in-gallery.png"))
     page.click("#viewer-close")
     _tab(page, "control")

@@ -14,23 +14,18 @@ from retroscope.client import Microscope
 from retroscope.server import build_runtime, create_app
 from retroscope.server.clients import SECRET_COOKIE
 
-from safety_support import sim_server, wait_job
+from safety_support import server_fixtures, wait_job
 
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    d = tmp_path_factory.mktemp("lease")
-    with sim_server(d / "cfg", d / "data", sim_speed=50) as (rt, client):
-        yield rt, client
+server, rt, client = server_fixtures("lease", sim_speed=50)
 
 
 @pytest.fixture(autouse=True)
 def _free(server):
     rt, _ = server
     yield
-    rt.emergency_stop()
-    if rt.lease is not None:
-        rt.release_lease(rt.lease["client"])
+    rt.control.emergency_stop()
+    if rt.leases.lease is not None:
+        rt.leases.release(rt.leases.lease["client"])
     rt.inst.stage.wait_until_idle(5)
 
 
@@ -70,7 +65,7 @@ def test_the_public_id_moves_nothing_and_ends_no_job(server):
     # the public id sent as the secret itself: refused as no secret this server issued
     r = TestClient(app, headers={"X-Client-Secret": public_id}).post("/api/v1/stage/move", json={"x_um": 5})
     assert r.status_code == 403 and "X-Client-Secret" in r.json()["detail"]
-    assert rt.lease["client"] == public_id
+    assert rt.leases.lease["client"] == public_id
     # the holder (its cookie in the test client's jar; or the header, as an API client sends it) still may
     assert holder.post("/api/v1/stage/move", json={"x_um": 5}).status_code == 200
     rt.inst.stage.wait_until_idle(10)
@@ -161,7 +156,7 @@ def test_the_python_client_holds_its_secret(server):
                 assert getattr(e.value, "status", None) == 409
             scope.move(x_um=5, timeout_s=30)
             scope.release_lease()
-        assert rt.lease is None
+        assert rt.leases.lease is None
     finally:
         srv.should_exit = True
         th.join(10)

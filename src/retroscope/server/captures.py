@@ -1,12 +1,21 @@
 """The capture library as the server serves it: query, one capture, its file, preview and tile pyramid, its
-catalog fields (tags, name, slide), deletion."""
+catalog fields (tags, name, slide), deletion. `capture_router` holds the `/captures` routes."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
+from fastapi import APIRouter, Depends, Query, Response
+from fastapi import Path as Path_
+from fastapi.responses import FileResponse
+from pydantic import Field
+
+from retroscope.server.bodies import Body
+from retroscope.server.clients import client_id
 from retroscope.server.errors import ServerError
+
+MAX_TAG_FILTERS = 50  # ≥ 999 made SQLite fail (a 500)
 
 
 class CaptureService:
@@ -133,3 +142,73 @@ class CaptureService:
             except OSError:
                 pass
 
+
+# --- routes ------------------------------------------------------------------------------------------------
+
+
+class SlidePatch(Body):
+    """Slide metadata for a teaching or pathology collection; a field given as null is cleared."""
+
+    slide_id: Optional[str] = Field(None, max_length=200, description="label on the slide: case, block, level")
+    specimen: Optional[str] = Field(None, max_length=200, description="tissue, organ or organism")
+    stain: Optional[str] = Field(None, max_length=200, description="e.g. H&E, PAS, Gram")
+    operator: Optional[str] = Field(None, max_length=200, description="who took it")
+    notes: Optional[str] = Field(None, max_length=10_000, description="free text: findings, teaching points")
+
+
+class CapturePatchBody(Body):
+    tags: Optional[list[str]] = Field(None, max_length=100)
+    slide: Optional[SlidePatch] = None  # only the fields given change
+    name: Optional[str] = Field(None, min_length=1, max_length=500)
+
+
+def capture_router(gallery: CaptureService) -> APIRouter:
+    api = APIRouter(prefix="/api/v1")
+
+    @api.get("/captures")
+    def captures(type: Optional[str] = None, tag: list[str] = Query([]), slide_id: Optional[str] = None,
+                 specimen: Optional[str] = Query(None, max_length=200), stain: Optional[str] = Query(None, max_length=200),
+                 objective: Optional[str] = None, text: Optional[str] = Query(None, max_length=200),
+                 sort: str = "-created", page: int = Query(1, ge=1, le=100000),
+                 page_size: int = Query(50, ge=1, le=500)):
+        if len(tag) > MAX_TAG_FILTERS:
+            raise ServerError(422, f"tag: at most {MAX_TAG_FILTERS} tag filters (got {len(tag)})", "tag")
+        return gallery.captures(type=type, tags=tag, slide_id=slide_id, specimen=specimen, stain=stain,
+                                objective=objective, text=text, sort=sort, page=page, page_size=page_size)
+
+    @api.get("/captures/{capture_id}")
+    def capture(capture_id: str):
+        return gallery.capture(capture_id)
+
+    @api.get("/captures/{capture_id}/file")
+    def capture_file(capture_id: str):
+        path = gallery.capture_file(capture_id)
+        return FileResponse(path, filename=path.name)
+
+    @api.get("/captures/{capture_id}/preview.jpg")
+    def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
+        return Response(gallery.preview_jpeg(capture_id, size), media_type="image/jpeg")
+
+    @api.get("/captures/{capture_id}/tiles")
+    def capture_tiles(capture_id: str):
+        return gallery.capture_tiles(capture_id)
+
+    @api.get("/captures/{capture_id}/tiles/{level}/{col}_{row}.jpg")
+    def capture_tile(capture_id: str, level: int = Path_(..., ge=0, le=64), col: int = Path_(..., ge=0, le=10**6),
+                     row: int = Path_(..., ge=0, le=10**6)):
+        return Response(gallery.capture_tile_jpeg(capture_id, level, col, row), media_type="image/jpeg",
+                        headers={"Cache-Control": "max-age=3600"})
+
+    @api.patch("/captures/{capture_id}")
+    def capture_patch(capture_id: str, body: CapturePatchBody, client: str = Depends(client_id)):
+        if body.tags is None and body.slide is None and body.name is None:
+            raise ServerError(422, "tags, slide, name: give at least one", "tags")
+        return gallery.update_capture(client, capture_id, tags=body.tags, name=body.name,
+                                      slide=None if body.slide is None else body.slide.model_dump(exclude_unset=True))
+
+    @api.delete("/captures/{capture_id}", status_code=204)
+    def capture_delete(capture_id: str, client: str = Depends(client_id)):
+        gallery.delete_capture(client, capture_id)
+        return Response(status_code=204)
+
+    return api

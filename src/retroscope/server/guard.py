@@ -318,3 +318,13 @@ def objective_error(changes: dict, profile, camera_modes: Iterable[str]) -> tupl
     if not all(math.isfinite(c) and abs(c) <= 10_000 for c in profile.parcentric_um):
         return "parcentric_um", f"parcentric_um: must be two numbers within ±10000 µm (got {list(profile.parcentric_um)})"
     return None
+
+
+def token_ok(conn, token: str) -> bool:
+    """Whether a request or WebSocket carries the server token (bearer header, the page's cookie or query)."""
+    import hmac
+
+    auth = conn.headers.get("authorization", "")
+    given = auth[7:].strip() if auth.lower().startswith("bearer ") else None
+    given = given or conn.cookies.get("retroscope_token") or conn.query_params.get("token")
+    return bool(given) and given.isascii() and hmac.compare_digest(given, token)  # non-ASCII: refused, not a 500

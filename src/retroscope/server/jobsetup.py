@@ -42,7 +42,7 @@ class JobSetup:
     def fill_defaults(self, kind: str, params: dict | None) -> dict:
         """`kind`'s server-side defaults; a bad value the job names (`params.field: ...`) is a 422 on that field."""
         from retroscope.jobs import UnknownJobKind, job_class
-        from retroscope.server.runtime import ServerError
+        from retroscope.server.errors import ServerError
 
         try:
             cls = job_class(kind)
@@ -61,9 +61,9 @@ class JobSetup:
         store = dict(store or {})
         store.setdefault("library", str(rt.library_root))
         if "um_per_px" not in store:
-            store["um_per_px"] = rt.stills_um_per_px() if stills else rt.um_per_px()
+            store["um_per_px"] = rt.settings.stills_um_per_px() if stills else rt.settings.um_per_px()
         if "position_um" not in store:
-            st = rt.stage_status()
+            st = rt.control.stage_status()
             store["position_um"] = {"x_um": st["x_um"], "y_um": st["y_um"], "z_um": st["z_um"]}
         if "objective_na" not in store:
             store["objective_na"] = rt.objective_profile(rt.inst.nosepiece.active).na
@@ -74,7 +74,7 @@ class JobSetup:
         return self._rt.data_dir / what / f"{prefix}-{stamp}-{uuid.uuid4().hex[:6]}"
 
     def view_matrix(self, objective_profile: Any) -> Any:
-        return self._rt._view_matrix(objective_profile)  # noqa: SLF001
+        return self._rt.settings.view_matrix(objective_profile)
 
     def capture(self, capture_id: str) -> Any:
         try:
@@ -83,11 +83,11 @@ class JobSetup:
             raise ValueError(f"params.capture_id: no capture {capture_id!r}") from None
 
     def reload_profiles(self) -> None:
-        with self._rt._mlock:  # noqa: SLF001  (no manual move while the profiles change under it)
+        with self._rt.control.lock:  # no manual move while the profiles change under it
             self.session.reload_profiles()
 
     def position_set(self) -> None:
-        self._rt.watcher.reset()
+        self._rt.control.watcher.reset()
 
     def publish(self, event: dict) -> None:
         """Emit the declared event `event["type"]` (`retroscope.server.events`) with the rest as its payload."""

@@ -24,7 +24,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, Path as Path_, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from retroscope.server.runtime import ServerError
+from retroscope.server.errors import ServerError
 from retroscope.storage.tiles import Level
 
 log = logging.getLogger(__name__)
@@ -107,7 +107,7 @@ class PacsService:
 
         from retroscope.storage.dicomweb import PacsConfig, save_pacs_config
 
-        self.rt.check_control(client)
+        self.rt.control.check_control(client)
         old = self.config()
         data = body.model_dump()
         if data["password"] is None and old is not None and old.username == data["username"]:
@@ -124,13 +124,13 @@ class PacsService:
     # -- publishing -----------------------------------------------------------------------------------
 
     def _submit(self, capture_id: str) -> str:
-        params = self.rt.prepare_params("publish", {"capture_id": capture_id})
+        params = self.rt.jobs.prepare_params("publish", {"capture_id": capture_id})
         return self.rt.runner.submit("publish", params)
 
     def publish(self, client: str, capture_id: str) -> dict:
         from retroscope.storage.dicom import NotASlide
 
-        self.rt.check_control(client)
+        self.rt.control.check_control(client)
         self.rt.gallery.capture(capture_id)  # 404 when there is none
         cfg = self.require_config()
         try:

@@ -1,10 +1,14 @@
 """Calibration reports as the server serves them: the list, one report's JSON, its plots (the jobs write them
-into the profile store's `reports/`)."""
+into the profile store's `reports/`). `report_router` holds the routes."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
+
+from fastapi import APIRouter, Query
+from fastapi.responses import FileResponse
 
 from retroscope.server.errors import ServerError
 
@@ -57,3 +61,22 @@ class ReportService:
                               "plot")
         return folder / f"{plot}.png"
 
+
+def report_router(reports: ReportService) -> APIRouter:
+    api = APIRouter(prefix="/api/v1")
+
+    @api.get("/calibration/reports")
+    def calibration_reports(kind: Optional[str] = Query(None, max_length=100),
+                            objective: Optional[str] = Query(None, max_length=100),
+                            limit: int = Query(50, ge=1, le=500)):
+        return reports.calibration_reports(kind, objective, limit)
+
+    @api.get("/calibration/reports/{name}")
+    def calibration_report(name: str):
+        return reports.calibration_report(name)
+
+    @api.get("/calibration/reports/{name}/{plot}.png")
+    def calibration_plot(name: str, plot: str):
+        return FileResponse(reports.calibration_plot(name, plot), media_type="image/png")
+
+    return api

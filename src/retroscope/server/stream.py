@@ -2,7 +2,8 @@
 
 A slow client never slows the others or the motion: nothing is queued per client, a client that is busy
 simply skips the frames it missed (it gets the newest one when it asks again). The producer runs only while
-someone watches (a stream client, or a snapshot.jpg request in the last second).
+someone watches (a stream client, or a snapshot.jpg request in the last second). `stream_router` holds the
+routes: the MJPEG stream and the newest frame as a JPEG.
 """
 
 from __future__ import annotations
@@ -12,13 +13,19 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import cv2
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.responses import StreamingResponse
+
+from retroscope.server.errors import ServerError
 
 from retroscope.priority import lower_thread_priority
 
 log = logging.getLogger(__name__)
 
+BOUNDARY = "retroscopeframe"
 IDLE_AFTER_S = 1.0  # the producer stops this long after the last viewer went away
 STREAM_NICE = 5  # the producer thread runs this much nicer than the rest of the server (motion and jobs first)
 
@@ -175,3 +182,44 @@ class FrameBroadcaster:
 def _resolve(fut: asyncio.Future) -> None:
     if not fut.done():
         fut.set_result(None)
+
+
+def stream_router(stream: FrameBroadcaster) -> APIRouter:
+    api = APIRouter(prefix="/api/v1")
+
+    @api.get("/camera/stream.mjpg")
+    async def camera_stream(request: Request, fps: Optional[float] = Query(None, gt=0, le=60)):
+        async def parts():
+            stream.add_viewer()
+            last, t_last = -1, 0.0
+            try:
+                while True:
+                    f = await stream.next_frame(last)
+                    last = f.index
+                    head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(f.jpeg)}\r\n"
+                            f"X-Timestamp: {f.wall_s:.6f}\r\nX-Camera-Timestamp: {f.camera_s:.6f}\r\n"
+                            f"X-Frame-Index: {f.index}\r\n\r\n").encode()
+                    yield head + f.jpeg + b"\r\n"
+                    if fps:
+                        dt = 1.0 / fps - (time.monotonic() - t_last)
+                        if dt > 0:
+                            await asyncio.sleep(dt)
+                        t_last = time.monotonic()
+            finally:
+                stream.remove_viewer()
+
+        return StreamingResponse(parts(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+                                 headers={"Cache-Control": "no-store"})
+
+    @api.get("/camera/snapshot.jpg")
+    async def camera_snapshot():
+        loop = asyncio.get_running_loop()
+        try:
+            f = await loop.run_in_executor(None, lambda: stream.latest(-1, 10.0))
+        except TimeoutError as exc:
+            raise ServerError(503, str(exc)) from None
+        return Response(f.jpeg, media_type="image/jpeg",
+                        headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),
+                                 "Cache-Control": "no-store"})
+
+    return api
