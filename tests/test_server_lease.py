@@ -6,6 +6,7 @@ it as `X-Client-Id`, cookie or `client` query moved the stage and cancelled the 
 from __future__ import annotations
 
 import logging
+import time
 
 import pytest
 from fastapi.testclient import TestClient
@@ -103,6 +104,30 @@ def test_handshake_issues_a_secret_once_and_the_page_gets_it_as_httponly_cookie(
     api.cookies.clear()
     first = api.post("/api/v1/client").json()
     assert first["issued"] is True and rt.clients.public_id(first["secret"]) == first["client"]
+
+
+def test_a_socket_naming_the_holder_jogs_nothing(server):
+    import json
+
+    rt, holder = server
+    public_id = holder.post("/api/v1/lease", json={"name": "bench pi"}).json()["client"]
+    impostor = TestClient(holder.app, headers={"X-Client-Id": public_id},
+                          cookies={"retroscope_client": public_id})
+    with impostor.websocket_connect(f"/api/v1/events?client={public_id}") as ws:
+        assert json.loads(ws.receive_text())["type"] == "hello"
+        ws.send_text(json.dumps({"type": "jog", "vx_um_s": 500}))
+        while (ev := json.loads(ws.receive_text()))["type"] != "error":
+            pass
+    assert ev["status"] == 409 and "bench pi" in ev["detail"]
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    with holder.websocket_connect("/api/v1/events") as ws:  # the holder's socket carries its secret cookie
+        assert json.loads(ws.receive_text())["type"] == "hello"
+        ws.send_text(json.dumps({"type": "jog", "vx_um_s": 500}))
+        t_end = time.monotonic() + 30
+        while rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0):
+            assert time.monotonic() < t_end, "the holder's jog over its socket never started"
+            time.sleep(0.02)
+        ws.send_text(json.dumps({"type": "jog"}))
 
 
 def test_a_restart_keeps_the_lease_with_its_holder(tmp_path):
