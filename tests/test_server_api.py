@@ -39,8 +39,9 @@ def client(rt):
 @pytest.fixture(autouse=True)
 def _idle(rt):
     yield
-    rt.emergency_stop()
-    rt._lease = None
+    rt.control.emergency_stop()
+    if rt.leases.lease is not None:
+        rt.leases.release(rt.leases.lease["client"])
     rt.inst.stage.wait_until_idle(5)
 
 
@@ -121,7 +122,7 @@ def test_jog_dead_man_expires_without_renewal(client, rt):
     assert r.status_code == 200
     x0 = client.get("/api/v1/status").json()["stage"]["x_steps"]
     time.sleep(1.2)  # never renewed: expires 0.5 s after, the chunk in flight ends it
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
     st = wait_idle(client)
     x1 = st["x_steps"]
     time.sleep(0.4)
@@ -170,11 +171,11 @@ def test_jog_over_the_socket_stops_when_the_socket_closes(client, rt):
         ws.receive_text()
         ws.send_text(json.dumps({"type": "jog", "vx_um_s": -600}))
         time.sleep(0.15)
-        assert rt.jogger.velocity_um_s[0] == -600
+        assert rt.control.jogger.velocity_um_s[0] == -600
     t_end = time.monotonic() + 2
-    while rt.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
+    while rt.control.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
         time.sleep(0.02)
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
 
 
 def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):
@@ -196,14 +197,15 @@ def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):
 
 def test_lease_holder_only_moves(client):
     r = client.post("/api/v1/lease", json={"name": "bench pi"})
-    assert r.status_code == 200 and r.json()["lease"]["client"] == "tester"
-    other = {"X-Client-Id": "intruder"}
-    r = client.post("/api/v1/stage/move", json={"x_um": 5}, headers=other)
+    assert r.status_code == 200 and r.json()["lease"]["client"] == r.json()["client"]  # its public id
+    other = TestClient(client.app, headers={"X-Client-Id": "intruder"})  # another client: no secret of the holder's
+    r = other.post("/api/v1/stage/move", json={"x_um": 5})
     assert r.status_code == 409 and "bench pi" in r.json()["detail"]
-    assert client.post("/api/v1/lease", json={}, headers=other).status_code == 409
-    assert client.post("/api/v1/lease", json={"take_over": True}, headers=other).status_code == 200
+    assert other.post("/api/v1/lease", json={}).status_code == 409
+    r = other.post("/api/v1/lease", json={"take_over": True})
+    assert r.status_code == 200 and r.json()["lease"]["name"] == "intruder"
     assert client.post("/api/v1/stage/move", json={"x_um": 5}).status_code == 409
-    assert client.get("/api/v1/status").json()["lease"]["client"] == "intruder"
+    assert client.get("/api/v1/status").json()["lease"]["client"] == r.json()["client"]
 
 
 def test_objectives_and_camera_settings(client):
