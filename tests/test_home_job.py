@@ -266,10 +266,12 @@ def test_cli_home_help_and_ctrl_c_cancels(tmp_path):
     out, _ = h.communicate(timeout=60)
     assert h.returncode == 0 and "--axes" in out and "--final-backoff-um" in out
     p = _cli("home", "--sim-speed", "1", "--config-dir", str(tmp_path))  # 39 s to the switch at speed 1
-    # the driver's first word (no persisted position) comes once the instrument is built and the job starts
-    line = p.stderr.readline()
-    assert "Sangaboard" in line, line
-    time.sleep(1.0)
+    # the session writes its state file (the config dir) once the instrument is built, just before the job runs
+    t_end = time.monotonic() + 60
+    while not (tmp_path / "stage-state.toml").exists():
+        assert time.monotonic() < t_end and p.poll() is None, "the session never started"
+        time.sleep(0.05)
+    time.sleep(5.0)  # the job's modules load and it starts (a busy machine takes seconds); the approach takes 39 s
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 2, (out, err)

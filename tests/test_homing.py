@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from conformance import EndstopConformance
+from retroscope.devices.protocols import StepLimitError
 from retroscope.devices.homing import HomingCancelled, HomingError, HomingParams, home, home_axis
-from retroscope.devices.sangaboard import PositionUnverifiedError, SangaboardEndstops
+from retroscope.devices.sangaboard import SangaboardEndstops
 from retroscope.sim.clock import RealClock
 from retroscope.sim.config import load_sim_config
 from retroscope.sim.mechanics import SimEndstop, SimStage
@@ -29,7 +30,6 @@ def test_home_z_external_switch_over_serial(bench):  # noqa: F811
     switch = SimEndstop(em.stage)
     res = home_axis(drv, switch, "z", HomingParams())
     assert drv.position_steps() == (0, 0, 0)
-    assert drv.position_verified
     z_true = em.stage.true_position_um()[2]
     # zero sits where the slow re-approach closes the switch: within a slow increment (+ jitter) of it
     assert SWITCH_UM - 8 * UM_Z <= z_true <= SWITCH_UM + 1e-9
@@ -61,17 +61,16 @@ def test_homing_starting_on_the_switch_backs_off_first(bench):  # noqa: F811
     assert drv.position_steps() == (0, 0, 0)
 
 
-def test_homing_lifts_and_restores_the_guard_on_an_unverified_stage(bench):  # noqa: F811
+def test_homing_lifts_and_restores_the_guard(bench):  # noqa: F811
     em = bench.emulator(speed=50)
-    drv = bench.driver(em)  # no persisted position: unverified
-    assert not drv.position_verified
+    drv = bench.driver(em)
     drv.set_step_range("z", -100, 100)
-    with pytest.raises(PositionUnverifiedError):
-        drv.move_steps(0, 0, -10)
+    with pytest.raises(StepLimitError):
+        drv.move_steps(0, 0, -101)
     em.stage.move_by_hand(dz_um=-930.0)
     home_axis(drv, SimEndstop(em.stage), "z")
     assert drv.step_range("z") == (-100, 100)
-    drv.move_steps(0, 0, 50)  # verified now: the guard applies in the homed frame
+    drv.move_steps(0, 0, 50)  # the guard applies in the homed frame
     drv.wait_until_idle(5)
     assert drv.position_steps()[2] == 50
 
@@ -137,7 +136,6 @@ def test_board_endstops_home_min(bench):  # noqa: F811
     assert res[0].method == "board"
     # the firmware zeroes at the switch, then retreats `home_retreat_steps`
     assert drv.position_steps()[2] == em.config.home_retreat_steps
-    assert drv.position_verified
     z_true = em.stage.true_position_um()[2]
     assert z_true > SWITCH_UM
     assert any(e.kind == "endstop_hit" for e in drv.events)

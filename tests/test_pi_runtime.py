@@ -92,7 +92,7 @@ def test_hardware_runtime_with_every_device(tmp_path, bench, pins, i2c):  # noqa
     try:
         assert rt.inst.endstop.triggered("z") is True  # nothing holds the pin low yet: as a broken wire
         pins.pin(24).drive_low()  # the NC Z switch closed at rest
-        rt.inst.stage.confirm_position()  # a first start: nothing persisted yet (on the Pi: home z)
+        rt.motion.confirm_position()  # a first start: nothing persisted yet (on the Pi: home z)
         st = rt.status()
         assert st["mode"] == "hardware"
         assert st["camera"]["state"] == "ok"

@@ -88,8 +88,10 @@ def test_a_2_min_drop_recovers_on_its_own(client, rt):
     _drop_and_return(client, rt, 120.0)
 
 
-def test_a_relative_move_costs_one_query_and_one_mr(client, rt):
-    """Issue 14/16: a relative move paid ≥ 3 serial round trips before `mr` (`moving?`, `p?`, `moving?`/`p?`)."""
+def test_a_relative_move_costs_one_mr(client, rt):
+    """Issue 14/16: a relative move paid ≥ 3 serial round trips before `mr` (`moving?`, `p?`, `moving?`/`p?`);
+    after a move seen to end the counters are known and the move is its `mr` alone
+    (tests/test_sangaboard_motion.py counts the other cases)."""
     em = emulator_of(rt)
     rt.inst.stage.wait_until_idle(30)
     assert client.post("/api/v1/stage/move", json={"x_um": 10, "relative": True}).status_code == 200
@@ -99,4 +101,4 @@ def test_a_relative_move_costs_one_query_and_one_mr(client, rt):
         n = len(em.commands_seen)
         rt.motion.move_by_um(-10, 0, 0, mode="raw", closed_loop=False, wait=False)
         seen = em.commands_seen[n:]
-    assert [c.split(" ", 1)[0] for c in seen] == ["p?", "mr"], seen
+    assert [c.split(" ", 1)[0] for c in seen] == ["mr"], seen

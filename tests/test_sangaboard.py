@@ -1,8 +1,10 @@
-"""The Sangaboard driver against the firmware emulator over a real pty: protocol, faults, reconnects, the guard."""
+"""The Sangaboard driver against the firmware emulator over a real pty: protocol, faults, reconnects, the guard.
+
+Whether the position can be trusted after a restart, a drop or a board reset is the motion layer's call (`Motion`
+over the driver); the driver reports what it observed (`connection`)."""
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 
@@ -10,13 +12,24 @@ import pytest
 
 from retroscope.devices.protocols import DeviceError, StageTimeout, StepLimitError
 from retroscope.devices.sangaboard import (
-    BoardResetError, CommandRejected, ConnectError, LinkLostError, MoveOverrunError, PositionUnverifiedError,
-    ProtocolError, ReplyTimeout, SangaboardConfig, SangaboardError, SangaboardIllumination, SangaboardStage,
-    UnsupportedFirmwareError, WaitCancelled,
+    BoardResetError, CommandRejected, ConnectError, LinkLostError, MoveOverrunError, ProtocolError, ReplyTimeout,
+    SangaboardConfig, SangaboardError, SangaboardIllumination, SangaboardStage, UnsupportedFirmwareError,
+    WaitCancelled,
 )
+from retroscope.motion import Motion, ProfileStore, StageProfile
+from retroscope.motion.controller import PositionUnverifiedError
 from sangaboard_fixtures import bench  # noqa: F401
 
 LONG = 5000  # steps; 0.25 s at the tests' clock speed
+
+
+def motion_on(drv, store=None):
+    """The motion layer over the driver, as a session builds it (restoring from `store` when given); no backlash,
+    so its estimate follows the counters."""
+    profile = StageProfile()
+    for a in "xyz":
+        profile.axis(a).backlash_steps = 0
+    return Motion(drv, profile, store=store)
 
 
 def wait_for(pred, timeout=3.0, step=0.005):
@@ -94,35 +107,41 @@ def test_guard_refuses_before_sending(bench):  # noqa: F811
 def test_unverified_position_refuses_absolute_moves(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
-    assert not drv.position_verified and "no persisted position" in drv.unverified_reason
-    with pytest.raises(PositionUnverifiedError, match="confirm_position"):
-        drv.move_to_steps(10, 0, 0)
-    drv.move_steps(10, 0, 0)  # a relative move on an unguarded axis needs no absolute position
-    drv.wait_until_idle(5)
-    drv.confirm_position()
-    drv.move_to_steps(0, 0, 0)
-    drv.wait_until_idle(5)
+    m = motion_on(drv, ProfileStore(bench.tmp_path / "cfg"))
+    assert not m.position_verified and "no persisted position" in m.unverified_reason
+    with pytest.raises(PositionUnverifiedError, match="confirm the position"):
+        m.move_to_um(x_um=10.0)
+    m.move_by_steps(10, 0, 0, mode="raw")  # a relative move needs no absolute position
+    m.confirm_position()
+    m.move_to_um(x_um=0.0, mode="raw")
     assert drv.position_steps() == (0, 0, 0)
 
 
-def test_position_is_persisted_atomically(bench):  # noqa: F811
+def test_position_is_persisted_atomically_in_one_file(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
     drv.zero()
-    drv.move_steps(40, -30, 20)
-    drv.wait_until_idle(5)
-    data = json.loads((bench.tmp_path / "state.json").read_text())
-    assert data["position_steps"] == [40, -30, 20] and data["verified"] is True
-    assert not list(bench.tmp_path.glob(".state.json.*"))  # no temp file left behind
+    store = ProfileStore(bench.tmp_path / "cfg")
+    m = Motion(drv, StageProfile(), store=store, restore=False)
+    m.move_raw_steps(40, -30, 20)
+    where_um = m.position_um()
+    import tomllib
+
+    data = tomllib.loads(store.state_path.read_text())
+    assert data["counters"] == {"x": 40, "y": -30, "z": 20} and data["position_verified"] is True
+    assert [p.name for p in store.root.iterdir()] == ["stage-state.toml"]  # no temp file, no second state file
     drv.close()
     drv2 = bench.driver(em)  # a new session: the board agrees with the file
-    assert drv2.position_verified
+    m2 = motion_on(drv2, store)
+    assert m2.position_verified and m2.position_um() == pytest.approx(where_um)
 
 
 def test_board_moved_by_someone_else_is_unverified(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
     drv.zero()
+    store = ProfileStore(bench.tmp_path / "cfg")
+    Motion(drv, StageProfile(), store=store, restore=False)
     drv.close()
     import serial
 
@@ -130,8 +149,8 @@ def test_board_moved_by_someone_else_is_unverified(bench):  # noqa: F811
         s.write(b"mr 100 0 0\n")
         assert s.readline().strip() in (b"done.", b"stopped")
     time.sleep(0.05)
-    drv2 = bench.driver(em)
-    assert not drv2.position_verified and "[100, 0, 0]" in drv2.unverified_reason
+    m2 = motion_on(bench.driver(em), store)
+    assert not m2.position_verified and "[100, 0, 0]" in m2.unverified_reason
 
 
 def test_concurrent_queries_are_serialised(bench):  # noqa: F811
@@ -328,6 +347,7 @@ def test_error_reply_is_a_typed_rejection(bench):  # noqa: F811
 def test_unknown_reply_is_a_protocol_error(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
+    drv.move_steps(10, 0, 0)  # a move in flight: only the board can say whether it ended
     em.error_replies("wibble wobble", on="moving?")
     with pytest.raises(ProtocolError, match="wibble wobble"):
         drv.is_moving()
@@ -350,8 +370,8 @@ def test_link_lost_then_back_carries_on_verified(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
     drv.zero()
-    drv.move_steps(50, 0, 0)
-    drv.wait_until_idle(5)
+    m = motion_on(drv)
+    m.move_raw_steps(50, 0, 0)
     old_pty = em.pty_path
     em.drop_connection(None)
     assert wait_for(lambda: drv.link_state == "reconnecting")
@@ -362,7 +382,8 @@ def test_link_lost_then_back_carries_on_verified(bench):  # noqa: F811
     drv.wait_connected(2.0)
     assert time.monotonic() - t0 < 2.0
     assert em.pty_path != old_pty or True  # the kernel may reuse the number; the symlink was re-pointed
-    assert drv.position_verified and drv.position_steps() == (50, 0, 0)
+    assert drv.position_steps() == (50, 0, 0) and drv.connection.epoch == 2 and not drv.connection.reset
+    assert m.position_verified
     kinds = [e.kind for e in drv.events]
     assert "lost" in kinds and "reconnected" in kinds and "reset" not in kinds
 
@@ -371,33 +392,37 @@ def test_link_lost_with_power_loss_is_unverified(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
     drv.zero()
-    drv.move_steps(50, 20, 0)
-    drv.wait_until_idle(5)
-    drv.set_step_range("x", -1000, 1000)
+    m = motion_on(drv)
+    m.move_raw_steps(50, 20, 0)
+    before_um = m.position_um()
     em.drop_connection(0.05, reset=True)
     assert wait_for(lambda: drv.link_state == "reconnecting")
     drv.wait_connected(2.0)
-    assert not drv.position_verified and "[0, 0, 0]" in drv.unverified_reason
+    assert not m.position_verified and "[0, 0, 0]" in m.unverified_reason and "[50, 20, 0]" in m.unverified_reason
+    assert m.position_um() == pytest.approx(before_um)  # the estimate is kept: the stage did not move
     with pytest.raises(PositionUnverifiedError):
-        drv.move_steps(10, 0, 0)
-    drv.move_steps(0, 0, 10)  # an unguarded axis may still be jogged
-    drv.wait_until_idle(5)
-    drv.confirm_position()
-    drv.move_steps(10, 0, 0)
-    drv.wait_until_idle(5)
+        m.move_to_um(x_um=0.0)
+    n = len(em.commands_seen)
+    m.move_by_steps(0, 0, 10, mode="raw")  # a relative move may still be made
+    assert [c for c in em.commands_seen[n:] if c.startswith("mr")] == ["mr 0 0 10"]
+    m.confirm_position()
+    m.move_to_um(x_um=0.0, mode="raw")
+    assert drv.position_steps()[0] == -50  # the counters now count from where the reset left them
 
 
 def test_board_reset_is_told_from_link_loss(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
     drv.zero()
-    drv.move_steps(LONG, 0, 0)
+    m = motion_on(drv)
+    m.move_raw_steps(LONG, 0, 0, wait=False)
     time.sleep(0.02)
     em.reset_board()
     assert wait_for(lambda: any(e.kind == "reset" for e in drv.events))
     assert wait_for(lambda: any(e.kind == "reconnected" for e in drv.events))
     assert "lost" not in [e.kind for e in drv.events]
-    assert not drv.position_verified and "reset" in drv.unverified_reason
+    assert drv.connection.reset
+    assert not m.position_verified and "reset" in m.unverified_reason
     assert drv.position_steps() == (0, 0, 0)
     assert not drv.is_moving()
     assert em.commands_seen.count("blocking_moves false") >= 2  # the mode was set again
@@ -417,9 +442,10 @@ def test_reset_at_the_persisted_position_carries_on(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em)
     drv.zero()  # idle at 0 0 0: a reset board reports the same, and nothing moved
+    m = motion_on(drv)
     em.reset_board()
     assert wait_for(lambda: any(e.kind == "reconnected" for e in drv.events))
-    assert drv.position_verified and drv.position_steps() == (0, 0, 0)
+    assert m.position_verified and drv.position_steps() == (0, 0, 0)
 
 
 def test_reconnect_never_gives_up_and_says_lost_meanwhile(bench):  # noqa: F811
@@ -427,6 +453,7 @@ def test_reconnect_never_gives_up_and_says_lost_meanwhile(bench):  # noqa: F811
     em = bench.emulator()
     drv = bench.driver(em, reconnect_timeout_s=0.3)
     drv.zero()
+    m = motion_on(drv)
     em.drop_connection(None)
     assert wait_for(lambda: drv.link_state == "lost", 3.0)
     with pytest.raises(LinkLostError, match="not connected"):
@@ -437,7 +464,7 @@ def test_reconnect_never_gives_up_and_says_lost_meanwhile(bench):  # noqa: F811
     t_back = time.monotonic()
     assert wait_for(lambda: drv.link_state == "connected", 5.0)
     assert time.monotonic() - t_back <= 2.0
-    assert drv.position_steps() == (0, 0, 0) and drv.position_verified  # the counters prove nothing moved
+    assert drv.position_steps() == (0, 0, 0) and m.position_verified  # the counters prove nothing moved
 
 
 # --- firmware v0.5 --------------------------------------------------------------------------------------

@@ -97,11 +97,11 @@ def test_reader_survives_any_byte_stream(tmp_path, chunks):
     reaches the request converts to a value or a typed error."""
     drv = SangaboardStage(SangaboardConfig(port="/dev/null-test", state_path=tmp_path / "s.json"), connect=False)
     req = _Request("p?", time.monotonic() + 1)
-    drv._pending.append(req)
+    drv.link._pending.append(req)
     for chunk in chunks:
-        drv._feed(chunk)
+        drv.link.feed(chunk)
     if req.done.is_set() and req.error is None:
         try:
-            drv._convert(req, True)
+            drv.link.convert(req, True)
         except SangaboardError:
             pass

@@ -152,9 +152,12 @@ def open_session(inst: Instrument, *, config_dir: str | Path | None = None,
                       Path(library_root) if library_root is not None else None)
     if inst.motion is None:
         profile = stage_profile if stage_profile is not None else store.load_stage()
+        # Motion persists the position in the config dir; a real board's counters outlive the run, so its saved
+        # state is checked against them, while a virtual stage starts afresh at every build (nothing to restore)
         session.motion = inst.motion = Motion(
             inst.stage, profile, camera=camera if camera is not None else inst.camera,
-            objective=objective if objective is not None else session.objective_profile(inst.nosepiece.active))
+            objective=objective if objective is not None else session.objective_profile(inst.nosepiece.active),
+            store=store, restore=inst.mode == "hardware")
     inst.session = session
     inst.closers.insert(0, session.close)
     return session
@@ -175,7 +178,8 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
 
     `serial=False`: the stage is driven in-process. `serial=True`: the way it runs on a Pi — the Sangaboard
     firmware emulator on a pty, driven by the virtual stage, and the real serial driver talking to it (the
-    clock must then be a real-time `RealClock(speed)`, since the driver polls a real port)."""
+    clock must then be a real-time `RealClock(speed)`, since the driver polls a real port). `state_path` is unused
+    (kept for callers): the session's `Motion` persists the position, in the config dir."""
     from retroscope.sim.config import SimConfig, load_sim_config
     from retroscope.sim.microscope import VirtualMicroscope
 
@@ -194,8 +198,7 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
         # camera then shows the virtual slide where this process's virtual stage is (it does not follow the board)
         from retroscope.devices.sangaboard import SangaboardConfig, SangaboardStage
 
-        driver = SangaboardStage(SangaboardConfig(port=serial_port,
-                                                  state_path=Path(state_path) if state_path else None))
+        driver = SangaboardStage(SangaboardConfig(port=serial_port))
         inst.stage = driver
         inst.closers = [driver.close]
     elif serial:
@@ -204,8 +207,7 @@ def build_sim_instrument(config: "SimConfig | str | Path | None" = None,
 
         emulator = SangaboardEmulator(vm.stage, link_path=link_path, endstop=vm.endstop).start()
         try:
-            driver = SangaboardStage(SangaboardConfig(port=emulator.path,
-                                                      state_path=Path(state_path) if state_path else None))
+            driver = SangaboardStage(SangaboardConfig(port=emulator.path))
         except BaseException:
             emulator.close()
             raise
@@ -230,9 +232,9 @@ def open_sim_session(cfg: "SimConfig", *, clock: "Clock", serial: bool, run_dir:
     start from nominal profiles where nothing is stored."""
     import shutil
 
-    # the persisted position lives with the profiles, so it survives a restart (it was in the run folder)
+    # the session's Motion persists the position with the profiles (stage-state.toml), not in the run folder
     inst = build_sim_instrument(cfg, clock=clock, serial=serial, link_path=run_dir / "sangaboard",
-                                state_path=Path(config_dir) / "sangaboard-sim.json", serial_port=serial_port)
+                                serial_port=serial_port)
     inst.closers.append(lambda: shutil.rmtree(run_dir, ignore_errors=True))  # the emulator's link folder
     try:
         vm = inst.sim

@@ -39,7 +39,7 @@ def bench_serial(estop_trials: int = 10, reconnect_trials: int = 5, roundtrips: 
         em.start()
         drv = None
         try:
-            drv = SangaboardStage(SangaboardConfig(port=em.path, state_path=Path(tmp) / "state.json"))
+            drv = SangaboardStage(SangaboardConfig(port=em.path))
             drv.zero()
             rng = np.random.default_rng(0)
 
@@ -71,8 +71,8 @@ def bench_serial(estop_trials: int = 10, reconnect_trials: int = 5, roundtrips: 
                 em.restore_connection()
                 drv.wait_connected(10.0)
                 reconnect_s.append(time.monotonic() - t0)
-                if not drv.position_verified:
-                    raise RuntimeError("bench serial: position unverified after a plain reconnect")
+                if drv.connection is None or drv.connection.counters != drv.position_steps():
+                    raise RuntimeError("bench serial: the counters changed across a plain reconnect")
                 report("reconnect", i + 1, reconnect_trials)
 
             rt_ms = []

@@ -26,18 +26,26 @@ the next correction would be zero steps (the half-step floor), or `max_iteration
 Soft limits (µm) are checked before anything moves — every leg, detours included — and are also given to
 the driver as its step guard. A move that would cross one is refused (`SoftLimitError`), never clipped.
 
-What resets the slack state: a counter mismatch at start-up or between moves (a reconnect, a board reset,
-or someone else driving the stage: the difference is taken as a raw move), `manual_motion()` (someone
-turned the knobs) and a new position from `set_position_um()` (re-localization). `release()` keeps it: a
+What resets the slack state: a counter mismatch at start-up or after a reconnection (a board reset, a move cut
+short, another program driving the board: the counters are re-based and the position doubted), counters that
+changed between moves behind Motion's back (taken as a raw move), `manual_motion()` (someone turned the knobs)
+and a new position from `set_position_um()` (re-localization). `release()` keeps it: a
 28BYJ-48's 64:1 gearbox holds its shaft with the coils off, and the board re-energises the phase it left,
 so neither the position nor the slack changes unless someone turns a knob — which the camera watches for
-(`retroscope.acquisition.watch`). The state is saved with the stage state (`ProfileStore.state_path`)
-after every move when a store is given.
+(`retroscope.acquisition.watch`). The state is saved (`ProfileStore.state_path`, one file in the config dir)
+once per move when a store is given; at start it is restored only if the stage's counters are the ones it was
+saved with (`restore`; a virtual stage built afresh has nothing to restore).
 
-**Position verified**: after manual motion the position estimate is no longer trusted
-(`mark_unverified`); absolute moves are then refused (`PositionUnverifiedError`) until the position is
-set again (`set_position_um`, e.g. by re-localization against an overview) or confirmed by the user
-(`confirm_position`). Relative moves still work: they need no absolute position.
+**Position verified** is Motion's alone. After manual motion, a start without a matching persisted state, or a
+reconnection whose counters do not prove that nothing moved (the stage's `connection`: what each handshake of the
+Sangaboard link found), the position estimate is no longer trusted (`mark_unverified`); absolute moves are then
+refused (`PositionUnverifiedError`) until the position is set again (`set_position_um`, e.g. by re-localization
+against an overview), defined (`zero`, homing all axes) or confirmed by the user (`confirm_position`). Relative
+moves still work: they need no absolute position.
+
+A move costs the stage what Motion does not know: a move while one is in flight is refused at once
+(`StageBusyError`); the counters come from the stage without a query where it knows them
+(`known_position_steps`); the soft limits are checked once per move, before anything moves.
 """
 
 from __future__ import annotations
@@ -75,6 +83,10 @@ class ClosedLoopError(MotionError):
 
 class PositionUnverifiedError(MotionError):
     """An absolute move was asked while the position is unverified; nothing was moved."""
+
+
+class StageBusyError(MotionError):
+    """A move was asked while the previous one is still in flight; it was refused at once, nothing was sent."""
 
 
 class EmergencyStopLatched(MotionError):
@@ -200,7 +212,7 @@ class Motion:
     def __init__(self, stage: Stage, profile: StageProfile, *, camera=None,
                  objective: ObjectiveProfile | None = None, wait: Callable[[], None] | None = None,
                  store: ProfileStore | None = None, timeout_s: float = 300.0,
-                 check_cancelled: Callable[[], None] | None = None) -> None:
+                 check_cancelled: Callable[[], None] | None = None, restore: bool = True) -> None:
         self.stage = stage
         self.camera = camera
         self.objective = objective
@@ -210,22 +222,66 @@ class Motion:
         self._check_cancelled = check_cancelled or (lambda: None)
         self.profile = profile
         self.stop_latch = stop_latch(stage)
+        self._link_lock = threading.Lock()
         self.restart()
-        if store is not None:
+        if store is not None and restore:
             self._restore(store.load_state())
         self.set_profile(profile)
+        self.save_state()
 
     def restart(self) -> None:
         """Start afresh from the stage's counters, as a newly started instrument does: the estimate at the
         counters, the slack unknown, the position verified."""
+        self._link_epoch = self._epoch_now()
         self._counter = dict(zip(AXES, self.stage.position_steps()))
         self._q = {a: float(c) for a, c in self._counter.items()}  # position estimate, steps
         self._s = {a: 0.0 for a in AXES}  # slack estimate, steps
         self._last_dir = {a: 0 for a in AXES}
         self.slack_known = {a: False for a in AXES}
-        self.position_verified = True
+        self._verified = True
         self.unverified_reason = ""
         self._apply_step_guard()
+
+    @property
+    def position_verified(self) -> bool:
+        self._check_link()  # a reconnection the stage reported may have changed it (no I/O)
+        return self._verified
+
+    @position_verified.setter
+    def position_verified(self, value: bool) -> None:
+        self._verified = bool(value)
+
+    # --- what the stage's link observed -------------------------------------------------------------
+    def _epoch_now(self) -> int | None:
+        obs = getattr(self.stage, "connection", None)
+        return obs.epoch if obs is not None else None
+
+    def _check_link(self) -> None:
+        """A stage behind a link (the Sangaboard) reports each (re)connection: the counters it found, a board
+        reset, a move it had to stop. The position stays verified only if the counters prove nothing moved."""
+        obs = getattr(self.stage, "connection", None)
+        if obs is None or obs.epoch == self._link_epoch:
+            return
+        with self._link_lock:
+            if obs.epoch == self._link_epoch:
+                return
+            self._link_epoch = obs.epoch
+            expected = tuple(self._counter[a] for a in AXES)
+            if tuple(obs.counters) == expected:
+                log.info("stage reconnected%s; counters %s as left: nothing moved", " after a board reset"
+                         if obs.reset else "", list(expected))
+                return
+            # the counters no longer count in our frame: keep the estimate (the stage is where it was, give or
+            # take the move cut short), re-base the counters, forget the slack, and doubt the position
+            changed = [a for a, c, e in zip(AXES, obs.counters, expected) if c != e]
+            for a, c in zip(AXES, obs.counters):
+                self._counter[a] = int(c)
+            self.forget_slack(changed)
+            self._apply_step_guard()
+            what = "the board reset" if obs.reset else \
+                "a move was cut short" if obs.stopped_move else "the board was moved by another program"
+            self.mark_unverified(f"after a reconnection the board reports {list(obs.counters)} but the last known "
+                                 f"counters were {list(expected)} ({what})")
 
     @contextmanager
     def driven_by(self, *, wait: Callable[[], None] | None = None,
@@ -297,12 +353,17 @@ class Motion:
             setter(a, lo, hi)
 
     def _restore(self, state: dict | None) -> None:
+        """At start: the saved state counts only if the stage's counters are the ones it was saved with."""
         if not state:
+            self.mark_unverified(f"no persisted position ({self.store.state_path if self.store else '?'}); home "
+                                 "or confirm the position")
             return
         try:
-            counters = state["counters"]
-            if [int(counters[a]) for a in AXES] != [self._counter[a] for a in AXES]:
+            counters = [int(state["counters"][a]) for a in AXES]
+            if counters != [self._counter[a] for a in AXES]:
                 log.info("stage counters differ from the saved state: slack and position not restored")
+                self.mark_unverified(f"the board reports {[self._counter[a] for a in AXES]} but the last known "
+                                     f"position was {counters} (board reset or moved by another program)")
                 return
             for a in AXES:
                 self._q[a] = float(state["position_steps"][a])
@@ -313,6 +374,8 @@ class Motion:
             self.unverified_reason = str(state.get("unverified_reason", ""))
         except (KeyError, TypeError, ValueError):
             log.warning("stage state file unreadable; slack and position not restored")
+            self.mark_unverified(f"the persisted position ({self.store.state_path if self.store else '?'}) is "
+                                 "unreadable; home or confirm the position")
 
     def state(self) -> dict:
         return {"counters": dict(self._counter), "position_steps": dict(self._q), "slack_steps": dict(self._s),
@@ -349,6 +412,17 @@ class Motion:
         self.position_verified = True
         self.unverified_reason = ""
         self.save_state()
+
+    def zero(self) -> None:
+        """Here is the origin: the stage's counters are zeroed and the position estimate with them (0 µm on every
+        axis), the slack kept, the position verified."""
+        self._sync()
+        self.stage.zero()
+        self._link_epoch = self._epoch_now()
+        self._counter = {a: 0 for a in AXES}
+        self._q = {a: 0.0 for a in AXES}
+        self._apply_step_guard()
+        self.confirm_position()
 
     def set_position_um(self, x_um: float | None = None, y_um: float | None = None,
                         z_um: float | None = None, *, keep_slack: bool = False) -> None:
@@ -460,9 +534,22 @@ class Motion:
     def slack_steps(self) -> dict[str, float]:
         return dict(self._s)
 
+    def _counters_now(self) -> tuple[int, int, int]:
+        """The stage's counters, without asking where the stage already knows them (`known_position_steps`)."""
+        known = getattr(self.stage, "known_position_steps", None)
+        counters = known() if known is not None else None
+        return counters if counters is not None else self.stage.position_steps()
+
     def _sync(self) -> None:
-        """Counters that changed behind our back are taken as a raw move."""
-        now = dict(zip(AXES, self.stage.position_steps()))
+        """Counters that changed behind our back are taken as a raw move (a reconnection is judged first)."""
+        while True:
+            self._check_link()
+            epoch = self._link_epoch
+            counters = self._counters_now()
+            self._check_link()
+            if self._link_epoch == epoch:  # no reconnection between the two looks
+                break
+        now = dict(zip(AXES, counters))
         for a in AXES:
             delta = now[a] - self._counter[a]
             if delta:
@@ -482,7 +569,11 @@ class Motion:
         return {a: m.get(a, 0) - (self._slack_after(a, self._s[a], m.get(a, 0)) - self._s[a]) for a in AXES}
 
     # --- commands -----------------------------------------------------------------------------------
-    def _check_limits(self, legs: list[dict[str, int]]) -> None:
+    def _check_limits(self, legs: list[dict[str, int]], target: dict[str, int] | None = None) -> None:
+        """Every leg's end (by the slack model) and the requested end point `target` (a displacement) must lie
+        within the soft limits: one check per move, before anything moves."""
+        if target is not None:
+            self._check_within_limits({a: self._q[a] + target.get(a, 0) for a in AXES})
         q = dict(self._q)
         s = dict(self._s)
         for leg in legs:
@@ -512,12 +603,15 @@ class Motion:
         if not any(steps.values()):
             return
         self._check_cancelled()
+        self._refuse_if_moving(f"move {steps}")
         self._sync()
         with self.stop_latch._lock:  # noqa: SLF001  (the check and the command are one step for the e-stop)
             self.stop_latch.check(f"move {steps}")
             try:
                 self.stage.move_steps(steps["x"], steps["y"], steps["z"])
             except DeviceError as exc:
+                if type(exc).__name__ == "MoveInProgressError":  # another caller's move started meanwhile
+                    raise StageBusyError(f"move {steps} refused: {exc}") from exc
                 raise MotionError(f"stage refused the move {steps}: {exc}") from exc
         for a in AXES:
             if steps[a]:
@@ -527,6 +621,16 @@ class Motion:
             report.commands.append((steps["x"], steps["y"], steps["z"]))
         if wait:
             self.wait_idle()
+
+    def _refuse_if_moving(self, what: str) -> None:
+        """A move while one is in flight is refused at once, never queued behind it."""
+        try:
+            moving = self.stage.is_moving()
+        except DeviceError as exc:
+            raise MotionError(f"{what} refused: {exc}") from exc
+        if moving:
+            raise StageBusyError(f"{what} refused: the stage is still moving; wait for it or stop it "
+                                 "(nothing was sent)")
 
     def wait_idle(self) -> None:
         if self._wait is not None:
@@ -579,10 +683,6 @@ class Motion:
                         last_dir[a] = _sign(m)
         return out
 
-    def _check_target(self, d: dict[str, int]) -> None:
-        """The end point of a requested displacement must lie within the soft limits."""
-        self._check_within_limits({a: self._q[a] + d.get(a, 0) for a in AXES})
-
     # --- public moves -------------------------------------------------------------------------------
     def move_raw_steps(self, dx: int = 0, dy: int = 0, dz: int = 0, wait: bool = True) -> MoveReport:
         """Exactly these counter steps, no compensation (the slack estimate is still updated)."""
@@ -600,12 +700,11 @@ class Motion:
         closed = self.profile.motion.closed_loop if closed_loop is None else closed_loop
         d = {"x": int(dx), "y": int(dy), "z": int(dz)}
         report = MoveReport(tuple(d[a] * self._ups(a) for a in AXES), mode, closed)  # type: ignore[arg-type]
-        self._check_target(d)
         if closed and (d["x"] or d["y"]):
             self._closed_loop(d, mode, report)
         else:
             legs = self._legs(d, mode)
-            self._check_limits(legs)
+            self._check_limits(legs, d)
             for i, leg in enumerate(legs):
                 self._command(leg, report, wait or i < len(legs) - 1)
         self.save_state()
@@ -638,6 +737,7 @@ class Motion:
             raise PositionUnverifiedError(
                 f"absolute move refused: the position is unverified ({self.unverified_reason}); re-localize "
                 "against an overview (job 'relocalize'), confirm the position, or move relatively")
+        self._refuse_if_moving(f"move to x_um={x_um}, y_um={y_um}, z_um={z_um}")  # first: it sees the last move end
         self._sync()
         steps = []
         for a, v in zip(AXES, (x_um, y_um, z_um)):
@@ -715,7 +815,7 @@ class Motion:
         legs: list[dict[str, int]] = []
         for leg in self._plan(plan, mode):
             legs.extend(self._hops(leg, A, hop_px))
-        self._check_limits(legs)
+        self._check_limits(legs, d)
         ref = self._snap()
         measured = np.zeros(2)
 
