@@ -178,8 +178,12 @@ def test_relocalize_job_recovers_a_hand_move_and_refuses_nowhere(rig, tmp_path):
 @pytest.mark.parametrize("hand_um", [(-700.0, 450.0), (520.0, -380.0)])
 def test_the_first_move_after_a_relocalize_lands(rig, tmp_path, hand_um):
     # a hand move leaves the slack anywhere in its band: a move planned on a forgotten slack missed by
-    # 82-134 µm (half the backlash; 181 and 62.5 µm here); relocalize takes the slack up before it looks, so
-    # the next move lands (10.1 and 4.9 µm)
+    # 82-181 µm (half the backlash on each axis). Relocalize takes the slack up before it looks and hands the
+    # motion layer the position and the slack it took up: both are checked against the simulator's truth, then
+    # a short move against the last direction on both axes (a reversal: the move the fault missed) must land
+    # within the stage's own reversal jitter (SD 11 µm in x, 19 µm in y on the reference). The forgotten slack
+    # misses this move by 115-142 µm. (A 1 mm move, as this test made before, adds the stage's 2 % length noise,
+    # SD ~25 µm per axis: 21.8 / 38.2 / 52.1 µm measured were that noise, not the hand-off.)
     from retroscope.acquisition import JobState
 
     inst, motion, objs, ov, offset, centre = rig
@@ -187,15 +191,19 @@ def test_the_first_move_after_a_relocalize_lands(rig, tmp_path, hand_um):
     info = _relocalize_after_hand_move(rig, tmp_path, (-200.0, 150.0), hand_um)
     assert info.state == JobState.completed, info.error
     assert motion.slack_known["x"] and motion.slack_known["y"]
-    target = (centre[0] + 250.0, centre[1] - 300.0)  # against the take-up's direction on both axes
+    here = motion.position_um()
+    tx, ty, _ = vm.stage.true_position_um()
+    assert math.hypot(tx - offset[0] - here[0], ty - offset[1] - here[1]) < 2.0  # the position handed over
+    true_slack = vm.truth_slack_steps()
+    for i, a in enumerate("xy"):  # the slack handed over: where the take-up left it, within the reversal jitter
+        jitter = getattr(vm.cfg.stage, a).backlash_jitter_steps
+        assert abs(motion.slack_steps()[a] - true_slack[i]) <= 3 * jitter, (a, motion.slack_steps(), true_slack)
+    target = (here[0] + 120.0, here[1] + 90.0)  # against the return move's direction on both axes
     motion.move_to_um(x_um=target[0], y_um=target[1], mode="slack_state")
     tx, ty, _ = vm.stage.true_position_um()
     miss = math.hypot(tx - offset[0] - target[0], ty - offset[1] - target[1])
     print(f"first move after relocalize misses by {miss:.1f} µm")
-    # open loop: ~2% length noise, jitter and compliance, not half the backlash (the fault: 82-181 µm). Measured
-    # 21.8 / 38.2 µm alone and 52.1 µm after the file's earlier tests on the shared rig (calfix's branch: 10.1 /
-    # 4.9): the residual grew in the integration, cause open (see the closing note)
-    assert miss < 60.0, miss
+    assert miss < 50.0, miss
 
 
 def test_watcher_sees_a_move_from_glass_onto_tissue(rig):
