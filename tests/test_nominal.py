@@ -11,6 +11,7 @@ from retroscope.motion.nominal import (NOMINAL_SOURCE, NominalError, load_stand,
                                        nominal_stage_profile, packaged_stand)
 from retroscope.motion.profiles import ProfileStore, StageProfile
 from retroscope.sim.config import load_sim_config
+from sangaboard_fixtures import bench  # noqa: F401
 from shared_paths import REPO
 
 WIDTHS = {"full": 1280, "half": 640}
@@ -120,3 +121,150 @@ def test_the_hardware_config_takes_the_same_stand_keys():
             "um_per_knob_turn": 100, "motor_steps_per_turn": 0}}}}, "hw.toml")
     with pytest.raises(HardwareConfigError, match=r"no engraved magnification/NA for \['60x'\]"):
         parse_hardware_config({**base, "nosepiece": {"objectives": ["4x", "60x"]}, "stand": stand}, "hw.toml")
+
+
+# --- truth stays out of the production code --------------------------------------------------------------------
+
+def test_the_scan_verb_never_seeds_its_profile_from_the_truth(tmp_path):
+    """The scan verb's parameters come from the calibrated profiles alone: refused without a calibration (the
+    `--sim-truth-profile` option is gone), and the same on the reference and on a stand far from it."""
+    import subprocess
+    import sys
+
+    from retroscope.acquisition.scan import scan_params_for_cli
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion.profiles import ObjectiveProfile
+    from retroscope.sim.clock import VirtualClock
+
+    far = tmp_path / "far.toml"
+    far.write_text(FAR_TOML, encoding="utf-8")
+    kw = dict(out=tmp_path / "scan", rows=2, cols=2, overlap=15.0, order="snake", objective="10x",
+              centre=(0.0, 0.0), focus="none", skip_empty=False)
+    calibrated = tmp_path / "calibrated"
+    ProfileStore(calibrated).save_objective(ObjectiveProfile(
+        name="10x", magnification=10, na=0.25, um_per_px={"full": 0.83}, matrix={"full": [[1.2, 0.01], [-0.01, 1.2]]},
+        derived_from="calibrate camera-stage"))
+    params = {}
+    for label, cfg in (("reference", None), ("far", far)):
+        inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="10x")
+        try:
+            with pytest.raises(ValueError, match=r"no camera↔stage calibration \(run 'retroscope calibrate "
+                                                 r"camera-stage --objective 10x' first\); nothing was moved"):
+                scan_params_for_cli(inst, config_dir=tmp_path / f"empty-{label}", **kw)
+            params[label] = scan_params_for_cli(inst, config_dir=calibrated, **kw)
+        finally:
+            inst.close()
+    assert params["reference"] == params["far"]
+    assert params["far"]["matrix"] == [[1.2, 0.01], [-0.01, 1.2]] and "um_per_step" not in params["far"]
+    r = subprocess.run([sys.executable, "-m", "retroscope.cli", "scan", str(tmp_path / "s"), "--sim-truth-profile"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "No such option" in r.stderr
+
+
+# The simulator's truth accessors and its config: outside sim/ and bench/ (scoring), only these may read them:
+# placing the virtual slide in focus (the simulator's own set-up), the sim-only /sim/truth route, and the CLI's
+# printing of a result's truth error next to it (scoring shown, never fed back).
+TRUTH_READERS_ALLOWED = {
+    ("cli.py", "truth_focus_z_um"), ("cli.py", "truth_stage_um"), ("instrument.py", "truth_focus_z_um"),
+    ("server/runtime.py", "truth_stage_um"), ("server/runtime.py", "truth_slack_steps"),
+    ("server/runtime.py", "truth_focus_z_um"), ("server/runtime.py", "cfg"),
+}
+TRUTH_ATTRS = {"truth_stage_um", "truth_slack_steps", "truth_matrix", "truth_focus_z_um", "truth_render"}
+
+
+def test_no_production_module_reads_the_simulators_truth():
+    """An AST scan of the package: no server, CLI, job, calibration, motion or acquisition code calls a truth
+    accessor or reads the simulator's config (`<sim>.cfg`), except the set-up and scoring uses listed above."""
+    import ast
+
+    root = REPO / "src" / "retroscope"
+    found = set()
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root).as_posix()
+        if rel.startswith(("sim/", "bench/")):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.Attribute):
+                continue
+            if node.attr in TRUTH_ATTRS:
+                found.add((rel, node.attr))
+            elif node.attr == "cfg" and isinstance(node.value, (ast.Name, ast.Attribute)) and \
+                    (getattr(node.value, "id", None) == "vm" or getattr(node.value, "attr", None) == "sim"):
+                found.add((rel, "cfg"))
+    assert found - TRUTH_READERS_ALLOWED == set()
+    assert ("cli.py", "truth_matrix") not in found  # the scan verb's --sim-truth-profile read it
+
+
+HW_STAND = """
+[stand]
+name = "a user's own stand"
+[stand.objectives]
+"4x"  = { magnification = 4,  na = 0.12 }
+"10x" = { magnification = 10, na = 0.30 }
+[stand.camera]
+pixel_pitch_um = 5.6
+relay_magnification = 0.5
+[stand.stage]
+default_backlash_steps = 70
+[stand.stage.x]
+um_per_knob_turn = 30000
+motor_turns_per_knob_turn = 3
+[stand.stage.y]
+um_per_knob_turn = 20000
+[stand.stage.z]
+um_per_knob_turn = 200
+backlash_steps = 40
+"""
+
+
+def test_a_hardware_stand_starts_from_its_own_stand_description(tmp_path, bench):  # noqa: F811
+    """`serve --config` on real hardware (the driver on the firmware emulator, a video as camera) starts from the
+    `[stand]` of its configuration: nominal µm/step, backlash, µm/px and NA are the stand's, not the packaged
+    virtual stand's; a stored calibration still wins."""
+    from retroscope.server.runtime import build_runtime
+    from video_source import write_video
+
+    em = bench.emulator(speed=20)
+    video = tmp_path / "cam.avi"
+    write_video(video, 300)
+    cfg = tmp_path / "hardware.toml"
+    cfg.write_text(f"""
+[sangaboard]
+port = "{em.path}"
+state_path = "{tmp_path / 'sb-state.json'}"
+reply_timeout_s = 0.3
+connect_timeout_s = 1.0
+[camera]
+driver = "opencv"
+device = "{video}"
+width = 160
+height = 120
+fps = 30
+[nosepiece]
+objectives = ["4x", "10x"]
+{HW_STAND}""", encoding="utf-8")
+    rt = build_runtime(sim=False, config_file=cfg, config_dir=tmp_path / "cfg", data_dir=tmp_path / "data")
+    try:
+        stage = rt.stage_profile
+        assert stage.x.um_per_step == pytest.approx(30000 / (3 * 4096))
+        assert stage.y.um_per_step == pytest.approx(20000 / 4096)
+        assert stage.z.um_per_step == pytest.approx(200 / 4096)
+        assert (stage.x.backlash_steps, stage.y.backlash_steps, stage.z.backlash_steps) == (70, 70, 40)
+        o10 = rt.objective_profile("10x")
+        assert o10.um_per_px[rt.inst.camera.mode.name] == pytest.approx(5.6 / (10 * 0.5))
+        assert o10.na == 0.30 and rt.inst.nosepiece.na["10x"] == 0.30
+        assert o10.derived_from == NOMINAL_SOURCE
+        assert rt.objective_profile("4x").matrix[rt.inst.camera.mode.name] == [[4 * 0.5 / 5.6, 0.0],
+                                                                                [0.0, 4 * 0.5 / 5.6]]
+    finally:
+        rt.close()
+    # a calibrated stage profile is kept as it was stored
+    store = ProfileStore(tmp_path / "cfg")
+    measured = nominal_stage_profile(packaged_stand())
+    measured.x.um_per_step = 2.5
+    store.save_stage(measured)
+    rt = build_runtime(sim=False, config_file=cfg, config_dir=tmp_path / "cfg", data_dir=tmp_path / "data")
+    try:
+        assert rt.stage_profile.x.um_per_step == 2.5
+    finally:
+        rt.close()

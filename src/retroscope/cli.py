@@ -864,9 +864,6 @@ def scan_cmd(
     focus: str = typer.Option("auto", "--focus", help="auto, none, every or map."),
     skip_empty: bool = typer.Option(False, "--skip-empty", help="Do not keep empty-glass tiles."),
     config_dir: Optional[Path] = typer.Option(None, "--config-dir", help="Profiles folder (calibration)."),
-    sim_truth_profile: bool = typer.Option(False, "--sim-truth-profile",
-                                           help="Virtual microscope only: use the simulator's true A and µm/step "
-                                                "when no calibration exists."),
     sim_config: Optional[Path] = SimConfigOpt,
 ) -> None:
     """Tile scan on the virtual microscope through the scan job (progress bar; resumes an interrupted scan)."""
@@ -877,7 +874,7 @@ def scan_cmd(
     try:
         params = scan_params_for_cli(inst, out=out, rows=rows, cols=cols, overlap=overlap, order=order,
                                      objective=objective, centre=(x_um, y_um), focus=focus, skip_empty=skip_empty,
-                                     config_dir=config_dir, sim_truth=sim_truth_profile)
+                                     config_dir=config_dir)
     except ValueError as exc:
         fail(str(exc))
     result = _run_job_with_bar(inst, "scan", params, f"scan {rows}×{cols}")

@@ -717,8 +717,8 @@ def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: 
 # --- entry points for the CLI -----------------------------------------------------------------------------
 
 def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float, order: str, objective: str,
-                        centre: tuple[float, float], focus: str, skip_empty: bool, config_dir: Path | None,
-                        sim_truth: bool) -> dict:
+                        centre: tuple[float, float], focus: str, skip_empty: bool,
+                        config_dir: Path | None) -> dict:
     """Scan job parameters; refuses (ValueError naming the field) a bad plan or a missing calibration."""
     from retroscope.motion import ProfileStore, matrix_for_mode
 
@@ -734,14 +734,9 @@ def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float
     obj = store.load_objective(objective)
     modes = {m.name: (m.width, m.height) for m in inst.camera.modes}
     m = matrix_for_mode(obj, inst.camera.mode.name, modes)
-    if m is None:
-        if not (sim_truth and inst.sim is not None):
-            raise ValueError(f"objective {objective!r} has no camera↔stage calibration (run 'retroscope calibrate "
-                             f"camera-stage --objective {objective}', or pass --sim-truth-profile on the virtual "
-                             "microscope); nothing was moved")
-        m = inst.sim.truth_matrix(objective, inst.camera.mode.name)
-        st = inst.sim.cfg.stage
-        params["um_per_step"] = [st.x.um_per_step, st.y.um_per_step, st.z.um_per_step]
+    if m is None:  # the scan's profile comes from calibration only, never from the simulator's truth
+        raise ValueError(f"objective {objective!r} has no camera↔stage calibration (run 'retroscope calibrate "
+                         f"camera-stage --objective {objective}' first); nothing was moved")
     params["matrix"] = np.asarray(m, float).tolist()
     return params
 

@@ -1000,8 +1000,10 @@ def _build_hardware(config_file: Path | None, config_dir, data_dir, stream_fps, 
     config_dir = Path(config_dir) if config_dir else default_config_dir()
     data_dir = Path(data_dir) if data_dir else default_data_dir()
     store = ProfileStore(config_dir)
+    stand = cfg.stand  # the stand's own description: the nominal profiles where nothing is calibrated yet
     try:
-        na = {name: store.load_objective(name).na for name in cfg.nosepiece.objectives}
+        na = {name: stand.objectives[name].na if stand is not None and not store.has_objective(name)
+              else store.load_objective(name).na for name in cfg.nosepiece.objectives}
     except (ProfileError, ValueError) as exc:
         raise ServerError(2, f"objective profiles: {exc}") from None
     try:
@@ -1013,8 +1015,15 @@ def _build_hardware(config_file: Path | None, config_dir, data_dir, stream_fps, 
         token = None
         if not is_loopback(host):
             token, _ = load_or_create_token(config_dir)
+        objective_profiles = stage_profile = None
+        if stand is not None:
+            from retroscope.motion.nominal import camera_mode_widths, nominal_objective_profiles, nominal_stage_profile
+
+            objective_profiles = nominal_objective_profiles(stand, camera_mode_widths(inst.camera))
+            if not store.stage_path.exists():
+                stage_profile = nominal_stage_profile(stand)
         return ServerRuntime(inst, config_dir=config_dir, data_dir=data_dir, stream_fps=stream_fps, host=host,
-                             token=token)
+                             token=token, objective_profiles=objective_profiles, stage_profile=stage_profile)
     except DeviceError as exc:
         inst.close()
         raise ServerError(2, f"{exc}; not falling back to the virtual microscope") from None
