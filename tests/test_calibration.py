@@ -115,9 +115,14 @@ def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y):
     info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "n": 10, "steps": 120})
     assert info.state == JobState.completed, info.error
     prof = ProfileStore(tmp_path).load_stage()
-    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.015)
-    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.015)
-    assert prof.x.um_per_step_sd > 0 and prof.x.calibration["stage_scale"].detail["n"] == 10
+    # each move's length varies by 2% (the reference's scale noise): the job goes on past n = 10 until the
+    # mean's standard error is within 0.3%, so the scale lands within the chain's 1% target
+    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.01)
+    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.01)
+    for a in (prof.x, prof.y):
+        n = a.calibration["stage_scale"].detail["n"]
+        assert a.um_per_step_sd > 0 and 10 <= n <= 60
+        assert n == 60 or a.um_per_step_sd / n ** 0.5 <= 0.003 * a.um_per_step
 
 
 def test_branch_fit_recovers_width_and_compliance():

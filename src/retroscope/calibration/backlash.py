@@ -58,7 +58,12 @@ def fit_branch(u: np.ndarray, disp: np.ndarray) -> dict:
 class BacklashParams(CalibrationParams):
     axes: list[str] = Field(["x", "y", "z"], description="axes to calibrate")
     increment_steps: int | None = Field(None, ge=1, description="sweep increment (default: x, y 4; z 3)")
-    reversals: int = Field(4, ge=1, le=20, description="reversals measured per axis (alternating direction)")
+    reversals: int = Field(4, ge=1, le=20, description="reversals measured per axis (alternating direction), "
+                           "at least")
+    se_target_pct: float = Field(4.0, gt=0, le=50, description="go on past `reversals` (in pairs, one each way) "
+                                 "until the standard error of the width is within this (% of it), up to "
+                                 "max_reversals")
+    max_reversals: int = Field(20, ge=1, le=100, description="reversals per axis at most")
     max_sweep_steps: int = Field(800, ge=20, description="give up when no motion within this many steps")
     z_objective: str = Field("20x", description="objective for z (high NA: a steep focus curve)")
     z_search_um: float = Field(30.0, gt=0, le=500, description="z: focus of the z objective is searched "
@@ -166,6 +171,21 @@ def _sweep(ses: Session, axis: str, sensor, direction: int, inc: int, max_sweep:
     return np.array(us, float), np.array(ds) / ups
 
 
+def _enough(branches: list[dict], params: BacklashParams) -> bool:
+    """`reversals` at least, then on in pairs until the width's standard error is within `se_target_pct` (or
+    max_reversals): the lost motion varies from one reversal to the next by several steps, which four
+    reversals leave at ±15% of a narrow band."""
+    n = len(branches)
+    if n < params.reversals:
+        return False
+    if n >= max(params.reversals, params.max_reversals):
+        return True
+    if n % 2 or n < 2:
+        return False
+    bs = np.array([b["b_steps"] for b in branches])
+    return bool(bs.std(ddof=1) / math.sqrt(n) <= params.se_target_pct / 100 * max(abs(bs.mean()), 1.0))
+
+
 @register_job
 class BacklashJob(Job):
     kind = "calibrate.backlash"
@@ -198,8 +218,10 @@ class BacklashJob(Job):
                 ses.motion.move_raw_steps(**{"d" + axis: -take})
             branches, samples = [], []
             direction = -1 if axis == "z" else 1  # z ends its reference sweep going up
-            for k in range(params.reversals):
-                ctx.progress((ai + k / params.reversals) / n_axes * 0.95, f"{axis}: reversal {k + 1}")
+            while not _enough(branches, params):
+                k = len(branches)
+                ctx.progress((ai + min(k, params.reversals - 1) / params.reversals) / n_axes * 0.95,
+                             f"{axis}: reversal {k + 1}")
                 u, d = _sweep(use, axis, sensor, direction, inc, params.max_sweep_steps, ups, onset_um)
                 fit = fit_branch(u, d)
                 fit["direction"] = direction

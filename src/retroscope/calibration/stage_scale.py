@@ -33,7 +33,10 @@ BLOCK = 5
 class StageScaleParams(CalibrationParams):
     axes: list[str] = Field(["x", "y"], description="axes to calibrate (x, y, z)")
     steps: int = Field(200, ge=1, le=100000, description="steps per trial move")
-    n: int = Field(30, ge=2, le=1000, description="trials per axis")
+    n: int = Field(30, ge=2, le=1000, description="trials per axis (at least)")
+    se_target_pct: float = Field(0.3, gt=0, le=10, description="x, y: go on past n trials until the standard "
+                                 "error of the mean is within this (% of the mean), up to max_n trials")
+    max_n: int = Field(60, ge=2, le=1000, description="x, y: trials per axis at most")
     z_n: int = Field(4, ge=2, le=100, description="z: trials (three views each)")
     z_defocus_dof: float = Field(2.5, ge=1.0, le=8.0, description="z: the views' spacing D, in DOF")
 
@@ -87,12 +90,13 @@ class StageScaleJob(Job):
             sensor.check_move("stage-scale", params.steps, ses.camera.resolution, 0.45)
             take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 100))
             vals, rejected, attempts, direction = [], 0, 0, 1
+            n_max = max(params.n, params.max_n)
             m.move_raw_steps(**{"d" + axis: -take})
             m.move_raw_steps(**{"d" + axis: take})
-            while len(vals) < params.n and attempts < 2 * params.n:
+            while not _enough(vals, params) and attempts < 2 * n_max:
                 ref = ses.snap()
                 for _ in range(BLOCK):
-                    if len(vals) >= params.n or attempts >= 2 * params.n:
+                    if _enough(vals, params) or attempts >= 2 * n_max:
                         break
                     attempts += 1
                     d = direction * params.steps
@@ -104,8 +108,9 @@ class StageScaleJob(Job):
                     else:
                         vals.append(um / d)
                     ref = img
-                    ctx.progress(min(1.0, (ai * params.n + len(vals)) / total) * 0.95,
-                                 f"{axis}: {len(vals)}/{params.n}")
+                    ctx.progress(min(1.0, (ai * params.n + min(len(vals), params.n)) / total) * 0.95,
+                                 f"{axis}: {len(vals)}/{params.n}" + (f" (to a standard error of "
+                                 f"{params.se_target_pct:g}%)" if len(vals) > params.n else ""))
                 direction = -direction
                 m.move_raw_steps(**{"d" + axis: direction * take})
             if len(vals) < max(2, params.n // 2):
@@ -148,6 +153,18 @@ class StageScaleJob(Job):
         ses.reload_and_save_stage(update)
         ctx.progress(1.0, "done")
         return StageScaleResult(axes=out, report=str(report))
+
+
+def _enough(vals: list[float], params: StageScaleParams) -> bool:
+    """n trials at least, then on until the mean's standard error is within `se_target_pct` or max_n: each move's
+    length varies by a few % (a 28BYJ-48's gears), so ten trials leave the mean ±0.6%, not the 1% it needs."""
+    n = len(vals)
+    if n < params.n:
+        return False
+    if n >= max(params.n, params.max_n):
+        return True
+    v = np.asarray(vals)
+    return bool(v.std(ddof=1) / math.sqrt(n) <= params.se_target_pct / 100 * abs(v.mean()))
 
 
 def _luma(image: np.ndarray) -> np.ndarray:
