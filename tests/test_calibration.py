@@ -108,9 +108,14 @@ def test_camera_stage_without_pixel_scale_says_what_to_do(tmp_path):
     assert info.state == JobState.failed and "pixel-scale" in info.error
 
 
-@pytest.mark.parametrize("ups_x,ups_y", [(1.5, 4.0)])
-def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y):
-    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y}}})
+@pytest.mark.parametrize("ups_x,ups_y,y_mech", [
+    (1.5, 4.0, {}),
+    # a drawn stand (bench generalize, seed 0): y backlash 249 steps with a 31-step compliance, far above the
+    # stated default of 100: a take-up of 200 steps left the first move after each reversal 35% short (y −5.4%)
+    (3.75, 2.66, {"backlash_steps": 249.4, "compliance_steps": 30.8, "backlash_jitter_steps": 7.4}),
+])
+def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y, y_mech):
+    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y, **y_mech}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
     info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "n": 10, "steps": 120})
     assert info.state == JobState.completed, info.error

@@ -22,7 +22,7 @@ from scipy.optimize import least_squares
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
 from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, now_iso,
-                                          require_axes, write_report)
+                                          require_axes, takeup_steps, write_report)
 from retroscope.imaging.focus import focus_score
 from retroscope.motion.profiles import Calibrated
 
@@ -214,7 +214,7 @@ class BacklashJob(Job):
                 upp = sensor.um_per_px
                 onset_um = max(3.0 * upp, 3.0)
                 objective = ses.objective_name
-                take = int(min(params.max_sweep_steps, max(300, 3 * ax.backlash_steps)))
+                take = int(min(params.max_sweep_steps, max(takeup_steps(ax), 3 * ax.backlash_steps)))
                 ses.motion.move_raw_steps(**{"d" + axis: -take})
             branches, samples = [], []
             direction = -1 if axis == "z" else 1  # z ends its reference sweep going up
@@ -310,7 +310,7 @@ class BacklashJob(Job):
         span_um = max(4 * dof, params.z_search_um)
         step = max(1, int(round(max(0.5 * dof, span_um / 40) / ups)))
         span = int(round(span_um / ups))
-        take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 60))
+        take = takeup_steps(ax)
         m.move_raw_steps(dz=-(span + take))
         m.move_raw_steps(dz=take)
         zs, scores = [], []

@@ -15,7 +15,8 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
+from retroscope.calibration.common import (CalibrationError, CalibrationParams, Session, measure, now_iso, takeup_steps,
+                                          write_report)
 from retroscope.motion.profiles import Calibrated
 
 
@@ -81,7 +82,7 @@ class CameraStageJob(Job):
         for i, axis in enumerate(("x", "y")):
             ax = ses.stage_profile.axis(axis)
             n = params.steps or max(1, int(round(0.15 * min(w, h) * upp / ax.um_per_step)))
-            take = int(max(300, 3 * ax.backlash_steps))
+            take = takeup_steps(ax)
             m.move_raw_steps(**{"d" + axis: -take})
             m.move_raw_steps(**{"d" + axis: take})
             vecs = []

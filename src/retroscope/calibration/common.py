@@ -17,6 +17,23 @@ from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import ObjectiveProfile, ProfileStore, StageProfile, write_text_atomic
 
 
+# Raw steps that take up the backlash of any plausible stand while its own is not calibrated yet (the chain
+# measures the scales before the backlash): a 28BYJ-48 train's lost motion reaches ~250 steps, and its smooth
+# take-up a tail of a few times a compliance of up to ~50 steps; the stated default (100) would leave a
+# 250-step band partly untaken, and the first move after it short (−35% seen on a drawn stand's y).
+UNCALIBRATED_TAKEUP_STEPS = 500
+
+
+def takeup_steps(axis) -> int:
+    """Raw steps that surely take an axis's backlash up before a measured move: twice its width (at least
+    width + 100) and, while the width is only the stated default, UNCALIBRATED_TAKEUP_STEPS at least."""
+    b = float(axis.backlash_steps)
+    take = max(2 * b, b + 100)
+    if not axis.calibration.get("backlash"):
+        take = max(take, UNCALIBRATED_TAKEUP_STEPS)
+    return int(math.ceil(take))
+
+
 class CalibrationError(RuntimeError):
     """A calibration cannot succeed; the message says why. Nothing was written to the profiles."""
 

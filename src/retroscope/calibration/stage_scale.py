@@ -24,7 +24,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
 from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, now_iso,
-                                          require_axes, write_report)
+                                          require_axes, takeup_steps, write_report)
 from retroscope.motion.profiles import Calibrated
 
 BLOCK = 5
@@ -88,7 +88,7 @@ class StageScaleJob(Job):
             ax = ses.stage_profile.axis(axis)
             sensor = AxisShift(A, axis, ax.um_per_step)
             sensor.check_move("stage-scale", params.steps, ses.camera.resolution, 0.45)
-            take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 100))
+            take = takeup_steps(ax)
             vals, rejected, attempts, direction = [], 0, 0, 1
             n_max = max(params.n, params.max_n)
             m.move_raw_steps(**{"d" + axis: -take})
@@ -117,6 +117,9 @@ class StageScaleJob(Job):
                 raise CalibrationError(f"stage-scale: only {len(vals)} of {attempts} {axis} moves could be measured "
                                        f"({rejected} rejected): blank field, far out of focus, or no features? Focus on "
                                        "tissue first")
+            keep = _inliers(vals)
+            rejected += len(vals) - int(keep.sum())
+            vals = [v for v, k in zip(vals, keep) if k]
             v = np.array(vals)
             mean, sd = float(v.mean()), float(v.std(ddof=1))
             if mean <= 0 or sensor.image_px(mean * params.steps) < 2:
@@ -163,8 +166,17 @@ def _enough(vals: list[float], params: StageScaleParams) -> bool:
         return False
     if n >= max(params.n, params.max_n):
         return True
-    v = np.asarray(vals)
-    return bool(v.std(ddof=1) / math.sqrt(n) <= params.se_target_pct / 100 * abs(v.mean()))
+    v = np.asarray(vals)[_inliers(vals)]
+    return len(v) >= 2 and bool(v.std(ddof=1) / math.sqrt(len(v)) <= params.se_target_pct / 100 * abs(v.mean()))
+
+
+def _inliers(vals: list[float]) -> np.ndarray:
+    """The trials within 5 robust SD (1.4826 MAD, at least 1% of the median) of the median: a move that met
+    untaken slack or lost steps reads far short and would pull the mean (a 2% SD per move is the rest)."""
+    v = np.asarray(vals, float)
+    med = float(np.median(v))
+    sd = max(1.4826 * float(np.median(np.abs(v - med))), 0.01 * abs(med))
+    return np.abs(v - med) <= 5 * sd
 
 
 def _luma(image: np.ndarray) -> np.ndarray:
@@ -219,7 +231,7 @@ def z_scale(ses: Session, params: StageScaleParams, progress) -> AxisScale:
     ax = ses.stage_profile.z
     m = ses.motion
     d_steps = max(1, int(round(params.z_defocus_dof * dof / ax.um_per_step)))
-    take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 100))
+    take = takeup_steps(ax)
     progress(0.0, f"z: focusing {ses.objective_name}")
     z_focus = best_focus(ses, m.position_um()[2], 3 * dof, dof)
     vals, details = [], []
