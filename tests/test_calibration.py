@@ -108,16 +108,26 @@ def test_camera_stage_without_pixel_scale_says_what_to_do(tmp_path):
     assert info.state == JobState.failed and "pixel-scale" in info.error
 
 
-@pytest.mark.parametrize("ups_x,ups_y", [(1.5, 4.0)])
-def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y):
-    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y}}})
+@pytest.mark.parametrize("ups_x,ups_y,y_mech", [
+    (1.5, 4.0, {}),
+    # a drawn stand (bench generalize, seed 0): y backlash 249 steps with a 31-step compliance, far above the
+    # stated default of 100: a take-up of 200 steps left the first move after each reversal 35% short (y −5.4%)
+    (3.75, 2.66, {"backlash_steps": 249.4, "compliance_steps": 30.8, "backlash_jitter_steps": 7.4}),
+])
+def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y, y_mech):
+    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y, **y_mech}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
     info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "n": 10, "steps": 120})
     assert info.state == JobState.completed, info.error
     prof = ProfileStore(tmp_path).load_stage()
-    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.015)
-    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.015)
-    assert prof.x.um_per_step_sd > 0 and prof.x.calibration["stage_scale"].detail["n"] == 10
+    # each move's length varies by 2% (the reference's scale noise): the job goes on past n = 10 until the
+    # mean's standard error is within 0.3%, so the scale lands within the chain's 1% target
+    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.01)
+    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.01)
+    for a in (prof.x, prof.y):
+        n = a.calibration["stage_scale"].detail["n"]
+        assert a.um_per_step_sd > 0 and 10 <= n <= 60
+        assert n == 60 or a.um_per_step_sd / n ** 0.5 <= 0.003 * a.um_per_step
 
 
 def test_branch_fit_recovers_width_and_compliance():
