@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: run test lint install clean java chromium orthanc bench-peers
+.PHONY: run test lint install clean java chromium orthanc bench-peers viewer
 
 $(PY):
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || { \
@@ -17,12 +17,12 @@ $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install -q -e '.[test,cad,pi,lint]'
 	@touch $@
 
-install: $(STAMP)
+install: $(STAMP) viewer
 
-run: $(STAMP)
+run: $(STAMP) viewer
 	$(VENV)/bin/retroscope serve
 
-test: lint java chromium orthanc
+test: lint java chromium orthanc viewer
 	$(PY) -m pytest -q
 
 # ruff (pyflakes + pycodestyle) and mypy, as configured in pyproject.toml; before the tests, so a merge that
@@ -30,6 +30,20 @@ test: lint java chromium orthanc
 lint: $(STAMP)
 	$(PY) -m ruff check src tests
 	$(PY) -m mypy
+
+# The gallery's slide viewer, OpenSeadragon, from the npm registry (the range in package.json, the exact version
+# in package-lock.json), copied into the package (served as /static/vendor/openseadragon/; in the wheel, so the Pi
+# works offline) and never committed. npm comes with apt when missing.
+VIEWER := src/retroscope/server/web/vendor/openseadragon
+OSD := node_modules/openseadragon/build/openseadragon
+viewer: $(VIEWER)/openseadragon.min.js
+
+$(VIEWER)/openseadragon.min.js: package.json package-lock.json
+	@command -v npm >/dev/null || { echo "installing npm for the slide viewer (needs root)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq npm; }
+	npm ci --no-audit --no-fund --ignore-scripts
+	@rm -rf $(VIEWER) && mkdir -p $(VIEWER)
+	cp -r $(OSD)/openseadragon.min.js $(OSD)/images node_modules/openseadragon/LICENSE.txt $(VIEWER)/
 
 # The OME-TIFF tests open files with Bio-Formats (../shared/tools/bioformats-info), which needs java.
 java:
@@ -50,7 +64,7 @@ bench-peers: java
 	.venv-ashlar/bin/pip install -q 'ashlar>=1.20,<2' tifffile
 
 clean:
-	rm -rf $(VENV) .venv-basicpy .venv-ashlar build src/*.egg-info
+	rm -rf $(VENV) .venv-basicpy .venv-ashlar build src/*.egg-info node_modules $(VIEWER)
 
 # The telepathology tests start a real Orthanc (with its DICOMweb and WSI plugins) on a loopback port, and
 # check the DICOM files with dicom3tools' dciodvfy.

@@ -364,8 +364,8 @@ def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
     page.wait_for_function(f"window.retroscope.tileViewer.scale > {fit * 3}")
     level = page.evaluate("window.retroscope.tileViewer.level")
     assert level < top
-    page.wait_for_function(f"[...window.retroscope.tileViewer.tiles.keys()].some(k => k.startsWith('{level}/') && "
-                           f"window.retroscope.tileViewer.tiles.get(k).naturalWidth > 0)", timeout=TIMEOUT_MS)
+    page.wait_for_function(f"(window.retroscope.tileViewer.loadedByLevel.get({level}) || 0) > 0", timeout=TIMEOUT_MS)
+    page.wait_for_function("window.retroscope.tileViewer.settled")
     # the image point under the cursor stays under it while zooming
     ix, iy = page.evaluate(f"window.retroscope.tileViewer.toImage({box['width'] / 2}, {box['height'] / 2})")
     assert ix == pytest.approx(info["width"] / 2, abs=3) and iy == pytest.approx(info["height"] / 2, abs=3)
@@ -375,6 +375,7 @@ def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
     page.mouse.down()
     page.mouse.move(cx - 120, cy, steps=6)
     page.mouse.up()
+    page.wait_for_function("window.retroscope.tileViewer.settled")
     assert page.evaluate("window.retroscope.tileViewer.ox") == pytest.approx(ox0 - 120, abs=2)
     cap = page.evaluate("window.retroscope.viewer.cap")
     scale = page.evaluate("window.retroscope.tileViewer.scale")

@@ -43,12 +43,15 @@ onTab("gallery", () => loadGallery().catch(() => {}));
 const viewer = { cap: null };
 const tileViewer = new TileViewer($("viewer-canvas"));
 // the tile view works in the capture's own (level-0) pixels: µm = image px × the capture's µm/px
-const viewerMeasure = new Measure($("viewer-measure-result"), () => viewer.cap && viewer.cap.um_per_px);
+const viewerUmPerPx = () => viewer.cap && viewer.cap.um_per_px;
+const viewerMeasure = new Measure($("viewer-measure-result"), viewerUmPerPx);
+tileViewer.umPerPx = viewerUmPerPx;  // its scale bar
 state.viewerMeasure = viewerMeasure; state.viewer = viewer; state.tileViewer = tileViewer;
 viewerMeasure.redraw = () => tileViewer.requestDraw();
 tileViewer.onDraw = (g) => {
   viewerMeasure.draw(g, (x, y) => tileViewer.toScreen(x, y));
   const L = tileViewer.info.levels[tileViewer.level];
+  if (!L) return;
   $("viewer-level").textContent = `${(tileViewer.scale * 100).toPrecision(3)} % · level ${tileViewer.level} (1/${L.downsample})`;
 };
 tileViewer.onTap = (x, y) => { if (viewerMeasure.active) viewerMeasure.add(x, y); };
@@ -138,7 +141,7 @@ $("viewer-measure").addEventListener("click", () => {
   $("viewer-measure").classList.toggle("active", viewerMeasure.active);
 });
 $("viewer-measure-mode").addEventListener("change", (e) => viewerMeasure.setMode(e.target.value));
-$("viewer-zoom-in").addEventListener("click", () => tileViewer.zoomBy(2));
+$("viewer-zoom-in").addEventListener("click", () => tileViewer.zoomBy(2));  // about the view's centre
 $("viewer-zoom-out").addEventListener("click", () => tileViewer.zoomBy(0.5));
 $("viewer-fit").addEventListener("click", () => tileViewer.fit());
 function closeViewer() { $("viewer").hidden = true; $("viewer-video").pause(); tileViewer.close(); }

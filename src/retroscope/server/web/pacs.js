@@ -143,9 +143,7 @@ async function openPacsSlide(s) {
                  [s.date, s.series].filter(Boolean).join(" · ")];
   $("viewer-info").innerHTML = "";
   for (const line of lines) $("viewer-info").append(pacsEl("div", { textContent: line }));
-  tileViewer.close();
-  tileViewer.info = info; tileViewer.base = API + base;
-  tileViewer.resize(); tileViewer.fit();
+  await tileViewer.openDzi(info, `${API}/pacs/slides/${s.study_uid}/${s.series_uid}/slide.dzi`);
 }
 new MutationObserver(() => {
   if ($("viewer").hidden) { $("viewer").classList.remove("pacs-mode"); pacs.slide = null; }

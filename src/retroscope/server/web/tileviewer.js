@@ -1,122 +1,147 @@
-// A zoomable, pannable view of a stored image from its tile pyramid (GET /captures/{id}/tiles[/{level}/{col}_{row}.jpg]).
-// Mouse: drag to pan, wheel to zoom at the cursor, double-click to zoom in. Touch: one finger pans, two pinch.
-// A tap (no drag) is handed to onTap in level-0 image pixels. Each frame draws the coarsest level under the
-// level that matches the zoom, so there is never a blank while finer tiles load.
+// The gallery's slide viewer: OpenSeadragon (from npm at install time: `make viewer`, shipped in the package as
+// /static/vendor/openseadragon/) reading a capture's pyramid as Deep Zoom tiles (GET /captures/{id}/slide.dzi).
+// OpenSeadragon does the panning, wheel and pinch zoom, double-tap zoom, the overview minimap (its navigator) and
+// the tile loading; this class adds what a slide needs on top: an overlay canvas for the measure tools and a scale
+// bar in µm from the capture's µm/px, and the view in the capture's own level-0 pixels (toImage, toScreen, scale).
+// A tap (no drag) is handed to onTap in level-0 image pixels; a mouse click never zooms (clicks measure).
 "use strict";
 
 class TileViewer {
-  constructor(canvas) {
-    this.cv = canvas; this.g = canvas.getContext("2d");
-    this.info = null; this.base = null; this.tiles = new Map(); this.scale = 1; this.ox = 0; this.oy = 0;
-    this.level = 0; this.onTap = null; this.onDraw = null; this.pointers = new Map(); this.loaded = 0;
-    this._raf = 0; this._drag = null;
-    canvas.addEventListener("pointerdown", (e) => this._down(e));
-    canvas.addEventListener("pointermove", (e) => this._move(e));
-    ["pointerup", "pointercancel"].forEach((t) => canvas.addEventListener(t, (e) => this._up(e)));
-    canvas.addEventListener("wheel", (e) => { e.preventDefault(); const [x, y] = this._xy(e);
-      this.zoomBy(Math.pow(1.0015, -e.deltaY), x, y); }, { passive: false });
-    canvas.addEventListener("dblclick", (e) => { const [x, y] = this._xy(e); this.zoomBy(2, x, y); });
-    window.addEventListener("resize", () => this.info && this.resize());
+  constructor(container) {
+    this.el = container; this.info = null; this.osd = null; this.onTap = null; this.onDraw = null;
+    this.umPerPx = () => null;  // the scale bar's µm per level-0 pixel (the gallery sets it)
+    this.loaded = 0; this.loadedByLevel = new Map(); this.settled = true; this._raf = 0;
+    this.missing = typeof OpenSeadragon === "undefined";
+    if (this.missing) {
+      const msg = document.createElement("div"); msg.className = "viewer-missing";
+      msg.textContent = "The slide viewer (OpenSeadragon) is not installed in this copy of RetroScope: run " +
+        "'make viewer' (or 'make install') in the checkout, then reload.";
+      container.append(msg);
+      return;
+    }
+    this.osd = OpenSeadragon({
+      element: container, prefixUrl: "/static/vendor/openseadragon/images/",
+      showNavigationControl: false,  // our own +/−/fit buttons, big enough for a finger
+      showNavigator: true, navigatorPosition: "BOTTOM_RIGHT", navigatorSizeRatio: 0.22, navigatorAutoFade: false,
+      navigatorBackground: "#111", navigatorBorderColor: "#555", navigatorDisplayRegionColor: "#ff0",
+      visibilityRatio: 1, constrainDuringPan: true,  // the slide cannot be pushed off the screen
+      minZoomImageRatio: 0.8, maxZoomPixelRatio: 8, animationTime: 0.25, springStiffness: 12, zoomPerScroll: 1.4,
+      gestureSettingsMouse: { clickToZoom: false, dblClickToZoom: true, scrollToZoom: true },
+      gestureSettingsTouch: { clickToZoom: false, dblClickToZoom: true, pinchToZoom: true, flickEnabled: true },
+      gestureSettingsPen: { clickToZoom: false, dblClickToZoom: true },
+      immediateRender: false, blendTime: 0, crossOriginPolicy: false,
+    });
+    this.cv = document.createElement("canvas"); this.cv.className = "viewer-overlay";
+    this.g = this.cv.getContext("2d");
+    this.osd.canvas.append(this.cv);  // above the tiles, below the navigator; takes no input
+    const redraw = () => this.requestDraw();
+    this.osd.addHandler("update-viewport", () => {
+      if (this._rehome) { this._rehome = false; this._vp.goHome(true); }
+      redraw();
+    });
+    // OpenSeadragon keeps the visible width on a resize; a slide shown whole (just opened in a viewer that was
+    // hidden, or fitted) stays whole instead, until the user zooms or pans
+    this.atHome = false;
+    this.osd.addHandler("resize", () => { if (this.atHome && this.info) this._rehome = true; redraw(); });
+    for (const ev of ["canvas-drag", "canvas-scroll", "canvas-pinch", "canvas-double-click"]) {
+      this.osd.addHandler(ev, () => { this.atHome = false; });
+    }
+    this.osd.addHandler("animation-start", () => { this.settled = false; });
+    this.osd.addHandler("animation-finish", () => { this.settled = true; redraw(); });
+    this.osd.addHandler("tile-loaded", (e) => {
+      this.loaded++;
+      const ours = this._maxDzi - e.tile.level;  // DZI counts from one pixel, our pyramid from full resolution
+      this.loadedByLevel.set(ours, (this.loadedByLevel.get(ours) || 0) + 1);
+      redraw();
+    });
+    this.osd.addHandler("canvas-click", (e) => {
+      if (!e.quick || !this.info) return;
+      const [ix, iy] = this.toImage(e.position.x, e.position.y);
+      if (this.onTap && ix >= 0 && iy >= 0 && ix < this.info.width && iy < this.info.height) this.onTap(ix, iy);
+    });
   }
+  // a local capture: its pyramid's levels (GET /captures/{id}/tiles) and its Deep Zoom tiles
   async open(captureId) {
-    this.close();
     const info = await api("GET", `/captures/${captureId}/tiles`);
-    this.base = `${API}/captures/${captureId}/tiles`; this.info = info;
-    this.resize(); this.fit();
+    return this.openDzi(info, `${API}/captures/${captureId}/slide.dzi`);
   }
-  close() { this.info = null; this.tiles = new Map(); this.loaded = 0; }
-  resize() {
-    const r = this.cv.getBoundingClientRect();
-    this.cv.width = Math.max(1, Math.round(r.width)); this.cv.height = Math.max(1, Math.round(r.height));
+  // any pyramid the server offers as Deep Zoom (a local capture, a PACS slide): info = {width, height, levels}
+  openDzi(info, dziUrl) {
+    this.close();
+    this.info = info;
+    if (this.missing) return Promise.resolve();
+    this._maxDzi = Math.ceil(Math.log2(Math.max(info.width, info.height, 1)));
+    this.osd.forceResize();  // the viewer was hidden until now: its home view must fit the size it has now
+    return new Promise((resolve, reject) => {
+      const ok = () => { this.osd.removeHandler("open-failed", bad); this.fit(true); resolve(); };
+      const bad = (e) => { this.osd.removeHandler("open", ok); reject(new Error(`the slide did not open: ${e.message}`)); };
+      this.osd.addOnceHandler("open", ok); this.osd.addOnceHandler("open-failed", bad);
+      this.osd.open(dziUrl);
+    });
+  }
+  close() {
+    this.info = null; this.loaded = 0; this.loadedByLevel = new Map();
+    if (this.osd) this.osd.close();
     this.requestDraw();
   }
-  get fitScale() { return Math.min(this.cv.width / this.info.width, this.cv.height / this.info.height); }
-  fit() {
-    this.scale = this.fitScale;
-    this.ox = (this.cv.width - this.info.width * this.scale) / 2; this.oy = (this.cv.height - this.info.height * this.scale) / 2;
-    this.requestDraw();
-  }
-  zoomBy(f, cx = this.cv.width / 2, cy = this.cv.height / 2) {
-    const s = Math.min(Math.max(this.scale * f, this.fitScale / 2), 16);  // up to 16 screen px per image px
-    const [ix, iy] = this.toImage(cx, cy);
-    this.scale = s; this.ox = cx - ix * s; this.oy = cy - iy * s;
-    this.requestDraw();
-  }
-  toImage(sx, sy) { return [(sx - this.ox) / this.scale, (sy - this.oy) / this.scale]; }
-  toScreen(ix, iy) { return [ix * this.scale + this.ox, iy * this.scale + this.oy]; }
-  levelFor(scale) {  // the coarsest level that still has at least one image pixel per screen pixel
-    const k = Math.floor(Math.log2(1 / scale) + 1e-9);
+  resize() { if (this.osd) this.osd.forceResize(); }
+  get _vp() { return this.osd.viewport; }
+  // screen (CSS) px per level-0 image px, as shown now
+  get scale() { return this.info && this.osd ? this._vp.viewportToImageZoom(this._vp.getZoom(true)) : 1; }
+  get fitScale() { return this.info && this.osd ? this._vp.viewportToImageZoom(this._vp.getHomeZoom()) : 1; }
+  get ox() { return this.toScreen(0, 0)[0]; }
+  get oy() { return this.toScreen(0, 0)[1]; }
+  // our pyramid level (0 = full resolution) that matches the zoom: the coarsest with ≥ 1 image px per screen px
+  get level() {
+    if (!this.info) return 0;
+    const k = Math.floor(Math.log2(1 / this.scale) + 1e-9);
     return Math.min(Math.max(k, 0), this.info.levels.length - 1);
   }
+  fit(immediately = false) {
+    if (!this.osd || !this.info) return;
+    this.osd.forceResize(); this._vp.goHome(immediately); this.atHome = true;
+  }
+  zoomBy(f, cx, cy) {
+    if (!this.osd || !this.info) return;
+    this.atHome = false;
+    const at = cx === undefined ? undefined : this._vp.pointFromPixel(new OpenSeadragon.Point(cx, cy), true);
+    this._vp.zoomBy(f, at); this._vp.applyConstraints();
+  }
+  toImage(sx, sy) {
+    const p = this._vp.viewerElementToImageCoordinates(new OpenSeadragon.Point(sx, sy));
+    return [p.x, p.y];
+  }
+  toScreen(ix, iy) {
+    const p = this._vp.imageToViewerElementCoordinates(new OpenSeadragon.Point(ix, iy));
+    return [p.x, p.y];
+  }
   requestDraw() { if (!this._raf) this._raf = requestAnimationFrame(() => { this._raf = 0; this.draw(); }); }
-  _tile(level, col, row) {
-    const key = `${level}/${col}_${row}`;
-    let t = this.tiles.get(key);
-    if (!t) {
-      t = new Image(); t.decoding = "async";
-      t.onload = () => { this.loaded++; this.requestDraw(); };
-      t.src = `${this.base}/${key}.jpg`;
-      this.tiles.set(key, t);
-    }
-    return t;
-  }
-  _drawLevel(level, load) {
-    const L = this.info.levels[level], d = L.downsample, ts = this.info.tile_size, g = this.g;
-    const [x0, y0] = this.toImage(0, 0), [x1, y1] = this.toImage(this.cv.width, this.cv.height);
-    const c0 = Math.max(0, Math.floor(x0 / d / ts)), c1 = Math.min(L.cols - 1, Math.floor(x1 / d / ts));
-    const r0 = Math.max(0, Math.floor(y0 / d / ts)), r1 = Math.min(L.rows - 1, Math.floor(y1 / d / ts));
-    for (let r = r0; r <= r1; r++) for (let c = c0; c <= c1; c++) {
-      const t = load ? this._tile(level, c, r) : this.tiles.get(`${level}/${c}_${r}`);
-      if (!t || !t.complete || !t.naturalWidth) continue;
-      const [sx, sy] = this.toScreen(c * ts * d, r * ts * d);
-      g.drawImage(t, sx, sy, t.naturalWidth * d * this.scale, t.naturalHeight * d * this.scale);
-    }
-  }
   draw() {
-    if (!this.info) return;
+    if (!this.osd) return;
+    const r = this.osd.container.getBoundingClientRect(), dpr = window.devicePixelRatio || 1;
+    const w = Math.max(1, Math.round(r.width)), h = Math.max(1, Math.round(r.height));
+    if (this.cv.width !== Math.round(w * dpr) || this.cv.height !== Math.round(h * dpr)) {
+      this.cv.width = Math.round(w * dpr); this.cv.height = Math.round(h * dpr);
+    }
     const g = this.g;
-    g.fillStyle = "#000"; g.fillRect(0, 0, this.cv.width, this.cv.height);
-    g.imageSmoothingEnabled = this.scale < 2;  // past 2×, show the pixels as they are
-    const top = this.info.levels.length - 1;
-    this.level = this.levelFor(this.scale);
-    this._drawLevel(top, true);  // the whole image, coarse: shown at once
-    for (let k = top - 1; k > this.level; k--) this._drawLevel(k, false);  // what is loaded already
-    if (this.level !== top) this._drawLevel(this.level, true);
+    g.setTransform(dpr, 0, 0, dpr, 0, 0); g.clearRect(0, 0, w, h);
+    if (!this.info) return;
+    this._scaleBar(g, h);
     if (this.onDraw) this.onDraw(g);
   }
-  _xy(e) { const r = this.cv.getBoundingClientRect(); return [e.clientX - r.left, e.clientY - r.top]; }
-  _down(e) {
-    this.cv.setPointerCapture(e.pointerId);
-    this.pointers.set(e.pointerId, this._xy(e));
-    if (this.pointers.size === 1) this._drag = { start: this._xy(e), moved: false };
-    else { this._drag = null; this._pinch = this._pinchState(); }
-  }
-  _pinchState() {
-    const [a, b] = [...this.pointers.values()];
-    return { dist: Math.hypot(a[0] - b[0], a[1] - b[1]), mid: [(a[0] + b[0]) / 2, (a[1] + b[1]) / 2] };
-  }
-  _move(e) {
-    if (!this.pointers.has(e.pointerId)) return;
-    const prev = this.pointers.get(e.pointerId), cur = this._xy(e);
-    this.pointers.set(e.pointerId, cur);
-    if (this.pointers.size === 2 && this._pinch) {
-      const now = this._pinchState();
-      this.ox += now.mid[0] - this._pinch.mid[0]; this.oy += now.mid[1] - this._pinch.mid[1];
-      if (this._pinch.dist > 0) this.zoomBy(now.dist / this._pinch.dist, now.mid[0], now.mid[1]);
-      this._pinch = now; this.requestDraw();
-    } else if (this._drag) {
-      if (Math.hypot(cur[0] - this._drag.start[0], cur[1] - this._drag.start[1]) > 6) this._drag.moved = true;
-      if (this._drag.moved) { this.ox += cur[0] - prev[0]; this.oy += cur[1] - prev[1]; this.requestDraw(); }
-    }
-  }
-  _up(e) {
-    const drag = this._drag;
-    this.pointers.delete(e.pointerId);
-    if (this.pointers.size < 2) this._pinch = null;
-    if (drag && !drag.moved && e.type === "pointerup" && this.onTap) {
-      const [ix, iy] = this.toImage(...this._xy(e));
-      if (ix >= 0 && iy >= 0 && ix < this.info.width && iy < this.info.height) this.onTap(ix, iy);
-    }
-    this._drag = null;
+  // bottom left: the longest 1-2-5 length in µm that fits in about 140 screen px, from image px × µm/px
+  _scaleBar(g, h) {
+    const upp = this.umPerPx();
+    if (!upp) return;
+    const umPerScreenPx = upp / this.scale, target = 140 * umPerScreenPx;
+    const exp = Math.floor(Math.log10(target));
+    let nice = Math.pow(10, exp);
+    for (const m of [2, 5, 10]) if (m * Math.pow(10, exp) <= target) nice = m * Math.pow(10, exp);
+    const px = nice / umPerScreenPx, x = 12, y = h - 14;
+    const label = nice >= 1000 ? `${+(nice / 1000).toPrecision(3)} mm` : `${+nice.toPrecision(3)} µm`;
+    g.fillStyle = "rgba(0,0,0,.55)"; g.fillRect(x - 6, y - 22, px + 12, 30);
+    g.fillStyle = "#fff"; g.fillRect(x, y, px, 4); g.fillRect(x, y - 5, 2, 9); g.fillRect(x + px - 2, y - 5, 2, 9);
+    g.font = "bold 13px sans-serif"; g.textBaseline = "bottom"; g.fillText(label, x, y - 3);
+    this.scaleBarUm = nice;
   }
 }
