@@ -55,8 +55,8 @@ def slide_server(tmp_path_factory):
         yield base, rec.id, pixels
 
 
-def _open(browser, base, cid, size, touch=False):
-    ctx = browser.new_context(viewport=size, has_touch=touch)
+def _open(chromium, base, cid, size, touch=False):
+    ctx = chromium.new_context(viewport=size, has_touch=touch)
     page = ctx.new_page()
     page.set_default_timeout(TIMEOUT_MS)
     page.goto(base + "/")
@@ -143,7 +143,7 @@ def _slide_as_shown(page, img: np.ndarray, pixels: np.ndarray) -> dict:
 
 @pytest.mark.parametrize("size", [{"width": 800, "height": 480}, {"width": 1366, "height": 800}],
                          ids=["pi-800x480", "desktop"])
-def test_openseadragon_opens_the_slide_measures_and_zooms(slide_server, browser, size):
+def test_openseadragon_opens_the_slide_measures_and_zooms(slide_server, browser, size):  # noqa: F811
     base, cid, pixels = slide_server
     tag = f"{size['width']}x{size['height']}"
     ctx, page = _open(browser, base, cid, size)
@@ -221,7 +221,7 @@ def test_openseadragon_opens_the_slide_measures_and_zooms(slide_server, browser,
         ctx.close()
 
 
-def test_touchscreen_pinch_and_double_tap_zoom(slide_server, browser):
+def test_touchscreen_pinch_and_double_tap_zoom(slide_server, browser):  # noqa: F811
     """On the Pi's touchscreen: a double tap zooms in twofold about the tap, two fingers spreading zoom in by
     their spread, one finger pans; a single tap with the measure tool on places a point."""
     base, cid, _ = slide_server
@@ -275,7 +275,7 @@ def test_touchscreen_pinch_and_double_tap_zoom(slide_server, browser):
         ctx.close()
 
 
-def test_the_viewer_says_what_to_do_when_openseadragon_is_missing(slide_server, browser):
+def test_the_viewer_says_what_to_do_when_openseadragon_is_missing(slide_server, browser):  # noqa: F811
     base, cid, _ = slide_server
     ctx = browser.new_context(viewport={"width": 800, "height": 480})
     page = ctx.new_page()
