@@ -270,6 +270,7 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     assert um == pytest.approx(expected, rel=0.01), (um, expected)
     page.screenshot(path=str(ARTIFACTS / "ui-gallery-viewer-measure.png"))
     before = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    jobs_before = page.evaluate("Object.keys(window.retroscope.jobs)")
     page.click("#viewer-goto")
     page.wait_for_selector("#viewer[hidden]", state="attached", timeout=TIMEOUT_MS)
     t_end = time.monotonic() + 30
@@ -281,11 +282,12 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
         time.sleep(0.1)
     assert abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5, (before, st, cap)
     # then it focuses there (never the stored z, which may be of another z frame): an autofocus job, in focus
-    page.wait_for_function("Object.values(window.retroscope.jobs).some(j => j.kind === 'autofocus' && "
-                           "['completed', 'failed', 'cancelled'].includes(j.state))", timeout=120_000)
-    states = page.evaluate("Object.values(window.retroscope.jobs).filter(j => j.kind === 'autofocus')"
-                           ".map(j => j.state)")
-    assert "completed" in states, states
+    new_af = ("(before) => Object.values(window.retroscope.jobs).filter(j => j.kind === 'autofocus' && "
+              "!before.includes(j.id))")
+    page.wait_for_function(f"(before) => ({new_af})(before).some(j => "
+                           "['completed', 'failed', 'cancelled'].includes(j.state))", arg=jobs_before, timeout=120_000)
+    states = [j["state"] for j in page.evaluate(new_af, jobs_before)]
+    assert states == ["completed"], states
     truth = httpx.get(server + "/api/v1/sim/truth", timeout=10).json()
     objectives = httpx.get(server + "/api/v1/objectives", timeout=10).json()
     dof = next(o["dof_um"] for o in objectives["items"] if o["active"])
