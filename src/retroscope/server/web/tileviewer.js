@@ -62,6 +62,7 @@ class TileViewer {
   }
   // a local capture: its pyramid's levels (GET /captures/{id}/tiles) and its Deep Zoom tiles
   async open(captureId) {
+    this.close();  // at once: while the new pyramid's levels are asked for, nothing may read the old one's
     const info = await api("GET", `/captures/${captureId}/tiles`);
     return this.openDzi(info, `${API}/captures/${captureId}/slide.dzi`);
   }
