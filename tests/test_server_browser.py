@@ -506,6 +506,7 @@ def test_settings_motion_saved_and_bad_values_marked(page, server):
     form = page.locator("#set-motion")
     page.wait_for_function("document.querySelector('#set-motion [name=x_lo]').value !== ''")
     page.wait_for_function("document.querySelector('#set-storage .info').textContent.includes('free')")
+    page.wait_for_function("document.querySelector('#set-network .info').textContent !== ''")  # its own request
     assert "no token" in page.locator("#set-network .info").text_content()
     form.locator("[name=compensation]").select_option("sign")
     form.locator("[name=x_lo]").fill("-8000")
