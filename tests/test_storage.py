@@ -320,3 +320,12 @@ def test_mp4_frames_keep_their_slots_so_a_video_plays_its_real_duration(tmp_path
     info = probe_mp4(tmp_path / "v.mp4")
     assert info["frames"] == 6 and info["fps"] == 10
     assert info["duration_s"] == pytest.approx(1.0, abs=1e-6)
+    # and the container's own duration, what a browser's <video> shows: the MP4 times samples by their
+    # durations (each frame's up to the next one's slot), not by their pts (it said 0.6 s with the pts right)
+    import av
+
+    with av.open(str(tmp_path / "v.mp4")) as c:
+        assert c.duration / 1e6 == pytest.approx(1.0, abs=1e-3)
+        s = c.streams.video[0]
+        assert [round(float(p.pts * s.time_base), 3) for p in c.demux(s) if p.pts is not None] == \
+            [0.0, 0.1, 0.2, 0.5, 0.6, 0.9]

@@ -35,8 +35,12 @@ class Mp4Writer:
 
         self._s = self._c.add_stream(CODEC, rate=Fraction(fps).limit_denominator(1000))
         self._s.width, self._s.height, self._s.pix_fmt = self.width, self.height, "yuv420p"
-        # threads=1: the Pi's cores belong to motion and the live view; veryfast keeps up with 1280×720 at 10 fps
-        self._s.options = {"preset": "veryfast", "crf": str(int(crf)), "threads": "1"}
+        # threads=1: the Pi's cores belong to motion and the live view; veryfast keeps up with 1280×720 at 10 fps.
+        # bf=0 (no B-frames): packets leave the encoder in presentation order, so each one's duration (to the next frame's
+        # slot) is known when the next arrives — the MP4 muxer times samples by their durations, not their pts
+        # (frames in slots 0-29 and 35 played as 3.1 s, not 3.6 s)
+        self._s.options = {"preset": "veryfast", "crf": str(int(crf)), "threads": "1", "bf": "0"}
+        self._held = None  # the last packet from the encoder, muxed once the next one says where it ends
         self._av = av
 
     def write(self, rgb: np.ndarray, slot: int | None = None) -> None:
@@ -52,8 +56,16 @@ class Mp4Writer:
         frame.pts = slot  # in the stream's time base, 1 / fps
         self._next_slot = slot + 1
         for packet in self._s.encode(frame):
-            self._c.mux(packet)
+            self._mux_timed(packet)
         self.frames += 1
+
+    def _mux_timed(self, packet) -> None:
+        """Mux the held packet with its duration up to this one's start (slots left empty count), hold this one."""
+        held, self._held = self._held, packet
+        if held is not None:
+            if held.pts is not None and packet.pts is not None and packet.pts > held.pts:
+                held.duration = packet.pts - held.pts
+            self._c.mux(held)
 
     def close(self) -> None:
         """Flush and finalize. The container is closed once only, even when this fails (a full disk): closing
@@ -62,9 +74,14 @@ class Mp4Writer:
         if c is None:
             return
         try:
+            self._c = c  # for the packets still in the encoder
             for packet in self._s.encode():
-                c.mux(packet)
+                self._mux_timed(packet)
+            if self._held is not None:  # the last frame: one slot
+                c.mux(self._held)
+                self._held = None
         finally:
+            self._c = None
             c.close()
 
     def abort(self) -> None:
