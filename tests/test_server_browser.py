@@ -623,6 +623,7 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     # stage scale: progress while it runs, then µm/step ± sd per axis
     page.click("#wizard-stage_scale")
     page.locator("#wizard-form [name=n]").fill("3")
+    page.locator("#wizard-form [name=max_n]").fill("3")  # no more than 3: the stage scale goes on to max_n
     page.click("#wizard-start")
     page.wait_for_selector("#wizard[data-step='run']", timeout=TIMEOUT_MS)
     page.screenshot(path=str(ARTIFACTS / "ui-wizard-stage-scale-running.png"))

@@ -17,7 +17,8 @@ const WIZARDS = [
   { id: "stage_scale", kind: "calibrate.stage_scale", title: "Stage scale", what: "µm per motor step, x and y",
     prepare: "Focus a textured area with room around it (a few hundred µm each way). Repeated moves are measured " +
              "in the image. Needs the camera ↔ stage calibration.",
-    fields: [{ name: "n", label: "trials per axis" }, { name: "steps", label: "steps per move" }],
+    fields: [{ name: "n", label: "trials per axis, at least" }, { name: "max_n", label: "at most (until the mean is sure)" },
+             { name: "steps", label: "steps per move" }],
     done: (o, m) => m && m.axes.x.calibrated.includes("stage_scale") },
   { id: "backlash", kind: "calibrate.backlash", title: "Backlash", what: "lost motion at reversals, x y z",
     prepare: "Focus a textured area. Each axis is reversed a few times and the lost motion is found from the " +
