@@ -108,6 +108,19 @@ def test_closed_loop_on_other_mechanics_and_a_rotated_flipped_camera():
         assert abs(p1[0] - p0[0] - 150.0) < 0.75 + 1.0 and abs(p1[1] - p0[1]) < 1.0, r
 
 
+def test_closed_loop_leaves_the_estimate_where_the_camera_measured_the_stage():
+    """The closed loop corrects the move to the requested displacement; the position estimate must follow it, not
+    the step accounting: it moved by 195.6 µm for a true 301.1 (the slack unknown at the start), −4.7 for 120.3."""
+    inst, vm, prof, obj = _rig()
+    m = Motion(inst.stage, prof, camera=inst.camera, objective=obj)
+    for d in [(300.0, 0.0), (-250.0, 120.0), (80.0, -300.0)]:
+        e0, t0 = np.array(m.position_um()[:2]), np.array(vm.truth_stage_um()[:2])
+        r = m.move_by_um(*d, mode="slack_state", closed_loop=True)
+        e1, t1 = np.array(m.position_um()[:2]), np.array(vm.truth_stage_um()[:2])
+        assert r.converged and np.hypot(*(t1 - t0 - d)) < 3.0, (d, t1 - t0)
+        assert np.hypot(*((e1 - e0) - (t1 - t0))) < 2.0, (d, e1 - e0, t1 - t0)
+
+
 def test_closed_loop_long_move_in_hops():
     inst, vm, prof, obj = _rig()
     m = Motion(inst.stage, prof, camera=inst.camera, objective=obj)

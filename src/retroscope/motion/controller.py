@@ -818,6 +818,7 @@ class Motion:
         self._check_limits(legs, d)
         ref = self._snap()
         measured = np.zeros(2)
+        q_start = {a: self._q[a] for a in XY}
 
         def measure_after(leg: dict[str, int], ref_img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             pred = self._predict(leg)
@@ -863,6 +864,11 @@ class Motion:
                 measured += dm
             residual = target - measured
             report.iterations += 1
+        # the camera measured where the stage went: the estimate follows it, not the step accounting (which
+        # carries the open-loop error the corrections removed: up to the whole backlash on an unknown slack)
+        for i, a in enumerate(XY):
+            self._q[a] = q_start[a] + measured[i] / self._ups(a)
+        self._apply_step_guard()
         report.measured_um = (float(measured[0]), float(measured[1]))
         report.residual_um = (float(residual[0]), float(residual[1]))
         corr_left = any(abs(int(round(residual[i] / self._ups(a)))) > (0 if _sign(residual[i]) == dirs[a] else 1)
