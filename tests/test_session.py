@@ -132,33 +132,43 @@ def ncc_peak(a: np.ndarray, b: np.ndarray, search_px: int = 25) -> float:
     return float(cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED).max())
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14, open: the first tile is found again where it was stored (NCC "
-                   "≥ 0.8 within ±50 µm), the last one of a 2×2 scan was not (NCC 0.03–0.07) in the last two runs; "
-                   "cause not found yet")
-def test_scan_tiles_are_stored_where_they_were_taken_and_relocalize_keeps_the_frame(client, misses):
-    # on the calibrated stand (`misses`): an uncalibrated backlash puts the same estimate at places that differ
-    # with the direction of approach, whoever stores the tiles
+@pytest.fixture(scope="module")
+def scan_folder(client, misses) -> str:
+    """A 2×2 scan on the calibrated stand (`misses`): an uncalibrated backlash puts the same estimate at places
+    that differ with the direction of approach, whoever stores the tiles."""
     st = wait_idle(client)
-    # 85 % overlap: short moves between tiles. The stage's own open-loop noise still puts a tile up to ~30 µm
-    # from its stored estimate (2 % of a move, a reversal's jitter: measured against the truth render), hence
-    # the ±25 px (±50 µm at 4x) search; a scan stored in another frame than the instrument's was off by
-    # 100–480 µm
     job = run_job(client, "scan", {"objective": "4x", "plan": {"kind": "grid", "rows": 2, "cols": 2,
                                                                 "center_um": [st["x_um"], st["y_um"]],
                                                                 "overlap_pct": 85},
                                    "focus": {"mode": "none"}, "store": None})  # no gallery overview: not asked
-    folder = job["result"]["out"]
-    _, recs = load_scan(folder)
+    return job["result"]["out"]
+
+
+def test_scan_tiles_are_stored_where_they_were_taken(client, scan_folder):
+    # 85 % overlap: short moves between tiles. The stage's own open-loop noise still puts a tile 10–35 µm from
+    # its stored estimate (2 % of a move, a reversal's jitter, this quick calibration's errors), hence the
+    # ±25 px (±50 µm at 4x) search; a scan stored in another frame than the instrument's was off by 100–480 µm.
+    # The revisits are closed-loop: open-loop they add the same noise again per reversal (y backlash 204 µm
+    # here, calibrated +9.5 % from one reversal, µm/step +4.3 % from n = 4: the last tile was 68 µm off in y
+    # after two reversals, the xfail this test carried), which is the stage's, not where the tiles were stored
+    _, recs = load_scan(scan_folder)
     for rec in (recs[0], recs[-1]):  # the first and the last tile (a reversal between them)
         r = client.post("/api/v1/stage/move", json={"x_um": rec.measured_um[0], "y_um": rec.measured_um[1],
-                                                    "relative": False, "closed_loop": False})
+                                                    "relative": False, "closed_loop": True})
         assert r.status_code == 200, r.text
         wait_idle(client)
         time.sleep(1.0)  # the live view's newest frame comes from after the move (5 fps stream, a busy machine)
         jpeg = np.frombuffer(client.get("/api/v1/camera/snapshot.jpg").content, np.uint8)
         live = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        tile = read_tile(Path(folder) / "tiles" / rec.file)
+        tile = read_tile(Path(scan_folder) / "tiles" / rec.file)
         ncc = ncc_peak(tile, live)
         assert ncc >= 0.8, (rec.index, ncc)
-    run_job(client, "relocalize", {"overview": folder})
+
+
+@pytest.mark.xfail(strict=False, reason="issue 14, open: relocalize's slack take-up (raw +1.5 b) and compensated "
+                   "return move the view by up to one backlash (the travel the unknown slack swallowed: −273 µm in x "
+                   "measured here), off this small overview's edge tile, so the view is not found (NCC 0.02); the fix "
+                   "is in acquisition/relocalize.py (see the driver branch's report)")
+def test_relocalize_on_the_scan_keeps_the_frame(client, scan_folder):
+    run_job(client, "relocalize", {"overview": scan_folder})
     assert first_absolute_move_miss(client) < MISS_UM
