@@ -265,13 +265,19 @@ def test_cli_home_help_and_ctrl_c_cancels(tmp_path):
     h = _cli("home", "--help")
     out, _ = h.communicate(timeout=60)
     assert h.returncode == 0 and "--axes" in out and "--final-backoff-um" in out
+    import glob
+    import os
+    import tempfile
+
+    t_start = time.time()
     p = _cli("home", "--sim-speed", "1", "--config-dir", str(tmp_path))  # 39 s to the switch at speed 1
-    # the session writes its state file (the config dir) once the instrument is built, just before the job runs
+    # the emulator's port appears (its run folder, `retroscope-home-*`) once the instrument is being built
     t_end = time.monotonic() + 60
-    while not (tmp_path / "stage-state.toml").exists():
-        assert time.monotonic() < t_end and p.poll() is None, "the session never started"
+    pattern = os.path.join(tempfile.gettempdir(), "retroscope-home-*", "sangaboard")
+    while not any(os.path.getctime(os.path.dirname(f)) >= t_start - 1 for f in glob.glob(pattern)):
+        assert time.monotonic() < t_end and p.poll() is None, "the instrument was never built"
         time.sleep(0.05)
-    time.sleep(5.0)  # the job's modules load and it starts (a busy machine takes seconds); the approach takes 39 s
+    time.sleep(5.0)  # the driver connects and the job starts (a busy machine takes seconds); the approach takes 39 s
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 2, (out, err)

@@ -152,12 +152,12 @@ def open_session(inst: Instrument, *, config_dir: str | Path | None = None,
                       Path(library_root) if library_root is not None else None)
     if inst.motion is None:
         profile = stage_profile if stage_profile is not None else store.load_stage()
-        # Motion persists the position in the config dir; a real board's counters outlive the run, so its saved
-        # state is checked against them, while a virtual stage starts afresh at every build (nothing to restore)
+        # a real board's counters outlive the run: Motion persists the position in the config dir and checks it
+        # against them at the next start; a virtual stage is built afresh every run, with nothing to restore
         session.motion = inst.motion = Motion(
             inst.stage, profile, camera=camera if camera is not None else inst.camera,
             objective=objective if objective is not None else session.objective_profile(inst.nosepiece.active),
-            store=store, restore=inst.mode == "hardware")
+            store=store if inst.mode == "hardware" else None)
     inst.session = session
     inst.closers.insert(0, session.close)
     return session
@@ -232,7 +232,7 @@ def open_sim_session(cfg: "SimConfig", *, clock: "Clock", serial: bool, run_dir:
     start from nominal profiles where nothing is stored."""
     import shutil
 
-    # the session's Motion persists the position with the profiles (stage-state.toml), not in the run folder
+    # a fresh virtual stage each run (zeroed below): nothing persisted to restore, no state file in the run folder
     inst = build_sim_instrument(cfg, clock=clock, serial=serial, link_path=run_dir / "sangaboard",
                                 serial_port=serial_port)
     inst.closers.append(lambda: shutil.rmtree(run_dir, ignore_errors=True))  # the emulator's link folder

@@ -34,7 +34,8 @@ and a new position from `set_position_um()` (re-localization). `release()` keeps
 so neither the position nor the slack changes unless someone turns a knob — which the camera watches for
 (`retroscope.acquisition.watch`). The state is saved (`ProfileStore.state_path`, one file in the config dir)
 once per move when a store is given; at start it is restored only if the stage's counters are the ones it was
-saved with (`restore`; a virtual stage built afresh has nothing to restore).
+saved with (`restore=False`: start afresh; the session gives a store only to real hardware, whose counters
+outlive the run).
 
 **Position verified** is Motion's alone. After manual motion, a start without a matching persisted state, or a
 reconnection whose counters do not prove that nothing moved (the stage's `connection`: what each handshake of the
