@@ -27,6 +27,7 @@ missing calibration (no µm/step, no `A` for the camera mode).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -39,6 +40,8 @@ from retroscope.atomic import disk_full_error, is_disk_full
 from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
+log = logging.getLogger(__name__)
+
 SCAN_FORMAT = 1
 
 
@@ -48,6 +51,7 @@ class ScanError(ValueError):
 
 MAX_TILES = 10_000  # a plan beyond this is refused before anything is planned (±1e300 vertices planned forever)
 MAX_POLYGON_VERTICES = 1_000
+MAP_POINT_TILES = 4  # an autofocus of the focus map costs about as much as this many tiles (moves, frames)
 MAX_COORD_UM = 100_000.0  # 10 cm: beyond any stage's travel; the soft limits are checked before the first move
 
 
@@ -181,54 +185,54 @@ def field_of_view_um(matrix: np.ndarray, width: int, height: int) -> tuple[float
     return float(fx), float(fy)
 
 
-def _grid(nr: int, nc: int, x0: float, y0: float, sx: float, sy: float, order: str) -> list[tuple[int, int, float, float]]:
-    out = []
-    for r in range(nr):
-        cols = range(nc) if order == "raster" or r % 2 == 0 else range(nc - 1, -1, -1)
-        for c in cols:
-            out.append((r, c, x0 + c * sx, y0 + r * sy))
-    return out
+def to_useq(plan: ScanPlan, fov_um: tuple[float, float]):
+    """The plan as useq-schema data: a grid plan (GridRowsColumns, GridFromEdges, GridFromPolygon) for the field
+    size, or the positions of a multi-point plan. useq's y axis points up (row 0 at the top); ours points down
+    (row 0 at the smallest y), so the grid is given in the mirrored frame y' = −y (see `plan_positions`)."""
+    import useq
+
+    mode = "row_wise_snake" if plan.order == "snake" else "row_wise"
+    grid = {"overlap": plan.overlap_pct, "fov_width": fov_um[0], "fov_height": fov_um[1], "mode": mode}
+    if plan.kind == "points":
+        return [useq.AbsolutePosition(x=float(x), y=float(y)) for x, y in plan.points_um]
+    if plan.kind == "grid":
+        return useq.GridRowsColumns(rows=plan.rows, columns=plan.cols, relative_to="center", **grid)
+    if plan.kind == "corners":  # two opposite field centres → the edges of the area the fields cover
+        (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
+        hw, hh = fov_um[0] / 2, fov_um[1] / 2
+        return useq.GridFromEdges(left=min(x1, x2) - hw, right=max(x1, x2) + hw, top=-min(y1, y2) + hh,
+                                  bottom=-max(y1, y2) - hh, **grid)
+    try:
+        return useq.GridFromPolygon(vertices=[(float(x), -float(y)) for x, y in plan.polygon_um], **grid)
+    except ValueError as exc:
+        raise ScanError("plan: polygon_um must be a simple polygon (its edges may not cross): "
+                        f"{str(exc).splitlines()[-1].strip()}") from None
 
 
-def _inside(poly: np.ndarray, x: float, y: float) -> bool:
-    inside = False
-    n = len(poly)
-    for k in range(n):
-        (x1, y1), (x2, y2) = poly[k], poly[(k + 1) % n]
-        if (y1 > y) != (y2 > y) and x < (x2 - x1) * (y - y1) / (y2 - y1) + x1:
-            inside = not inside
-    return inside
+def _check_area(plan: ScanPlan, fov_um: tuple[float, float]) -> None:
+    """Refuse an area of more than MAX_TILES fields before useq plans it (its planning is not cancellable)."""
+    if plan.kind == "grid":
+        _check_tile_count(plan.rows, plan.cols)
+    elif plan.kind in ("corners", "polygon"):
+        pts = np.asarray([plan.corner1_um, plan.corner2_um] if plan.kind == "corners" else plan.polygon_um, float)
+        f = 1.0 - plan.overlap_pct / 100.0
+        (xa, ya), (xb, yb) = pts.min(axis=0), pts.max(axis=0)
+        nc = max(1, int(math.ceil((xb - xa) / (fov_um[0] * f) - 1e-9)) + 1)
+        nr = max(1, int(math.ceil((yb - ya) / (fov_um[1] * f) - 1e-9)) + 1)
+        _check_tile_count(nr, nc)
 
 
 def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tuple[float, float] = (0.0, 0.0)
                    ) -> list[tuple[int, int, float, float]]:
-    """(row, col, x_um, y_um) of every field centre in acquisition order."""
-    f = 1.0 - plan.overlap_pct / 100.0
-    sx, sy = fov_um[0] * f, fov_um[1] * f
+    """(row, col, x_um, y_um) of every field centre in acquisition order, planned by useq-schema."""
     if plan.kind == "points":
         return [(0, k, float(x), float(y)) for k, (x, y) in enumerate(plan.points_um)]
-    if plan.kind == "grid":
-        _check_tile_count(plan.rows, plan.cols)
+    _check_area(plan, fov_um)
+    grid = to_useq(plan, fov_um)
+    if plan.kind == "grid":  # relative to the centre: around the given one or the current position
         cx, cy = plan.center_um if plan.center_um is not None else current_um
-        return _grid(plan.rows, plan.cols, cx - sx * (plan.cols - 1) / 2, cy - sy * (plan.rows - 1) / 2, sx, sy,
-                     plan.order)
-    if plan.kind == "corners":
-        (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
-        nc = max(1, int(math.ceil(abs(x2 - x1) / sx - 1e-9)) + 1)
-        nr = max(1, int(math.ceil(abs(y2 - y1) / sy - 1e-9)) + 1)
-        _check_tile_count(nr, nc)
-        return _grid(nr, nc, min(x1, x2), min(y1, y2), sx, sy, plan.order)
-    poly = np.asarray(plan.polygon_um, float)
-    (xa, ya), (xb, yb) = poly.min(axis=0), poly.max(axis=0)
-    nc = max(1, int(math.ceil((xb - xa) / sx - 1e-9)) + 1)
-    nr = max(1, int(math.ceil((yb - ya) / sy - 1e-9)) + 1)
-    _check_tile_count(nr, nc)
-    out = []
-    for r, c, x, y in _grid(nr, nc, xa, ya, sx, sy, plan.order):
-        corners = [(x + dx * fov_um[0] / 2, y + dy * fov_um[1] / 2) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
-        if any(_inside(poly, px, py) for px, py in corners):
-            out.append((r, c, x, y))
-    return out
+        return [(p.grid_row, p.grid_col, cx + (p.x or 0.0), cy - (p.y or 0.0)) for p in grid]
+    return [(p.grid_row, p.grid_col, p.x or 0.0, -(p.y or 0.0)) for p in grid]
 
 
 def plan_from_useq(seq, objective: str = "10x") -> ScanPlan:
@@ -434,17 +438,22 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                 motor[0] = before + (now() - t)
             return res.z_um if res.confidence >= 0.3 else None
 
-    if focus_mode == "map" and len(done) < len(plan):
+    # the focus map's share of the progress bar: an autofocus costs about as much as MAP_POINT_TILES tiles
+    n_map = params.focus.map_points ** 2 if focus_mode == "map" and len(done) < len(plan) else 0
+    map_share = n_map * MAP_POINT_TILES / (n_map * MAP_POINT_TILES + len(plan)) if n_map else 0.0
+    if n_map:
         xs = np.array([p[2] for p in plan])
         ys = np.array([p[3] for p in plan])
         k = params.focus.map_points
-        for gy in np.linspace(ys.min(), ys.max(), k):
-            for gx in (np.linspace(xs.min(), xs.max(), k)):
-                check_cancelled()
-                timed_move(x_um=float(gx), y_um=float(gy))
-                z = autofocus_here()
-                if z is not None:
-                    af_points.append((float(gx), float(gy), z))
+        grid_points = [(float(gx), float(gy)) for gy in np.linspace(ys.min(), ys.max(), k)
+                       for gx in np.linspace(xs.min(), xs.max(), k)]
+        for n, (gx, gy) in enumerate(grid_points):
+            check_cancelled()
+            progress(map_share * n / n_map, f"focus map: point {n + 1} of {n_map}")
+            timed_move(x_um=gx, y_um=gy)
+            z = autofocus_here()
+            if z is not None:
+                af_points.append((gx, gy, z))
         z_of = fit_focus_map(af_points) if af_points else None
         meta["focus_map_points"] = af_points
 
@@ -498,7 +507,8 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                                               f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
-                progress((len(records)) / len(plan), f"tile {len(records)}/{len(plan)}",
+                progress(map_share + (1 - map_share) * len(records) / len(plan),
+                         f"tile {len(records)}/{len(plan)}",
                          {"index": index, "row": r, "col": c, "empty": empty})
         if journal is not None:
             journal.finish()
@@ -603,6 +613,8 @@ class ScanJob(Job):
     def fill_defaults(cls, params: dict, env) -> dict:
         """The objective in use, an overview in the gallery, a fresh folder; and for an objective nobody
         calibrated, the session's nominal matrix and stage scale."""
+        if "out" in params and "plan" not in params and (Path(params["out"]) / "scan.json").is_file():
+            params = {**resume_params(Path(params["out"])), **params}  # resume a scan folder as it was planned
         p = super().fill_defaults(params, env)
         session = env.session
         if "out" not in p:
@@ -656,13 +668,29 @@ class ScanJob(Job):
         # position unverified (its tiles then in the frame as it stands), as it always has
         motion = ctx.drive(ctx.session(params.config_dir), timeout_s=60.0, profile=stage_profile, objective=obj,
                            frame_as_it_stands=params.plan.kind == "grid" and params.plan.center_um is None)
-        res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
-                       progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
-                       check_cancelled=ctx.check_cancelled,
-                       dof_um=obj.dof_um)
+        try:
+            res = run_scan(motion, inst.camera, params, clock=getattr(ctx, "_clock", None),
+                           progress=lambda f, m, d=None: ctx.progress(share + (1 - share) * f, m, d),
+                           check_cancelled=ctx.check_cancelled,
+                           dof_um=obj.dof_um)
+        except BaseException:  # cancelled, stopped or failed: the tiles taken show in the gallery, to resume
+            self._store_partial(Path(params.out), params, obj, ctx.job_id)
+            raise
         if params.store is not None and params.matrix is not None:
             res.capture_id = store_overview(Path(params.out), params, obj, ctx.job_id).id
         return res
+
+    @staticmethod
+    def _store_partial(folder: Path, params: ScanParams, obj, job_id: str | None) -> None:
+        """Never moves anything (this runs after an e-stop too); a failure here must not hide the scan's own."""
+        if params.store is None or not (folder / "tiles.jsonl").is_file():
+            return
+        try:
+            meta, recs = load_scan(folder)
+            if recs and len(recs) < int(meta.get("tiles", 0)):
+                store_overview(folder, params, obj, job_id, partial=(len(recs), int(meta["tiles"])))
+        except Exception as exc:  # noqa: BLE001 - e.g. the disk that failed the scan is still full
+            log.warning("scan %s: its partial overview was not stored: %s", folder, exc)
 
 
 def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, float, tuple[float, float, float]]:
@@ -694,24 +722,60 @@ def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, floa
     return out, f, centre  # type: ignore[return-value]
 
 
-def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: str | None = None):
-    """Catalog the scan's overview (type "scan") with the grid centre as its position; returns the record."""
+PARTIAL_MARK = ".partial-capture"  # in a scan folder: the catalog id of its partial overview
+
+
+def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: str | None = None, *,
+                   partial: tuple[int, int] | None = None):
+    """Catalog the scan's overview (type "scan") with the grid centre as its position; returns the record.
+    `partial` (acquired, tiles): a scan cut short, shown in the gallery to resume or delete; the complete
+    overview of a resumed scan replaces it."""
     from retroscope.storage import CaptureLibrary
     from retroscope.storage.metadata import ObjectiveInfo, StagePosition
 
     st = params.store
     img, f, (x, y, z) = overview(folder, params.matrix)
     lib = CaptureLibrary(st.library) if st.library is not None else CaptureLibrary()
+    mark = folder / PARTIAL_MARK
     try:
         obj = ObjectiveInfo(name=objective_profile.name, magnification=objective_profile.magnification,
                             na=st.objective_na or objective_profile.na)
-        return lib.save_snapshot(img, um_per_px=st.um_per_px * f, position=StagePosition(x_um=x, y_um=y, z_um=z),
-                                 objective=obj, slide=st.slide, name=st.name or f"scan {params.plan.rows}×"
-                                 f"{params.plan.cols} {folder.name}", tags=st.tags, job_id=job_id,
-                                 workflow="scan", params={"folder": str(folder), "downsample": f},
-                                 capture_type="scan", pyramid=True)  # tiled levels for the zoomable viewer
+        name = st.name or f"scan {params.plan.rows}×{params.plan.cols} {folder.name}"
+        extra = {}
+        if partial is not None:
+            name += f" (partial {partial[0]}/{partial[1]})"
+            extra = {"partial": {"acquired": partial[0], "tiles": partial[1]}}
+        rec = lib.save_snapshot(img, um_per_px=st.um_per_px * f, position=StagePosition(x_um=x, y_um=y, z_um=z),
+                                objective=obj, slide=st.slide, name=name, tags=st.tags, job_id=job_id,
+                                workflow="scan", params={"folder": str(folder), "downsample": f, **extra},
+                                capture_type="scan", pyramid=True)  # tiled levels for the zoomable viewer
+        old = mark.read_text(encoding="utf-8").strip() if mark.exists() else None
+        if old:  # the scan's earlier partial overview: this one replaces it
+            _forget_capture(lib, old)
+        if partial is not None:
+            mark.write_text(rec.id, encoding="utf-8")
+        else:
+            mark.unlink(missing_ok=True)
+        return rec
     finally:
         lib.close()
+
+
+def _forget_capture(lib, capture_id: str) -> None:
+    """A capture's catalog entry and its own files gone (not the scan folder it points to)."""
+    try:
+        rec = lib.get(capture_id)
+    except KeyError:
+        return
+    lib.catalog.delete(capture_id)
+    for f in rec.files:
+        lib.abspath(f.path).unlink(missing_ok=True)
+
+
+def resume_params(folder: Path) -> dict:
+    """What a scan folder says of its scan (plan, objective, focus, matrix): the params that resume it."""
+    meta = json.loads((folder / "scan.json").read_text(encoding="utf-8"))
+    return {k: meta[k] for k in ("plan", "objective", "focus", "matrix") if k in meta}
 
 
 # --- entry points for the CLI -----------------------------------------------------------------------------
