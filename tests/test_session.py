@@ -157,9 +157,11 @@ def test_scan_tiles_are_stored_where_they_were_taken(client, scan_folder):
                                                     "relative": False, "closed_loop": True})
         assert r.status_code == 200, r.text
         wait_idle(client)
-        time.sleep(1.0)  # the live view's newest frame comes from after the move (5 fps stream, a busy machine)
-        jpeg = np.frombuffer(client.get("/api/v1/camera/snapshot.jpg").content, np.uint8)
-        live = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        # a snapshot job's frame is exposed after it starts; the live view's newest may be older on a busy machine
+        # (a 1 s wait for it read NCC 0.12 once at load ~25, while a debug run of the same sequence found the
+        # stage within 1 µm of that tile)
+        snap = run_job(client, "snapshot", {"out": f"revisit-{rec.index}.png"})
+        live = cv2.cvtColor(cv2.imread(snap["result"]["path"], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         tile = read_tile(Path(scan_folder) / "tiles" / rec.file)
         ncc = ncc_peak(tile, live)
         assert ncc >= 0.8, (rec.index, ncc)
