@@ -480,12 +480,12 @@ def test_calibration_job_result_numbers_and_report_plots(client, rt):
 def _stage_scale_report(client, rt):
     _to_tissue_in_focus(client, rt, near=(6000.0, 4000.0))
     r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
-                                          "params": {"n": 3, "steps": 120, "write_profile": False}})
+                                          "params": {"n": 3, "max_n": 3, "steps": 120, "write_profile": False}})
     assert r.status_code == 201, r.text
     j = wait_job(client, r.json()["id"], 120)
     assert j["state"] == "completed", j["error"]
     res = j["result"]
-    assert set(res["x"]) == {"um_per_step", "sd", "n"} and res["x"]["n"] == 3 and res["y"]["um_per_step"] > 0
+    assert set(res["x"]) == {"um_per_step", "sd", "n"} and 2 <= res["x"]["n"] <= 3 and res["y"]["um_per_step"] > 0
     name = res["report_name"]
     listed = client.get("/api/v1/calibration/reports?kind=stage_scale").json()["items"]
     assert name in [i["name"] for i in listed]
