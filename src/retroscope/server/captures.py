@@ -46,6 +46,30 @@ class CaptureService:
     def capture(self, capture_id: str) -> dict:
         return self._capture(capture_id).model_dump(mode="json")
 
+    def stack_planes(self, capture_id: str) -> dict:
+        """A stack's planes beside its fused image: how many, and each one's z (µm)."""
+        rec = self._capture(capture_id)
+        if not any(f.role == "planes" for f in rec.files):
+            raise ServerError(404, f"capture {capture_id}: not a stack with its planes kept")
+        z = ((rec.params or {}).get("params") or {}).get("z_um") or []
+        return {"planes": len(z), "z_um": z}
+
+    def plane_jpeg(self, capture_id: str, index: int, max_px: int = 1280) -> bytes:
+        import cv2
+
+        from retroscope.storage.ometiff import read_plane
+        from retroscope.storage.tiles import encode_jpeg
+
+        try:
+            img = read_plane(self.capture_file(capture_id, "planes"), index)
+        except IndexError as exc:
+            raise ServerError(404, str(exc), "plane") from None
+        h, w = img.shape[:2]
+        s = min(1.0, max_px / max(h, w))
+        if s < 1.0:
+            img = cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)
+        return encode_jpeg(img)
+
     def preview_jpeg(self, capture_id: str, max_px: int = 480) -> bytes:
         import cv2
         import numpy as np
@@ -207,6 +231,15 @@ def capture_router(gallery: CaptureService) -> APIRouter:
     @api.get("/captures/{capture_id}/preview.jpg")
     def capture_preview(capture_id: str, size: int = Query(480, ge=16, le=4096)):
         return Response(gallery.preview_jpeg(capture_id, size), media_type="image/jpeg")
+
+    @api.get("/captures/{capture_id}/planes")
+    def capture_planes(capture_id: str):
+        return gallery.stack_planes(capture_id)
+
+    @api.get("/captures/{capture_id}/planes/{index}.jpg")
+    def capture_plane(capture_id: str, index: int = Path_(..., ge=0, le=10_000),
+                      size: int = Query(1280, ge=16, le=8192)):
+        return Response(gallery.plane_jpeg(capture_id, index, size), media_type="image/jpeg")
 
     @api.get("/captures/{capture_id}/tiles")
     def capture_tiles(capture_id: str):

@@ -214,6 +214,15 @@ class OmeTiffInfo:
         return {}
 
 
+def read_plane(path: Path, index: int) -> np.ndarray:
+    """One plane `(rows, cols, 3)` of a stack file we wrote, read alone (a stack's other planes stay on disk)."""
+    with tifffile.TiffFile(path) as tif:
+        pages = tif.series[0].pages
+        if not 0 <= index < len(pages):
+            raise IndexError(f"plane: {index} is not one of the stack's planes 0-{len(pages) - 1}")
+        return pages[index].asarray()
+
+
 def read_ome_tiff(path: Path, *, pixels: bool = True) -> tuple[np.ndarray | None, OmeTiffInfo]:
     """The pixels `(planes, rows, cols, 3)` (or None) and the parsed OME metadata of a file we wrote."""
     with tifffile.TiffFile(path) as tif:

@@ -80,6 +80,7 @@ async function openViewer(id) {
   $("viewer-stitch").hidden = !folder || !!part; $("viewer-stitch").disabled = false; $("viewer-stitch-msg").textContent = "";
   $("viewer-resume").hidden = !part; $("viewer-resume").disabled = false;
   if (part) $("viewer-stitch-msg").textContent = `partial scan: ${part.acquired} of ${part.tiles} tiles; resume it or delete it`;
+  showPlanes(c).catch(() => {});
   if (video) {
     tileViewer.close();
     $("viewer-video").poster = `${API}/captures/${id}/preview.jpg?size=1024`;
@@ -89,6 +90,29 @@ async function openViewer(id) {
     await tileViewer.open(id);
   }
 }
+// a stack: step through its planes (each with its z) beside the fused image (position 0 of the slider)
+const planes = { z: [] };
+async function showPlanes(c) {
+  const box = $("viewer-planes"), slider = $("viewer-plane");
+  planes.z = []; box.hidden = true; showPlane(0);
+  if (c.type !== "stack" || !(c.files || []).some((f) => f.role === "planes")) return;
+  const r = await api("GET", `/captures/${c.id}/planes`);
+  if (!viewer.cap || viewer.cap.id !== c.id || !r.planes) return;
+  planes.z = r.z_um; slider.max = String(r.planes); slider.value = "0"; box.hidden = false; showPlane(0);
+}
+function showPlane(k) {
+  const img = $("viewer-plane-img"), c = viewer.cap, n = planes.z.length;
+  k = Math.max(0, Math.min(n, k)); $("viewer-plane").value = String(k);
+  img.hidden = k === 0;  // the fused image's view and its zoom controls step aside while a plane shows
+  $("viewer-canvas").style.visibility = $("viewer-zoom").style.visibility = k === 0 ? "" : "hidden";
+  if (k > 0) img.src = `${API}/captures/${c.id}/planes/${k - 1}.jpg`;
+  $("viewer-plane-label").textContent = k === 0 ? `fused image (${n} planes)`
+    : `plane ${k} of ${n} · z ${planes.z[k - 1].toFixed(2)} µm`;
+}
+$("viewer-plane").addEventListener("input", (e) => showPlane(parseInt(e.target.value, 10)));
+$("viewer-plane-prev").addEventListener("click", () => showPlane(parseInt($("viewer-plane").value, 10) - 1));
+$("viewer-plane-next").addEventListener("click", () => showPlane(parseInt($("viewer-plane").value, 10) + 1));
+
 function showViewerInfo(c) {
   const f = (v, d = 1) => (v === null || v === undefined ? "—" : v.toFixed(d));
   const lines = [`${c.type} · ${c.name}`, `${c.width} × ${c.height} px${c.planes > 1 ? ` × ${c.planes} planes` : ""}`,
@@ -155,7 +179,7 @@ $("viewer-measure-mode").addEventListener("change", (e) => viewerMeasure.setMode
 $("viewer-zoom-in").addEventListener("click", () => tileViewer.zoomBy(2));  // about the view's centre
 $("viewer-zoom-out").addEventListener("click", () => tileViewer.zoomBy(0.5));
 $("viewer-fit").addEventListener("click", () => tileViewer.fit());
-function closeViewer() { $("viewer").hidden = true; $("viewer-video").pause(); tileViewer.close(); }
+function closeViewer() { showPlane(0); $("viewer").hidden = true; $("viewer-video").pause(); tileViewer.close(); }
 $("viewer-close").addEventListener("click", closeViewer);
 $("viewer-delete").addEventListener("click", async () => {
   const c = viewer.cap; if (!c) return;
