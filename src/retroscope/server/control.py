@@ -31,7 +31,7 @@ JOG_DEADMAN_S = 0.5  # a jog expires this long after its last renewal
 JOG_CHUNK_S = 0.1  # one coalesced jog move covers this much time
 JOG_TICK_S = 0.02  # while a jog runs, the next chunk is looked at this often
 WATCH_PERIOD_S = 0.25  # the manual-motion watcher looks at the live view this often
-RELEASE_PERIOD_S = 0.5  # idle motors are looked at this often (only while `release_after_s` is set)
+RELEASE_RETRY_S = 5.0  # after a failed look at idle motors (a link down), the next one
 MAX_SPEED_UM_S = 20000.0
 STILL_MOVING = "the stage is still moving; wait for it or stop it (POST /stage/stop)"
 
@@ -55,11 +55,14 @@ class ManualControl:
         self._jog_last_chunk = 0.0
         self._jog_last_warning: str | None = None
         self._jog_wake = threading.Event()  # set when a jog starts: no polling while nobody jogs
+        self._activity = threading.Event()  # set by anything that moves, and by settings changes
         self.motors_released = False
         self._last_activity = time.monotonic()
         self._closed = threading.Event()
         self._threads = [threading.Thread(target=self._jog_loop, name="retroscope-jog", daemon=True),
                          threading.Thread(target=self._idle_release_loop, name="retroscope-release", daemon=True)]
+        runner.subscribe(self._note_activity)  # a job's events: it moves, or just ended
+        events.settings.connect(lambda _: self._activity.set())  # release_after_s may have changed
         for t in self._threads:
             t.start()
         # the camera as a position sensor while the motors are idle: a hand move makes the position unverified
@@ -73,6 +76,7 @@ class ManualControl:
     def close(self) -> None:
         self._closed.set()
         self._jog_wake.set()
+        self._activity.set()
         self.watcher.stop()
         for t in self._threads:
             t.join(2.0)
@@ -161,6 +165,8 @@ class ManualControl:
 
     # --- manual motion ----------------------------------------------------------------------------------
     def motion_call(self, fn):
+        """A manual motion command: refusals as 4xx; its activity delays the idle release."""
+        self._note_activity()
         try:
             return fn()
         except SoftLimitError as exc:
@@ -239,6 +245,7 @@ class ManualControl:
                 continue
             try:
                 if self.jogger.tick():
+                    self._note_activity()
                     self._jog_last_chunk = now
                     self._jog_last_warning = None
                 elif self.jogger.last_error:
@@ -320,31 +327,37 @@ class ManualControl:
         return self.stage_status()
 
     # --- idle motors ------------------------------------------------------------------------------------
+    def _note_activity(self, *_) -> None:
+        """Something moved or will (a manual motion call, a jog chunk, a job's event): the idle time starts
+        again, and the coils are energised by the next move."""
+        self._last_activity = time.monotonic()
+        self.motors_released = False
+        self._activity.set()
+
     def _idle_release_loop(self) -> None:
         """28BYJ-48s get hot holding: release the coils after `motion.release_after_s` of idleness (position and
-        slack are kept; the next move re-energises them)."""
-        counters = None
-        while not self._closed.wait(RELEASE_PERIOD_S):
+        slack are kept; the next move re-energises them). Woken by activity and settings events: the controller
+        is asked once, when the time is up, never polled meanwhile."""
+        while not self._closed.is_set():
             try:
                 after = float(getattr(self._stage_profile().motion, "release_after_s", 0.0) or 0.0)
-                busy = job_active(self.runner) is not None or self.jogger.velocity_um_s != (0.0, 0.0, 0.0)
-                if not busy and after > 0:  # only then ask the controller (its link is the jobs' first)
-                    now_counters = self.inst.stage.position_steps()
-                    busy = self.inst.stage.is_moving() or now_counters != counters  # moved since the last look
-                    counters = now_counters
-                else:
-                    counters = None
-                now = time.monotonic()
-                if busy:
-                    self._last_activity = now
-                    self.motors_released = False
-                elif after > 0 and not self.motors_released and now - self._last_activity >= after:
-                    with self.lock:
-                        self.motion.release()
-                    self.motors_released = True
-                    log.info("motors released after %.0f s idle (position and slack kept)", after)
+                due = self._last_activity + after - time.monotonic()
+                if after <= 0 or self.motors_released or due > 0:
+                    # until the time is up, or activity, or the settings change (release_after_s may have)
+                    self._activity.wait(due if after > 0 and not self.motors_released else None)
+                    self._activity.clear()
+                    continue
+                if job_active(self.runner) is not None or self.jogger.velocity_um_s != (0.0, 0.0, 0.0) \
+                        or self.inst.stage.is_moving():
+                    self._note_activity()
+                    continue
+                with self.lock:
+                    self.motion.release()
+                self.motors_released = True
+                log.info("motors released after %.0f s idle (position and slack kept)", after)
             except Exception:
                 log.exception("idle release")
+                self._closed.wait(RELEASE_RETRY_S)
 
 
 def _report(rep) -> dict:
