@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import time
 
+import pytest
+
 from retroscope.server.control import WATCH_PERIOD_S
 
 from safety_support import emulator_of, server_fixtures
@@ -64,3 +66,20 @@ def test_the_jog_thread_sleeps_while_nobody_jogs(rt, client):
     _wait(lambda: jogger.chunks > chunks, 10)  # woken by the jog
     _wait(lambda: jogger.velocity_um_s == (0.0, 0.0, 0.0), 10)  # the dead-man ends it
     rt.inst.stage.wait_until_idle(30)
+
+
+def test_status_never_fails_whatever_the_driver_raises(rt, client, monkeypatch):
+    """A bench run once got a non-JSON /status (an unhandled error) right after the cable was pulled: whatever a
+    driver raises mid-drop, /status answers with the last known position and names the error."""
+    rt.inst.stage.wait_until_idle(30)
+    before = client.get("/api/v1/status").json()["stage"]
+
+    def torn(*_a, **_k):
+        raise TypeError("a reply cut in half")
+
+    monkeypatch.setattr(rt.inst.stage, "position_steps", torn)
+    r = client.get("/api/v1/status")
+    assert r.status_code == 200, r.text
+    st = r.json()["stage"]
+    assert "TypeError: a reply cut in half" in st["link"]["error"] and st["position_verified"] is False
+    assert (st["x_um"], st["y_um"]) == pytest.approx((before["x_um"], before["y_um"]), abs=0.01)

@@ -403,6 +403,10 @@ def _bad_request_corpus(data_dir: Path) -> list[Callable[[httpx.Client], httpx.R
     for body in junk * 4:
         out.append(post("/jobs", content=body, headers={"Content-Type": "application/json"}))
         out.append(post("/stage/move", content=body, headers={"Content-Type": "application/json"}))
+    # the lease's credential is the server-issued secret: forged ones, a public id, non-ASCII (all 4xx)
+    for secret in ("c-0123456789abcdef", "x" * 65, "a" * 32 + "." + "b" * 32, "tøken".encode(), "." * 100) * 6:
+        out.append(post("/stage/move", json={"x_um": 1, "relative": True}, headers={"X-Client-Secret": secret}))
+        out.append(lambda c, s=secret: c.delete("/lease", headers={"X-Client-Secret": s}))
     for _ in range(10):
         out.append(lambda c: c.get("/captures?" + "a=" + "b" * 20_000))
         out.append(lambda c: c.get("/jobs/" + "x" * 5000))

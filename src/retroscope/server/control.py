@@ -128,6 +128,10 @@ class ManualControl:
                 out = self._stage_status_live()
             except DeviceError as exc:
                 link = {**self.link(), "error": str(exc)}
+            except Exception as exc:  # noqa: BLE001  (a driver caught mid-drop by another error: /status never fails)
+                log.warning("stage status read failed (%s: %s): the last known position is shown", type(exc).__name__,
+                            exc, exc_info=True)
+                link = {**self.link(), "error": f"{type(exc).__name__}: {exc}"}
         if out is None:
             m = self.motion
             steps = link.get("last_position_steps") or [m._counter[a] for a in AXES]  # noqa: SLF001
