@@ -463,13 +463,16 @@ def test_record_a_video_while_jogging_and_play_it(page, server):
     _tab(page, "gallery")
     page.wait_for_selector("#gallery a.capture[data-type='video']", timeout=TIMEOUT_MS)
     page.locator("#gallery a.capture[data-type='video']").first.click()
-    page.wait_for_function("document.getElementById('viewer-video').readyState >= 2 && "
-                           "document.getElementById('viewer-video').videoWidth > 0", timeout=TIMEOUT_MS)
-    dur = page.evaluate("document.getElementById('viewer-video').duration")
-    assert dur == pytest.approx(res["duration_s"], abs=0.25)  # real time: slots left empty under load count
-    page.screenshot(path=str(ARTIFACTS / "ui-video-in-gallery.png"))
-    page.click("#viewer-close")
-    _tab(page, "control")
+    try:  # the viewer covers the page: closed whatever happens, or every later test on this page fails too
+        page.wait_for_function("document.getElementById('viewer-video').readyState >= 2 && "
+                               "document.getElementById('viewer-video').videoWidth > 0", timeout=TIMEOUT_MS)
+        dur = page.evaluate("document.getElementById('viewer-video').duration")
+        page.screenshot(path=str(ARTIFACTS / "ui-video-in-gallery.png"))
+        # the video keeps real time: slots left empty under load count (frames / fps would not)
+        assert dur == pytest.approx(res["duration_s"], abs=0.25), res
+    finally:
+        page.click("#viewer-close")
+        _tab(page, "control")
 
 
 def test_settings_motion_saved_and_bad_values_marked(page, server):
