@@ -257,3 +257,20 @@ def test_backlash_z_when_the_z_objective_is_far_from_parfocal(tmp_path):
     info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["z"], "reversals": 2})
     assert info.state == JobState.completed, info.error
     assert ProfileStore(tmp_path).load_stage().z.backlash_steps == pytest.approx(60, rel=0.2)
+
+
+def test_pixel_scale_focuses_an_objective_switched_to_out_of_focus(tmp_path):
+    """The chain measures every objective's pixel scale on the micrometer the user focused at 4x: the reference
+    40x is then out by its parfocal offset, the rulers blur and none was found (the 40x was skipped, and the
+    stack bench had no µm/px for it). The job focuses within ±30 µm and looks again."""
+    inst = _inst({"specimen": {"kind": "micrometer"}}, "40x", "full")
+    vm = inst.sim
+    vm.stage.place_um(0.0, 0.0, vm.truth_focus_z_um(0.0, 0.0, "4x"))
+    assert abs(vm.truth_focus_z_um(0.0, 0.0, "40x") - vm.truth_focus_z_um(0.0, 0.0, "4x")) > 3 * 0.55 / 0.65 ** 2
+    with pytest.raises(CalibrationError, match="no ruler found"):
+        ruler_periods(inst.camera.snap().image)
+    no_focus = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path), "focus_search_um": 0})
+    assert no_focus.state == JobState.failed and "no ruler found" in no_focus.error
+    info = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.completed, info.error
+    assert info.result["um_per_px"] == pytest.approx(vm.cfg.optics.objectives["40x"].um_per_px, rel=0.002)

@@ -44,9 +44,11 @@ def bench_stack(cfg: SimConfig | None = None, objective: str = "40x", x_um: floa
     from retroscope.bench.profiles import bench_profiles, by_profiles, parse_profiles
 
     modes = parse_profiles(profiles)
-    cfg = (cfg or load_sim_config(None)).with_overrides({"specimen": {"layers_um": [-1.5, 1.5]}})
+    stand = cfg or load_sim_config(None)
+    cfg = stand.with_overrides({"specimen": {"layers_um": [-1.5, 1.5]}})
+    # the profiles are the stand's (calibrated once on it, as a user does), not the two-layer slide's
     return by_profiles(modes, lambda mode: _bench_stack(cfg, objective, x_um, y_um,
-                                                       *bench_profiles(mode, cfg, None)))
+                                                       *bench_profiles(mode, stand, None)))
 
 
 def _bench_stack(cfg, objective, x_um, y_um, stage_profile, objective_profiles) -> dict:

@@ -22,7 +22,8 @@ from scipy.optimize import minimize
 from scipy.stats import theilslopes
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, now_iso, write_report
+from retroscope.calibration.common import (CalibrationError, CalibrationParams, Session, now_iso, takeup_steps,
+                                          write_report)
 from retroscope.imaging.focus import to_luma
 from retroscope.motion.profiles import Calibrated
 
@@ -207,6 +208,9 @@ class PixelScaleParams(CalibrationParams):
     division_um: float = Field(10.0, gt=0, description="micrometer division (µm)")
     points_px: list[tuple[float, float]] | None = Field(None, description="manual: two image points (px)")
     distance_um: float | None = Field(None, gt=0, description="manual: the distance between them (µm)")
+    focus_search_um: float = Field(30.0, ge=0, le=500, description="no ruler in the first view: focus within ± "
+                                   "this (µm) and look again (an objective switched to from the one the user "
+                                   "focused with is out by its parfocal offset; 0: never)")
 
     @model_validator(mode="after")
     def _manual(self):
@@ -225,6 +229,23 @@ class PixelScaleResult(BaseModel):
     confidence: float
     report: str
     detail: dict
+
+
+def _refocus(ctx: JobContext, ses: Session, search_um: float, why: CalibrationError) -> np.ndarray:
+    """Focus within ±search_um of where the stage is and return the new view; no focus peak: the first
+    error (no ruler), whose advice is the right one."""
+    from retroscope.calibration.offsets import best_focus
+
+    ctx.progress(0.45, f"no ruler in view: focusing {ses.objective_name} within ±{search_um:g} µm")
+    m = ses.motion
+    try:
+        z = best_focus(ses, m.position_um()[2], search_um, ses.objective.dof_um)
+    except CalibrationError:
+        raise why from None
+    ups, take = ses.stage_profile.z.um_per_step, takeup_steps(ses.stage_profile.z)
+    m.move_raw_steps(dz=int(round((z - m.position_um()[2]) / ups)) - take)  # to the peak, from below
+    m.move_raw_steps(dz=take)
+    return ses.snap()
 
 
 @register_job
@@ -248,7 +269,13 @@ class PixelScaleJob(Job):
         else:
             image = ses.snap()
             ctx.progress(0.4, "finding the ruler period")
-            detail = ruler_periods(image, params.division_um)
+            try:
+                detail = ruler_periods(image, params.division_um)
+            except CalibrationError as exc:
+                if not params.focus_search_um:
+                    raise
+                image = _refocus(ctx, ses, params.focus_search_um, exc)
+                detail = ruler_periods(image, params.division_um)
             upp = detail["um_per_px"]
             method = "micrometer_fft"
             conf = float(min(1.0, 0.5 + 0.5 * len(detail["rulers"]) / 2) * (1 - min(detail["spread"] * 50, 0.5)))
