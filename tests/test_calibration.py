@@ -141,11 +141,16 @@ def test_branch_fit_recovers_width_and_compliance():
 def test_backlash_xy_on_other_mechanics(tmp_path, bx, by, cx):
     inst = _inst({"stage": {"x": {"backlash_steps": bx, "compliance_steps": cx}, "y": {"backlash_steps": by}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
+    start = inst.sim.truth_stage_um()
     info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["x", "y"], "reversals": 2})
     assert info.state == JobState.completed, info.error
     prof = ProfileStore(tmp_path).load_stage()
     assert prof.x.backlash_steps == pytest.approx(bx, rel=0.12)
     assert prof.y.backlash_steps == pytest.approx(by, rel=0.12)
+    # back at the spot the user centred (the sweeps had left it 1.1 mm away in x, a field's height): the next
+    # step of the chain, the objectives' offsets, needs it
+    end = inst.sim.truth_stage_um()
+    assert abs(end[0] - start[0]) <= 3 * 2.223 and abs(end[1] - start[1]) <= 3 * 3.136, (start, end)
     rep = json.loads(open(info.result["report"]).read())
     assert set(rep["plots"]) == {"hysteresis.png", "fits.png", "residuals.png"}
 

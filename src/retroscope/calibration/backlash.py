@@ -186,6 +186,28 @@ def _enough(branches: list[dict], params: BacklashParams) -> bool:
     return bool(bs.std(ddof=1) / math.sqrt(n) <= params.se_target_pct / 100 * max(abs(bs.mean()), 1.0))
 
 
+def _return_to(ses: Session, axis: str, sensor: "_XYSensor", home: np.ndarray, net: int, take: int,
+               width_steps: float) -> None:
+    """Back to the spot the user centred: the sweeps walk the stage a field or more away, and the offsets step
+    after this one needs that spot. By the counter first (approached from below), then by the view: the
+    slack the user left is unknown, so the counter alone misses by up to the width; a few corrections, each
+    backing off by the width just measured (a long take-up move errs by 2% of its length)."""
+    m, ups = ses.motion, ses.stage_profile.axis(axis).um_per_step
+    m.move_raw_steps(**{"d" + axis: -net - take})
+    m.move_raw_steps(**{"d" + axis: take})
+    back = int(math.ceil(1.5 * width_steps + 20))
+    for _ in range(3):
+        um = sensor.sensor.measure_um(home, ses.snap())
+        steps = 0 if um is None else int(round(-um / ups))
+        if steps > 0:  # on in the direction the slack is taken up
+            m.move_raw_steps(**{"d" + axis: steps})
+        elif steps < 0:  # past it, and back up to it
+            m.move_raw_steps(**{"d" + axis: steps - back})
+            m.move_raw_steps(**{"d" + axis: back})
+        else:
+            break
+
+
 @register_job
 class BacklashJob(Job):
     kind = "calibrate.backlash"
@@ -215,8 +237,10 @@ class BacklashJob(Job):
                 onset_um = max(3.0 * upp, 3.0)
                 objective = ses.objective_name
                 take = int(min(params.max_sweep_steps, max(takeup_steps(ax), 3 * ax.backlash_steps)))
+                home = ses.snap()
                 ses.motion.move_raw_steps(**{"d" + axis: -take})
             branches, samples = [], []
+            net = -take if axis != "z" else 0  # raw steps commanded since the user's spot
             direction = -1 if axis == "z" else 1  # z ends its reference sweep going up
             while not _enough(branches, params):
                 k = len(branches)
@@ -227,7 +251,10 @@ class BacklashJob(Job):
                 fit["direction"] = direction
                 branches.append(fit)
                 samples.append({"u": u.tolist(), "d_steps": d.tolist(), "direction": direction})
+                net += direction * int(u[-1])
                 direction = -direction
+            if axis != "z":
+                _return_to(ses, axis, sensor, home, net, take, float(np.mean([b["b_steps"] for b in branches])))
             bs = np.array([b["b_steps"] for b in branches])
             mean = float(bs.mean())
             sd = float(bs.std(ddof=1)) if len(bs) > 1 else 0.0

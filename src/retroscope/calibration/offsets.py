@@ -16,7 +16,8 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, measure, now_iso, write_report
+from retroscope.calibration.common import (CalibrationError, CalibrationParams, Session, measure, now_iso, takeup_steps,
+                                          write_report)
 from retroscope.imaging.focus import focus_score, gaussian_peak
 from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import Calibrated
@@ -67,6 +68,15 @@ def best_focus(ses: Session, centre_um: float, half_range_um: float, dof_um: flo
                        samples, direction=-1)
 
 
+def move_to_focus(ses: Session, z_um: float) -> None:
+    """To z (µm, position estimate), approached from below with the backlash taken up: a sweep ends a DOF or
+    more past the peak, and a view taken there has lost the texture a registration needs."""
+    m = ses.motion
+    ups, take = ses.stage_profile.z.um_per_step, takeup_steps(ses.stage_profile.z)
+    m.move_raw_steps(dz=int(round((z_um - m.position_um()[2]) / ups)) - take)
+    m.move_raw_steps(dz=take)
+
+
 class OffsetsParams(CalibrationParams):
     reference: str = Field("4x", description="the objective the offsets are relative to")
     z_range_um: float = Field(40.0, gt=0, description="parfocal search range (± µm)")
@@ -103,6 +113,7 @@ class OffsetsJob(Job):
         ctx.progress(0.05, f"focusing {params.reference}")
         z0 = ref.motion.position_um()[2]
         z_ref = best_focus(ref, z0, params.z_range_um, ref.objective.dof_um, samples)
+        move_to_focus(ref, z_ref)
         img_ref = ref.snap()
         ctx.progress(0.45, f"switching to {target}")
         ses = Session(ctx, params.model_copy(update={"objective": target}))  # sets the nosepiece
@@ -116,6 +127,7 @@ class OffsetsJob(Job):
             derived = True
         ctx.progress(0.5, f"focusing {target}")
         z_t = best_focus(ses, z_ref, params.z_range_um, ses.objective.dof_um, samples)
+        move_to_focus(ses, z_t)
         img_t = ses.snap()
         # the reference view in this objective's pixels: p_ref − c = A_ref · A_t⁻¹ · (p_t − c)
         h, w = img_t.shape[:2]

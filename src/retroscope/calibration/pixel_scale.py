@@ -22,8 +22,7 @@ from scipy.optimize import minimize
 from scipy.stats import theilslopes
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import (CalibrationError, CalibrationParams, Session, now_iso, takeup_steps,
-                                          write_report)
+from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, now_iso, write_report
 from retroscope.imaging.focus import to_luma
 from retroscope.motion.profiles import Calibrated
 
@@ -234,17 +233,14 @@ class PixelScaleResult(BaseModel):
 def _refocus(ctx: JobContext, ses: Session, search_um: float, why: CalibrationError) -> np.ndarray:
     """Focus within ±search_um of where the stage is and return the new view; no focus peak: the first
     error (no ruler), whose advice is the right one."""
-    from retroscope.calibration.offsets import best_focus
+    from retroscope.calibration.offsets import best_focus, move_to_focus
 
     ctx.progress(0.45, f"no ruler in view: focusing {ses.objective_name} within ±{search_um:g} µm")
-    m = ses.motion
     try:
-        z = best_focus(ses, m.position_um()[2], search_um, ses.objective.dof_um)
+        z = best_focus(ses, ses.motion.position_um()[2], search_um, ses.objective.dof_um)
     except CalibrationError:
         raise why from None
-    ups, take = ses.stage_profile.z.um_per_step, takeup_steps(ses.stage_profile.z)
-    m.move_raw_steps(dz=int(round((z - m.position_um()[2]) / ups)) - take)  # to the peak, from below
-    m.move_raw_steps(dz=take)
+    move_to_focus(ses, z)
     return ses.snap()
 
 
