@@ -24,12 +24,20 @@ def test_relative_blur_finds_the_gaussian_between_two_views():
         assert relative_blur_px(sharp, blurred) == pytest.approx(sigma, rel=0.03)
 
 
-def test_z_stage_scale_by_defocus_at_10x(tmp_path):
-    cfg = load_sim_config(None)
+@pytest.mark.parametrize("parfocal_um, off_um", [
+    (None, 4.0),  # the reference, near focus, as a user leaves it
+    # a drawn stand (bench generalize, seed 1): focused at 4x, the 10x is out by its parfocal 23 µm; a
+    # ±3 DOF (±26 µm) search found "no focus peak"
+    (23.2, None),
+])
+def test_z_stage_scale_by_defocus_at_10x(tmp_path, parfocal_um, off_um):
+    cfg = load_sim_config(None, {} if parfocal_um is None else
+                          {"optics": {"objectives": {"10x": {"parfocal_um": parfocal_um}}}})
     inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="10x")
     vm = inst.sim
     x, y = 300.0, -200.0
-    vm.stage.place_um(x, y, vm.truth_focus_z_um(x, y, "10x") + 4.0)  # near focus, as a user leaves it
+    vm.stage.place_um(x, y, vm.truth_focus_z_um(x, y, "10x") + off_um if off_um is not None
+                      else vm.truth_focus_z_um(x, y, "4x"))
     store = ProfileStore(tmp_path)
     o = default_objective("10x")
     o.um_per_px["full"] = 0.8  # what the pixel-scale calibration measures (within 0.2%)

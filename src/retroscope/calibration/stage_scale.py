@@ -39,6 +39,9 @@ class StageScaleParams(CalibrationParams):
     max_n: int = Field(60, ge=2, le=1000, description="x, y: trials per axis at most")
     z_n: int = Field(4, ge=2, le=100, description="z: trials (three views each)")
     z_defocus_dof: float = Field(2.5, ge=1.0, le=8.0, description="z: the views' spacing D, in DOF")
+    z_search_um: float = Field(40.0, gt=0, le=500, description="z: focus is searched within ± this (µm, at least "
+                               "3 DOF) of where the stage is: the switch from the objective the user focused "
+                               "with leaves it out by the parfocal offset, not yet calibrated")
 
 
 class AxisScale(BaseModel):
@@ -233,7 +236,7 @@ def z_scale(ses: Session, params: StageScaleParams, progress) -> AxisScale:
     d_steps = max(1, int(round(params.z_defocus_dof * dof / ax.um_per_step)))
     take = takeup_steps(ax)
     progress(0.0, f"z: focusing {ses.objective_name}")
-    z_focus = best_focus(ses, m.position_um()[2], 3 * dof, dof)
+    z_focus = best_focus(ses, m.position_um()[2], max(3 * dof, params.z_search_um), dof)
     vals, details = [], []
     for t in range(params.z_n):
         ses.ctx.check_cancelled()
