@@ -1,8 +1,11 @@
-"""The benchmarks' accuracy figures, protected: short runs (few trials) with calibrated profiles — the calibration
-chain runs first from the nominal profiles (once for the module: the benchmarks share the reference stand) and
-the benchmark uses only what it measured. Accuracy is asserted, never time."""
+"""The benchmarks' accuracy figures, protected: a short run of each (few trials) with calibrated profiles — the
+calibration chain runs first from the nominal profiles (once for the module: the benchmarks share the
+reference stand and find it cached) and each benchmark uses only what it measured. Accuracy is asserted, never
+time; the bounds are the issue's targets where a few trials can show them, else the figure's own scale."""
 
 from __future__ import annotations
+
+import math
 
 import pytest
 
@@ -28,17 +31,32 @@ def test_calibrated_profiles_are_measured_not_read(chain):
     assert stage.x.calibration["stage_scale"] and stage.z.calibration["stage_scale"]
     assert stage.x.calibration["backlash"]
     assert objs["4x"].calibration["pixel_scale.full"] and objs["4x"].calibration["camera_stage.full"]
+    assert objs["40x"].calibration["pixel_scale.full"]  # focused after the switch (it was skipped)
+
+
+def test_the_chain_meets_its_targets_on_the_reference(chain):
+    """Scored against the reference's truth: µm/px 0.2%, rotation 0.2°, µm/step 1% (z 3%), backlash 10%."""
+    ref = load_sim_config(None)
+    stage, objs, result = chain
+    s = result["summary"]
+    for name, upp in s["um_per_px"].items():
+        assert upp == pytest.approx(ref.optics.objectives[name].um_per_px, rel=0.002), name
+    assert abs(s["rotation_deg"] - ref.optics.camera_rotation_deg) <= 0.2 and not (s["flip_x"] or s["flip_y"])
+    for a, tol in (("x", 0.01), ("y", 0.01), ("z", 0.03)):
+        assert stage.axis(a).um_per_step == pytest.approx(getattr(ref.stage, a).um_per_step, rel=tol), a
+    for a in "xy":
+        assert stage.axis(a).backlash_steps == pytest.approx(getattr(ref.stage, a).backlash_steps, rel=0.1), a
 
 
 def test_autofocus_with_calibrated_profiles(chain):
     from retroscope.bench.autofocus import bench_autofocus
 
-    r = bench_autofocus(["4x", "40x"], trials=3, seed=1, profiles="calibrated")
+    r = bench_autofocus(["4x", "40x"], trials=2, seed=1, profiles="calibrated")
     assert r["profiles"] == "calibrated"
     for obj, o in r["objectives"].items():
         for mode, m in o["modes"].items():
             assert m["failures"] == 0, (obj, mode)
-            assert m["within_quarter_dof"] >= 2 / 3, (obj, mode, m)  # the target: ≥ 95% over 50 trials
+            assert m["within_quarter_dof"] == 1.0, (obj, mode, m)  # the target: ≥ 95% over 50 trials
             assert m["median_abs_error_um"] <= o["dof_um"] / 4, (obj, mode, m)
 
 
@@ -48,3 +66,33 @@ def test_stitch_reference_with_calibrated_profiles(chain, tmp_path):
     r = run_bench(3, 3, 15.0, work=tmp_path, peers=False, profiles="calibrated", variants=("reference",))
     ref = r["variants"]["reference"]
     assert ref["mean_abs_error_px"] <= 0.25 and ref["max_abs_error_px"] <= 1.0, ref
+
+
+def test_stack_with_calibrated_profiles(chain):
+    from retroscope.bench.stack import bench_stack
+
+    r = bench_stack(profiles="calibrated")
+    assert r["profiles"] == "calibrated" and r["unregistered"] == 0, r
+    # the fused two-layer section is closer to the all-in-focus truth than any one plane (0.9755 with truth)
+    assert r["ssim_fused"] >= max(0.95, r["ssim_best_plane"]), r
+
+
+def test_relocalize_with_calibrated_profiles(chain, tmp_path):
+    from retroscope.bench.relocalize import run_bench
+
+    r = run_bench(2, work=tmp_path, session_s=10.0, profiles="calibrated")
+    assert r["profiles"] == "calibrated" and r["trials"] == 4
+    # the targets: median ≤ 1 µm, ≥ 95% within 2 µm (of 4 trials: every one)
+    assert r["recovered"] == 1.0 and r["median_error_um"] <= 1.0, r
+    assert r["false_alarms"] == 0, r
+
+
+def test_motion_with_calibrated_profiles(tmp_path):
+    """The motion bench runs the calibrations itself (it reports their figures): 2 trials per condition."""
+    from retroscope.bench.motion import bench_motion, targets
+
+    r = bench_motion(trials=2, scale_n=10, config_dir=tmp_path, profiles="calibrated")
+    missed = [(name, fig) for name, ok, fig in targets(r) if not ok and not name.startswith("realism gate")]
+    assert not missed, missed
+    cl = [row for row in r["motion"] if row["mode"] == "closed_loop"]
+    assert cl and all(math.isfinite(row["forward_error_truth_um"]["mean"]) for row in cl)
