@@ -99,3 +99,35 @@ def test_sparse_resistances_and_their_update_match_the_dense_inverse():
     drop = 17
     after = _resistances_without(n, edges, got, drop, w_prior)
     assert np.allclose(after, dense(edges[:drop] + edges[drop + 1:]), rtol=1e-8, atol=1e-12)
+
+
+def test_false_match_is_dropped_not_the_right_pairs_the_stage_doubts():
+    """An edge tile with three pairs: the two right ones far from the stage's guess (the tile sat 50 px off
+    its planned place), the third a false match that agrees with the stage. The false match shows its whole
+    error left out, the right ones a share of it: the false match goes, the tile lands right (it was placed
+    27-46 px off when the stage's doubt decided first, in a synthetic 50 × 50 solve)."""
+
+    rows, cols, step = 5, 5, np.array([540.0, 300.0])
+    grid = np.array([[c * step[0], r * step[1]] for r in range(rows) for c in range(cols)])
+    rng = np.random.default_rng(3)
+    truth = grid + rng.normal(0, 4, grid.shape)
+    t = 2 * cols  # row 2, column 0: pairs up, down and right
+    truth[t] += (40.0, 30.0)
+    pairs, false = [], None
+    for r in range(rows):
+        for c in range(cols):
+            k = r * cols + c
+            for j, ok in ((k + 1, c + 1 < cols), (k + cols, r + 1 < rows)):
+                if not ok:
+                    continue
+                off = truth[j] - truth[k] + rng.normal(0, 0.05, 2)
+                if (k, j) == (t, t + 1):  # registered at the stage's guess, 50 px from the truth
+                    off, false = grid[j] - grid[k] + (3.0, 2.0), len(pairs)
+                pairs.append(PairShift(i=k, j=j, predicted=tuple(grid[j] - grid[k]), offset=tuple(off), quality=0.9,
+                                       agree=True, disagreement_px=0.0, accepted=True, significance=20.0,
+                                       second_ratio=0.3))
+    al = solve_positions(grid, pairs)
+    err = np.asarray(al.positions) - truth
+    err -= err.mean(axis=0)
+    assert al.outliers == [false]
+    assert np.hypot(err[:, 0], err[:, 1]).max() < 0.5

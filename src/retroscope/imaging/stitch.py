@@ -829,12 +829,16 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
             break
         # The pairs sharing the largest misfit left out (in a loop of pairs every pair shows the loop's whole
         # misfit; a tile with two conflicting pairs splits it between them): tried first if their two
-        # estimators disagreed (the shift is less certain), then in order of how implausible the stage finds
-        # them (a registration that disagrees with the stage far beyond its error is the likely culprit), then
-        # by residual; the first that the others contradict (leave-one-out, solved again) is dropped.
+        # estimators disagreed (the shift is less certain), then by that misfit in steps of a tenth of the
+        # largest (the wrong pair of a tile shows its error whole, the tile's right pairs a share of it: a
+        # 27 px false match beside two right pairs 37 and 48 px from the stage's guess, which the stage order
+        # alone dropped first), then in order of how implausible the stage finds them (a registration that
+        # disagrees with the stage far beyond its error is the likely culprit where the misfits tie, as round
+        # one loop), then by residual; the first that the others contradict (leave-one-out, solved again) is
+        # dropped.
         cand = [m for m in range(len(active)) if loo[m] >= max(outlier_px, 0.5 * top)]
-        cand.sort(key=lambda m: (pairs[active[m]].agree, -round(pairs[active[m]].stage_error_px / stage_sigma_px),
-                                 -res[m]))
+        cand.sort(key=lambda m: (pairs[active[m]].agree, -int(10 * loo[m] / top),
+                                 -round(pairs[active[m]].stage_error_px / stage_sigma_px), -res[m]))
         dropped = False
         for worst in cand[:8]:
             rest = active[:worst] + active[worst + 1:]
