@@ -62,6 +62,7 @@ class TileViewer {
   }
   // a local capture: its pyramid's levels (GET /captures/{id}/tiles) and its Deep Zoom tiles
   async open(captureId) {
+    this.close();  // nothing of the previous slide (its info, its tile count) while this one's info loads
     const info = await api("GET", `/captures/${captureId}/tiles`);
     return this.openDzi(info, `${API}/captures/${captureId}/slide.dzi`);
   }
