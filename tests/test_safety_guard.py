@@ -218,7 +218,9 @@ def test_sim_run_folders_are_cleaned_and_the_position_lives_in_the_config_dir(tm
     try:
         assert not stale.exists()
         assert run_dir.name.startswith(f"retroscope-serve-{os.getpid()}-")
-        assert (tmp_path / "cfg" / "sangaboard-sim.json").exists()
+        rt.motion.move_by_um(dx_um=10.0)  # Motion (the position's one owner) writes it with the profiles
+        assert (tmp_path / "cfg" / "stage-state.toml").exists()
+        assert not list(run_dir.glob("*.json")) and not list(run_dir.glob("*.toml"))
     finally:
         rt.close()
     assert not run_dir.exists()

@@ -152,12 +152,13 @@ def open_session(inst: Instrument, *, config_dir: str | Path | None = None,
                       Path(library_root) if library_root is not None else None)
     if inst.motion is None:
         profile = stage_profile if stage_profile is not None else store.load_stage()
-        # a real board's counters outlive the run: Motion persists the position in the config dir and checks it
-        # against them at the next start; a virtual stage is built afresh every run, with nothing to restore
+        # Motion persists the position in the config dir (issue 16: never in a run folder); a real board's counters
+        # outlive the run, so its saved state is checked against them at the next start, while a virtual stage is
+        # built afresh every run (nothing to restore)
         session.motion = inst.motion = Motion(
             inst.stage, profile, camera=camera if camera is not None else inst.camera,
             objective=objective if objective is not None else session.objective_profile(inst.nosepiece.active),
-            store=store if inst.mode == "hardware" else None)
+            store=store, restore=inst.mode == "hardware")
     inst.session = session
     inst.closers.insert(0, session.close)
     return session
