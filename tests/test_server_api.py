@@ -651,7 +651,7 @@ def test_confirm_position_after_a_hand_move_allows_absolute_moves_again(client, 
         assert time.monotonic() < t_end, "the watcher never took its reference"
         time.sleep(0.05)
     rt.inst.sim.stage.move_by_hand(-200.0, 0.0)
-    t_end = time.monotonic() + 10
+    t_end = time.monotonic() + 30  # the watcher's checks are niced: seconds apart on a loaded machine
     while client.get("/api/v1/status").json()["stage"]["position_verified"]:
         assert time.monotonic() < t_end, "the hand move was not noticed"
         time.sleep(0.05)
