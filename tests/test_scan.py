@@ -29,6 +29,18 @@ def test_grid_plan_snake_and_steps():
     assert [(r, c) for r, c, _, _ in raster] == [(0, 0), (0, 1), (1, 0), (1, 1)]
 
 
+@pytest.mark.parametrize("deg, flip", [(0.7, 1), (-1.2, -1), (45.0, 1), (90.0, 1), (-107.0, -1), (180.0, 1)])
+def test_neighbouring_tiles_overlap_however_the_camera_is_turned(deg, flip):
+    """A stage step of the field's length less the overlap keeps a common strip between neighbours in the image:
+    at 108° and −107° the columns of a drawn stand did not overlap (12 of 16 tiles unregistered)."""
+    t = math.radians(deg)
+    a = 0.5 * np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]) @ np.diag([1.0, flip])
+    fx, fy = field_of_view_um(a, 1280, 720)
+    for step in (np.array([0.9 * fx, 0.0]), np.array([0.0, 0.9 * fy])):
+        dx, dy = np.abs(a @ step)  # the neighbour's shift in the image, px
+        assert dx < 1280 and dy < 720 and (1280 - dx) * (720 - dy) > 0.02 * 1280 * 720, (deg, step, dx, dy)
+
+
 def test_corners_polygon_points_plans():
     fov = (1000.0, 600.0)
     pos = plan_positions(ScanPlan(kind="corners", corner1_um=(0, 0), corner2_um=(1700, 1000), overlap_pct=15), fov)

@@ -178,10 +178,13 @@ class ScanResult(BaseModel):
 # --- planning ---------------------------------------------------------------------------------------------
 
 def field_of_view_um(matrix: np.ndarray, width: int, height: int) -> tuple[float, float]:
-    """Extent of the field in stage µm along x and y (A⁻¹ of the frame; rotation ignored for the step)."""
-    inv = np.linalg.inv(np.asarray(matrix, float))
-    fx = np.abs(inv @ np.array([width, 0.0])).max()
-    fy = np.abs(inv @ np.array([0.0, height])).max()
+    """The field's length in stage µm along x and along y through its centre: the longest stage move along each
+    axis that stays in the frame (A: px per µm). A neighbour stepped by less overlaps, however the camera is
+    turned or flipped (the larger projected extent it took before left gaps between columns near ±90°)."""
+    a = np.abs(np.asarray(matrix, float))
+    with np.errstate(divide="ignore"):
+        fx = min(width / a[0, 0], height / a[1, 0])
+        fy = min(width / a[0, 1], height / a[1, 1])
     return float(fx), float(fy)
 
 
