@@ -254,10 +254,14 @@ def test_pixel_scale_on_drawn_stands_within_0p2_percent(rot, flip_x, flip_y, obj
     assert r["um_per_px"] == pytest.approx(upp * (2 if mode == "half" else 1), rel=0.002)
 
 
-def test_backlash_z_when_the_z_objective_is_far_from_parfocal(tmp_path):
+@pytest.mark.parametrize("parfocal_20x_um", [20.0, -32.0])
+def test_backlash_z_when_the_z_objective_is_far_from_parfocal(tmp_path, parfocal_20x_um):
     # a 20x focusing 20 µm from the 4x (±25 µm on drawn stands): a ±4 DOF (±14 µm) search found "no focus
-    # peak"; the search spans z_search_um (30 µm) around where the user focused
-    inst = _inst({"optics": {"objectives": {"20x": {"parfocal_um": 20.0}}}, "stage": {"z": {"backlash_steps": 60}}})
+    # peak"; the search spans z_search_um around where the stage was left focused. In the chain that is the
+    # 10x of the z scale: a drawn stand (bench generalize, seed 1) had the 20x 32 µm from it (−17.6 / +14.4
+    # µm parfocal), past a ±30 µm search
+    inst = _inst({"optics": {"objectives": {"20x": {"parfocal_um": parfocal_20x_um}}},
+                  "stage": {"z": {"backlash_steps": 60}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
     info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["z"], "reversals": 2})
     assert info.state == JobState.completed, info.error

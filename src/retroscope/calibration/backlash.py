@@ -66,9 +66,10 @@ class BacklashParams(CalibrationParams):
     max_reversals: int = Field(20, ge=1, le=100, description="reversals per axis at most")
     max_sweep_steps: int = Field(800, ge=20, description="give up when no motion within this many steps")
     z_objective: str = Field("20x", description="objective for z (high NA: a steep focus curve)")
-    z_search_um: float = Field(30.0, gt=0, le=500, description="z: focus of the z objective is searched "
-                               "within ± this (µm) of where the stage is: the switch from the objective the "
-                               "user focused with leaves it out by the parfocal offset, not yet calibrated")
+    z_search_um: float = Field(55.0, gt=0, le=500, description="z: focus of the z objective is searched "
+                               "within ± this (µm) of where the stage is: the switch from the objective focused "
+                               "last (in the chain: the z scale's) leaves it out by the difference of two "
+                               "parfocal offsets, not yet calibrated (±25 µm each)")
 
 
 class AxisBacklash(BaseModel):
