@@ -56,6 +56,7 @@ class ManualControl:
         self._jog_last_warning: str | None = None
         self._jog_wake = threading.Event()  # set when a jog starts: no polling while nobody jogs
         self._activity = threading.Event()  # set by anything that moves, and by settings changes
+        self._release_lock = threading.Lock()  # the last activity and motors_released change together
         self.motors_released = False
         self._last_activity = time.monotonic()
         self._closed = threading.Event()
@@ -334,8 +335,9 @@ class ManualControl:
     def _note_activity(self, *_) -> None:
         """Something moved or will (a manual motion call, a jog chunk, a job's event): the idle time starts
         again, and the coils are energised by the next move."""
-        self._last_activity = time.monotonic()
-        self.motors_released = False
+        with self._release_lock:
+            self._last_activity = time.monotonic()
+            self.motors_released = False
         self._activity.set()
 
     def _idle_release_loop(self) -> None:
@@ -355,9 +357,11 @@ class ManualControl:
                         or self.inst.stage.is_moving():
                     self._note_activity()
                     continue
-                with self.lock:
+                with self.lock, self._release_lock:  # no activity between the last look and the release
+                    if self._last_activity + after > time.monotonic():
+                        continue
                     self.motion.release()
-                self.motors_released = True
+                    self.motors_released = True
                 log.info("motors released after %.0f s idle (position and slack kept)", after)
             except Exception:
                 log.exception("idle release")
