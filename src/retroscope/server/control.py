@@ -160,11 +160,10 @@ class ManualControl:
                 self.lock.release()
         if pos is None:  # while anything moves, the estimate as last accounted (a sync now would miscount)
             pos = self._estimate_um()
-        reasons = [r for r in (getattr(stage, "unverified_reason", "") if not getattr(stage, "position_verified", True)
-                               else "", "" if m.position_verified else m.unverified_reason) if r]
+        reasons = [] if m.position_verified else [m.unverified_reason]  # Motion: the one owner of "verified"
         return {"x_um": round(pos[0], 3), "y_um": round(pos[1], 3), "z_um": round(pos[2], 4),
                 "x_steps": steps[0], "y_steps": steps[1], "z_steps": steps[2], "moving": moving,
-                "position_verified": bool(getattr(stage, "position_verified", True)) and m.position_verified,
+                "position_verified": m.position_verified,
                 "unverified_reason": "; ".join(reasons), "motors_released": self.motors_released,
                 "watch": self.watcher.state}
 
@@ -180,15 +179,13 @@ class ManualControl:
             raise ServerError(409, str(exc)) from None
 
     def _manual_move(self, client: str, fn) -> dict:
-        """One manual move: the client may act, the link is up, nothing moves; a move in flight refuses it at
-        once (never queued behind it)."""
+        """One manual move: the client may act, the link is up; a move in flight refuses it at once (Motion's
+        StageBusyError, a 409: never queued behind it)."""
         self.check_idle_for_manual(client)
         self.require_link()
         self.clear_stop(client)
         with self.lock:
             self.jogger.set_velocity(0, 0, 0)
-            if self.inst.stage.is_moving():
-                raise ServerError(409, STILL_MOVING)
             rep = self.motion_call(fn)
         return _report(rep)
 
@@ -324,9 +321,6 @@ class ManualControl:
         """The operator vouches for the position as it stands (e.g. the hand move was put back)."""
         self.check_idle_for_manual(client)
         with self.lock:
-            confirm = getattr(self.inst.stage, "confirm_position", None)
-            if confirm is not None:  # the controller's own doubt (a link lost, no persisted position at start)
-                confirm()
             self.motion.confirm_position()
         self.watcher.reset()
         return self.stage_status()
