@@ -108,16 +108,26 @@ def test_camera_stage_without_pixel_scale_says_what_to_do(tmp_path):
     assert info.state == JobState.failed and "pixel-scale" in info.error
 
 
-@pytest.mark.parametrize("ups_x,ups_y", [(1.5, 4.0)])
-def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y):
-    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y}}})
+@pytest.mark.parametrize("ups_x,ups_y,y_mech", [
+    (1.5, 4.0, {}),
+    # a drawn stand (bench generalize, seed 0): y backlash 249 steps with a 31-step compliance, far above the
+    # stated default of 100: a take-up of 200 steps left the first move after each reversal 35% short (y −5.4%)
+    (3.75, 2.66, {"backlash_steps": 249.4, "compliance_steps": 30.8, "backlash_jitter_steps": 7.4}),
+])
+def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y, y_mech):
+    inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y, **y_mech}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
     info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "n": 10, "steps": 120})
     assert info.state == JobState.completed, info.error
     prof = ProfileStore(tmp_path).load_stage()
-    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.015)
-    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.015)
-    assert prof.x.um_per_step_sd > 0 and prof.x.calibration["stage_scale"].detail["n"] == 10
+    # each move's length varies by 2% (the reference's scale noise): the job goes on past n = 10 until the
+    # mean's standard error is within 0.3%, so the scale lands within the chain's 1% target
+    assert prof.x.um_per_step == pytest.approx(ups_x, rel=0.01)
+    assert prof.y.um_per_step == pytest.approx(ups_y, rel=0.01)
+    for a in (prof.x, prof.y):
+        n = a.calibration["stage_scale"].detail["n"]
+        assert a.um_per_step_sd > 0 and 10 <= n <= 60
+        assert n == 60 or a.um_per_step_sd / n ** 0.5 <= 0.003 * a.um_per_step
 
 
 def test_branch_fit_recovers_width_and_compliance():
@@ -131,11 +141,16 @@ def test_branch_fit_recovers_width_and_compliance():
 def test_backlash_xy_on_other_mechanics(tmp_path, bx, by, cx):
     inst = _inst({"stage": {"x": {"backlash_steps": bx, "compliance_steps": cx}, "y": {"backlash_steps": by}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
+    start = inst.sim.truth_stage_um()
     info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["x", "y"], "reversals": 2})
     assert info.state == JobState.completed, info.error
     prof = ProfileStore(tmp_path).load_stage()
     assert prof.x.backlash_steps == pytest.approx(bx, rel=0.12)
     assert prof.y.backlash_steps == pytest.approx(by, rel=0.12)
+    # back at the spot the user centred (the sweeps had left it 1.1 mm away in x, a field's height): the next
+    # step of the chain, the objectives' offsets, needs it
+    end = inst.sim.truth_stage_um()
+    assert abs(end[0] - start[0]) <= 3 * 2.223 and abs(end[1] - start[1]) <= 3 * 3.136, (start, end)
     rep = json.loads(open(info.result["report"]).read())
     assert set(rep["plots"]) == {"hysteresis.png", "fits.png", "residuals.png"}
 
@@ -239,11 +254,32 @@ def test_pixel_scale_on_drawn_stands_within_0p2_percent(rot, flip_x, flip_y, obj
     assert r["um_per_px"] == pytest.approx(upp * (2 if mode == "half" else 1), rel=0.002)
 
 
-def test_backlash_z_when_the_z_objective_is_far_from_parfocal(tmp_path):
+@pytest.mark.parametrize("parfocal_20x_um", [20.0, -32.0])
+def test_backlash_z_when_the_z_objective_is_far_from_parfocal(tmp_path, parfocal_20x_um):
     # a 20x focusing 20 µm from the 4x (±25 µm on drawn stands): a ±4 DOF (±14 µm) search found "no focus
-    # peak"; the search spans z_search_um (30 µm) around where the user focused
-    inst = _inst({"optics": {"objectives": {"20x": {"parfocal_um": 20.0}}}, "stage": {"z": {"backlash_steps": 60}}})
+    # peak"; the search spans z_search_um around where the stage was left focused. In the chain that is the
+    # 10x of the z scale: a drawn stand (bench generalize, seed 1) had the 20x 32 µm from it (−17.6 / +14.4
+    # µm parfocal), past a ±30 µm search
+    inst = _inst({"optics": {"objectives": {"20x": {"parfocal_um": parfocal_20x_um}}},
+                  "stage": {"z": {"backlash_steps": 60}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
     info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["z"], "reversals": 2})
     assert info.state == JobState.completed, info.error
     assert ProfileStore(tmp_path).load_stage().z.backlash_steps == pytest.approx(60, rel=0.2)
+
+
+def test_pixel_scale_focuses_an_objective_switched_to_out_of_focus(tmp_path):
+    """The chain measures every objective's pixel scale on the micrometer the user focused at 4x: the reference
+    40x is then out by its parfocal offset, the rulers blur and none was found (the 40x was skipped, and the
+    stack bench had no µm/px for it). The job focuses within ±30 µm and looks again."""
+    inst = _inst({"specimen": {"kind": "micrometer"}}, "40x", "full")
+    vm = inst.sim
+    vm.stage.place_um(0.0, 0.0, vm.truth_focus_z_um(0.0, 0.0, "4x"))
+    assert abs(vm.truth_focus_z_um(0.0, 0.0, "40x") - vm.truth_focus_z_um(0.0, 0.0, "4x")) > 3 * 0.55 / 0.65 ** 2
+    with pytest.raises(CalibrationError, match="no ruler found"):
+        ruler_periods(inst.camera.snap().image)
+    no_focus = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path), "focus_search_um": 0})
+    assert no_focus.state == JobState.failed and "no ruler found" in no_focus.error
+    info = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path)})
+    assert info.state == JobState.completed, info.error
+    assert info.result["um_per_px"] == pytest.approx(vm.cfg.optics.objectives["40x"].um_per_px, rel=0.002)

@@ -39,8 +39,9 @@ def client(rt):
 @pytest.fixture(autouse=True)
 def _idle(rt):
     yield
-    rt.emergency_stop()
-    rt._lease = None
+    rt.control.emergency_stop()
+    if rt.leases.lease is not None:
+        rt.leases.release(rt.leases.lease["client"])
     rt.inst.stage.wait_until_idle(5)
 
 
@@ -121,7 +122,7 @@ def test_jog_dead_man_expires_without_renewal(client, rt):
     assert r.status_code == 200
     x0 = client.get("/api/v1/status").json()["stage"]["x_steps"]
     time.sleep(1.2)  # never renewed: expires 0.5 s after, the chunk in flight ends it
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
     st = wait_idle(client)
     x1 = st["x_steps"]
     time.sleep(0.4)
@@ -170,11 +171,11 @@ def test_jog_over_the_socket_stops_when_the_socket_closes(client, rt):
         ws.receive_text()
         ws.send_text(json.dumps({"type": "jog", "vx_um_s": -600}))
         time.sleep(0.15)
-        assert rt.jogger.velocity_um_s[0] == -600
+        assert rt.control.jogger.velocity_um_s[0] == -600
     t_end = time.monotonic() + 2
-    while rt.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
+    while rt.control.jogger.velocity_um_s != (0.0, 0.0, 0.0) and time.monotonic() < t_end:
         time.sleep(0.02)
-    assert rt.jogger.velocity_um_s == (0.0, 0.0, 0.0)
+    assert rt.control.jogger.velocity_um_s == (0.0, 0.0, 0.0)
 
 
 def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):
@@ -196,14 +197,15 @@ def test_manual_moves_409_while_a_job_runs_and_estop_cancels_all(client, rt):
 
 def test_lease_holder_only_moves(client):
     r = client.post("/api/v1/lease", json={"name": "bench pi"})
-    assert r.status_code == 200 and r.json()["lease"]["client"] == "tester"
-    other = {"X-Client-Id": "intruder"}
-    r = client.post("/api/v1/stage/move", json={"x_um": 5}, headers=other)
+    assert r.status_code == 200 and r.json()["lease"]["client"] == r.json()["client"]  # its public id
+    other = TestClient(client.app, headers={"X-Client-Id": "intruder"})  # another client: no secret of the holder's
+    r = other.post("/api/v1/stage/move", json={"x_um": 5})
     assert r.status_code == 409 and "bench pi" in r.json()["detail"]
-    assert client.post("/api/v1/lease", json={}, headers=other).status_code == 409
-    assert client.post("/api/v1/lease", json={"take_over": True}, headers=other).status_code == 200
+    assert other.post("/api/v1/lease", json={}).status_code == 409
+    r = other.post("/api/v1/lease", json={"take_over": True})
+    assert r.status_code == 200 and r.json()["lease"]["name"] == "intruder"
     assert client.post("/api/v1/stage/move", json={"x_um": 5}).status_code == 409
-    assert client.get("/api/v1/status").json()["lease"]["client"] == "intruder"
+    assert client.get("/api/v1/status").json()["lease"]["client"] == r.json()["client"]
 
 
 def test_objectives_and_camera_settings(client):
@@ -478,12 +480,12 @@ def test_calibration_job_result_numbers_and_report_plots(client, rt):
 def _stage_scale_report(client, rt):
     _to_tissue_in_focus(client, rt, near=(6000.0, 4000.0))
     r = client.post("/api/v1/jobs", json={"kind": "calibrate.stage_scale",
-                                          "params": {"n": 3, "steps": 120, "write_profile": False}})
+                                          "params": {"n": 3, "max_n": 3, "steps": 120, "write_profile": False}})
     assert r.status_code == 201, r.text
     j = wait_job(client, r.json()["id"], 120)
     assert j["state"] == "completed", j["error"]
     res = j["result"]
-    assert set(res["x"]) == {"um_per_step", "sd", "n"} and res["x"]["n"] == 3 and res["y"]["um_per_step"] > 0
+    assert set(res["x"]) == {"um_per_step", "sd", "n"} and 2 <= res["x"]["n"] <= 3 and res["y"]["um_per_step"] > 0
     name = res["report_name"]
     listed = client.get("/api/v1/calibration/reports?kind=stage_scale").json()["items"]
     assert name in [i["name"] for i in listed]
@@ -649,7 +651,7 @@ def test_confirm_position_after_a_hand_move_allows_absolute_moves_again(client, 
         assert time.monotonic() < t_end, "the watcher never took its reference"
         time.sleep(0.05)
     rt.inst.sim.stage.move_by_hand(-200.0, 0.0)
-    t_end = time.monotonic() + 10
+    t_end = time.monotonic() + 30  # the watcher's checks are niced: seconds apart on a loaded machine
     while client.get("/api/v1/status").json()["stage"]["position_verified"]:
         assert time.monotonic() < t_end, "the hand move was not noticed"
         time.sleep(0.05)

@@ -270,6 +270,7 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     assert um == pytest.approx(expected, rel=0.01), (um, expected)
     page.screenshot(path=str(ARTIFACTS / "ui-gallery-viewer-measure.png"))
     before = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    jobs_before = page.evaluate("Object.keys(window.retroscope.jobs)")
     page.click("#viewer-goto")
     page.wait_for_selector("#viewer[hidden]", state="attached", timeout=TIMEOUT_MS)
     t_end = time.monotonic() + 30
@@ -281,11 +282,12 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
         time.sleep(0.1)
     assert abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5, (before, st, cap)
     # then it focuses there (never the stored z, which may be of another z frame): an autofocus job, in focus
-    page.wait_for_function("Object.values(window.retroscope.jobs).some(j => j.kind === 'autofocus' && "
-                           "['completed', 'failed', 'cancelled'].includes(j.state))", timeout=120_000)
-    states = page.evaluate("Object.values(window.retroscope.jobs).filter(j => j.kind === 'autofocus')"
-                           ".map(j => j.state)")
-    assert "completed" in states, states
+    new_af = ("(before) => Object.values(window.retroscope.jobs).filter(j => j.kind === 'autofocus' && "
+              "!before.includes(j.id))")
+    page.wait_for_function(f"(before) => ({new_af})(before).some(j => "
+                           "['completed', 'failed', 'cancelled'].includes(j.state))", arg=jobs_before, timeout=120_000)
+    states = [j["state"] for j in page.evaluate(new_af, jobs_before)]
+    assert states == ["completed"], states
     truth = httpx.get(server + "/api/v1/sim/truth", timeout=10).json()
     objectives = httpx.get(server + "/api/v1/objectives", timeout=10).json()
     dof = next(o["dof_um"] for o in objectives["items"] if o["active"])
@@ -390,8 +392,8 @@ def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
     page.wait_for_function(f"window.retroscope.tileViewer.scale > {fit * 3}")
     level = page.evaluate("window.retroscope.tileViewer.level")
     assert level < top
-    page.wait_for_function(f"[...window.retroscope.tileViewer.tiles.keys()].some(k => k.startsWith('{level}/') && "
-                           f"window.retroscope.tileViewer.tiles.get(k).naturalWidth > 0)", timeout=TIMEOUT_MS)
+    page.wait_for_function(f"(window.retroscope.tileViewer.loadedByLevel.get({level}) || 0) > 0", timeout=TIMEOUT_MS)
+    page.wait_for_function("window.retroscope.tileViewer.settled")
     # the image point under the cursor stays under it while zooming
     ix, iy = page.evaluate(f"window.retroscope.tileViewer.toImage({box['width'] / 2}, {box['height'] / 2})")
     assert ix == pytest.approx(info["width"] / 2, abs=3) and iy == pytest.approx(info["height"] / 2, abs=3)
@@ -401,6 +403,7 @@ def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
     page.mouse.down()
     page.mouse.move(cx - 120, cy, steps=6)
     page.mouse.up()
+    page.wait_for_function("window.retroscope.tileViewer.settled")
     assert page.evaluate("window.retroscope.tileViewer.ox") == pytest.approx(ox0 - 120, abs=2)
     cap = page.evaluate("window.retroscope.viewer.cap")
     scale = page.evaluate("window.retroscope.tileViewer.scale")
@@ -489,13 +492,16 @@ def test_record_a_video_while_jogging_and_play_it(page, server):
     _tab(page, "gallery")
     page.wait_for_selector("#gallery a.capture[data-type='video']", timeout=TIMEOUT_MS)
     page.locator("#gallery a.capture[data-type='video']").first.click()
-    page.wait_for_function("document.getElementById('viewer-video').readyState >= 2 && "
-                           "document.getElementById('viewer-video').videoWidth > 0", timeout=TIMEOUT_MS)
-    dur = page.evaluate("document.getElementById('viewer-video').duration")
-    assert dur == pytest.approx(res["frames"] / res["fps"], abs=0.25)
-    page.screenshot(path=str(ARTIFACTS / "ui-video-in-gallery.png"))
-    page.click("#viewer-close")
-    _tab(page, "control")
+    try:  # the viewer covers the page: closed whatever happens, or every later test on this page fails too
+        page.wait_for_function("document.getElementById('viewer-video').readyState >= 2 && "
+                               "document.getElementById('viewer-video').videoWidth > 0", timeout=TIMEOUT_MS)
+        dur = page.evaluate("document.getElementById('viewer-video').duration")
+        page.screenshot(path=str(ARTIFACTS / "ui-video-in-gallery.png"))
+        # the video keeps real time: slots left empty under load count (frames / fps would not)
+        assert dur == pytest.approx(res["duration_s"], abs=0.25), res
+    finally:
+        page.click("#viewer-close")
+        _tab(page, "control")
 
 
 def test_settings_motion_saved_and_bad_values_marked(page, server):
@@ -503,6 +509,7 @@ def test_settings_motion_saved_and_bad_values_marked(page, server):
     form = page.locator("#set-motion")
     page.wait_for_function("document.querySelector('#set-motion [name=x_lo]').value !== ''")
     page.wait_for_function("document.querySelector('#set-storage .info').textContent.includes('free')")
+    page.wait_for_function("document.querySelector('#set-network .info').textContent !== ''")  # its own request
     assert "no token" in page.locator("#set-network .info").text_content()
     form.locator("[name=compensation]").select_option("sign")
     form.locator("[name=x_lo]").fill("-8000")
@@ -619,6 +626,7 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
     # stage scale: progress while it runs, then µm/step ± sd per axis
     page.click("#wizard-stage_scale")
     page.locator("#wizard-form [name=n]").fill("3")
+    page.locator("#wizard-form [name=max_n]").fill("3")  # no more than 3: the stage scale goes on to max_n
     page.click("#wizard-start")
     page.wait_for_selector("#wizard[data-step='run']", timeout=TIMEOUT_MS)
     page.screenshot(path=str(ARTIFACTS / "ui-wizard-stage-scale-running.png"))

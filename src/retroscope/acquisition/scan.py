@@ -178,10 +178,13 @@ class ScanResult(BaseModel):
 # --- planning ---------------------------------------------------------------------------------------------
 
 def field_of_view_um(matrix: np.ndarray, width: int, height: int) -> tuple[float, float]:
-    """Extent of the field in stage µm along x and y (A⁻¹ of the frame; rotation ignored for the step)."""
-    inv = np.linalg.inv(np.asarray(matrix, float))
-    fx = np.abs(inv @ np.array([width, 0.0])).max()
-    fy = np.abs(inv @ np.array([0.0, height])).max()
+    """The field's length in stage µm along x and along y through its centre: the longest stage move along each
+    axis that stays in the frame (A: px per µm). A neighbour stepped by less overlaps, however the camera is
+    turned or flipped (the larger projected extent it took before left gaps between columns near ±90°)."""
+    a = np.abs(np.asarray(matrix, float))
+    with np.errstate(divide="ignore"):
+        fx = min(width / a[0, 0], height / a[1, 0])
+        fy = min(width / a[0, 1], height / a[1, 1])
     return float(fx), float(fy)
 
 
@@ -781,8 +784,8 @@ def resume_params(folder: Path) -> dict:
 # --- entry points for the CLI -----------------------------------------------------------------------------
 
 def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float, order: str, objective: str,
-                        centre: tuple[float, float], focus: str, skip_empty: bool, config_dir: Path | None,
-                        sim_truth: bool) -> dict:
+                        centre: tuple[float, float], focus: str, skip_empty: bool,
+                        config_dir: Path | None) -> dict:
     """Scan job parameters; refuses (ValueError naming the field) a bad plan or a missing calibration."""
     from retroscope.motion import ProfileStore, matrix_for_mode
 
@@ -798,14 +801,9 @@ def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float
     obj = store.load_objective(objective)
     modes = {m.name: (m.width, m.height) for m in inst.camera.modes}
     m = matrix_for_mode(obj, inst.camera.mode.name, modes)
-    if m is None:
-        if not (sim_truth and inst.sim is not None):
-            raise ValueError(f"objective {objective!r} has no camera↔stage calibration (run 'retroscope calibrate "
-                             f"camera-stage --objective {objective}', or pass --sim-truth-profile on the virtual "
-                             "microscope); nothing was moved")
-        m = inst.sim.truth_matrix(objective, inst.camera.mode.name)
-        st = inst.sim.cfg.stage
-        params["um_per_step"] = [st.x.um_per_step, st.y.um_per_step, st.z.um_per_step]
+    if m is None:  # the scan's profile comes from calibration only, never from the simulator's truth
+        raise ValueError(f"objective {objective!r} has no camera↔stage calibration (run 'retroscope calibrate "
+                         f"camera-stage --objective {objective}' first); nothing was moved")
     params["matrix"] = np.asarray(m, float).tolist()
     return params
 

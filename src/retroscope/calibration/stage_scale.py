@@ -24,7 +24,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
 from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, now_iso,
-                                          require_axes, write_report)
+                                          require_axes, takeup_steps, write_report)
 from retroscope.motion.profiles import Calibrated
 
 BLOCK = 5
@@ -33,9 +33,15 @@ BLOCK = 5
 class StageScaleParams(CalibrationParams):
     axes: list[str] = Field(["x", "y"], description="axes to calibrate (x, y, z)")
     steps: int = Field(200, ge=1, le=100000, description="steps per trial move")
-    n: int = Field(30, ge=2, le=1000, description="trials per axis")
+    n: int = Field(30, ge=2, le=1000, description="trials per axis (at least)")
+    se_target_pct: float = Field(0.3, gt=0, le=10, description="x, y: go on past n trials until the standard "
+                                 "error of the mean is within this (% of the mean), up to max_n trials")
+    max_n: int = Field(60, ge=2, le=1000, description="x, y: trials per axis at most")
     z_n: int = Field(4, ge=2, le=100, description="z: trials (three views each)")
     z_defocus_dof: float = Field(2.5, ge=1.0, le=8.0, description="z: the views' spacing D, in DOF")
+    z_search_um: float = Field(40.0, gt=0, le=500, description="z: focus is searched within ± this (µm, at least "
+                               "3 DOF) of where the stage is: the switch from the objective the user focused "
+                               "with leaves it out by the parfocal offset, not yet calibrated")
 
 
 class AxisScale(BaseModel):
@@ -85,14 +91,15 @@ class StageScaleJob(Job):
             ax = ses.stage_profile.axis(axis)
             sensor = AxisShift(A, axis, ax.um_per_step)
             sensor.check_move("stage-scale", params.steps, ses.camera.resolution, 0.45)
-            take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 100))
+            take = takeup_steps(ax)
             vals, rejected, attempts, direction = [], 0, 0, 1
+            n_max = max(params.n, params.max_n)
             m.move_raw_steps(**{"d" + axis: -take})
             m.move_raw_steps(**{"d" + axis: take})
-            while len(vals) < params.n and attempts < 2 * params.n:
+            while not _enough(vals, params) and attempts < 2 * n_max:
                 ref = ses.snap()
                 for _ in range(BLOCK):
-                    if len(vals) >= params.n or attempts >= 2 * params.n:
+                    if _enough(vals, params) or attempts >= 2 * n_max:
                         break
                     attempts += 1
                     d = direction * params.steps
@@ -104,14 +111,18 @@ class StageScaleJob(Job):
                     else:
                         vals.append(um / d)
                     ref = img
-                    ctx.progress(min(1.0, (ai * params.n + len(vals)) / total) * 0.95,
-                                 f"{axis}: {len(vals)}/{params.n}")
+                    ctx.progress(min(1.0, (ai * params.n + min(len(vals), params.n)) / total) * 0.95,
+                                 f"{axis}: {len(vals)}/{params.n}" + (f" (to a standard error of "
+                                 f"{params.se_target_pct:g}%)" if len(vals) > params.n else ""))
                 direction = -direction
                 m.move_raw_steps(**{"d" + axis: direction * take})
             if len(vals) < max(2, params.n // 2):
                 raise CalibrationError(f"stage-scale: only {len(vals)} of {attempts} {axis} moves could be measured "
                                        f"({rejected} rejected): blank field, far out of focus, or no features? Focus on "
                                        "tissue first")
+            keep = _inliers(vals)
+            rejected += len(vals) - int(keep.sum())
+            vals = [v for v, k in zip(vals, keep) if k]
             v = np.array(vals)
             mean, sd = float(v.mean()), float(v.std(ddof=1))
             if mean <= 0 or sensor.image_px(mean * params.steps) < 2:
@@ -148,6 +159,27 @@ class StageScaleJob(Job):
         ses.reload_and_save_stage(update)
         ctx.progress(1.0, "done")
         return StageScaleResult(axes=out, report=str(report))
+
+
+def _enough(vals: list[float], params: StageScaleParams) -> bool:
+    """n trials at least, then on until the mean's standard error is within `se_target_pct` or max_n: each move's
+    length varies by a few % (a 28BYJ-48's gears), so ten trials leave the mean ±0.6%, not the 1% it needs."""
+    n = len(vals)
+    if n < params.n:
+        return False
+    if n >= max(params.n, params.max_n):
+        return True
+    v = np.asarray(vals)[_inliers(vals)]
+    return len(v) >= 2 and bool(v.std(ddof=1) / math.sqrt(len(v)) <= params.se_target_pct / 100 * abs(v.mean()))
+
+
+def _inliers(vals: list[float]) -> np.ndarray:
+    """The trials within 5 robust SD (1.4826 MAD, at least 1% of the median) of the median: a move that met
+    untaken slack or lost steps reads far short and would pull the mean (a 2% SD per move is the rest)."""
+    v = np.asarray(vals, float)
+    med = float(np.median(v))
+    sd = max(1.4826 * float(np.median(np.abs(v - med))), 0.01 * abs(med))
+    return np.abs(v - med) <= 5 * sd
 
 
 def _luma(image: np.ndarray) -> np.ndarray:
@@ -202,9 +234,9 @@ def z_scale(ses: Session, params: StageScaleParams, progress) -> AxisScale:
     ax = ses.stage_profile.z
     m = ses.motion
     d_steps = max(1, int(round(params.z_defocus_dof * dof / ax.um_per_step)))
-    take = int(max(2 * ax.backlash_steps, ax.backlash_steps + 100))
+    take = takeup_steps(ax)
     progress(0.0, f"z: focusing {ses.objective_name}")
-    z_focus = best_focus(ses, m.position_um()[2], 3 * dof, dof)
+    z_focus = best_focus(ses, m.position_um()[2], max(3 * dof, params.z_search_um), dof)
     vals, details = [], []
     for t in range(params.z_n):
         ses.ctx.check_cancelled()
