@@ -82,3 +82,12 @@ def test_the_viewer_steps_through_the_planes(stack):
             assert "fused" in page.locator("#viewer-plane-label").text_content()
         finally:
             b.close()
+
+
+@pytest.mark.parametrize("planes, step", [(2, 27.5), (7, 0.65), (10, 0.1), (40, 0.3)])
+def test_stack_planes_are_a_useq_z_plan_around_the_focus(planes, step):
+    from retroscope.acquisition.stack import plane_positions
+
+    zs = plane_positions(100.0, planes, step)
+    assert len(zs) == planes and zs == sorted(zs)
+    assert np.mean(zs) == pytest.approx(100.0) and np.diff(zs) == pytest.approx([step] * (planes - 1))

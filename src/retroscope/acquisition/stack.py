@@ -46,7 +46,13 @@ class StackResult(BaseModel):
 
 
 def plane_positions(z_centre: float, planes: int, step: float) -> list[float]:
-    return [z_centre + (i - (planes - 1) / 2) * step for i in range(planes)]
+    """The planes' z, lowest first: a useq-schema z plan (ZRangeAround) centred on `z_centre`."""
+    import useq
+
+    offsets = list(useq.ZRangeAround(range=(planes - 1) * step, step=step))
+    if len(offsets) != planes:  # useq counts range / step + 1: a rounding slip would change the stack
+        raise ValueError(f"planes: the z plan gave {len(offsets)} planes for {planes} at step {step:g} µm")
+    return [z_centre + dz for dz in offsets]
 
 
 @register_job
