@@ -1,9 +1,10 @@
 """What every camera does alike with its settings: a requested change checked against the camera's ranges,
-and the settings lock of the Camera protocol (a job freezes exposure, gain and white balance for a scan)."""
+the settings lock of the Camera protocol (a job freezes exposure, gain and white balance for a scan), and the
+settings, resolution and health it reports."""
 
 from __future__ import annotations
 
-from retroscope.devices.protocols import CameraLockedError
+from retroscope.devices.protocols import CameraHealth, CameraLockedError, CameraSettings
 
 WHITE_BALANCE_RANGE = (0.05, 8.0)
 
@@ -30,11 +31,50 @@ def check_settings(exposure_ms: float | None, gain: float | None, white_balance,
 
 
 class SettingsLock:
-    """The Camera protocol's `lock` / `unlock` / `locked_by`. The camera sets `_owner = None` and `_guard`
-    (the lock that also guards its settings) in its `__init__`."""
+    """The Camera protocol's settings side: `settings`, `set_settings`, `lock` / `unlock` / `locked_by`,
+    `resolution` and `health`. The camera sets `_owner = None`, `_guard` (the lock that also guards its
+    settings), `_settings`, `_mode` and `_health` in its `__init__`, declares its `exposure_ms_range` and
+    `gain_range`, and reacts to a change in `_settings_changed` (called under `_guard`)."""
 
     _owner: str | None
     _guard: object
+    _settings: object
+    _mode: object
+    _health: CameraHealth
+    exposure_ms_range: tuple[float, float]
+    gain_range: tuple[float, float]
+    gain_unit: str = ""
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        return self._mode.width, self._mode.height  # type: ignore[attr-defined]
+
+    @property
+    def settings(self) -> CameraSettings:
+        s = self._settings
+        return CameraSettings(s.exposure_ms, s.gain, tuple(s.white_balance))  # type: ignore[attr-defined]
+
+    @property
+    def health(self) -> CameraHealth:
+        return self._health
+
+    def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
+                     white_balance: tuple[float, float, float] | None = None) -> None:
+        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=self.exposure_ms_range,
+                            gain_range=self.gain_range, gain_unit=self.gain_unit)
+        with self._guard:  # type: ignore[attr-defined]
+            self._check_unlocked()
+            s = self._settings
+            if exposure_ms is not None:
+                s.exposure_ms = float(exposure_ms)  # type: ignore[attr-defined]
+            if gain is not None:
+                s.gain = float(gain)  # type: ignore[attr-defined]
+            if wb is not None:
+                s.white_balance = wb  # type: ignore[attr-defined]
+            self._settings_changed()
+
+    def _settings_changed(self) -> None:
+        """Under `_guard`, after a change: what the camera must do for the next frame to have it."""
 
     def lock(self, owner: str) -> None:
         with self._guard:  # type: ignore[attr-defined]

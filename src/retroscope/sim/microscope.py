@@ -12,7 +12,7 @@ import time
 import cv2
 import numpy as np
 
-from retroscope.devices.camera_settings import SettingsLock, check_settings
+from retroscope.devices.camera_settings import SettingsLock
 from retroscope.devices.protocols import CameraHealth, CameraMode, CameraSettings, Frame
 from retroscope.sim.clock import Clock, RealClock
 from retroscope.sim.config import SimConfig
@@ -45,6 +45,8 @@ class SimCamera(SettingsLock):
 
     Frame n ends its exposure at n × period (period = max(1/fps, exposure)); `timestamp_s` is that moment.
     """
+    exposure_ms_range = EXPOSURE_MS_RANGE
+    gain_range = GAIN_RANGE
 
     def __init__(self, vm: "VirtualMicroscope") -> None:
         self._vm = vm
@@ -81,32 +83,6 @@ class SimCamera(SettingsLock):
     @property
     def binning(self) -> int:
         return 1 if self._mode.name == "full" else 2
-
-    @property
-    def resolution(self) -> tuple[int, int]:
-        return self._mode.width, self._mode.height
-
-    @property
-    def settings(self) -> CameraSettings:
-        s = self._settings
-        return CameraSettings(s.exposure_ms, s.gain, tuple(s.white_balance))
-
-    def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
-                     white_balance: tuple[float, float, float] | None = None) -> None:
-        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=EXPOSURE_MS_RANGE,
-                            gain_range=GAIN_RANGE)
-        with self._lock:
-            self._check_unlocked()
-            if wb is not None:
-                self._settings.white_balance = wb
-            if exposure_ms is not None:
-                self._settings.exposure_ms = float(exposure_ms)
-            if gain is not None:
-                self._settings.gain = float(gain)
-
-    @property
-    def health(self) -> CameraHealth:
-        return self._health  # a rendered camera is never lost
 
     def latest_frame(self) -> Frame:
         with self._lock:

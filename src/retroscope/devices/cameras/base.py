@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from retroscope.devices.camera_settings import SettingsLock, check_settings
+from retroscope.devices.camera_settings import SettingsLock
 from retroscope.devices.protocols import CameraHealth, CameraMode, CameraSettings, DeviceError, Frame
 
 log = logging.getLogger(__name__)
@@ -122,33 +122,9 @@ class StreamingCamera(SettingsLock):
             self._cond.notify_all()
         self._wait_epoch(epoch, self.snap_timeout_s + self.reconnect_max_s)
 
-    @property
-    def resolution(self) -> tuple[int, int]:
-        return self._mode.width, self._mode.height
-
-    @property
-    def settings(self) -> CameraSettings:
-        s = self._settings
-        return CameraSettings(s.exposure_ms, s.gain, tuple(s.white_balance))
-
-    def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
-                     white_balance: tuple[float, float, float] | None = None) -> None:
-        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=self.exposure_ms_range,
-                            gain_range=self.gain_range)
-        with self._cond:
-            self._check_unlocked()
-            if exposure_ms is not None:
-                self._settings.exposure_ms = float(exposure_ms)
-            if gain is not None:
-                self._settings.gain = float(gain)
-            if wb is not None:
-                self._settings.white_balance = wb
-            self._epoch += 1
-            self._cond.notify_all()
-
-    @property
-    def health(self) -> CameraHealth:
-        return self._health
+    def _settings_changed(self) -> None:
+        self._epoch += 1  # the next frame is exposed with them
+        self._cond.notify_all()
 
     def latest_frame(self) -> Frame:
         with self._cond:

@@ -27,7 +27,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from retroscope.devices.camera_settings import SettingsLock, check_settings
+from retroscope.devices.camera_settings import SettingsLock
 from retroscope.devices.protocols import CameraHealth, CameraMode, CameraSettings, DeviceError, Frame
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,10 @@ def nearest_choice(choices: list[str], target: float, value: Callable[[str], flo
 
 
 class DslrCamera(SettingsLock):
+    exposure_ms_range = EXPOSURE_MS_RANGE
+    gain_range = GAIN_RANGE
+    gain_unit = "ISO / 100"
+
     def __init__(self, mode: CameraMode, *, model: str | None = None, keep_on_card: bool = False,
                  settings: CameraSettings | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self._mode = mode
@@ -139,32 +143,8 @@ class DslrCamera(SettingsLock):
         if name != self._mode.name:
             raise ValueError(f"camera mode {name!r} is not one of {[self._mode.name]}")
 
-    @property
-    def resolution(self) -> tuple[int, int]:
-        return self._mode.width, self._mode.height
-
-    @property
-    def settings(self) -> CameraSettings:
-        s = self._settings
-        return CameraSettings(s.exposure_ms, s.gain, tuple(s.white_balance))
-
-    def set_settings(self, *, exposure_ms: float | None = None, gain: float | None = None,
-                     white_balance: tuple[float, float, float] | None = None) -> None:
-        wb = check_settings(exposure_ms, gain, white_balance, exposure_ms_range=EXPOSURE_MS_RANGE,
-                            gain_range=GAIN_RANGE, gain_unit="ISO / 100")
-        with self._lock:
-            self._check_unlocked()
-            if exposure_ms is not None:
-                self._settings.exposure_ms = float(exposure_ms)
-            if gain is not None:
-                self._settings.gain = float(gain)
-            if wb is not None:
-                self._settings.white_balance = wb
-            self._dirty = True
-
-    @property
-    def health(self) -> CameraHealth:
-        return self._health
+    def _settings_changed(self) -> None:
+        self._dirty = True  # sent to the camera before the next capture
 
     def latest_frame(self) -> Frame:
         with self._lock:
