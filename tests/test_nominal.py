@@ -166,8 +166,8 @@ def test_the_scan_verb_never_seeds_its_profile_from_the_truth(tmp_path):
 # printing of a result's truth error next to it (scoring shown, never fed back).
 TRUTH_READERS_ALLOWED = {
     ("cli.py", "truth_focus_z_um"), ("cli.py", "truth_stage_um"), ("instrument.py", "truth_focus_z_um"),
-    ("server/runtime.py", "truth_stage_um"), ("server/runtime.py", "truth_slack_steps"),
-    ("server/runtime.py", "truth_focus_z_um"), ("server/runtime.py", "cfg"),
+    ("server/sim.py", "truth_stage_um"), ("server/sim.py", "truth_slack_steps"),  # the sim-only routes' service
+    ("server/sim.py", "truth_focus_z_um"), ("server/sim.py", "cfg"),
 }
 TRUTH_ATTRS = {"truth_stage_um", "truth_slack_steps", "truth_matrix", "truth_focus_z_um", "truth_render"}
 

@@ -646,6 +646,9 @@ def test_idle_motors_are_released_keeping_the_position(client):
 
 def test_confirm_position_after_a_hand_move_allows_absolute_moves_again(client, rt):
     wait_idle(client)
+    # the watcher has not looked since the last test's move yet: a hand move before it does coincides with that
+    # move's counters change, and is taken as part of it (its "watching" is still the state from before)
+    time.sleep(1.0)
     t_end = time.monotonic() + 10
     while client.get("/api/v1/status").json()["stage"]["watch"] != "watching":
         assert time.monotonic() < t_end, "the watcher never took its reference"
