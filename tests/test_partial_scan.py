@@ -11,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from retroscope.server import build_runtime, create_app
+from test_server_api import wait_job
 
 
 @pytest.fixture(scope="module")
@@ -24,16 +25,6 @@ def client(tmp_path_factory):
         rt.close()
 
 
-def _wait(client, job_id: str, timeout_s: float = 120) -> dict:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        j = client.get(f"/api/v1/jobs/{job_id}").json()
-        if j["state"] in ("completed", "failed", "cancelled"):
-            return j
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} still {j['state']} after {timeout_s} s")
-
-
 def _cancelled_scan(client) -> tuple[str, Path]:
     """A 5×5 scan cancelled once it has two tiles on disk: (its job id, its folder)."""
     r = client.post("/api/v1/jobs/scan", json={"plan": {"rows": 5, "cols": 5}, "focus": {"mode": "none"}})
@@ -44,7 +35,7 @@ def _cancelled_scan(client) -> tuple[str, Path]:
     while len(list((folder / "tiles").glob("tile_*.tif"))) < 2 and time.monotonic() < t_end:
         time.sleep(0.05)
     client.delete(f"/api/v1/jobs/{job['id']}")
-    assert _wait(client, job["id"])["state"] == "cancelled"
+    assert wait_job(client, job["id"], 120)["state"] == "cancelled"
     return job["id"], folder
 
 
@@ -64,7 +55,7 @@ def test_a_cancelled_scan_is_partial_in_the_gallery_and_resumes_into_its_folder(
     # resume: the folder says its plan; nothing taken twice; the complete overview replaces the partial one
     r = client.post("/api/v1/jobs/scan", json={"out": str(folder)})
     assert r.status_code == 201, r.text
-    done = _wait(client, r.json()["id"], 300)
+    done = wait_job(client, r.json()["id"], 300)
     assert done["state"] == "completed", done
     assert done["result"]["resumed_from"] == taken and done["result"]["acquired"] == 25 - taken
     assert client.get(f"/api/v1/captures/{partial[0]['id']}").status_code == 404
