@@ -209,6 +209,34 @@ def test_offsets_10x_at_full_resolution_beside_glass(tmp_path):
     assert abs(p.parfocal_um - 6.0) < 4.4
 
 
+def test_offsets_on_a_rotated_stand_derive_the_matrix_from_the_reference(tmp_path):
+    # after the chain's pixel scale the 10x has its µm/px measured but only the nominal matrix (no rotation, no
+    # flips); the offsets took that matrix as the 10x's own and resampled the 4x view through it: on a stand
+    # rotated by tens of degrees the two views did not match
+    from retroscope.motion.profiles import Calibrated
+
+    inst = _inst({"optics": {"camera_rotation_deg": -35.0, "flip_y": True}}, at=(200.0, 100.0))
+    store = ProfileStore(tmp_path)
+    _seed_profiles(store, inst)
+    store.save_objective(store.load_objective("4x").model_copy(update={"calibration": {
+        "camera_stage.half": Calibrated(value_kind="camera_stage", when="2026-12-21T00:00:00Z", confidence=1.0),
+        "pixel_scale.half": Calibrated(value_kind="pixel_scale", when="2026-12-21T00:00:00Z", confidence=1.0)}}))
+    upp = inst.sim.cfg.optics.objectives["10x"].um_per_px * 2
+    nominal = default_objective("10x")
+    nominal.um_per_px["half"] = upp
+    nominal.matrix["half"] = [[1 / upp, 0.0], [0.0, 1 / upp]]
+    nominal.calibration["pixel_scale.half"] = Calibrated(value_kind="pixel_scale", when="2026-12-21T00:00:00Z",
+                                                         confidence=1.0)
+    store.save_objective(nominal)
+    info = _run(inst, "calibrate.offsets", {"config_dir": str(tmp_path), "objective": "10x", "reference": "4x"})
+    assert info.state == JobState.completed, info.error
+    p = store.load_objective("10x")
+    assert np.allclose(p.parcentric_um, (12.0, -8.0), atol=2.0), p.parcentric_um
+    assert np.allclose(p.matrix["half"], inst.sim.truth_matrix("10x", "half"), rtol=0.01, atol=0.002), p.matrix
+    assert p.derived_from == "4x" and info.result["derived"]
+    assert p.um_per_px["half"] == upp  # the measured pixel scale is kept
+
+
 def test_bad_params_are_refused_with_the_field_named():
     from retroscope.acquisition import JobParamsError
     with JobRunner(_inst()) as r:

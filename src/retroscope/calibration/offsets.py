@@ -77,6 +77,11 @@ def move_to_focus(ses: Session, z_um: float) -> None:
     m.move_raw_steps(dz=take)
 
 
+def _calibrated(objective, step: str) -> bool:
+    """Whether a calibration of `step` (any camera mode) is on record for the objective."""
+    return any(k == step or k.startswith(step + ".") for k in objective.calibration)
+
+
 class OffsetsParams(CalibrationParams):
     reference: str = Field("4x", description="the objective the offsets are relative to")
     z_range_um: float = Field(40.0, gt=0, description="parfocal search range (± µm)")
@@ -118,11 +123,18 @@ class OffsetsJob(Job):
         ctx.progress(0.45, f"switching to {target}")
         ses = Session(ctx, params.model_copy(update={"objective": target}))  # sets the nosepiece
         ses.motion = ref.motion
-        derived = False
-        A_t = ses.matrix()
         upp_t = ses.objective.um_per_px.get(ses.mode)
-        if A_t is None:
-            ratio = ses.objective.magnification / ref.objective.magnification
+        # this objective's matrix, unless only the nominal optics' guess (no rotation, no flips: on a rotated stand
+        # it would resample the reference view wrongly): then the reference's, scaled by the pixel scales (both
+        # measured) or by the engraved magnifications; same camera, same stage, only the magnification differs
+        derived = not _calibrated(ses.objective, "camera_stage")
+        A_t = ses.matrix()
+        if derived or A_t is None:
+            upp_r = ref.objective.um_per_px.get(ref.mode)
+            if upp_t and upp_r and _calibrated(ses.objective, "pixel_scale") and _calibrated(ref.objective, "pixel_scale"):
+                ratio = upp_r / upp_t
+            else:
+                ratio = ses.objective.magnification / ref.objective.magnification
             A_t = A_ref * ratio
             derived = True
         ctx.progress(0.5, f"focusing {target}")

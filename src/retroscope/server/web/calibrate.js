@@ -13,7 +13,7 @@ const WIZARDS = [
     prepare: "Focus a textured part of the slide (not blank glass). The stage makes small moves in x and y and " +
              "follows the image. Needs the pixel scale.",
     fields: [{ name: "moves", label: "moves per axis" }],
-    done: (o) => o.calibrated.some((k) => k.startsWith("camera_stage")) },
+    done: (o) => o.calibrated.some((k) => k.startsWith("camera_stage")) || !!derivedFrom(o, "camera_stage") },
   { id: "stage_scale", kind: "calibrate.stage_scale", title: "Stage scale", what: "µm per motor step, x and y",
     prepare: "Focus a textured area with room around it (a few hundred µm each way). Repeated moves are measured " +
              "in the image. Needs the camera ↔ stage calibration.",
@@ -41,6 +41,13 @@ const WIZARDS = [
     done: (o) => o.calibrated.includes("offsets") && o.calibrated.some((k) => k.startsWith("camera_stage")) },
 ];
 
+// an objective whose matrix the offsets wizard scaled from a calibrated reference (same camera, same stage: only the
+// magnification differs) counts as calibrated for that step, and says from which: the reference's name, else null
+function derivedFrom(o, step) {
+  const ref = o.derived_from && state.objectives && state.objectives.items.find((r) => r.name === o.derived_from);
+  return ref && ref.calibrated.some((k) => k.startsWith(step)) ? ref.name : null;
+}
+
 const wiz = { cur: null, job: null, motion: null };
 state.wizard = wiz;
 
@@ -55,7 +62,9 @@ async function loadWizardList() {
     const b = document.createElement("button"); b.className = "wizard-btn"; b.id = "wizard-" + w.id;
     const done = active && w.done(active, wiz.motion);
     b.innerHTML = `<b></b><small></small>`;
-    b.querySelector("b").textContent = (done ? "✓ " : "") + w.title;
+    const from = done && active && w.id === "camera_stage" && !active.calibrated.some((k) => k.startsWith("camera_stage"))
+      ? derivedFrom(active, "camera_stage") : null;
+    b.querySelector("b").textContent = (done ? "✓ " : "") + w.title + (from ? ` (from ${from})` : "");
     b.querySelector("small").textContent = w.what;
     b.classList.toggle("done", !!done);
     b.addEventListener("click", () => openWizard(w));
