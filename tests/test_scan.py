@@ -170,6 +170,56 @@ def test_scan_acquires_resumes_and_refuses_another_plan(sim_scan_setup, tmp_path
     assert grid["mosaic"].endswith("grid.ome.tif")
 
 
+def test_a_point_drawn_on_the_overview_is_where_the_stage_goes(tmp_path):
+    """The gallery's 'scan an area' maps what the operator draws on a scan's overview to stage positions: going
+    to the position of an overview point puts that point's content in the middle of the live view."""
+    import cv2
+
+    from retroscope.acquisition.scan import overview
+
+    from retroscope.bench.stitch import _profiles
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import Motion
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    # exact mechanics (no lost motion, no scale noise): what is tested is the map, not the stage's open-loop
+    # error, which the overview shows too (its tiles are pasted where the counter says they were taken)
+    exact = {"backlash_steps": 0, "backlash_jitter_steps": 0, "compliance_steps": 0, "scale_noise_frac": 0,
+             "missed_step_prob": 0}
+    cfg = load_sim_config(None, {"stage": {"x": exact, "y": exact}})
+    clock = VirtualClock()
+    inst = build_sim_instrument(cfg, clock, "10x")
+    inst.camera.set_mode("half")
+    vm = inst.sim
+    x0, y0 = -2600.0, 700.0  # tissue (as sim_scan_setup)
+    vm.stage.place_um(x0 - 300, y0 - 300, vm.truth_focus_z_um(x0, y0, "10x"))
+    profile, obj = _profiles(cfg, vm)
+    motion = Motion(inst.stage, profile, camera=inst.camera, objective=obj)
+    a = vm.truth_matrix("10x", "half")
+    out = tmp_path / "scan"
+    run_scan(motion, inst.camera, ScanParams(plan=ScanPlan(rows=2, cols=3, center_um=(x0, y0), overlap_pct=20),
+                                             out=out, matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
+    ov = overview(out, a, max_px=900)
+    assert ov.downsample > 1.5  # a downsampled preview, as stored in the gallery
+    oh, ow = ov.image.shape[:2]
+    gray = lambda im: cv2.cvtColor(im[:, :, :3], cv2.COLOR_RGB2GRAY).astype(np.float32)  # noqa: E731
+    for fx, fy in ((0.3, 0.35), (0.68, 0.62)):
+        u, v = fx * ow, fy * oh
+        sx, sy = np.asarray(ov.px_to_stage_um) @ [u, v, 1.0]
+        motion.move_to_um(x_um=float(sx), y_um=float(sy))
+        frame = inst.camera.snap().image
+        fh, fw = frame.shape[:2]
+        small = gray(cv2.resize(frame, (round(fw / ov.downsample), round(fh / ov.downsample)),
+                                interpolation=cv2.INTER_AREA))
+        half = 48  # a window round the point, in overview px, inside the overview
+        cy, cx = small.shape[0] / 2, small.shape[1] / 2
+        live = small[round(cy) - half:round(cy) + half, round(cx) - half:round(cx) + half]
+        there = gray(ov.image)[round(v) - half:round(v) + half, round(u) - half:round(u) + half]
+        (dx, dy), response = cv2.phaseCorrelate(live.astype(np.float64), there.astype(np.float64))
+        assert response > 0.3 and math.hypot(dx, dy) <= 1.0, (fx, fy, dx, dy, response)
+
+
 def test_focus_map_phase_shows_its_progress(sim_scan_setup, tmp_path):
     """The focus map's autofocus points take minutes on a Pi: each one is reported, and the bar moves on."""
     inst, motion, clock, a, (x0, y0) = sim_scan_setup

@@ -31,7 +31,7 @@ import logging
 import math
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, Field, field_validator, model_validator
@@ -696,9 +696,18 @@ class ScanJob(Job):
             log.warning("scan %s: its partial overview was not stored: %s", folder, exc)
 
 
-def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, float, tuple[float, float, float]]:
-    """The scan's tiles pasted at their predicted positions (−A·s), downsampled so the longer side ≤ `max_px`:
-    (image, downsampling factor, mean measured stage position). A preview, not a stitch."""
+class Overview(NamedTuple):
+    image: np.ndarray
+    downsample: float
+    centre_um: tuple[float, float, float]  # the mean measured stage position of the tiles
+    # 2×3 affine: the stage x, y (µm) that brings an overview point (x, y, 1) to the field centre; x, y continuous
+    # image coordinates (0, 0 is the top-left corner of the top-left pixel), as the viewer gives them
+    px_to_stage_um: list[list[float]]
+
+
+def overview(folder: Path, matrix, max_px: int = 2048) -> Overview:
+    """The scan's tiles pasted at their predicted positions (−A·s), downsampled so the longer side ≤ `max_px`.
+    A preview, not a stitch; what is drawn on it maps to stage positions through `px_to_stage_um`."""
     import cv2
 
     _, recs = load_scan(folder)
@@ -706,7 +715,8 @@ def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, floa
     if not recs:
         raise ScanError(f"{folder}: no tiles to show")
     pos = predicted_positions_px(recs, matrix)
-    pos -= pos.min(axis=0)
+    origin = pos.min(axis=0)
+    pos -= origin
     first = read_tile(folder / "tiles" / recs[0].file)
     h, w = first.shape[:2]
     full_w, full_h = pos[:, 0].max() + w, pos[:, 1].max() + h
@@ -722,7 +732,11 @@ def overview(folder: Path, matrix, max_px: int = 2048) -> tuple[np.ndarray, floa
         hh, ww = min(t.shape[0], out.shape[0] - y0), min(t.shape[1], out.shape[1] - x0)
         out[y0:y0 + hh, x0:x0 + ww] = t[:hh, :ww]
     centre = tuple(float(v) for v in np.mean([r.measured_um for r in recs], axis=0))
-    return out, f, centre  # type: ignore[return-value]
+    # a tile's origin is −A·s − origin, so the content at mosaic px P was in the centre of the field at
+    # s = −A⁻¹·(P + origin − (w/2, h/2)); P = f · (overview px)
+    a_inv = np.linalg.inv(np.asarray(matrix, float))
+    affine = np.hstack([-a_inv * f, (-a_inv @ (origin - np.array([w / 2, h / 2])))[:, None]])
+    return Overview(out, f, centre, affine.tolist())  # type: ignore[arg-type]
 
 
 PARTIAL_MARK = ".partial-capture"  # in a scan folder: the catalog id of its partial overview
@@ -737,7 +751,8 @@ def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: 
     from retroscope.storage.metadata import ObjectiveInfo, StagePosition
 
     st = params.store
-    img, f, (x, y, z) = overview(folder, params.matrix)
+    ov = overview(folder, params.matrix)
+    img, f, (x, y, z) = ov.image, ov.downsample, ov.centre_um
     lib = CaptureLibrary(st.library) if st.library is not None else CaptureLibrary()
     mark = folder / PARTIAL_MARK
     try:
@@ -750,7 +765,8 @@ def store_overview(folder: Path, params: ScanParams, objective_profile, job_id: 
             extra = {"partial": {"acquired": partial[0], "tiles": partial[1]}}
         rec = lib.save_snapshot(img, um_per_px=st.um_per_px * f, position=StagePosition(x_um=x, y_um=y, z_um=z),
                                 objective=obj, slide=st.slide, name=name, tags=st.tags, job_id=job_id,
-                                workflow="scan", params={"folder": str(folder), "downsample": f, **extra},
+                                workflow="scan", params={"folder": str(folder), "downsample": f,
+                                                                 "px_to_stage_um": ov.px_to_stage_um, **extra},
                                 capture_type="scan", pyramid=True)  # tiled levels for the zoomable viewer
         old = mark.read_text(encoding="utf-8").strip() if mark.exists() else None
         if old:  # the scan's earlier partial overview: this one replaces it
