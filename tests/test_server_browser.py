@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from serve_process import retroscope_serve
 
@@ -292,6 +293,59 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     objectives = httpx.get(server + "/api/v1/objectives", timeout=10).json()
     dof = next(o["dof_um"] for o in objectives["items"] if o["active"])
     assert abs(truth["stage_um"]["z"] - truth["focus_z_um"]) < dof, (truth, dof)
+    _tab(page, "control")
+
+
+def test_scan_an_area_drawn_on_the_overview(page, server):
+    """Draw a rectangle on a scan's overview (two taps), Scan it: a scan job of that area at the objective in use."""
+    _wait_idle(server)
+    _tab(page, "gallery")
+    page.select_option("#gallery-type", "scan")
+    page.wait_for_function("[...document.querySelectorAll('#gallery a.capture')].length > 0 && "
+                           "[...document.querySelectorAll('#gallery a.capture')].every(a => a.dataset.type === 'scan')")
+    page.locator("#gallery a.capture").first.click()
+    page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0", timeout=TIMEOUT_MS)
+    cap = page.evaluate("window.retroscope.viewer.cap")
+    m = cap["params"]["params"]["px_to_stage_um"]
+    page.click("#viewer-area")
+    box = page.locator("#viewer-canvas").bounding_box()
+    taps = [(0.35, 0.4), (0.6, 0.65)]
+    for fx, fy in taps:
+        page.mouse.click(box["x"] + box["width"] * fx, box["y"] + box["height"] * fy)
+    page.wait_for_selector("#viewer-area-scan:not([hidden])")
+    (x0, y0), (x1, y1) = page.evaluate("window.retroscope.scanArea.points")  # overview px
+    page.screenshot(path=str(ARTIFACTS / "ui-scan-area-drawn.png"))
+
+    def stage(x, y):
+        return (m[0][0] * x + m[0][1] * y + m[0][2], m[1][0] * x + m[1][1] * y + m[1][2])
+
+    corners = [stage(x0, y0), stage(x1, y0), stage(x1, y1), stage(x0, y1)]
+    # the rectangle's size on the stage: the drawn screen size through the view's scale and the overview's µm/px
+    scale = page.evaluate("window.retroscope.tileViewer.scale")
+    side_um = sorted([0.25 * box["width"] / scale * cap["um_per_px"], 0.25 * box["height"] / scale * cap["um_per_px"]])
+    xs, ys = [c[0] for c in corners], [c[1] for c in corners]
+    assert sorted([max(xs) - min(xs), max(ys) - min(ys)]) == pytest.approx(side_um, rel=0.05), (corners, side_um)
+    jobs_before = page.evaluate("Object.keys(window.retroscope.jobs)")
+    page.click("#viewer-area-scan")
+    new_scan = ("(before) => Object.values(window.retroscope.jobs).filter(j => j.kind === 'scan' && "
+                "!before.includes(j.id))")
+    page.wait_for_function(f"(before) => ({new_scan})(before).some(j => "
+                           "['completed', 'failed', 'cancelled'].includes(j.state))", arg=jobs_before, timeout=180_000)
+    job_id = page.evaluate(new_scan, jobs_before)[0]["id"]
+    job = httpx.get(f"{server}/api/v1/jobs/{job_id}", timeout=10).json()
+    assert job["state"] == "completed", job
+    plan = job["params"]["plan"]
+    assert plan["kind"] == "polygon" and np.allclose(plan["polygon_um"], corners, atol=0.01), plan
+    # every tile's field centre lies within half a field (and a rotation's slack) of the drawn area: the plan takes
+    # the tiles whose field touches it
+    from retroscope.acquisition.scan import load_scan
+
+    meta, recs = load_scan(Path(job["result"]["out"]))
+    assert recs and len(recs) == job["result"]["tiles"]
+    half_w, half_h = (0.6 * n * meta["um_per_px"] for n in meta["tile_shape"][::-1])
+    for r in recs:
+        x, y = r.commanded_um[:2]
+        assert min(xs) - half_w <= x <= max(xs) + half_w and min(ys) - half_h <= y <= max(ys) + half_h, (r, corners)
     _tab(page, "control")
 
 

@@ -58,11 +58,14 @@ state.viewerMeasure = viewerMeasure; state.viewer = viewer; state.tileViewer = t
 viewerMeasure.redraw = () => tileViewer.requestDraw();
 tileViewer.onDraw = (g) => {
   viewerMeasure.draw(g, (x, y) => tileViewer.toScreen(x, y));
+  drawArea(g);
   const L = tileViewer.info.levels[tileViewer.level];
   if (!L) return;
   $("viewer-level").textContent = `${(tileViewer.scale * 100).toPrecision(3)} % · level ${tileViewer.level} (1/${L.downsample})`;
 };
-tileViewer.onTap = (x, y) => { if (viewerMeasure.active) viewerMeasure.add(x, y); };
+tileViewer.onTap = (x, y) => {
+  if (area.on) { area.points.push([x, y]); showArea(); } else if (viewerMeasure.active) viewerMeasure.add(x, y);
+};
 
 async function openViewer(id) {
   const c = await api("GET", "/captures/" + id);
@@ -73,6 +76,7 @@ async function openViewer(id) {
   $("viewer-measure").disabled = video;
   showViewerInfo(c);
   $("viewer-goto").disabled = c.x_um === null || c.y_um === null;
+  $("viewer-area").hidden = !overviewMap(); setArea(false);
   $("viewer-download").href = `${API}/captures/${id}/file`;
   fillMeta(c);
   const folder = c.type === "scan" && c.params && c.params.workflow === "scan" && (c.params.params || {}).folder;
@@ -173,6 +177,7 @@ $("viewer-meta").addEventListener("submit", async (e) => {
 $("viewer-measure").addEventListener("click", () => {
   viewerMeasure.mode = $("viewer-measure-mode").value;
   viewerMeasure.toggle();
+  if (viewerMeasure.active) setArea(false);
   $("viewer-measure").classList.toggle("active", viewerMeasure.active);
 });
 $("viewer-measure-mode").addEventListener("change", (e) => viewerMeasure.setMode(e.target.value));
@@ -199,6 +204,66 @@ $("viewer-goto").addEventListener("click", async () => {
     const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
     showJob({ id: r.id, kind: "autofocus", state: r.state, progress: 0, message: "" });
   } catch (e) {}
+});
+
+// --- scan an area drawn on a scan's overview: two opposite corners (a rectangle) or a polygon's corners, in the
+// overview's pixels; its own map (px_to_stage_um, stored with it) turns them into stage positions. The scan job
+// covers them at the objective in use, with that objective's acquisition settings (overlap, focus)
+const area = { on: false, points: [] };
+state.scanArea = area;
+function overviewMap() {
+  const p = viewer.cap && viewer.cap.params && viewer.cap.params.params;
+  return (p && p.px_to_stage_um) || null;
+}
+function areaCorners() {
+  const p = area.points;
+  if (p.length !== 2) return p;
+  const [[x0, y0], [x1, y1]] = p;
+  return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]];
+}
+function toStage([x, y]) {
+  const m = overviewMap();
+  return [m[0][0] * x + m[0][1] * y + m[0][2], m[1][0] * x + m[1][1] * y + m[1][2]];
+}
+function setArea(on) {
+  area.on = on; area.points = [];
+  $("viewer-area").classList.toggle("active", on);
+  if (on && viewerMeasure.active) { viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active"); }
+  showArea();
+}
+function showArea() {
+  const msg = $("viewer-area-msg");
+  $("viewer-area-scan").hidden = !area.on || area.points.length < 2;
+  if (!area.on) msg.textContent = "";
+  else if (area.points.length < 2) msg.textContent = "tap two opposite corners of the area to scan (or more corners: a polygon)";
+  else {
+    const st = areaCorners().map(toStage), xs = st.map((p) => p[0]), ys = st.map((p) => p[1]);
+    const mm = (v) => ((Math.max(...v) - Math.min(...v)) / 1000).toFixed(2);
+    msg.textContent = `${mm(xs)} × ${mm(ys)} mm, to scan with the ${$("objective").value}`;
+  }
+  tileViewer.requestDraw();
+}
+function drawArea(g) {
+  if (!area.on || !area.points.length) return;
+  const pts = areaCorners().map(([x, y]) => tileViewer.toScreen(x, y));
+  g.strokeStyle = "#0ff"; g.fillStyle = "#0ff"; g.lineWidth = 2;
+  g.beginPath(); pts.forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y)));
+  if (pts.length >= 3) { g.closePath(); g.save(); g.globalAlpha = 0.15; g.fill(); g.restore(); }
+  g.stroke();
+  for (const [x, y] of pts) { g.beginPath(); g.arc(x, y, 4, 0, 7); g.fill(); }
+}
+$("viewer-area").addEventListener("click", () => setArea(!area.on));
+$("viewer-area-scan").addEventListener("click", async () => {
+  const c = viewer.cap; if (!c || !overviewMap()) return;
+  const params = jobParams("scan");
+  const plan = Object.assign({}, params.plan || {}, { kind: "polygon", polygon_um: areaCorners().map(toStage) });
+  delete plan.rows; delete plan.cols;  // a grid's size: the area decides
+  try {
+    const r = await api("POST", "/jobs/scan", Object.assign(params, { plan }));
+    area.lastJob = r.id; setArea(false); closeViewer(); switchTab("control");
+    showJob({ id: r.id, kind: "scan", state: r.state, progress: 0, message: "" });
+    log(`scanning the area drawn on ${c.name}`);
+  } catch (e) { $("viewer-area-msg").textContent = e.message; }
 });
 
 // --- resume a partial scan: the scan job on its own folder (the folder says its plan); the complete overview
