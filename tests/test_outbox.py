@@ -9,6 +9,7 @@ import pytest
 
 from orthanc_server import PASSWORD, USER, OrthancServer
 from retroscope.storage import CaptureLibrary, Catalog
+from retroscope.storage.catalog import SCHEMA_VERSION
 from retroscope.storage.dicom import NotASlide
 from retroscope.storage.dicomweb import DicomWebClient, PacsConfig
 from retroscope.storage.outbox import Outbox, retry_delay_s
@@ -116,5 +117,5 @@ def test_a_version_2_catalog_gains_the_outbox_tables(tmp_path):
     db.close()
     cat = Catalog(path)
     assert cat.fetch("SELECT COUNT(*) AS n FROM publications")[0]["n"] == 0
-    assert cat.fetch("PRAGMA user_version")[0][0] == 3
+    assert cat.fetch("PRAGMA user_version")[0][0] == SCHEMA_VERSION
     cat.close()

@@ -8,6 +8,7 @@ the CLI, the jobs and the benchmarks all receive the session's. Ground truth is 
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -16,12 +17,13 @@ from retroscope.devices.protocols import Camera, Endstop, Illumination, Stage
 
 if TYPE_CHECKING:
     from retroscope.instrument_config import HardwareConfig
-    from retroscope.motion.controller import Motion
+    from retroscope.motion.controller import FrameChange, Motion
     from retroscope.motion.profiles import ObjectiveProfile, ProfileStore, StageProfile
     from retroscope.sim.clock import Clock
     from retroscope.sim.config import SimConfig
     from retroscope.sim.microscope import VirtualMicroscope
 
+log = logging.getLogger(__name__)
 
 class Nosepiece:
     """The objective in use. On a vintage microscope it is turned by hand; the software is told."""
@@ -125,8 +127,21 @@ class Session:
     def reload_profiles(self) -> None:
         """The stored profiles changed (a calibration): the motion layer takes them up, slack and position kept."""
         if self.store.stage_path.exists():
-            self.motion.set_profile(self.store.load_stage())
+            self.motion.adopt_profile(self.store.load_stage())
         self.motion.objective = self.objective_profile(self.instrument.nosepiece.active)
+
+    def reexpress_captures(self, change: "FrameChange") -> None:
+        """The stage's frame changed: the stored captures' positions follow it (or are flagged where they cannot),
+        so "Go to position" goes where each was taken."""
+        lib = self.library
+        if lib is None:
+            return
+        if change.uncertain:
+            n = lib.catalog.flag_positions(change.reason)
+        else:
+            n = lib.catalog.reexpress_positions(change.scale, change.offset_um)
+        log.info("frame change (%s): %d stored capture positions %s", change.reason, n,
+                 "flagged" if change.uncertain else "re-expressed")
 
     def close(self) -> None:
         if self._library is not None:
@@ -159,6 +174,7 @@ def open_session(inst: Instrument, *, config_dir: str | Path | None = None,
             inst.stage, profile, camera=camera if camera is not None else inst.camera,
             objective=objective if objective is not None else session.objective_profile(inst.nosepiece.active),
             store=store, restore=inst.mode == "hardware")
+    session.motion.frame_listeners.append(session.reexpress_captures)
     inst.session = session
     inst.closers.insert(0, session.close)
     return session

@@ -209,6 +209,17 @@ def objective_offset_change(old: ObjectiveProfile, new: ObjectiveProfile) -> tup
     return None
 
 
+@dataclass
+class FrameChange:
+    """The frame positions are counted in changed: a position stored in µm before it is `x × scale[a] −
+    offset_um[a]` after it (axes not named: unchanged). `uncertain`: shifted by an unknown amount (a position
+    kept after a hand move): what was stored before can only be flagged."""
+    reason: str
+    scale: dict[str, float] = field(default_factory=dict)
+    offset_um: dict[str, float] = field(default_factory=dict)
+    uncertain: bool = False
+
+
 class Motion:
     def __init__(self, stage: Stage, profile: StageProfile, *, camera=None,
                  objective: ObjectiveProfile | None = None, wait: Callable[[], None] | None = None,
@@ -224,6 +235,9 @@ class Motion:
         self.profile = profile
         self.stop_latch = stop_latch(stage)
         self._link_lock = threading.Lock()
+        # called with a FrameChange when the frame changes (zeroed, homed, a new µm/step, a position kept after a
+        # hand move): what stored positions (the capture catalog) re-expresses them
+        self.frame_listeners: list[Callable[[FrameChange], None]] = []
         self.restart()
         if store is not None and restore:
             self._restore(store.load_state())
@@ -414,16 +428,42 @@ class Motion:
         self.unverified_reason = ""
         self.save_state()
 
+    def keep_position(self) -> None:
+        """The operator keeps the position as it stands after it was doubted: if the stage was moved by hand
+        meanwhile, the frame is now shifted by that move, so what was stored before it is flagged."""
+        doubted = None if self._verified else self.unverified_reason
+        self.confirm_position()
+        if doubted is not None:
+            self._frame_changed(FrameChange(f"kept the position after: {doubted}", uncertain=True))
+
+    def adopt_profile(self, profile: StageProfile) -> None:
+        """The stored stage profile changed (a calibration, the settings): use it from now on. The position is
+        counted in steps, so a new µm/step re-scales every µm position, the stored ones too."""
+        old = {a: self._ups(a) for a in AXES}
+        self.set_profile(profile)
+        scale = {a: self._ups(a) / old[a] for a in AXES if self._ups(a) != old[a]}
+        if scale:
+            self._frame_changed(FrameChange("a new µm/step", scale=scale))
+
+    def _frame_changed(self, change: FrameChange) -> None:
+        for listener in list(self.frame_listeners):
+            try:
+                listener(change)
+            except Exception:  # noqa: BLE001 - the motion goes on; the listener's owner logs what it lost
+                log.exception("frame change (%s): a listener failed", change.reason)
+
     def zero(self) -> None:
         """Here is the origin: the stage's counters are zeroed and the position estimate with them (0 µm on every
         axis), the slack kept, the position verified."""
         self._sync()
+        was_um = {a: self._q[a] * self._ups(a) for a in AXES}
         self.stage.zero()
         self._link_epoch = self._epoch_now()
         self._counter = {a: 0 for a in AXES}
         self._q = {a: 0.0 for a in AXES}
         self._apply_step_guard()
         self.confirm_position()
+        self._frame_changed(FrameChange("zeroed here", offset_um=was_um))
 
     def set_position_um(self, x_um: float | None = None, y_um: float | None = None,
                         z_um: float | None = None, *, keep_slack: bool = False) -> None:
@@ -475,6 +515,9 @@ class Motion:
             self.confirm_position()
         self._apply_step_guard()  # the driver's guard was in the old counters: all axes move to the new ones
         self.save_state()
+        if report.switch_before_um:
+            self._frame_changed(FrameChange(f"homed {', '.join(sorted(report.switch_before_um))}",
+                                            offset_um=dict(report.switch_before_um)))
         if final_backoff_um:
             self.move_raw_steps(**{f"d{a}": int(round(final_backoff_um / self._ups(a))) for a in axes})
         return report

@@ -318,10 +318,11 @@ class ManualControl:
         self.events.position_unverified.emit({"reason": ev.reason})
 
     def confirm_position(self, client: str) -> dict:
-        """The operator vouches for the position as it stands (e.g. the hand move was put back)."""
+        """The operator vouches for the position as it stands (e.g. the hand move was put back); what was stored
+        before a doubted position is flagged (the frame may have shifted by the hand move)."""
         self.check_idle_for_manual(client)
         with self.lock:
-            self.motion.confirm_position()
+            self.motion.keep_position()
         self.watcher.reset()
         return self.stage_status()
 

@@ -203,7 +203,7 @@ class SettingsService:
                 self.session.store.save_stage(prof)
             except ProfileError as exc:
                 raise ServerError(409, str(exc)) from None
-            control.motion.set_profile(prof)
+            control.motion.adopt_profile(prof)  # a new µm/step re-expresses the stored positions
             if delay is not None:
                 control.motion_call(lambda: self.inst.stage.set_step_delay_us(delay))
         self._events.settings.emit({"what": "motion"})

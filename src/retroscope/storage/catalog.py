@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from retroscope.storage.metadata import CAPTURE_TYPES, CaptureType, SlideInfo
 
-SCHEMA_VERSION = 3  # 2: captures.specimen; 3: publications (the PACS outbox, storage.outbox)
+SCHEMA_VERSION = 4  # 2: captures.specimen; 3: publications (the PACS outbox, storage.outbox); 4: frame_note
 SORT_KEYS = {"created": "created_utc", "name": "name", "type": "type", "size": "file_bytes",
              "slide": "slide_id", "objective": "objective"}
 MAX_PAGE_SIZE = 1000
@@ -42,6 +42,7 @@ CREATE TABLE IF NOT EXISTS captures (
     na REAL,
     um_per_px REAL,
     x_um REAL, y_um REAL, z_um REAL,
+    frame_note TEXT NOT NULL DEFAULT '',  -- non-empty: the position is in an earlier frame (why), not re-expressed
     slide_id TEXT, specimen TEXT, stain TEXT, operator TEXT, notes TEXT,
     job_id TEXT,                        -- the job that made it
     parent_id TEXT,                     -- a capture this one belongs to (a tile of a scan, ...)
@@ -130,6 +131,7 @@ class CaptureRecord(BaseModel):
     x_um: float | None = None
     y_um: float | None = None
     z_um: float | None = None
+    frame_note: str = ""  # non-empty: the position belongs to an earlier frame of the stage (why)
     slide: SlideInfo = Field(default_factory=SlideInfo)
     tags: list[str] = Field(default_factory=list)
     job_id: str | None = None
@@ -207,8 +209,11 @@ class Catalog:
                             self._db.execute(statement)
                     self._db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
                 elif version < SCHEMA_VERSION:
-                    if version == 1:  # a catalog from before the slide's specimen field
-                        self._db.execute("ALTER TABLE captures ADD COLUMN specimen TEXT")
+                    have = {r[1] for r in self._db.execute("PRAGMA table_info(captures)")}
+                    for column, decl in (("specimen", "TEXT"),  # 2: the slide's specimen
+                                         ("frame_note", "TEXT NOT NULL DEFAULT ''")):  # 4: positions follow the frame
+                        if column not in have:
+                            self._db.execute(f"ALTER TABLE captures ADD COLUMN {column} {decl}")
                     for statement in _SCHEMA.split(";"):  # new tables (IF NOT EXISTS): the PACS outbox
                         if statement.strip():
                             self._db.execute(statement)
@@ -316,6 +321,37 @@ class Catalog:
             if db.execute("UPDATE captures SET name = ? WHERE id = ?", (name.strip(), capture_id)).rowcount == 0:
                 raise KeyError(f"no capture with id {capture_id!r}")
 
+    def reexpress_positions(self, scale: dict[str, float], offset_um: dict[str, float]) -> int:
+        """The stage's frame changed: every position still in the current frame becomes `x × scale − offset`
+        (per axis; missing: 1 and 0), a scan overview's map to the stage with it. Returns the captures changed."""
+        sx, sy, sz = (float(scale.get(a, 1.0)) for a in "xyz")
+        ox, oy, oz = (float(offset_um.get(a, 0.0)) for a in "xyz")
+        with self._tx() as db:
+            n = db.execute("UPDATE captures SET x_um = x_um * ? - ?, y_um = y_um * ? - ?, z_um = z_um * ? - ? "
+                           "WHERE frame_note = '' AND (x_um IS NOT NULL OR z_um IS NOT NULL)",
+                           (sx, ox, sy, oy, sz, oz)).rowcount
+            for r in db.execute("SELECT id, params_json FROM captures WHERE frame_note = '' AND "
+                                "params_json LIKE '%px_to_stage_um%'").fetchall():
+                params = json.loads(r["params_json"])
+                workflow = params.get("params")  # the workflow's own params (the library's layout)
+                m = workflow.get("px_to_stage_um") if isinstance(workflow, dict) else None
+                if not m:
+                    continue
+                workflow["px_to_stage_um"] = [[row[0] * k, row[1] * k, row[2] * k - o]
+                                              for row, k, o in ((m[0], sx, ox), (m[1], sy, oy))]
+                db.execute("UPDATE captures SET params_json = ? WHERE id = ?",
+                           (json.dumps(params, sort_keys=True, default=str), r["id"]))
+        return n
+
+    def flag_positions(self, note: str) -> int:
+        """The frame shifted by an unknown amount: every position still in the current frame is flagged with
+        why (`note`); re-expressing cannot follow it. Returns the captures flagged."""
+        if not note.strip():
+            raise ValueError("note: must say why the positions are flagged")
+        with self._tx() as db:
+            return db.execute("UPDATE captures SET frame_note = ? WHERE frame_note = '' AND x_um IS NOT NULL",
+                              (note.strip(),)).rowcount
+
     def delete(self, capture_id: str) -> None:
         """Forget a capture (its files are the caller's business)."""
         with self._tx() as db:
@@ -343,7 +379,7 @@ class Catalog:
                 file_bytes=r["file_bytes"], width=r["width"], height=r["height"], planes=r["planes"],
                 objective=r["objective"], magnification=r["magnification"], na=r["na"],
                 um_per_px=r["um_per_px"], x_um=r["x_um"], y_um=r["y_um"], z_um=r["z_um"],
-                slide=SlideInfo(slide_id=r["slide_id"], specimen=r["specimen"], stain=r["stain"],
+                frame_note=r["frame_note"], slide=SlideInfo(slide_id=r["slide_id"], specimen=r["specimen"], stain=r["stain"],
                                 operator=r["operator"], notes=r["notes"]),
                 tags=tags[r["id"]], job_id=r["job_id"], parent_id=r["parent_id"],
                 params=json.loads(r["params_json"]), files=files[r["id"]], status=r["status"]))

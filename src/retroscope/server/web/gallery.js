@@ -123,6 +123,7 @@ function showViewerInfo(c) {
                  `${c.objective || "?"} · ${f(c.um_per_px, 3)} µm/px`, `x ${f(c.x_um)}  y ${f(c.y_um)}  z ${f(c.z_um, 2)} µm`,
                  new Date(c.created).toLocaleString()];
   if (c.type === "video" && c.params) lines.splice(2, 0, `${c.params.frames} frames · ${f(c.params.duration_s)} s`);
+  if (c.frame_note) lines.splice(lines.length - 1, 0, `⚠ position of an earlier stage frame (${c.frame_note})`);
   $("viewer-info").innerHTML = "";
   for (const line of lines) { const d = document.createElement("div"); d.textContent = line; $("viewer-info").append(d); }
 }
@@ -195,6 +196,8 @@ $("viewer-delete").addEventListener("click", async () => {
 });
 $("viewer-goto").addEventListener("click", async () => {
   const c = viewer.cap; if (!c) return;
+  if (c.frame_note && !confirm(`This position was stored before the stage's frame changed (${c.frame_note}): ` +
+                               "the stage may land elsewhere. Go there anyway?")) return;
   // x/y only, then focus there: a stored z may belong to another z frame (Home Z re-zeroes z) and would leave a
   // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide
   const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
