@@ -237,6 +237,43 @@ def test_offsets_on_a_rotated_stand_derive_the_matrix_from_the_reference(tmp_pat
     assert p.um_per_px["half"] == upp  # the measured pixel scale is kept
 
 
+def test_a_failed_calibration_puts_the_nosepiece_back_and_says_so(tmp_path):
+    # a calibration on the 10x that cannot run there (no matrix): it had left the nosepiece on the 10x silently,
+    # and the next wizard failed on it
+    inst = _inst()
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "objective": "10x"})
+    assert info.state == JobState.failed
+    assert inst.nosepiece.active == "4x" and "Put back: the 4x objective" in info.error, info.error
+
+
+def test_a_cancelled_calibration_puts_the_stage_and_the_camera_mode_back(tmp_path):
+    import time
+
+    inst = _inst()
+    store = ProfileStore(tmp_path)
+    _seed_profiles(store, inst)
+    _seed_profiles(store, inst, mode="full")
+    from retroscope.instrument import open_session
+
+    motion = open_session(inst, config_dir=tmp_path).motion
+    start = motion.position_um()
+    with JobRunner(inst) as r:
+        job = r.submit("calibrate.stage_scale", {"config_dir": str(tmp_path), "camera_mode": "full", "n": 4,
+                                                 "max_n": 4})
+        t_end = time.monotonic() + 120
+        while r.info(job).progress < 0.3 and not r.info(job).state.finished and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert inst.camera.mode.name == "full"  # the job's own mode while it runs
+        info = r.wait(r.cancel(job).id, timeout_s=120)
+    assert info.state == JobState.cancelled
+    assert inst.camera.mode.name == "half", info.message
+    assert "Put back:" in info.message and "camera mode half" in info.message, info.message
+    end = motion.position_um()
+    assert max(abs(a - b) for a, b in zip(end, start)) <= 0.6 * max(motion.profile.axis(a).um_per_step for a in "xy"), \
+        (start, end, info.message)
+
+
 def test_bad_params_are_refused_with_the_field_named():
     from retroscope.acquisition import JobParamsError
     with JobRunner(_inst()) as r:

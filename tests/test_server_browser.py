@@ -707,7 +707,8 @@ def test_calibration_wizards_show_numbers_and_plots(page, server):
         # the nosepiece is on 10x now: its matrix is the 4x's scaled (same camera, same stage), said as such, and
         # the first-run hint does not ask for a camera ↔ stage calibration of the 10x
         page.wait_for_function("(document.querySelector('#wizard-camera_stage b') || {}).textContent === "
-                               "'✓ Camera ↔ stage (from 4x)'", timeout=TIMEOUT_MS)
+                               "'✓ Camera ↔ stage (from 4x)' && document.querySelector('#wizard-pixel_scale b')"
+                               ".textContent === '✓ Pixel scale (from 4x)'", timeout=TIMEOUT_MS)
     finally:  # the next tests work at 4x
         r = httpx.post(server + "/api/v1/objectives/active", json={"name": "4x"}, headers=_client_headers(page),
                        timeout=10)

@@ -53,6 +53,41 @@ class CalibrationParams(JobParams):
             raise ValueError(f"cannot expand {str(v)[:80]!r}: {exc}") from None
 
 
+def _put_back_if_it_fails(ctx: JobContext, motion) -> None:
+    """Once per job, before it changes anything: a calibration that fails or is cancelled puts the nosepiece, the
+    camera mode and the stage back as they were when it started, and says so in its error (the next wizard then
+    starts where the user left the microscope). Never after an emergency stop: nothing moves until a person says so."""
+    if getattr(ctx, "_put_back_registered", False):
+        return
+    ctx._put_back_registered = True  # type: ignore[attr-defined]
+    inst = ctx.instrument
+    objective, mode, where = inst.nosepiece.active, inst.camera.mode.name, motion.position_um()
+
+    def put_back(exc_type, exc, tb) -> bool:
+        if exc is None:
+            return False
+        done = []
+        try:
+            if inst.nosepiece.active != objective:
+                inst.nosepiece.set_active(objective)
+                done.append(f"the {objective} objective")
+            if inst.camera.mode.name != mode:
+                inst.camera.set_mode(mode)
+                done.append(f"the camera mode {mode}")
+            if motion.stop_latch.latched:
+                done.append("(the stage stays where the emergency stop left it)")
+            elif max(abs(a - b) for a, b in zip(motion.position_um(), where)) > 0.5:
+                motion.move_to_um(*where)
+                done.append(f"the stage at x {where[0]:.0f}, y {where[1]:.0f}, z {where[2]:.1f} µm")
+        except Exception as e:  # noqa: BLE001 - said in the job's error, which is already on its way
+            done.append(f"(could not put everything back: {e})")
+        if done and hasattr(exc, "add_note"):
+            exc.add_note("Put back: " + ", ".join(done) + ".")
+        return False
+
+    ctx._exits.push(put_back)  # noqa: SLF001 - the job's own exit stack, left however it ends
+
+
 class Session:
     """What a calibration job works with: the store, the profiles, the camera mode, and the instrument
     session's one Motion (driven by the job, on the profiles as stored, until the job ends)."""
@@ -66,6 +101,7 @@ class Session:
         name = params.objective or inst.nosepiece.active
         if name not in inst.nosepiece.names:
             raise CalibrationError(f"objective: {name!r} is not one of {inst.nosepiece.names}")
+        _put_back_if_it_fails(ctx, ctx.session(params.config_dir).motion)
         if inst.nosepiece.active != name:
             inst.nosepiece.set_active(name)  # on hardware the user has turned the nosepiece (the CLI asks)
         self.objective_name = name

@@ -192,7 +192,9 @@ class OffsetsJob(Job):
             p.offsets_reference = params.reference
             if derived:
                 p.matrix[ses.mode] = A_t.tolist()
-                if upp_t is None and ref.objective.um_per_px.get(ses.mode):
+                # a pixel scale not measured here: the reference's measured one by the magnifications (it carries
+                # the camera's and relay's true factor, which the nominal guess does not)
+                if not _calibrated(p, "pixel_scale") and ref.objective.um_per_px.get(ses.mode):
                     p.um_per_px[ses.mode] = ref.objective.um_per_px[ses.mode] / (
                         ses.objective.magnification / ref.objective.magnification)
                 p.derived_from = params.reference

@@ -19,6 +19,9 @@ from retroscope.devices.protocols import DeviceError, StageTimeout
 class SangaboardError(DeviceError):
     """Something went wrong talking to a Sangaboard. `command` and `reply` say what was sent and received."""
 
+    # what the person at the microscope can do about it (one sentence; a job's error ends with it)
+    advice = "check the Sangaboard's USB cable and power, then start it again"
+
     def __init__(self, message: str, *, command: str | None = None, reply: str | bytes | None = None,
                  port: str | None = None) -> None:
         super().__init__(message)
@@ -54,10 +57,14 @@ class ConnectError(SangaboardError):
 class UnsupportedFirmwareError(ConnectError):
     """Something answers on the port, but it is not a supported Sangaboard firmware."""
 
+    advice = "flash the Sangaboard with a supported firmware (v1.0.x or v0.5.x), or pick its port in the settings"
+
 
 
 class WaitCancelled(SangaboardError):
     """A wait was cancelled (`cancel_waits()` or the `cancel` event)."""
+
+    advice = ""
 
 
 class MoveOverrunError(SangaboardError, StageTimeout):
@@ -66,6 +73,8 @@ class MoveOverrunError(SangaboardError, StageTimeout):
 
 class MoveInProgressError(SangaboardError):
     """A move was asked while the previous one still runs; nothing was sent (wait for it or stop it)."""
+
+    advice = "wait for the stage to stop, then try again"
 
 
 # --- the reply parser (pure; fuzzed) ----------------------------------------------------------------------

@@ -228,9 +228,14 @@ class JobEnvironment(Protocol):
 
 
 def describe_error(e: BaseException) -> str:
-    """`"ExceptionType: message"` (just the type when the message is empty)."""
+    """`"ExceptionType: message"` (just the type when the message is empty), then what to do where the error
+    says (its `advice`) and what the job put right on its way out (its notes)."""
     text = str(e)
-    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+    out = f"{type(e).__name__}: {text}" if text else type(e).__name__
+    advice = getattr(e, "advice", "")
+    if advice:
+        out += f" — {advice}"
+    return " ".join([out, *getattr(e, "__notes__", ())])
 
 
 from retroscope.jobs.registry import _check_job_class, job_class, job_kinds, register_job  # noqa: E402,F401
@@ -724,14 +729,16 @@ class JobRunner:
         error: str | None = None
         failure: BaseException | None = None
         cancelled = False
+        cancel_notes: list[str] = []  # what the job put right on its way out (e.g. a calibration's put-back)
         try:
             ctx.check_cancelled()
             with ctx._exits:  # noqa: SLF001  (what the job entered for its run, left however it ends)
                 out = rec.cls().run(ctx, rec.params)
             result = out if isinstance(out, rec.cls.Result) else rec.cls.Result.model_validate(out)
             result_json = result.model_dump(mode="json")
-        except JobCancelled:
+        except JobCancelled as e:
             cancelled = True
+            cancel_notes = list(getattr(e, "__notes__", ()))
         except BaseException as e:  # anything a job raises ends that job, never the runner
             failure = e
             error = describe_error(e)
@@ -757,7 +764,7 @@ class JobRunner:
                 rec.progress = 1.0
                 rec.message = rec.message or "completed"
             elif state is JobState.cancelled:
-                rec.message = "cancelled"
+                rec.message = " ".join(["cancelled.", *cancel_notes]) if cancel_notes else "cancelled"
             else:
                 rec.message = error or ""
             self._let_go(rec)

@@ -235,7 +235,10 @@ class SettingsService:
             upp = None
         prof = self.objective_profile(self.inst.nosepiece.active)
         upp_calibrated = any(k.startswith("pixel_scale") for k in prof.calibration)
-        return {"um_per_px_calibrated": upp_calibrated, "mode": cam.mode.name,
+        # the objective's pixel scale scaled from another's measured one (the offsets calibration): not nominal
+        derived = prof.derived_from if prof.derived_from in self.inst.nosepiece.names else None
+        return {"um_per_px_calibrated": upp_calibrated, "um_per_px_derived_from": None if upp_calibrated else derived,
+                "mode": cam.mode.name,
                 "modes": [{"name": m.name, "width": m.width, "height": m.height, "fps": m.fps} for m in cam.modes],
                 "width": w, "height": h, "exposure_ms": s.exposure_ms, "gain": s.gain,
                 "white_balance": list(s.white_balance), "locked_by": cam.locked_by, "um_per_px": upp,

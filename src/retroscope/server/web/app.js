@@ -161,10 +161,13 @@ function drawOverlay() {
     const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].reduce((a, b) => (b <= target ? b : a), 1);
     $("scalebar-bar").style.width = (nice / umPerScreenPx) + "px";
     // until the pixel scale is measured the bar is the nominal optics' guess: say so, never look real
-    const nominal = !state.camera.um_per_px_calibrated;
+    const from = state.camera.um_per_px_derived_from;  // scaled from another objective's measured pixel scale
+    const nominal = !state.camera.um_per_px_calibrated && !from;
     $("scalebar").classList.toggle("nominal", nominal);
-    $("scalebar-label").textContent = nice + " µm" + (nominal ? " (nominal)" : "");
-    $("scalebar").title = nominal ? "nominal scale: run the Pixel scale calibration" : "calibrated scale";
+    $("scalebar-label").textContent = nice + " µm" + (nominal ? " (nominal)" : from ? ` (from ${from})` : "");
+    $("scalebar").title = nominal ? "nominal scale: run the Pixel scale calibration"
+      : from ? `scaled from the ${from}'s measured pixel scale by the magnifications: run the Pixel scale ` +
+               "calibration on this objective to measure it" : "calibrated scale";
   }
 }
 

@@ -8,7 +8,7 @@ const WIZARDS = [
     prepare: "Put a stage micrometer under the objective and focus it (both rulers in view). Or measure by hand: " +
              "tap two points on the live image a known distance apart and give that distance.",
     fields: [{ name: "division_um", label: "micrometer division (µm)" }],
-    manual: true, done: (o) => o.calibrated.some((k) => k.startsWith("pixel_scale")) },
+    manual: true, done: (o) => o.calibrated.some((k) => k.startsWith("pixel_scale")) || !!derivedFrom(o, "pixel_scale") },
   { id: "camera_stage", kind: "calibrate.camera_stage", title: "Camera ↔ stage", what: "rotation, flips, px per step",
     prepare: "Focus a textured part of the slide (not blank glass). The stage makes small moves in x and y and " +
              "follows the image. Needs the pixel scale.",
@@ -62,8 +62,8 @@ async function loadWizardList() {
     const b = document.createElement("button"); b.className = "wizard-btn"; b.id = "wizard-" + w.id;
     const done = active && w.done(active, wiz.motion);
     b.innerHTML = `<b></b><small></small>`;
-    const from = done && active && w.id === "camera_stage" && !active.calibrated.some((k) => k.startsWith("camera_stage"))
-      ? derivedFrom(active, "camera_stage") : null;
+    const step = { pixel_scale: "pixel_scale", camera_stage: "camera_stage" }[w.id];
+    const from = done && step && !active.calibrated.some((k) => k.startsWith(step)) ? derivedFrom(active, step) : null;
     b.querySelector("b").textContent = (done ? "✓ " : "") + w.title + (from ? ` (from ${from})` : "");
     b.querySelector("small").textContent = w.what;
     b.classList.toggle("done", !!done);
