@@ -716,3 +716,16 @@ def test_cancelling_a_released_job_leaves_the_holders_move_alone(rig: Rig, runne
     assert runner.info(m).state is JobState.running
     runner.cancel_all()
     assert runner.wait(m, timeout_s=T).state is JobState.cancelled and not rig.stage.is_moving()
+
+
+def test_a_job_error_says_what_to_do_and_what_was_put_right():
+    from retroscope.devices.sangaboard_protocol import ReplyTimeout, WaitCancelled
+    from retroscope.jobs.runner import describe_error
+
+    e = ReplyTimeout("no reply from the Sangaboard on /dev/ttyACM0 to 'p?' within 2.0 s")
+    e.add_note("Put back: the 4x objective.")
+    text = describe_error(e)
+    assert text.startswith("ReplyTimeout: no reply from the Sangaboard")  # the type stays first (clients match it)
+    assert "check the Sangaboard's USB cable and power" in text and text.endswith("Put back: the 4x objective.")
+    assert describe_error(WaitCancelled("cancelled")) == "WaitCancelled: cancelled"  # nothing to advise
+    assert describe_error(ValueError()) == "ValueError"
