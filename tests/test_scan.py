@@ -220,6 +220,37 @@ def test_a_point_drawn_on_the_overview_is_where_the_stage_goes(tmp_path):
         assert response > 0.3 and math.hypot(dx, dy) <= 1.0, (fx, fy, dx, dy, response)
 
 
+def test_the_overview_is_flat_fielded_like_the_stitch(sim_scan_setup, tmp_path):
+    """The gallery's overview of a scan: without the flat field each tile's dark corners drew a grid of strips."""
+    from retroscope.acquisition.scan import overview
+
+    inst, motion, clock, a, (x0, y0) = sim_scan_setup
+    out = tmp_path / "scan"
+    run_scan(motion, inst.camera, ScanParams(plan=ScanPlan(rows=3, cols=3, center_um=(x0, y0), overlap_pct=10),
+                                             out=out, matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
+    _, recs = load_scan(out)
+
+    def corner_to_centre(img: np.ndarray, f: float) -> float:
+        """Mean luminance of the tiles' corner patches ÷ their centre patches, over the pasted tiles."""
+        from retroscope.acquisition.scan import predicted_positions_px
+
+        pos = predicted_positions_px(recs, a)
+        pos = (pos - pos.min(axis=0)) / f
+        th, tw = (np.array(inst.camera.resolution[::-1]) / f).astype(int)
+        k = max(4, tw // 10)
+        lum = img.astype(float).mean(axis=2)
+        corners, centres = [], []
+        for px, py in pos.round().astype(int):
+            t = lum[py:py + th, px:px + tw]
+            corners += [t[:k, :k].mean(), t[:k, -k:].mean(), t[-k:, :k].mean(), t[-k:, -k:].mean()]
+            centres.append(t[th // 2 - k // 2:th // 2 + k // 2, tw // 2 - k // 2:tw // 2 + k // 2].mean())
+        return float(np.mean(corners) / np.mean(centres))
+
+    raw, flat = overview(out, a, max_px=1200, flat=False), overview(out, a, max_px=1200)
+    r_raw, r_flat = corner_to_centre(raw.image, raw.downsample), corner_to_centre(flat.image, flat.downsample)
+    assert r_raw < 0.95 and abs(r_flat - 1) < abs(r_raw - 1) / 2, (r_raw, r_flat)
+
+
 def test_focus_map_phase_shows_its_progress(sim_scan_setup, tmp_path):
     """The focus map's autofocus points take minutes on a Pi: each one is reported, and the bar moves on."""
     inst, motion, clock, a, (x0, y0) = sim_scan_setup

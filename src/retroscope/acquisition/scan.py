@@ -705,10 +705,12 @@ class Overview(NamedTuple):
     px_to_stage_um: list[list[float]]
 
 
-def overview(folder: Path, matrix, max_px: int = 2048) -> Overview:
+def overview(folder: Path, matrix, max_px: int = 2048, *, flat: bool = True) -> Overview:
     """The scan's tiles pasted at their predicted positions (−A·s), downsampled so the longer side ≤ `max_px`.
     A preview, not a stitch; what is drawn on it maps to stage positions through `px_to_stage_um`."""
     import cv2
+
+    from retroscope.imaging.flatfield import MIN_TILES, FlatFieldError, apply_gain, gain_from_tiles
 
     _, recs = load_scan(folder)
     recs = [r for r in recs if r.kept]
@@ -722,12 +724,23 @@ def overview(folder: Path, matrix, max_px: int = 2048) -> Overview:
     full_w, full_h = pos[:, 0].max() + w, pos[:, 1].max() + h
     f = max(1.0, max(full_w, full_h) / max_px)
     out = np.zeros((int(math.ceil(full_h / f)), int(math.ceil(full_w / f)), 3), np.uint8)
-    for rec, (px, py) in zip(recs, pos):
+    small = []
+    for rec in recs:
         t = read_tile(folder / "tiles" / rec.file)
         if t.ndim == 2:
             t = np.repeat(t[:, :, None], 3, axis=2)
-        t = cv2.resize(t[:, :, :3], (max(1, int(round(w / f))), max(1, int(round(h / f)))),
-                       interpolation=cv2.INTER_AREA)
+        small.append(cv2.resize(t[:, :, :3], (max(1, int(round(w / f))), max(1, int(round(h / f)))),
+                                interpolation=cv2.INTER_AREA))
+    # the lamp's shading flattened as the stitch does it (estimated from the tiles themselves): uncorrected,
+    # every tile's dark corners draw a grid of strips over the preview
+    gain = None
+    if flat and len(small) >= MIN_TILES:
+        try:
+            gain = gain_from_tiles(small, positions=pos / f)
+        except FlatFieldError as exc:
+            log.info("scan %s: overview without a flat field (%s)", folder, exc)
+    for t, (px, py) in zip(small, pos):
+        t = apply_gain(t, gain)
         x0, y0 = int(round(px / f)), int(round(py / f))
         hh, ww = min(t.shape[0], out.shape[0] - y0), min(t.shape[1], out.shape[1] - x0)
         out[y0:y0 + hh, x0:x0 + ww] = t[:hh, :ww]
