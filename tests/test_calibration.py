@@ -117,8 +117,13 @@ def test_camera_stage_without_pixel_scale_says_what_to_do(tmp_path):
 def test_stage_scale_on_other_mechanics(tmp_path, ups_x, ups_y, y_mech):
     inst = _inst({"stage": {"x": {"um_per_step": ups_x}, "y": {"um_per_step": ups_y, **y_mech}}})
     _seed_profiles(ProfileStore(tmp_path), inst)
+    start = np.array(inst.sim.truth_stage_um()[:2])
     info = _run(inst, "calibrate.stage_scale", {"config_dir": str(tmp_path), "n": 10, "steps": 120})
     assert info.state == JobState.completed, info.error
+    # back at the spot the user centred (an odd number of blocks had left it a block of moves away, 1.7 mm on
+    # the reference): within the moves' 2% scale noise, a small part of the field
+    end = np.array(inst.sim.truth_stage_um()[:2])
+    assert np.abs(end - start).max() < 150.0, (start, end)
     prof = ProfileStore(tmp_path).load_stage()
     # each move's length varies by 2% (the reference's scale noise): the job goes on past n = 10 until the
     # mean's standard error is within 0.3%, so the scale lands within the chain's 1% target

@@ -96,6 +96,7 @@ class StageScaleJob(Job):
             n_max = max(params.n, params.max_n)
             m.move_raw_steps(**{"d" + axis: -take})
             m.move_raw_steps(**{"d" + axis: take})
+            net = 0  # steps from where the axis started (after its take-up)
             while not _enough(vals, params) and attempts < 2 * n_max:
                 ref = ses.snap()
                 for _ in range(BLOCK):
@@ -104,6 +105,7 @@ class StageScaleJob(Job):
                     attempts += 1
                     d = direction * params.steps
                     m.move_raw_steps(**{"d" + axis: d})
+                    net += d
                     img = ses.snap()
                     um = sensor.measure_um(ref, img, d)
                     if um is None:
@@ -116,6 +118,11 @@ class StageScaleJob(Job):
                                  f"{params.se_target_pct:g}%)" if len(vals) > params.n else ""))
                 direction = -direction
                 m.move_raw_steps(**{"d" + axis: direction * take})
+                net += direction * take
+            # back to where the user centred the spot, approached from the same side (an odd number of blocks
+            # had left it a block away: 1.7 mm in y on the reference, and the next wizard met other tissue)
+            m.move_raw_steps(**{"d" + axis: -net - take})
+            m.move_raw_steps(**{"d" + axis: take})
             if len(vals) < max(2, params.n // 2):
                 raise CalibrationError(f"stage-scale: only {len(vals)} of {attempts} {axis} moves could be measured "
                                        f"({rejected} rejected): blank field, far out of focus, or no features? Focus on "
