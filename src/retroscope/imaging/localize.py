@@ -8,9 +8,13 @@
 - `locate`: where a view lies on an overview mosaic, coarse to fine. The view is first mapped into the
   overview's pixel frame with `M = A_overview · A_view⁻¹` (scale and rotation between the two objectives and
   camera modes, from their calibrated matrices), then searched over the whole overview at a coarse scale by
-  normalised cross-correlation (`cv2.matchTemplate`), the hit refined at finer scales in small windows and
-  to subpixel by a paraboloid through the correlation peak. The result says how good the best match is and
-  how much better than the best match elsewhere; `found` is false when either is too low (blank glass, a
+  normalised cross-correlation, the hit refined at full resolution in small windows and to subpixel by a
+  paraboloid through the correlation peak. The correlation is **masked**: each place is scored over the part
+  of the view that lies on the overview (its edges, a tile the scan did not take), both sides' mean and
+  variance over that overlap only, so a view half off the overview still scores what its half on it matches;
+  a place counts when at least `MIN_OVERLAP` of the view lies on the overview, and coarse places are ranked
+  by NCC·√overlap (a small overlap's chance correlation is wider). The result says how good the best match is
+  and how much better than the best match elsewhere; `found` is false when either is too low (blank glass, a
   view off the overview), never a silently accepted wrong place.
 
 Pure functions on arrays; coordinates are image (x = column, y = row).
@@ -106,16 +110,20 @@ class Location:
 
     x_px: float
     y_px: float
-    score: float  # NCC of the best match (band-passed), at full resolution
+    score: float  # NCC of the best match (band-passed, over the part of the view on the overview), full resolution
     second_score: float  # best full-resolution NCC of another candidate place (-1: none)
     coarse_score: float  # the coarse NCC of the place chosen
     found: bool
     reason: str = ""
+    overlap: float = 0.0  # the fraction of the view that lies on the overview there
 
 
 MIN_SCORE = 0.35
 MIN_MARGIN = 0.12  # the best match must beat the best elsewhere by this much (NCC at full resolution)
 CANDIDATES = 5  # coarse peaks verified at full resolution
+MIN_OVERLAP = 0.3  # a place counts when at least this fraction of the view lies on the overview
+MIN_SAMPLES = 400  # ... and its overlap holds this many independent samples (full-resolution px / SAMPLE_AREA_PX)
+SAMPLE_AREA_PX = 16.0  # the band-pass (σ 1–8 px) correlates neighbours over about 4×4 px
 
 
 def view_in_overview_frame(view_rgb: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -160,6 +168,49 @@ def _match(image: np.ndarray, templ: np.ndarray) -> np.ndarray:
     return cv2.matchTemplate(image, templ, cv2.TM_CCOEFF_NORMED)
 
 
+def _box_sums(x: np.ndarray, th: int, tw: int) -> np.ndarray:
+    """The sum of `x` over every th×tw placement (valid placements only), exact from the integral image."""
+    s = cv2.integral(x.astype(np.float64, copy=False))
+    return s[th:, tw:] - s[:-th, tw:] - s[th:, :-tw] + s[:-th, :-tw]
+
+
+def _masked_ncc(image: np.ndarray, covered: np.ndarray, templ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NCC of `templ` at every placement over `image`, over the pixels `covered` only (both sides' mean and
+    variance over that overlap: a view half off the overview scores what its half on it matches), and the
+    overlap's size (px) per placement. `image` is zero where not covered."""
+    th, tw = templ.shape
+    m = covered.astype(np.float32)
+    im = image.astype(np.float32) * m
+    t = templ.astype(np.float32)
+    n = _box_sums(m, th, tw)
+    s_i = _box_sums(im, th, tw)
+    s_ii = _box_sums(im * im, th, tw)
+
+    def ccorr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return cv2.matchTemplate(a, b, cv2.TM_CCORR).astype(np.float64)
+
+    s_t, s_tt, s_it = ccorr(m, t), ccorr(m, t * t), ccorr(im, t)
+    nn = np.maximum(n, 1.0)
+    var_i = s_ii - s_i * s_i / nn
+    var_t = s_tt - s_t * s_t / nn
+    den = np.sqrt(np.maximum(var_i, 0.0) * np.maximum(var_t, 0.0))
+    ok = (n >= 16) & (den > 1e-6 * nn)
+    ncc = np.where(ok, (s_it - s_i * s_t / nn) / np.where(ok, den, 1.0), -1.0)
+    return np.clip(ncc, -1.0, 1.0).astype(np.float32), n
+
+
+def masked_band_pass(grey: np.ndarray, covered: np.ndarray, low_sigma: float, high_sigma: float) -> np.ndarray:
+    """`band_pass` over the covered pixels only (normalised convolution: an edge of the overview is no
+    texture), zero elsewhere."""
+    m = covered.astype(np.float32)
+    g = grey.astype(np.float32) * m
+
+    def blur(sigma: float) -> np.ndarray:
+        return cv2.GaussianBlur(g, (0, 0), sigma) / np.maximum(cv2.GaussianBlur(m, (0, 0), sigma), 1e-3)
+
+    return (blur(low_sigma) - blur(high_sigma)) * m
+
+
 def _subpixel_peak(c: np.ndarray, ix: int, iy: int) -> tuple[float, float]:
     """Peak of a correlation surface to subpixel: a parabola through the 3 values along each axis."""
     def vertex(m1: float, c0: float, p1: float) -> float:
@@ -172,56 +223,108 @@ def _subpixel_peak(c: np.ndarray, ix: int, iy: int) -> tuple[float, float]:
     return ix + fx, iy + fy
 
 
+def _inside(shape: tuple[int, int]) -> Callable[[int, int, int, int], np.ndarray]:
+    """`covered` for an overview that covers its whole `shape` (h, w) (full-resolution px)."""
+    full_h, full_w = shape
+
+    def covered(x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        out = np.zeros((h, w), np.float32)
+        xs, ys, xe, ye = max(0, x0), max(0, y0), min(full_w, x0 + w), min(full_h, y0 + h)
+        if xe > xs and ye > ys:
+            out[ys - y0:ye - y0, xs - x0:xe - x0] = 1.0
+        return out
+
+    return covered
+
+
 def locate(view_rgb: np.ndarray, m: np.ndarray, coarse: np.ndarray, coarse_factor: float,
            window: Callable[[int, int, int, int], np.ndarray], *, min_score: float = MIN_SCORE,
-           min_margin: float = MIN_MARGIN) -> Location:
+           min_margin: float = MIN_MARGIN, coarse_covered: np.ndarray | None = None,
+           covered: Callable[[int, int, int, int], np.ndarray] | None = None,
+           near: tuple[float, float, float] | None = None) -> Location:
     """Find the view on an overview. `m`: overview px per view px (2×2); `coarse`: the whole overview's luma
     reduced by `coarse_factor`; `window(x0, y0, w, h)`: the overview's luma at full resolution over that
-    region (overview px; outside the overview filled with its background)."""
+    region (overview px; outside the overview filled with its background). `coarse_covered` (the coarse map's
+    shape) and `covered(x0, y0, w, h)` (full resolution) say where the overview has tiles (default: all of
+    the coarse map's extent); the view may hang off it by up to 1 − `MIN_OVERLAP`, and is scored over the
+    part that lies on it. `near` = (x, y, radius) in overview px: the view's centre is known to lie within
+    radius of (x, y) (a move of known size from a place found before): only there is searched, at full
+    resolution (no other place is compared: the prior is the significance)."""
     templ_full, mask = view_in_overview_frame(view_rgb, m)
     templ_full, (ox, oy) = _crop_valid(templ_full, mask)
     th, tw = templ_full.shape
     # centre of the view within the cropped template, in overview px
     cx = (mask.shape[1] - 1) / 2 - ox
     cy = (mask.shape[0] - 1) / 2 - oy
-
-    # coarse: the whole overview
     k = coarse_factor
+    if covered is None:
+        covered = _inside((int(coarse.shape[0] * k), int(coarse.shape[1] * k)))
+
     sig = 1.0
     tc = cv2.resize(templ_full, (max(4, int(round(tw / k))), max(4, int(round(th / k)))), interpolation=cv2.INTER_AREA)
-    if tc.shape[0] >= coarse.shape[0] or tc.shape[1] >= coarse.shape[1]:
+    if near is None and (tc.shape[0] >= coarse.shape[0] or tc.shape[1] >= coarse.shape[1]):
         return Location(0.0, 0.0, 0.0, 0.0, 0.0, False, "the view is larger than the overview")
     tbp, tsd = _normalise(band_pass(tc, sig, 6 * sig))
     if tsd < MIN_TEXTURE_SD:
         return Location(0.0, 0.0, 0.0, 0.0, 0.0, False, f"the view has nothing to match (texture sd {tsd:.2f})")
-    cc = _match(band_pass(coarse, sig, 6 * sig), tbp)
-    # the best few coarse peaks (each suppressing a template-sized neighbourhood) are each verified at full
-    # resolution: a weakly textured view can rank the right place second at the coarse scale
-    ry, rx = max(2, tc.shape[0] // 2), max(2, tc.shape[1] // 2)
-    peaks = []
-    ex = cc.copy()
-    for _ in range(CANDIDATES):
-        iy, ix = np.unravel_index(int(np.argmax(ex)), ex.shape)
-        if peaks and ex[iy, ix] < max(0.0, peaks[0][0] - 0.3):
-            break
-        peaks.append((float(ex[iy, ix]), int(ix), int(iy)))
-        ex[max(0, iy - ry):iy + ry + 1, max(0, ix - rx):ix + rx + 1] = -1.0
-    best_coarse = peaks[0][0]
+
+    # candidates: (coarse score, top-left of the template in full-resolution overview px)
+    cands: list[tuple[float, float, float]] = []
+    if near is None:
+        # coarse: the whole overview, padded so the view can hang off its edges by up to 1 − MIN_OVERLAP
+        cov = np.ones(coarse.shape, np.float32) if coarse_covered is None else coarse_covered.astype(np.float32)
+        py, px = int(math.ceil((1 - MIN_OVERLAP) * tc.shape[0])), int(math.ceil((1 - MIN_OVERLAP) * tc.shape[1]))
+        bp = cv2.copyMakeBorder(masked_band_pass(coarse, cov, sig, 6 * sig), py, py, px, px, cv2.BORDER_CONSTANT, 0)
+        cov = cv2.copyMakeBorder(cov, py, py, px, px, cv2.BORDER_CONSTANT, 0)
+        cc, n = _masked_ncc(bp, cov, tbp)
+        frac = n / tc.size
+        # ranked by NCC·√overlap (∝ its z-score): a small overlap's chance NCC is wider, so it must match better
+        ex = np.where(frac >= MIN_OVERLAP, cc * np.sqrt(np.clip(frac, 0.0, 1.0)), -1.0).astype(np.float32)
+        # the best few coarse peaks (each suppressing a template-sized neighbourhood) are each verified at full
+        # resolution: a weakly textured view can rank the right place second at the coarse scale
+        ry, rx = max(2, tc.shape[0] // 2), max(2, tc.shape[1] // 2)
+        best = None
+        for _ in range(CANDIDATES):
+            iy, ix = np.unravel_index(int(np.argmax(ex)), ex.shape)
+            z = float(ex[iy, ix])
+            if z <= -1.0 or (best is not None and z < max(0.0, best - 0.3)):
+                break
+            best = z if best is None else best
+            cands.append((float(cc[iy, ix]), (int(ix) - px) * k, (int(iy) - py) * k))
+            ex[max(0, iy - ry):iy + ry + 1, max(0, ix - rx):ix + rx + 1] = -1.0
+        margin = int(math.ceil(3 * k)) + 4
+    else:
+        cands.append((-1.0, near[0] - cx, near[1] - cy))
+        margin = int(math.ceil(near[2])) + 4
 
     # fine: a window around each candidate at full resolution, searched a few coarse pixels around it
-    margin = int(math.ceil(3 * k)) + 4
     tf, _ = _normalise(band_pass(templ_full, 1.0, 8.0))
+    min_n = max(MIN_OVERLAP * tw * th, MIN_SAMPLES * SAMPLE_AREA_PX)
     found = []
-    for c_score, ix, iy in peaks:
-        x0 = int(round(ix * k)) - margin
-        y0 = int(round(iy * k)) - margin
-        region = window(x0, y0, tw + 2 * margin, th + 2 * margin).astype(np.float32)
-        cf = _match(band_pass(region, 1.0, 8.0), tf)
+    for c_score, tx, ty in cands:
+        x0 = int(round(tx)) - margin
+        y0 = int(round(ty)) - margin
+        ww, wh = tw + 2 * margin, th + 2 * margin
+        cov = covered(x0, y0, ww, wh)
+        if float(cov.sum()) < min_n:
+            continue
+        region = window(x0, y0, ww, wh).astype(np.float32)
+        if cov.min() > 0:  # all on the overview: the plain NCC is the masked one
+            cf = _match(band_pass(region, 1.0, 8.0), tf)
+            n = np.full(cf.shape, float(tw * th))
+        else:
+            cf, n = _masked_ncc(masked_band_pass(region, cov, 1.0, 8.0), cov, tf)
+            cf = np.where(n >= min_n, cf, -1.0).astype(np.float32)
         fy, fx = np.unravel_index(int(np.argmax(cf)), cf.shape)
+        if cf[fy, fx] <= -1.0:
+            continue
         sx, sy = _subpixel_peak(cf, int(fx), int(fy))
-        found.append((float(cf[fy, fx]), x0 + sx + cx, y0 + sy + cy, c_score))
+        found.append((float(cf[fy, fx]), x0 + sx + cx, y0 + sy + cy, c_score, float(n[fy, fx]) / (tw * th)))
+    if not found:
+        return Location(0.0, 0.0, 0.0, -1.0, cands[0][0] if cands else 0.0, False,
+                        f"the view lies on the overview nowhere (less than {MIN_OVERLAP:.0%} of it)")
     found.sort(key=lambda f: -f[0])
-    score, x, y, coarse_score = found[0]
+    score, x, y, coarse_score, overlap = found[0]
     # the best elsewhere: another candidate that did not converge onto the same place
     others = [f[0] for f in found[1:] if math.hypot(f[1] - x, f[2] - y) > 0.25 * min(tw, th)]
     second = max(others) if others else -1.0
@@ -231,4 +334,4 @@ def locate(view_rgb: np.ndarray, m: np.ndarray, coarse: np.ndarray, coarse_facto
     elif score - second < min_margin:
         reason = (f"ambiguous: the best match (NCC {score:.2f}) is not clearly better than another place "
                   f"({second:.2f})")
-    return Location(float(x), float(y), score, second, coarse_score, not reason, reason)
+    return Location(float(x), float(y), score, second, coarse_score, not reason, reason, overlap)
