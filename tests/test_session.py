@@ -167,11 +167,6 @@ def test_scan_tiles_are_stored_where_they_were_taken(client, scan_folder):
         assert ncc >= 0.8, (rec.index, ncc)
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14, open: relocalize's slack take-up (raw +1.5 b) and compensated "
-                   "return leave the view up to one backlash from where it was (the travel the unknown slack "
-                   "swallowed: −273 µm in x measured here), partly outside this 2×2 overview (the last tile is an "
-                   "edge tile), and locate finds nothing on a view partly outside (NCC 0.01–0.02 at −273 µm and at "
-                   "(−149, +90) µm; 0.92 at the tile itself): acquisition/relocalize.py (see the driver report)")
 def test_relocalize_on_the_scan_keeps_the_frame(client, scan_folder):
     run_job(client, "relocalize", {"overview": scan_folder})
     assert first_absolute_move_miss(client) < MISS_UM

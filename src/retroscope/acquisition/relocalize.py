@@ -7,15 +7,21 @@ over the tiles — the overview's frame is the stage frame it was scanned in). T
 on the overview (`retroscope.imaging.localize.locate`: coarse over the whole map, fine around the hit),
 after mapping it into the overview's pixels with `A_overview · A_view⁻¹`; its centre `q` gives the stage
 position for the overview objective `s = −A⁻¹(q − centre − c)`, and for the objective in use that plus the
-difference of their parcentric offsets. A hand move leaves the slack of x and y anywhere, and a move
-planned with an unknown slack misses by up to half the backlash (82-134 µm on the reference): so before the
-view is taken, x and y are taken up by a raw move longer than their backlash (`take_up_slack`), then a
-compensated move back by the same steps (near the view the user had: within the slack the take-up
-met, unknown before), all before the view is taken; the motion layer takes the position found with the
-slack known, and the position is verified again.
+difference of their parcentric offsets. The search scores the part of the view that lies on the overview
+(a view may hang off its edge, or over a tile the scan did not take, by up to 1 − `localize.MIN_OVERLAP`).
+
+A hand move leaves the slack of x and y anywhere, and a move planned with an unknown slack misses by up to
+half the backlash (82-134 µm on the reference). So the view the user has is found first; then x and y are
+taken up by a raw move longer than their backlash (`take_up_slack`, toward the overview's middle), which
+lands short of its steps by what the unknown slack swallowed (0 to one backlash); the view there is found
+near where that puts it, and the motion layer is given that position with the slack now known; a
+compensated move (on that known slack) takes the view back to where the user had it, found there again
+(near where it was: the return lands within a reversal's jitter), and that position is set.
 
 A view that matches nowhere (off the scanned region, blank glass, ambiguous) is reported "not found" with
-its best score, and the position is left as it was (unverified).
+its best score; nothing has moved and the position is left as it was (unverified). A view found that is not
+found again after the take-up (it should not happen: it is searched where the moves put it) leaves the
+position unverified, with the reason.
 """
 
 from __future__ import annotations
@@ -67,6 +73,10 @@ class Overview:
         self.c = (self.positions - pred).mean(axis=0)  # p = −A·s + c
         self.coarse_factor = max(1, int(math.ceil(max(self.width, self.height) / COARSE_MAX_PX)))
         self.coarse = self._render_coarse()
+        k = self.coarse_factor
+        self.coarse_covered = self._covered_by_tiles(self.positions / k, (self.tile_shape[0] / k,
+                                                                          self.tile_shape[1] / k),
+                                                     (0, 0, self.coarse.shape[1], self.coarse.shape[0]))
 
     def _solved(self, recs) -> np.ndarray | None:
         path = self.folder / "stitch.json"
@@ -91,6 +101,25 @@ class Overview:
 
         img = render_region(small, self.positions / k, sh, (0, 0, math.ceil(self.width / k), math.ceil(self.height / k)))
         return to_luma(img)
+
+    @staticmethod
+    def _covered_by_tiles(positions: np.ndarray, tile_shape: tuple[float, float],
+                          region: tuple[int, int, int, int]) -> np.ndarray:
+        """1 where a tile reaches over region (x0, y0, w, h), a pixel in from each tile's edge (its border
+        pixels blend with the empty background), else 0."""
+        x0, y0, w, h = region
+        out = np.zeros((h, w), np.float32)
+        th, tw = tile_shape
+        for px, py in positions:
+            xs, ys = max(0, int(math.ceil(px)) + 1 - x0), max(0, int(math.ceil(py)) + 1 - y0)
+            xe, ye = min(w, int(math.floor(px + tw)) - 1 - x0), min(h, int(math.floor(py + th)) - 1 - y0)
+            if xe > xs and ye > ys:
+                out[ys:ye, xs:xe] = 1.0
+        return out
+
+    def covered(self, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        """Where the overview has tiles over (x0, y0, w, h), at full resolution (1: covered)."""
+        return self._covered_by_tiles(self.positions, self.tile_shape, (int(x0), int(y0), int(w), int(h)))
 
     def window(self, x0: int, y0: int, w: int, h: int) -> np.ndarray:
         """The overview's luma at full resolution over (x0, y0, w, h) (outside the map: blank)."""
@@ -122,13 +151,15 @@ TAKE_UP_BACKLASH_FACTOR = 1.5  # the raw take-up is this many backlash widths (+
 # width still leaves the slack fully taken up
 
 
-def take_up_slack(motion) -> tuple[int, int]:
-    """Take up the x and y slack with a raw move (+ on each axis, − where + would cross a soft limit) longer
-    than the backlash, so the motion layer knows the slack whatever a hand move left; returns the steps."""
+def take_up_slack(motion, prefer: tuple[int, int] = (1, 1)) -> tuple[int, int]:
+    """Take up the x and y slack with a raw move (in the `prefer` direction per axis, the other way where that
+    would cross a soft limit) longer than the backlash, so the motion layer knows the slack whatever a hand
+    move left; returns the steps."""
     from retroscope.motion.controller import SoftLimitError
 
     steps = {a: int(math.ceil(TAKE_UP_BACKLASH_FACTOR * motion.profile.axis(a).backlash_steps)) + 10 for a in "xy"}
-    for sx, sy in ((1, 1), (-1, 1), (1, -1), (-1, -1)):
+    px, py = prefer
+    for sx, sy in ((px, py), (-px, py), (px, -py), (-px, -py)):
         try:
             motion.move_raw_steps(dx=sx * steps["x"], dy=sy * steps["y"])
             return sx * steps["x"], sy * steps["y"]
@@ -137,31 +168,102 @@ def take_up_slack(motion) -> tuple[int, int]:
     return 0, 0
 
 
+def _take_up_reach_um(motion, taken: tuple[int, int]) -> tuple[np.ndarray, float]:
+    """Where a raw take-up of `taken` steps moved the stage (µm, x and y) and within what radius: it loses
+    between 0 and one backlash width to the unknown slack (the width itself known to a fifth or so), plus its
+    jitter."""
+    mean, half = [], []
+    for a, n in zip("xy", taken):
+        ax = motion.profile.axis(a)
+        b = ax.backlash_steps
+        sd_b = ax.backlash_sd_steps if ax.backlash_sd_steps > 0 else 0.1 * b
+        mean.append((n - math.copysign(b / 2, n)) * ax.um_per_step if n else 0.0)
+        half.append((0.75 * b + 3 * sd_b + 0.05 * abs(n) + 5) * ax.um_per_step if n else 0.0)
+    return np.array(mean), math.hypot(*half)
+
+
+def _return_reach_um(motion, taken: tuple[int, int]) -> float:
+    """How far a compensated move back over the take-up may land from where it was planned (µm): a reversal's
+    jitter and the scale error over its length, on each axis, and the take-up end's location error."""
+    half = []
+    for a, n in zip("xy", taken):
+        ax = motion.profile.axis(a)
+        sd_b = ax.backlash_sd_steps if ax.backlash_sd_steps > 0 else 0.1 * ax.backlash_steps
+        frac = ax.um_per_step_sd / ax.um_per_step if ax.um_per_step_sd > 0 else 0.03
+        half.append((3 * sd_b + 3 * frac * abs(n) + 5) * ax.um_per_step)
+    return math.hypot(*half) + 10.0
+
+
 def relocalize(motion, camera, overview: Overview, view_matrix, *, parcentric_um=(0.0, 0.0),
                overview_parcentric_um=(0.0, 0.0), apply: bool = True) -> tuple[RelocalizeResult, Location]:
-    """Snap, find the view on the overview, and (`apply`) give the motion layer the position found, with the
-    x/y slack taken up before the snap (so the next move is planned on a known slack)."""
+    """Find the view on the overview, and (`apply`) give the motion layer the position found with the x/y slack
+    known, the view back where the user had it.
+
+    The view the user has is searched first (not found: nothing has moved). The slack is then taken up
+    toward the overview's middle (a raw move longer than the backlash: it lands up to one backlash short of
+    its steps, by the slack a hand move left), the view there found near where that puts it, the position
+    set from it with the slack now known, and the stage moved back (compensated: that slack is known) to the
+    position the view was found at; the view there is found again and gives the position set. A view at the
+    take-up's end that cannot be found (blank glass there) falls back on a compensated move back by the
+    take-up's steps, which lands within one backlash of the start: searched there."""
     t0 = time.perf_counter()
-    a_view = np.asarray(view_matrix, float)
-    if apply:
-        taken = take_up_slack(motion)
-        if any(taken):  # back near the view the user had, compensated on the slack now known
-            motion.move_by_steps(dx=-taken[0], dy=-taken[1], mode="slack_state")
-    frame = camera.snap()
-    loc = locate(frame.image, overview.matrix @ np.linalg.inv(a_view), overview.coarse, overview.coarse_factor,
-                 overview.window)
+    m = overview.matrix @ np.linalg.inv(np.asarray(view_matrix, float))
+    a_ov = overview.matrix
+    px_per_um = float(np.linalg.norm(a_ov, 2))
     before = motion.position_um()
-    common = {"score": round(loc.score, 4), "second_score": round(loc.second_score, 4), "reason": loc.reason,
-              "overview": str(overview.folder), "objective": getattr(getattr(motion, "objective", None), "name", ""),
-              "previous_x_um": before[0], "previous_y_um": before[1]}
-    if not loc.found:
-        return RelocalizeResult(found=False, time_s=time.perf_counter() - t0, **common), loc
-    sx, sy = overview.stage_um(loc.x_px, loc.y_px)
-    x = sx + parcentric_um[0] - overview_parcentric_um[0]
-    y = sy + parcentric_um[1] - overview_parcentric_um[1]
-    if apply:
-        motion.set_position_um(x_um=x, y_um=y, keep_slack=True)
-    return RelocalizeResult(found=True, x_um=x, y_um=y, time_s=time.perf_counter() - t0, **common), loc
+
+    def find(near=None) -> Location:
+        return locate(camera.snap().image, m, overview.coarse, overview.coarse_factor, overview.window,
+                      coarse_covered=overview.coarse_covered, covered=overview.covered, near=near)
+
+    def stage_xy(loc: Location) -> tuple[float, float]:
+        sx, sy = overview.stage_um(loc.x_px, loc.y_px)
+        return sx + parcentric_um[0] - overview_parcentric_um[0], sy + parcentric_um[1] - overview_parcentric_um[1]
+
+    def result(loc: Location) -> RelocalizeResult:
+        common = {"score": round(loc.score, 4), "second_score": round(loc.second_score, 4), "reason": loc.reason,
+                  "overview": str(overview.folder),
+                  "objective": getattr(getattr(motion, "objective", None), "name", ""),
+                  "previous_x_um": before[0], "previous_y_um": before[1]}
+        if not loc.found:
+            return RelocalizeResult(found=False, time_s=time.perf_counter() - t0, **common)
+        x, y = stage_xy(loc)
+        return RelocalizeResult(found=True, x_um=x, y_um=y, time_s=time.perf_counter() - t0, **common)
+
+    loc = find()  # the view the user has
+    if not loc.found or not apply:
+        return result(loc), loc
+    here_px = np.array([loc.x_px, loc.y_px])
+    here_um = stage_xy(loc)
+    # toward the overview's middle, so the view at the take-up's end stays on it: p = −A·s + c
+    to_middle = -np.linalg.solve(a_ov, np.array([overview.width / 2, overview.height / 2]) - here_px)
+    taken = take_up_slack(motion, (1 if to_middle[0] >= 0 else -1, 1 if to_middle[1] >= 0 else -1))
+    if any(taken):
+        moved_um, reach_um = _take_up_reach_um(motion, taken)
+        at = here_px - a_ov @ moved_um
+        end = find(near=(float(at[0]), float(at[1]), reach_um * px_per_um))
+        if end.found:  # the slack known and the position: back to where the view was, compensated on both
+            from retroscope.motion.controller import SoftLimitError
+
+            motion.set_position_um(*stage_xy(end), keep_slack=True)
+            try:
+                motion.move_to_um(x_um=here_um[0], y_um=here_um[1], mode="slack_state", closed_loop=False)
+            except SoftLimitError:  # the view stays at the take-up's end, found there
+                motion.set_position_um(*stage_xy(end), keep_slack=True)
+                return result(end), end
+            radius_um = _return_reach_um(motion, taken)
+        else:  # back by the same steps: short of the start by what the take-up lost (0 to one backlash)
+            motion.move_by_steps(dx=-taken[0], dy=-taken[1], mode="slack_state", closed_loop=False)
+            radius_um = reach_um
+            here_px = here_px - a_ov @ (moved_um - np.array([taken[0] * motion.profile.x.um_per_step,
+                                                             taken[1] * motion.profile.y.um_per_step]))
+        loc = find(near=(float(here_px[0]), float(here_px[1]), radius_um * px_per_um))
+        if not loc.found:
+            motion.mark_unverified(f"re-localization: the view was found, but not again after the slack "
+                                   f"take-up ({loc.reason})")
+            return result(loc), loc
+    motion.set_position_um(*stage_xy(loc), keep_slack=True)
+    return result(loc), loc
 
 
 class RelocalizeParams(JobParams):
