@@ -168,5 +168,17 @@ def test_scan_tiles_are_stored_where_they_were_taken(client, scan_folder):
 
 
 def test_relocalize_on_the_scan_keeps_the_frame(client, scan_folder):
-    run_job(client, "relocalize", {"overview": scan_folder})
+    # The view is the scan's last tile, at the edge of this small overview. Relocalize takes the slack up (a raw
+    # move: it lands short of its steps by what the unknown slack swallowed, up to one backlash) and comes back
+    # compensated on the slack it then knows: the view stays where it was within a reversal's jitter and the
+    # scale error over the way back (SD ~10 µm in x, ~20 µm in y here; 100 µm is over 3 SD of both). Before,
+    # the return left it up to one backlash away (−273 µm in x measured), partly off the overview, not found.
+    t0 = truth_xy(client)
+    job = run_job(client, "relocalize", {"overview": scan_folder})
+    moved = truth_xy(client) - t0
+    print(f"relocalize moved the view by {moved.round(1)} µm")
+    assert float(np.hypot(*moved)) < 100.0, moved
+    st = wait_idle(client)
+    assert st["position_verified"] and (st["x_um"], st["y_um"]) == pytest.approx(
+        (job["result"]["x_um"], job["result"]["y_um"]), abs=0.01)
     assert first_absolute_move_miss(client) < MISS_UM
