@@ -167,11 +167,18 @@ def test_scan_tiles_are_stored_where_they_were_taken(client, scan_folder):
         assert ncc >= 0.8, (rec.index, ncc)
 
 
-@pytest.mark.xfail(strict=False, reason="issue 14, open: relocalize's slack take-up (raw +1.5 b) and compensated "
-                   "return leave the view up to one backlash from where it was (the travel the unknown slack "
-                   "swallowed: −273 µm in x measured here), partly outside this 2×2 overview (the last tile is an "
-                   "edge tile), and locate finds nothing on a view partly outside (NCC 0.01–0.02 at −273 µm and at "
-                   "(−149, +90) µm; 0.92 at the tile itself): acquisition/relocalize.py (see the driver report)")
 def test_relocalize_on_the_scan_keeps_the_frame(client, scan_folder):
-    run_job(client, "relocalize", {"overview": scan_folder})
+    # The view is the scan's last tile, at the edge of this small overview. Relocalize takes the slack up (a raw
+    # move: it lands short of its steps by what the unknown slack swallowed, up to one backlash) and comes back
+    # compensated on the slack it then knows: the view stays where it was within a reversal's jitter and the
+    # scale error over the way back (SD ~10 µm in x, ~20 µm in y here; 100 µm is over 3 SD of both). Before,
+    # the return left it up to one backlash away (−273 µm in x measured), partly off the overview, not found.
+    t0 = truth_xy(client)
+    job = run_job(client, "relocalize", {"overview": scan_folder})
+    moved = truth_xy(client) - t0
+    print(f"relocalize moved the view by {moved.round(1)} µm")
+    assert float(np.hypot(*moved)) < 100.0, moved
+    st = wait_idle(client)
+    assert st["position_verified"] and (st["x_um"], st["y_um"]) == pytest.approx(
+        (job["result"]["x_um"], job["result"]["y_um"]), abs=0.01)
     assert first_absolute_move_miss(client) < MISS_UM
