@@ -160,6 +160,27 @@ def test_flat_field_from_tiles_removes_seams():
     assert after < 0.2 * before, (before, after)
 
 
+def test_flat_field_refined_on_the_overlaps_corrects_the_field_edges():
+    """The overlaps see one specimen at two places of the field: an estimate that is wrong at the field's edges
+    (where the mosaic's outer edge shows it unblended) is pulled to the shading there, with the stage's error."""
+    from retroscope.imaging.flatfield import _pair_overlaps, _refine_on_overlaps
+
+    tiles, truth, pred = make_scan(4, 4, stage_sd=15.0, vignette=0.25, seed=3)
+    overlaps = _pair_overlaps(lambda i: tiles[i], pred, (H, W))
+    assert len(overlaps) >= len(candidate_pairs(pred, (H, W))) - 2  # (nearly) every textured overlap aligned
+    true_log = np.log(vignetting(H, W, 0.25))
+    xn = (np.arange(W) + 0.5) / W * 2 - 1
+    wrong = np.repeat(true_log[..., None] + (0.02 * xn ** 4)[None, :, None] + np.log(200.0), 3, axis=2)
+
+    def edge_error(log_flat):
+        e = (log_flat - true_log[..., None]).mean(axis=2)
+        return max(abs(float(e[:, :32].mean() - e[:, 32:64].mean())), abs(float(e[:, -32:].mean() - e[:, -64:-32].mean())))
+
+    before, after = edge_error(wrong), edge_error(_refine_on_overlaps(wrong, overlaps, 6))
+    assert before > 0.004
+    assert after < 0.3 * before, (before, after)
+
+
 def test_flat_field_needs_enough_tiles():
     tiles, _, _ = make_scan(1, 2)
     with pytest.raises(FlatFieldError, match="at least"):

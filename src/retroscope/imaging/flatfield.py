@@ -11,6 +11,16 @@ it by least squares, so that what is left of the specimen and the noise do not e
 pink stroma absorbs green, so green was over-corrected and blank glass came out lime green.) Saturated
 pixels are left out.
 
+**Refined on the overlaps** (with positions): a polynomial fitted over the whole field is least sure at the
+field's edges, and at the mosaic's outer edge nothing blends those pixels away (the 8×8 reference scan: the
+outermost 32 px of the mosaic 0.07 % off the next 32 px, twice the tile-to-tile spread). Where two tiles
+overlap, the same specimen lies under two places of the field, so their log ratio is the shading's difference
+alone (plus the pair's exposure difference, left free). Up to `OVERLAP_PAIRS` pairs are aligned on their
+overlap (phase correlation, 4× reduced then full size: the stage's guess is tens of px off), reduced 8× and a
+smooth correction (degree 2..`REFINE_DEGREE`; a tilt is one exposure difference to a pair, so it stays the
+estimate's) is fitted to their differences by least squares, held to the estimate by `REFINE_PRIOR` (the
+overlaps alone pin the edges, not the centre). Pairs with too little texture to align are left out.
+
 The result is a *flat* (the smooth expected blank-field image in DN), turned into a per-pixel gain with the
 capture pipeline's own `retroscope.imaging.correction.flat_field_gain` and applied with `correct_frame`, so a
 scan corrected from its own tiles and one corrected from a blank-field reference behave alike.
@@ -31,6 +41,12 @@ MIN_TILES = 8  # fewer tiles than this: the median still shows the specimen; no 
 SATURATED_DN = 250.0
 BRIGHT_PERCENTILE = 90.0  # the upper envelope of a pixel's luma over the tiles (robust to one bright outlier)
 BRIGHT_BAND = 0.06  # log luma below the envelope still counted as a witness (noise, lamp flicker: < 1 %)
+OVERLAP_PAIRS = 64  # overlapping pairs the refinement looks at (spread over the scan)
+REFINE_DEGREE = 6  # the refined estimate's polynomial degree (a degree-4 log fit misses the edges by ~0.1 %)
+REFINE_PRIOR = 0.1  # weight of the estimate against the overlaps, per pixel (tried 0.003-0.1 on a 6×6 scan)
+ALIGN_REDUCE = 4
+MIN_ALIGN_RESPONSE = 0.05  # phase correlation peak below which an overlap is not aligned (glass, lumen)
+MIN_REFINE_PAIRS = 4
 
 
 class FlatFieldError(ValueError):
@@ -129,7 +145,138 @@ def estimate_flat(tiles: Sequence[np.ndarray] | Callable[[int], np.ndarray], n: 
     best = min(score, key=lambda k: score[k]) if np.isfinite(min(score.values())) else "median"
     if best == "none":
         return np.full(shape, float(np.nanpercentile(stack, 98)), np.float32)
-    return np.exp(fitted(candidates[best], shape[0], shape[1]))
+    get = tiles if callable(tiles) else (lambda i: tiles[i])  # type: ignore[index]
+    overlaps = _pair_overlaps(get, np.asarray(positions, float), shape)
+    if len(overlaps) < MIN_REFINE_PAIRS:
+        return np.exp(fitted(candidates[best], shape[0], shape[1]))
+    degree = max(degree, REFINE_DEGREE)  # `fitted` reads it: the refined estimate is fitted at this degree
+    log_flat = fitted(candidates[best], shape[0], shape[1]).astype(np.float64)
+    return np.exp(_refine_on_overlaps(log_flat, overlaps, degree)).astype(np.float32)
+
+
+def _overlap_slices(dx: int, dy: int, w: int, h: int):
+    """The overlap of two tiles whose origins are (dx, dy) apart, in whole reduced pixels: (slices in the
+    first tile, slices in the second), or None when it is too thin."""
+    x0, x1 = max(0, dx), min(w, w + dx)
+    y0, y1 = max(0, dy), min(h, h + dy)
+    x0 += (x1 - x0) % REDUCE
+    y0 += (y1 - y0) % REDUCE
+    if x1 - x0 < 4 * REDUCE or y1 - y0 < 4 * REDUCE:
+        return None
+    return (slice(y0, y1), slice(x0, x1)), (slice(y0 - dy, y1 - dy), slice(x0 - dx, x1 - dx))
+
+
+def _shift_on(a: np.ndarray, b: np.ndarray, reduce: int) -> tuple[float, float, float]:
+    """Phase correlation of two RGB crops' high-passed luma, `reduce`× smaller: (dx, dy) in full px, peak."""
+    ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).astype(np.float32) for x in (a, b))
+    if reduce > 1:
+        size = (ga.shape[1] // reduce, ga.shape[0] // reduce)
+        ga, gb = (cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (ga, gb))
+    if min(ga.shape) < 8:
+        return 0.0, 0.0, 0.0
+    ga, gb = (g - cv2.GaussianBlur(g, (0, 0), 3.0) for g in (ga, gb))  # the shading itself out
+    (sx, sy), peak = cv2.phaseCorrelate(ga, gb, cv2.createHanningWindow((ga.shape[1], ga.shape[0]), cv2.CV_32F))
+    return sx * reduce, sy * reduce, float(peak)
+
+
+def _pair_overlaps(get: Callable[[int], np.ndarray], positions: np.ndarray, shape: tuple[int, ...]) -> list:
+    """Up to OVERLAP_PAIRS side-by-side pairs aligned on their overlap: (crop of the first tile, of the second,
+    slices in the first, slices in the second), full size."""
+    from retroscope.imaging.stitch import candidate_pairs
+
+    h, w = shape[:2]
+    pairs = candidate_pairs(positions, (h, w))
+    if len(pairs) > OVERLAP_PAIRS:
+        pairs = [pairs[k] for k in np.linspace(0, len(pairs) - 1, OVERLAP_PAIRS).round().astype(int)]
+    cache: dict[int, np.ndarray] = {}
+
+    def load(i: int) -> np.ndarray:
+        if i not in cache:
+            if len(cache) >= 8:  # pairs come in scan order: a tile is wanted again soon or never
+                cache.pop(next(iter(cache)))
+            cache[i] = get(i)
+        return cache[i]
+
+    out = []
+    for a, b in pairs:
+        ta, tb = load(a), load(b)
+        dx, dy = (int(round(v)) for v in positions[b] - positions[a])
+        for reduce in (ALIGN_REDUCE, 1):
+            sl = _overlap_slices(dx, dy, w, h)
+            if sl is None:
+                break
+            sx, sy, peak = _shift_on(ta[sl[0]], tb[sl[1]], reduce)
+            if peak < MIN_ALIGN_RESPONSE or (reduce == 1 and max(abs(sx), abs(sy)) > 2 * ALIGN_REDUCE):
+                sl = None
+                break
+            dx, dy = int(round(dx - sx)), int(round(dy - sy))
+        sl = _overlap_slices(dx, dy, w, h) if sl is not None else None
+        if sl is not None:
+            out.append((ta[sl[0]], tb[sl[1]], sl[0], sl[1]))
+    return out
+
+
+def _poly_terms(xn: np.ndarray, yn: np.ndarray, degree: int, lowest: int) -> np.ndarray:
+    return np.stack([xn ** (d - k) * yn ** k for d in range(lowest, degree + 1) for k in range(d + 1)], axis=-1)
+
+
+def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np.ndarray:
+    """`log_flat` (h, w, 3) plus, per channel, the smooth correction (degree 2..degree) that the overlaps'
+    log differences ask for, each pair's exposure difference free, held to the estimate by REFINE_PRIOR."""
+    h, w = log_flat.shape[:2]
+
+    def reduce(x: np.ndarray) -> np.ndarray:
+        return cv2.resize(x, (x.shape[1] // REDUCE, x.shape[0] // REDUCE), interpolation=cv2.INTER_AREA)
+
+    def centres(sl: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
+        xs = (np.arange(sl[1].start, sl[1].stop, REDUCE) + REDUCE / 2) / w * 2 - 1
+        ys = (np.arange(sl[0].start, sl[0].stop, REDUCE) + REDUCE / 2) / h * 2 - 1
+        return np.meshgrid(xs, ys)
+
+    rows: list[list[np.ndarray]] = [[], [], []]
+    rhs: list[list[np.ndarray]] = [[], [], []]
+    for ta, tb, sa, sb in overlaps:
+        ra, rb = reduce(ta.astype(np.float32)), reduce(tb.astype(np.float32))
+        fa, fb = reduce(log_flat[sa]), reduce(log_flat[sb])
+        phi = _poly_terms(*centres(sa), degree, 2) - _poly_terms(*centres(sb), degree, 2)
+        phi = phi.reshape(-1, phi.shape[-1])
+        for c in range(3):
+            ok = ((ra[..., c] < SATURATED_DN) & (rb[..., c] < SATURATED_DN) & (ra[..., c] >= 1.0)
+                  & (rb[..., c] >= 1.0)).ravel()
+            if ok.sum() < 16:
+                continue
+            d = (np.log(np.maximum(ra[..., c], 1.0)) - np.log(np.maximum(rb[..., c], 1.0))
+                 - (fa[..., c] - fb[..., c])).ravel()[ok]
+            p = phi[ok]
+            rows[c].append(p - p.mean(axis=0))  # the pair's exposure difference out
+            rhs[c].append(d - d.mean())
+    hs, ws = h // REDUCE, w // REDUCE
+    gx, gy = np.meshgrid((np.arange(ws) + 0.5) / ws * 2 - 1, (np.arange(hs) + 0.5) / hs * 2 - 1)
+    field = _poly_terms(gx, gy, degree, 2).reshape(hs * ws, -1)
+    field -= field.mean(axis=0)
+    xf = (np.arange(w) + 0.5) / w * 2 - 1
+    yf = (np.arange(h) + 0.5) / h * 2 - 1
+    out = log_flat.copy()
+    for c in range(3):
+        if not rows[c]:
+            continue
+        a, y = np.concatenate(rows[c]), np.concatenate(rhs[c])
+        prior = field.T @ field * (REFINE_PRIOR * len(y) / len(field))  # the correction's size over the field
+
+        def solve(a: np.ndarray, y: np.ndarray) -> np.ndarray:
+            return np.linalg.solve(a.T @ a + prior + 1e-9 * np.eye(a.shape[1]), a.T @ y)
+
+        coef = solve(a, y)
+        res = y - a @ coef
+        mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        keep = np.abs(res) <= 4 * max(mad, 1e-6)  # dust, a misaligned stretch
+        coef = solve(a[keep], y[keep])
+        i = 0
+        for d in range(2, degree + 1):
+            for k in range(d + 1):
+                out[..., c] += coef[i] * np.outer(yf ** k, xf ** (d - k))
+                i += 1
+    return out
 
 
 def _one_shape(median: np.ndarray, log_stack: np.ndarray) -> np.ndarray:
