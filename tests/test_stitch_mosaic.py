@@ -62,3 +62,15 @@ def test_bioformats_reads_the_pyramid(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:]
     assert "Series count = 1" in r.stdout and "Resolutions = 4" in r.stdout
     assert 'PhysicalSizeX="0.8"' in r.stdout
+
+
+def test_mosaic_outer_edge_keeps_the_tiles_value_at_subpixel_positions():
+    """The last partial pixel along the mosaic's outer edge is the tile's, not darkened toward the fill (a
+    shifted tile times shifted weights gave (1 − f) of it there: a dark line around every mosaic)."""
+    from retroscope.imaging.blend import render_mosaic
+
+    tile = np.full((40, 60, 3), 200, np.uint8)
+    m, _ = render_mosaic([tile, tile], np.array([[0.5, 0.3], [50.5, 0.3]]), (40, 60), background=0)
+    covered = m[..., 0] > 0
+    assert covered.sum() > 0.9 * m.shape[0] * m.shape[1]
+    assert int(m[..., 0][covered].min()) == 200, np.unique(m[..., 0])

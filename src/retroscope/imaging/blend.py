@@ -81,11 +81,14 @@ def render_region(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[in
         # place: output pixel (X, Y) of the region samples the tile at (X - px, Y - py)
         ow, oh = rx1 - rx0, ry1 - ry0
         m = np.float32([[1, 0, (sx0 + ix0 + fx) - rx0], [0, 1, (sy0 + iy0 + fy) - ry0]])
-        shifted = cv2.warpAffine(src, m, (ow, oh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                 borderValue=(0, 0, 0))
+        # the weighted tile and the weights shifted alike (premultiplied): at a tile's own border the
+        # interpolation reaches outside it, and both fall there together, so the last partial pixel of the
+        # mosaic's outer edge keeps the tile's value (a shifted tile times shifted weights darkened it by 1 − f)
+        shifted = cv2.warpAffine(src * wt[..., None], m, (ow, oh), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
         wsh = cv2.warpAffine(wt, m, (ow, oh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=0)
-        acc[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += shifted * wsh[..., None]
+        acc[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += shifted
         wsum[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] += wsh
     out = np.empty((rh, rw, 3), np.float32)
     out[:] = np.broadcast_to(np.asarray(background, np.float32), (3,))
