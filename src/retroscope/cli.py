@@ -1147,11 +1147,14 @@ def bench_stream_cmd(
     pairs: int = typer.Option(2, "--pairs", min=1, max=10, help="Scans without and with the clients, alternated."),
     sim_speed: float = typer.Option(1.0, "--sim-speed", help="Simulated mechanics N times faster (1: real)."),
     sim_config: Optional[Path] = SimConfigOpt,
+    hog: int = typer.Option(0, "--hog", min=0, max=16, help="CPU hogs (busy loops) running beside the benchmark; "
+                            "the 1-minute load average during the loaded scans is reported (load_1min)."),
 ) -> None:
     """Live view under load: N clients on the MJPEG stream while a 3×3 scan job runs (fps, latency, slowdown)."""
     from rich.console import Console
 
-    from retroscope.bench.stream import TARGETS, StreamBenchError, bench_stream, targets_met
+    from retroscope.bench.stream import LOADED_TARGET, TARGETS, StreamBenchError, bench_stream, loaded_target_met, \
+        targets_met
 
     if not sim_speed > 0:
         fail(f"--sim-speed: must be > 0 (got {sim_speed})")
@@ -1160,7 +1163,7 @@ def bench_stream_cmd(
     details: dict = {}
     with Console(stderr=True).status("bench stream") as st:
         try:
-            result = bench_stream(clients, pairs=pairs, sim_config=sim_config, sim_speed=sim_speed,
+            result = bench_stream(clients, pairs=pairs, sim_config=sim_config, sim_speed=sim_speed, hogs=hog,
                                   progress=lambda m: st.update(f"bench stream: {m}"), details=details)
         except StreamBenchError as exc:
             fail(str(exc))
@@ -1173,6 +1176,9 @@ def bench_stream_cmd(
     for key, op in (("fps_min", "≥"), ("latency_ms_p95", "≤"), ("scan_slowdown", "≤")):
         typer.echo(f"  {key:15s} {result[key]:>8g}   target {op} {TARGETS[key]:g}   "
                    f"{'met' if met[key] else 'NOT met'}")
+    typer.echo(f"  fps_median {result['fps_median']:g} at load {result['load_1min']:g} ({result['hogs']} hogs): "
+               f"issue 17's target ({LOADED_TARGET['clients']} client, load ≥ {LOADED_TARGET['load_1min']:g}, "
+               f"≥ {LOADED_TARGET['fps_median']:g} fps) {'met' if loaded_target_met(result) else 'NOT met'}")
     typer.echo(f"  per client fps {details['fps_per_client']}; latency median {details['latency_ms_median']} ms "
                f"over {details['parts']} parts; scans without {[round(s, 2) for s in details['scan_s_without']]} s, "
                f"with {[round(s, 2) for s in details['scan_s_with']]} s")

@@ -12,11 +12,17 @@ reading `GET /api/v1/camera/stream.mjpg` as bytes and part headers only (no JPEG
   with clients alternate (`pairs` times each); the ratio of the medians. Each scan covers the same grid
   (centred at the origin), so each starts with the same move. The wall time is the job's own
   `finished_s − started_s` (the runner's wall clock), free of any polling delay.
+- `fps_median` = the median over the loaded scans of each scan's worst client (`fps_min` is the worst of all).
+- `hogs` CPU hogs (`harness.CpuHog`, busy loops) run from before the server starts to the end, so every scan
+  (with and without clients) sees the same load; `load_1min` = the median of the 1-minute load average
+  (`os.getloadavg()`) sampled each second during the loaded scans: the load the figures were taken at.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import socket
 import statistics
 import tempfile
@@ -28,10 +34,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from retroscope.bench.harness import start_sim_server, stop_server
+from retroscope.bench.harness import CpuHog, start_sim_server, stop_server
 
 STREAM_PATH = "/api/v1/camera/stream.mjpg"
 TARGETS = {"fps_min": 25.0, "latency_ms_p95": 150.0, "scan_slowdown": 1.05}
+# issue 17: the live view during a scan with one client on a loaded machine
+LOADED_TARGET = {"clients": 1, "load_1min": 4.0, "fps_median": 15.0}
 
 
 class StreamBenchError(RuntimeError):
@@ -144,15 +152,53 @@ def _p95(values: list[float]) -> float:
     return s[min(len(s) - 1, int(round(0.95 * (len(s) - 1))))]
 
 
+class _LoadSampler:
+    """The 1-minute load average, sampled each `period_s` while sampling is on."""
+
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.period_s = period_s
+        self.samples: list[float] = []
+        self._on = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-stream-load", daemon=True)
+
+    def __enter__(self) -> "_LoadSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    @contextlib.contextmanager
+    def sampling(self):
+        self.samples.append(os.getloadavg()[0])
+        self._on.set()
+        try:
+            yield
+        finally:
+            self._on.clear()
+            self.samples.append(os.getloadavg()[0])
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            if self._on.is_set():
+                self.samples.append(os.getloadavg()[0])
+
+
 def bench_stream(clients: int = 3, rows: int = 3, cols: int = 3, *, pairs: int = 2, sim_config: Path | None = None,
-                 sim_speed: float = 1.0, scan_timeout_s: float = 600.0,
+                 sim_speed: float = 1.0, scan_timeout_s: float = 600.0, hogs: int = 0,
                  progress: Callable[[str], None] = lambda msg: None, details: dict | None = None) -> dict:
-    """The figures `{"clients", "fps_min", "latency_ms_p95", "scan_slowdown"}`; `details` (if given) gets the rest."""
+    """The figures `{"clients", "fps_min", "latency_ms_p95", "scan_slowdown", "fps_median", "hogs", "load_1min"}`;
+    `details` (if given) gets the rest."""
     if clients < 1:
         raise ValueError(f"clients: must be ≥ 1 (got {clients})")
     if pairs < 1:
         raise ValueError(f"pairs: must be ≥ 1 (got {pairs})")
-    with tempfile.TemporaryDirectory(prefix="retroscope-bench-stream-") as tmp:
+    if hogs < 0:
+        raise ValueError(f"hogs: must be ≥ 0 (got {hogs})")
+    with tempfile.TemporaryDirectory(prefix="retroscope-bench-stream-") as tmp, CpuHog(hogs), \
+            _LoadSampler() as load:
         work = Path(tmp)
         progress("starting retroscope serve")
         proc, base = start_sim_server(work, sim_speed=sim_speed, sim_config=sim_config, timeout_s=120,
@@ -162,7 +208,7 @@ def bench_stream(clients: int = 3, rows: int = 3, cols: int = 3, *, pairs: int =
             host, port = base.removeprefix("http://").rsplit(":", 1)
             progress("warm-up scan")
             _scan(base, rows, cols, scan_timeout_s)
-            bare, loaded, fps, lat = [], [], [], []
+            bare, loaded, fps, lat, scan_fps = [], [], [], [], []
             for k in range(pairs):
                 progress(f"scan {2 * k + 1}/{2 * pairs}: no stream clients")
                 bare.append(_scan(base, rows, cols, scan_timeout_s)[0])
@@ -180,29 +226,42 @@ def bench_stream(clients: int = 3, rows: int = 3, cols: int = 3, *, pairs: int =
                                                                for i, c in enumerate(cs) if not c.parts]
                     if errs:
                         raise StreamBenchError("stream: " + "; ".join(errs))
-                    wall, t0, t1 = _scan(base, rows, cols, scan_timeout_s)
+                    with load.sampling():
+                        wall, t0, t1 = _scan(base, rows, cols, scan_timeout_s)
                 finally:
                     for c in cs:
                         c.close()
                 loaded.append(wall)
+                this_scan = []
                 for c in cs:
                     if c.error:
                         raise StreamBenchError(f"stream: {c.error}")
                     inside = [p for p in c.parts if t0 <= p[0] <= t1]
-                    fps.append(len(inside) / wall)
+                    this_scan.append(len(inside) / wall)
                     lat.extend((p[0] - p[1]) * 1000.0 for p in inside)
+                fps.extend(this_scan)
+                scan_fps.append(min(this_scan))
         finally:
             progress("stopping the server")
             stop_server(proc)
     slowdown = statistics.median(loaded) / statistics.median(bare)
     result = {"clients": clients, "fps_min": round(min(fps), 1), "latency_ms_p95": round(_p95(lat), 1),
-              "scan_slowdown": round(slowdown, 3)}
+              "scan_slowdown": round(slowdown, 3), "fps_median": round(statistics.median(scan_fps), 1),
+              "hogs": hogs, "load_1min": round(statistics.median(load.samples), 2)}
     if details is not None:
         details.update({"width": cam["width"], "height": cam["height"], "camera_fps": cam["stream_fps"],
                         "sim_speed": sim_speed, "scan_s_without": bare, "scan_s_with": loaded,
+                        "fps_per_scan": [round(f, 1) for f in scan_fps],
+                        "load_1min_range": [round(min(load.samples), 2), round(max(load.samples), 2)],
                         "fps_per_client": [round(f, 1) for f in fps], "parts": len(lat),
                         "latency_ms_median": round(statistics.median(lat), 1) if lat else None})
     return result
+
+
+def loaded_target_met(result: dict) -> bool:
+    """Issue 17's live view: with one client at load ≥ 4, a median of ≥ 15 fps over the loaded scans."""
+    return (result["clients"] == LOADED_TARGET["clients"] and result["load_1min"] >= LOADED_TARGET["load_1min"]
+            and result["fps_median"] >= LOADED_TARGET["fps_median"])
 
 
 def targets_met(result: dict, width: int | None = None, height: int | None = None) -> dict[str, bool]:

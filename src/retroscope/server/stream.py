@@ -2,8 +2,13 @@
 
 A slow client never slows the others or the motion: nothing is queued per client, a client that is busy
 simply skips the frames it missed (it gets the newest one when it asks again). The producer runs only while
-someone watches (a stream client, or a snapshot.jpg request in the last second). `stream_router` holds the
-routes: the MJPEG stream and the newest frame as a JPEG.
+someone watches, and takes a frame only when a client waits for one: a frame nobody asked for is never rendered.
+
+The live view is the camera's live stream where it has one (`live_frame(max_width)`: the simulator's, like
+picamera2's lores stream or a DSLR's live view), LIVE_VIEW_WIDTH_PX wide at most, else its frames; either way
+it is delivered at the camera mode's size (the UI maps taps, measurements and µm/px through a frame's own
+size), scaled up where it was taken smaller. `snapshot.jpg` is a still: the newest frame at full resolution.
+`stream_router` holds the routes: the MJPEG stream and the snapshot.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import cv2
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
+from retroscope.devices.protocols import DeviceError
 from retroscope.server.errors import ServerError
 
 from retroscope.priority import lower_thread_priority
@@ -28,6 +34,8 @@ log = logging.getLogger(__name__)
 BOUNDARY = "retroscopeframe"
 IDLE_AFTER_S = 1.0  # the producer stops this long after the last viewer went away
 STREAM_NICE = 5  # the producer thread runs this much nicer than the rest of the server (motion and jobs first)
+LIVE_VIEW_WIDTH_PX = 640  # widest live-view render: 1280×720 frames are taken at 640×360, 4× less work
+JPEG_QUALITY = 80
 
 
 @dataclass(frozen=True)
@@ -41,14 +49,17 @@ class JpegFrame:
 
 
 class FrameBroadcaster:
-    def __init__(self, camera, clock=None, *, fps: float | None = None, quality: int = 80) -> None:
+    def __init__(self, camera, clock=None, *, fps: float | None = None, quality: int = JPEG_QUALITY,
+                 live_width_px: int = LIVE_VIEW_WIDTH_PX) -> None:
         self.camera = camera
         self.clock = clock
         self.fps = fps
         self.quality = int(quality)
+        self.live_width_px = int(live_width_px)
         self._cond = threading.Condition()
         self._latest: JpegFrame | None = None
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = []
+        self._blocked = 0  # latest() callers waiting for a frame (the async ones are in _waiters)
         self._viewers = 0
         self._last_wanted = 0.0
         self._closed = False
@@ -86,26 +97,31 @@ class FrameBroadcaster:
         """Blocking: a frame with index > `newer_than` (for snapshot.jpg and tests)."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            self._wake_locked()
-            while self._latest is None or self._latest.index <= newer_than:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError("camera: no new frame within %.1f s" % timeout_s)
-                self._cond.wait(min(left, 0.2))
-                self._last_wanted = time.monotonic()
-            return self._latest
+            self._blocked += 1
+            try:
+                self._wake_locked()
+                while self._latest is None or self._latest.index <= newer_than:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise TimeoutError("camera: no new frame within %.1f s" % timeout_s)
+                    self._cond.wait(min(left, 0.2))
+                    self._last_wanted = time.monotonic()
+                return self._latest
+            finally:
+                self._blocked -= 1
 
     async def next_frame(self, newer_than: int) -> JpegFrame:
         """Async: the newest frame with index > `newer_than` (waits without blocking the event loop)."""
         loop = asyncio.get_running_loop()
         while True:
             with self._cond:
-                self._wake_locked()
                 f = self._latest
                 if f is not None and f.index > newer_than:
+                    self._wake_locked()
                     return f
                 fut = loop.create_future()
                 self._waiters.append((loop, fut))
+                self._wake_locked()  # after the append: the producer sees someone waits
             try:
                 await asyncio.wait_for(fut, timeout=1.0)
             except asyncio.TimeoutError:
@@ -144,27 +160,49 @@ class FrameBroadcaster:
             return fixed
         return min(max(wait, 0.002), period * 2)
 
+    def live_frame(self):
+        """The camera's newest frame as the live view takes it: its live stream at most `live_width_px` wide
+        where it has one, else the frame itself."""
+        live = getattr(self.camera, "live_frame", None)
+        return live(self.live_width_px) if live is not None else self.camera.latest_frame()
+
+    def encode(self, f) -> JpegFrame:
+        """A camera frame as a JPEG at the camera mode's size (scaled up if it was taken smaller)."""
+        wall = self._wall_time(f.timestamp_s)  # before the work below: latency counts it
+        img = cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR)  # before scaling up: fewer pixels
+        w, h = self.camera.resolution
+        if img.shape[1] < w or img.shape[0] < h:
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        h, w = img.shape[:2]
+        return JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h)
+
+    def snapshot(self) -> JpegFrame:
+        """A still: the camera's newest frame at full resolution (not the live view's), encoded now."""
+        return self.encode(self.camera.latest_frame())
+
     def _run(self) -> None:
         last_index = -1
         lower_thread_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
         while True:
             with self._cond:
+                # a frame only when someone waits for one (a client busy sending, or paced by ?fps=, is not)
+                while not self._closed and self._wanted() and not (self._waiters or self._blocked):
+                    self._cond.wait(0.2)
                 if self._closed or not self._wanted():
                     self._thread = None
                     return
             t0 = time.monotonic()
             fps = self.fps or self.camera.mode.fps
             try:
-                f = self.camera.latest_frame()
+                f = self.live_frame()
                 if f.index != last_index:
                     last_index = f.index
-                    wall = self._wall_time(f.timestamp_s)
-                    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR),
-                                           [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-                    if ok:
-                        h, w = f.image.shape[:2]
-                        self.frames_encoded += 1
-                        self._publish(JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h))
+                    jf = self.encode(f)
+                    self.frames_encoded += 1
+                    self._publish(jf)
             except Exception:
                 log.exception("live view: reading or encoding a frame failed")
                 time.sleep(0.5)
@@ -215,8 +253,8 @@ def stream_router(stream: FrameBroadcaster) -> APIRouter:
     async def camera_snapshot():
         loop = asyncio.get_running_loop()
         try:
-            f = await loop.run_in_executor(None, lambda: stream.latest(-1, 10.0))
-        except TimeoutError as exc:
+            f = await loop.run_in_executor(None, stream.snapshot)
+        except (DeviceError, TimeoutError) as exc:
             raise ServerError(503, str(exc)) from None
         return Response(f.jpeg, media_type="image/jpeg",
                         headers={"X-Timestamp": f"{f.wall_s:.6f}", "X-Frame-Index": str(f.index),

@@ -44,6 +44,8 @@ class SimCamera(SettingsLock):
     """Frames are rendered on demand for the moment they were exposed; the clock decides which frame is due.
 
     Frame n ends its exposure at n × period (period = max(1/fps, exposure)); `timestamp_s` is that moment.
+    `live_frame(max_width)` is frame n as a live view sees it, the way picamera2's lores stream or a DSLR's live
+    view gives it: the same exposure rendered at 1/k of the mode's size, with its own noise.
     """
     exposure_ms_range = EXPOSURE_MS_RANGE
     gain_range = GAIN_RANGE
@@ -58,8 +60,7 @@ class SimCamera(SettingsLock):
         self._owner: str | None = None
         self._lock = threading.RLock()
         self._guard = self._lock
-        self._last: Frame | None = None
-        self._last_key: tuple | None = None
+        self._last: dict[int, tuple[Frame, tuple]] = {}  # per reduction k (1: the frames themselves): frame, key
         self.jpeg_quality = cam.jpeg_quality  # 0: no JPEG round trip
         self._health = CameraHealth("ok", "virtual camera", time.time())
 
@@ -89,14 +90,36 @@ class SimCamera(SettingsLock):
             n = int(np.floor(self._vm.clock.now() / self._period() + 1e-9))
             return self._frame(n)
 
+    def live_frame(self, max_width: int) -> Frame:
+        """The newest frame rendered at 1/k of the mode's size, k the smallest integer that makes it at most
+        `max_width` wide: k² times less work than the frame itself. Its index and timestamp are the frame's;
+        its noise is drawn for it (per frame, the same variance per pixel as a full frame's)."""
+        w = self._mode.width
+        k = max(1, -(-w // max(1, int(max_width))))
+        with self._lock:
+            n = int(np.floor(self._vm.clock.now() / self._period() + 1e-9))
+            if k == 1:
+                return self._frame(n)
+            got = self._plan(n, k)
+        if isinstance(got, Frame):
+            return got
+        # rendered outside the lock: a snap of a job never waits for the live view (which runs at a lower priority)
+        frame = self._render(*got)
+        with self._lock:
+            last = self._last.get(k)
+            if last is None or last[0].index <= frame.index:
+                self._last[k] = (frame, got[0])
+        return frame
+
     def snap(self) -> Frame:
         clock = self._vm.clock
         with self._lock:
             period = self._period()
             exp_s = self._settings.exposure_ms / 1000.0
             n = int(np.ceil((clock.now() + exp_s) / period - 1e-9))  # first frame exposed wholly after now
-            if self._last is not None and n <= self._last.index:
-                n = self._last.index + 1
+            last = self._last.get(1)
+            if last is not None and n <= last[0].index:
+                n = last[0].index + 1
         wait = n * period - clock.now()
         if wait > 0:
             clock.sleep(wait)
@@ -108,20 +131,32 @@ class SimCamera(SettingsLock):
         return max(1.0 / self._mode.fps, self._settings.exposure_ms / 1000.0)
 
     def _frame(self, n: int) -> Frame:
-        s = self._settings
+        """Frame n (under the lock)."""
+        got = self._plan(n, 1)
+        if isinstance(got, Frame):
+            return got
+        frame = self._render(*got)
+        self._last[1] = (frame, got[0])
+        return frame
+
+    def _plan(self, n: int, k: int) -> Frame | tuple:
+        """Under the lock: frame n at 1/k of the mode's size from the cache, or what rendering it takes."""
+        s = self.settings  # a copy: the render may run outside the lock
         key = (n, self._mode.name, self._vm.objective, s.exposure_ms, s.gain, tuple(s.white_balance),
                self._vm.illumination.level, self.jpeg_quality, self._vm.state_version)
-        if self._last is not None and self._last_key == key:
-            return self._last
-        if self._last is not None and n < self._last.index:
-            n = self._last.index  # frames never go back, even when a setting changed mid-period
-        t_end = n * self._period()
-        image = self._vm.expose_frame(t_end - s.exposure_ms / 1000.0, t_end, self.binning, self.resolution,
-                                      s, n, self.jpeg_quality)
-        frame = Frame(image=image, timestamp_s=t_end, index=n,
-                      meta={"exposure_ms": s.exposure_ms, "gain": s.gain, "mode": self._mode.name})
-        self._last, self._last_key = frame, key
-        return frame
+        last = self._last.get(k)
+        if last is not None and last[1] == key:
+            return last[0]
+        if last is not None and n < last[0].index:
+            n = last[0].index  # frames never go back, even when a setting changed mid-period
+        w, h = self.resolution
+        return key, n, n * self._period(), s, self.binning * k, (w // k, h // k), k, self._mode.name
+
+    def _render(self, key, n, t_end, s, binning, size, k, mode) -> Frame:
+        image = self._vm.expose_frame(t_end - s.exposure_ms / 1000.0, t_end, binning, size, s, n, self.jpeg_quality,
+                                      stream=k - 1)
+        return Frame(image=image, timestamp_s=t_end, index=n,
+                     meta={"exposure_ms": s.exposure_ms, "gain": s.gain, "mode": mode})
 
 
 class VirtualMicroscope:
@@ -164,8 +199,9 @@ class VirtualMicroscope:
         self._objective_version += 1  # the next frame shows the new slide
 
     def expose_frame(self, t0: float, t1: float, binning: int, size: tuple[int, int],
-                     settings: CameraSettings, index: int, jpeg_quality: int) -> np.ndarray:
-        """The frame exposed over simulated time [t0, t1]: optics at mid-exposure, smear, sensor, JPEG."""
+                     settings: CameraSettings, index: int, jpeg_quality: int, stream: int = 0) -> np.ndarray:
+        """The frame exposed over simulated time [t0, t1]: optics at mid-exposure, smear, sensor, JPEG.
+        `stream` > 0: a live-view copy of frame `index` (its own noise, `Sensor.expose`)."""
         p0 = np.array(self.stage.true_position_um(t0))
         p1 = np.array(self.stage.true_position_um(t1))
         mid = tuple((p0 + p1) / 2)
@@ -173,7 +209,7 @@ class VirtualMicroscope:
         if self.cfg.camera.motion_blur:
             image = motion_blur(image, self.optics.matrix(self.objective, binning) @ (p1[:2] - p0[:2]))
         image = self.sensor.expose(image, index, settings.exposure_ms, settings.gain, settings.white_balance,
-                                   self.illumination.level)
+                                   self.illumination.level, stream)
         if jpeg_quality > 0:
             image = jpeg_round_trip(image, jpeg_quality)
         return image

@@ -4,7 +4,8 @@ Electrons per pixel = transmittance · vignetting · lamp colour · illumination
 full well, so clear glass at the reference settings sits near 217 DN in the centre. Noise is Gaussian with
 the shot-plus-read variance, drawn afresh for every frame (seeded by the frame index, so runs repeat): no
 two frames share any noise at any shift, since noise that moves with the image is what registration must
-never be given.
+never be given. A frame's live-view copy (rendered smaller, `stream` > 0) draws its own noise, with the same
+variance per pixel at its own size.
 """
 
 from __future__ import annotations
@@ -49,8 +50,9 @@ class Sensor:
         return g
 
     def expose(self, transmittance: np.ndarray, frame_index: int, exposure_ms: float, gain: float,
-               white_balance: tuple[float, float, float], illumination: float) -> np.ndarray:
-        """RGB uint8 frame from a uint8 transmittance image."""
+               white_balance: tuple[float, float, float], illumination: float, stream: int = 0) -> np.ndarray:
+        """RGB uint8 frame from a uint8 transmittance image. `stream`: 0 for the frame itself, k for its live
+        view rendered at 1/k of the size (noise independent of the frame's and of every other frame's)."""
         h, w = transmittance.shape[:2]
         dn_per_e = np.asarray(white_balance, np.float64) * gain * 255.0 / self.cfg.camera.full_well_e
         dn_map = self._dn_map(w, h, exposure_ms, illumination, tuple(dn_per_e))
@@ -61,7 +63,7 @@ class Sensor:
         buf = self._buffers(h, w)  # intermediates reused: fresh 11 MB arrays per frame cost page faults
         dn0 = cv2.multiply(transmittance, dn_map, dst=buf["dn0"], dtype=cv2.CV_8U)
         sd = cv2.LUT(dn0, self._sd_lut(tuple(dn_per_e)), dst=buf["sd"])
-        noise = cv2.multiply(sd, self._noise(buf["normal"], frame_index), dst=buf["noise"])
+        noise = cv2.multiply(sd, self._noise(buf["normal"], frame_index, stream), dst=buf["noise"])
         return cv2.add(dn0, noise, dtype=cv2.CV_8U)  # a new array: frames are handed out
 
     def _buffers(self, h: int, w: int) -> dict[str, np.ndarray]:
@@ -92,10 +94,11 @@ class Sensor:
             self._gain_maps[key] = lut
         return lut
 
-    def _noise(self, out: np.ndarray, frame_index: int) -> np.ndarray:
+    def _noise(self, out: np.ndarray, frame_index: int, stream: int = 0) -> np.ndarray:
         """Fresh standard normal noise for one frame into `out`. OpenCV's generator (per thread, seeded here
         for each frame) is about five times faster than numpy's for a 2.8 M-sample frame."""
-        state = np.random.SeedSequence([self.seed, 11, frame_index]).generate_state(1)[0]
+        entropy = [self.seed, 11, frame_index] + ([stream] if stream else [])  # stream 0: the stills' seeds as ever
+        state = np.random.SeedSequence(entropy).generate_state(1)[0]
         cv2.setRNGSeed(int(state) & 0x7FFFFFFF)
         cv2.randn(out.reshape(out.shape[0], -1), 0.0, 1.0)
         return out

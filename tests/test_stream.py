@@ -1,0 +1,133 @@
+"""The live view's producer (`server/stream.FrameBroadcaster`): the camera's live stream, taken only when a
+client waits, delivered at the camera mode's size; `snapshot.jpg` a full-resolution still."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from retroscope.devices.protocols import CameraMode, CameraSettings, Frame
+from retroscope.server import build_runtime, create_app
+from retroscope.server.stream import LIVE_VIEW_WIDTH_PX, FrameBroadcaster
+from retroscope.sim.clock import RealClock
+from retroscope.sim.config import load_sim_config
+from retroscope.sim.microscope import VirtualMicroscope
+
+
+def decode(jpeg: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None
+    return img
+
+
+def detail(img: np.ndarray) -> float:
+    """Laplacian variance of the grey image: fine structure (and noise) per pixel."""
+    return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float64), cv2.CV_64F).var())
+
+
+class SpyCamera:
+    """The virtual camera, counting what the live view asks of it."""
+
+    def __init__(self, cam) -> None:
+        self.cam = cam
+        self.live_widths: list[int] = []
+        self.live_shapes: list[tuple] = []
+
+    def live_frame(self, max_width: int) -> Frame:
+        f = self.cam.live_frame(max_width)
+        self.live_widths.append(max_width)
+        self.live_shapes.append(f.image.shape)
+        return f
+
+    def __getattr__(self, name):
+        return getattr(self.cam, name)
+
+
+@pytest.fixture
+def vm():
+    vm = VirtualMicroscope(load_sim_config(None), clock=RealClock())
+    vm.stage.place_um(300.0, -200.0, vm.truth_focus_z_um(300.0, -200.0))
+    return vm
+
+
+def test_live_view_is_taken_small_and_delivered_at_the_mode_size(vm):
+    cam = SpyCamera(vm.camera)
+    fb = FrameBroadcaster(cam, vm.clock)
+    try:
+        f = fb.latest(timeout_s=60)
+        g = fb.latest(f.index, timeout_s=60)
+    finally:
+        fb.close()
+    assert cam.live_widths and set(cam.live_widths) == {LIVE_VIEW_WIDTH_PX}
+    assert set(cam.live_shapes) == {(360, 640, 3)}  # 1280×720 taken at a quarter of the pixels
+    for jf in (f, g):
+        assert (jf.width, jf.height) == (1280, 720)  # the UI maps taps and µm/px through the frame's size
+        assert decode(jf.jpeg).shape == (720, 1280, 3)
+    assert g.index > f.index
+
+
+def test_snapshot_is_a_full_resolution_still(vm):
+    fb = FrameBroadcaster(vm.camera, vm.clock)
+    try:
+        live = fb.latest(timeout_s=60)
+        still = fb.snapshot()
+    finally:
+        fb.close()
+    a, b = decode(live.jpeg), decode(still.jpeg)
+    assert a.shape == b.shape == (720, 1280, 3)
+    assert detail(b) > 2 * detail(a)  # rendered at full resolution, not scaled up from the live view's
+
+
+def test_no_frame_is_taken_while_no_client_waits(vm):
+    cam = SpyCamera(vm.camera)
+    fb = FrameBroadcaster(cam, vm.clock)
+    try:
+        fb.add_viewer()  # connected, but (say) busy sending: it asks for nothing
+        time.sleep(0.6)
+        assert cam.live_widths == [] and fb.frames_encoded == 0
+        fb.latest(timeout_s=60)
+        assert fb.frames_encoded >= 1 and len(cam.live_widths) >= 1
+        fb.remove_viewer()
+    finally:
+        fb.close()
+
+
+class PlainCamera:
+    """A camera without a live stream of its own: 320×240 frames, a new one on every ask."""
+
+    def __init__(self) -> None:
+        self.mode = CameraMode("only", 320, 240, 30.0)
+        self.resolution = (320, 240)
+        self.settings = CameraSettings(exposure_ms=10.0, gain=1.0)
+        self.n = 0
+
+    def latest_frame(self) -> Frame:
+        self.n += 1
+        img = np.random.default_rng(self.n).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+        return Frame(img, time.monotonic(), self.n)
+
+
+def test_a_camera_without_a_live_stream_streams_its_frames():
+    fb = FrameBroadcaster(PlainCamera())
+    try:
+        f = fb.latest(timeout_s=30)
+    finally:
+        fb.close()
+    assert (f.width, f.height) == (320, 240) and decode(f.jpeg).shape == (240, 320, 3)
+
+
+def test_snapshot_route_serves_the_full_resolution_still(tmp_path):
+    rt = build_runtime(sim=True, sim_speed=50, config_dir=tmp_path / "cfg", data_dir=tmp_path / "data")
+    try:
+        with TestClient(create_app(rt), headers={"X-Client-Id": "tester"}) as c:
+            r = c.get("/api/v1/camera/snapshot.jpg")
+            assert r.status_code == 200, r.text
+            assert decode(r.content).shape == (720, 1280, 3)
+            assert int(r.headers["x-frame-index"]) >= 0
+        assert rt.stream.frames_encoded == 0  # a still wakes no live view
+    finally:
+        rt.close()
