@@ -7,7 +7,7 @@ import threading
 import time
 
 
-from retroscope.bench.stream import TARGETS, _Client, _p95, targets_met
+from retroscope.bench.stream import TARGETS, _Client, _LoadSampler, _p95, loaded_target_met, targets_met
 from retroscope.server import build_runtime, create_app
 
 
@@ -50,3 +50,22 @@ def test_p95_and_targets():
     assert not targets_met(ok, 640, 360)["fps_min"]
     assert not targets_met({**ok, "scan_slowdown": 1.2})["scan_slowdown"]
     assert set(TARGETS) == {"fps_min", "latency_ms_p95", "scan_slowdown"}
+
+
+def test_issue_17_target_needs_one_client_the_load_and_the_fps():
+    ok = {"clients": 1, "load_1min": 4.0, "fps_median": 15.0}
+    assert loaded_target_met(ok)
+    assert not loaded_target_met({**ok, "clients": 3})
+    assert not loaded_target_met({**ok, "load_1min": 3.9})  # an idle machine proves nothing
+    assert not loaded_target_met({**ok, "fps_median": 14.9})
+
+
+def test_load_is_sampled_only_while_sampling():
+    with _LoadSampler(period_s=0.05) as load:
+        time.sleep(0.2)
+        assert load.samples == []
+        with load.sampling():
+            time.sleep(0.3)
+        n = len(load.samples)
+        time.sleep(0.2)
+    assert n >= 3 and len(load.samples) == n and all(v >= 0 for v in load.samples)

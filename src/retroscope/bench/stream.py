@@ -8,8 +8,9 @@ reading `GET /api/v1/camera/stream.mjpg` as bytes and part headers only (no JPEG
   (the frame's capture time on the wall clock). Server and clients share this machine's clock.
 - `fps` of a client = parts it received during the loaded scan ÷ that scan's wall time; `fps_min` = the worst client.
 - `scan_slowdown` = wall time of the 3×3 scan job with the clients ÷ without them, measured side by side in
-  one run on one server: after one warm-up scan (it fills the simulator's specimen caches), scans without and
-  with clients alternate (`pairs` times each); the ratio of the medians. Each scan covers the same grid
+  one run on one server: after one warm-up scan with the clients (it fills the simulator's specimen caches, the
+  live view's coarser level too), scans without and with clients alternate (`pairs` times each); the ratio of
+  the medians. Each scan covers the same grid
   (centred at the origin), so each starts with the same move. The wall time is the job's own
   `finished_s − started_s` (the runner's wall clock), free of any polling delay.
 - `fps_median` = the median over the loaded scans of each scan's worst client (`fps_min` is the worst of all).
@@ -145,6 +146,34 @@ def _scan(base: str, rows: int, cols: int, timeout_s: float) -> tuple[float, flo
     return info["finished_s"] - info["started_s"], info["started_s"], info["finished_s"]
 
 
+def _scan_with_clients(base: str, rows: int, cols: int, timeout_s: float, clients: int) \
+        -> tuple[tuple[float, float, float], list[_Client]]:
+    """One scan (`_scan`) while `clients` stream clients read the live view, each with its first frame before the
+    scan starts; the scan's figures and the clients (closed)."""
+    host, port = base.removeprefix("http://").rsplit(":", 1)
+    cs = [_Client(host, int(port)) for _ in range(clients)]
+    for c in cs:
+        c.start()
+    try:
+        for c in cs:
+            c.connected.wait(30)
+        t_first = time.monotonic() + 30
+        while any(not c.parts and c.error is None for c in cs) and time.monotonic() < t_first:
+            time.sleep(0.05)
+        errs = [c.error for c in cs if c.error] + [f"client {i}: no frame within 30 s"
+                                                   for i, c in enumerate(cs) if not c.parts]
+        if errs:
+            raise StreamBenchError("stream: " + "; ".join(errs))
+        scan = _scan(base, rows, cols, timeout_s)
+    finally:
+        for c in cs:
+            c.close()
+    for c in cs:
+        if c.error:
+            raise StreamBenchError(f"stream: {c.error}")
+    return scan, cs
+
+
 def _p95(values: list[float]) -> float:
     if not values:
         return float("nan")
@@ -205,37 +234,18 @@ def bench_stream(clients: int = 3, rows: int = 3, cols: int = 3, *, pairs: int =
                                       error=StreamBenchError)
         try:
             cam = _http(base, "GET", "/api/v1/camera/settings")
-            host, port = base.removeprefix("http://").rsplit(":", 1)
-            progress("warm-up scan")
-            _scan(base, rows, cols, scan_timeout_s)
+            progress("warm-up scan (with the stream clients)")
+            _scan_with_clients(base, rows, cols, scan_timeout_s, clients)
             bare, loaded, fps, lat, scan_fps = [], [], [], [], []
             for k in range(pairs):
                 progress(f"scan {2 * k + 1}/{2 * pairs}: no stream clients")
                 bare.append(_scan(base, rows, cols, scan_timeout_s)[0])
                 progress(f"scan {2 * k + 2}/{2 * pairs}: {clients} stream clients")
-                cs = [_Client(host, int(port)) for _ in range(clients)]
-                for c in cs:
-                    c.start()
-                try:
-                    for c in cs:
-                        c.connected.wait(30)
-                    t_first = time.monotonic() + 30  # every client has its first frame before the scan starts
-                    while any(not c.parts and c.error is None for c in cs) and time.monotonic() < t_first:
-                        time.sleep(0.05)
-                    errs = [c.error for c in cs if c.error] + [f"client {i}: no frame within 30 s"
-                                                               for i, c in enumerate(cs) if not c.parts]
-                    if errs:
-                        raise StreamBenchError("stream: " + "; ".join(errs))
-                    with load.sampling():
-                        wall, t0, t1 = _scan(base, rows, cols, scan_timeout_s)
-                finally:
-                    for c in cs:
-                        c.close()
+                with load.sampling():
+                    (wall, t0, t1), cs = _scan_with_clients(base, rows, cols, scan_timeout_s, clients)
                 loaded.append(wall)
                 this_scan = []
                 for c in cs:
-                    if c.error:
-                        raise StreamBenchError(f"stream: {c.error}")
                     inside = [p for p in c.parts if t0 <= p[0] <= t1]
                     this_scan.append(len(inside) / wall)
                     lat.extend((p[0] - p[1]) * 1000.0 for p in inside)
