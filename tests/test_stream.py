@@ -85,6 +85,8 @@ def test_snapshot_is_a_full_resolution_still(vm):
 def test_no_frame_is_taken_while_no_client_waits(vm):
     cam = SpyCamera(vm.camera)
     fb = FrameBroadcaster(cam, vm.clock)
+    assert cam.live_widths == [LIVE_VIEW_WIDTH_PX]  # warmed at start-up: the first viewer's frame comes at once
+    cam.live_widths.clear()
     try:
         fb.add_viewer()  # connected, but (say) busy sending: it asks for nothing
         time.sleep(0.6)

@@ -65,6 +65,11 @@ class FrameBroadcaster:
         self._closed = False
         self._thread: threading.Thread | None = None
         self.frames_encoded = 0
+        if hasattr(camera, "live_frame"):  # warm its live stream (the simulator's coarser specimen level) now, at
+            try:  # start-up, so the first viewer's first frame comes at once
+                camera.live_frame(self.live_width_px)
+            except Exception:  # noqa: BLE001  (the producer reports a camera that fails)
+                log.warning("live view: warming the camera's live stream failed", exc_info=True)
 
     # --- viewers ------------------------------------------------------------------------------------------
     def add_viewer(self) -> None:
@@ -94,7 +99,7 @@ class FrameBroadcaster:
 
     # --- frames -------------------------------------------------------------------------------------------
     def latest(self, newer_than: int = -1, timeout_s: float = 5.0) -> JpegFrame:
-        """Blocking: a frame with index > `newer_than` (for snapshot.jpg and tests)."""
+        """Blocking: a live-view frame with index > `newer_than` (in-process viewers and tests)."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             self._blocked += 1
