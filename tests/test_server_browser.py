@@ -274,7 +274,7 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     jobs_before = page.evaluate("Object.keys(window.retroscope.jobs)")
     page.click("#viewer-goto")
     page.wait_for_selector("#viewer[hidden]", state="attached", timeout=TIMEOUT_MS)
-    t_end = time.monotonic() + 30
+    t_end = time.monotonic() + 180  # a closed-loop move: hops, each followed by the camera (slow on a busy machine)
     st = before
     while time.monotonic() < t_end:
         st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
