@@ -473,7 +473,6 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
     records = dict(done)
     acquired = 0
-    last_index: int | None = None  # the tile the stage stands at when the loop ends
     journal = PairJournal(out, plan, done, a, (height, width)) if params.register_while_scanning else None
     try:
         with open(out / "tiles.jsonl", "a", encoding="utf-8") as lines:
@@ -511,13 +510,11 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                                               f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
-                last_index = index if kept else None
                 progress(map_share + (1 - map_share) * len(records) / len(plan),
                          f"tile {len(records)}/{len(plan)}",
                          {"index": index, "row": r, "col": c, "empty": empty})
         if journal is not None:
             journal.finish()
-            _follow_the_registration(out, motion, a, (width, height), last_index)
     finally:
         if journal is not None:
             journal.close()
@@ -528,36 +525,6 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                       motor_bound_s=motor[0], tile_shape=(height, width),
                       pairs_registered=journal.written if journal is not None else 0,
                       register_busy_s=round(journal.busy_s, 3) if journal is not None else 0.0)
-
-
-def _follow_the_registration(out: Path, motion, a: np.ndarray, tile_wh: tuple[int, int],
-                             last_index: int | None) -> None:
-    """The open-loop stage wanders by its scale noise (2 % of every move on the reference: 150–250 µm over a
-    5×5 scan at 4x, measured through the API); the pairs registered while scanning say where the tiles were
-    relative to each other. The stage's position estimate at the last tile follows the solved positions, so the
-    stage stays in the frame of the scan it just took (the mosaic's "go to position" lands on its tiles)."""
-    from retroscope.imaging.stitch import solve_positions
-
-    if last_index is None:
-        return
-    _, recs = load_scan(out)
-    recs = [r for r in recs if r.kept]
-    k = next((i for i, r in enumerate(recs) if r.index == last_index), None)
-    pairs = load_pair_journal(out, recs)
-    if k is None or not pairs:
-        return
-    al = solve_positions(predicted_positions_px(recs, a), pairs)
-    if not al.registered[k]:
-        return
-    solved_um = -(al.positions @ np.linalg.inv(a).T)  # tile origins are −A·s
-    d = solved_um[k] - np.asarray(recs[k].measured_um[:2], float)
-    field = field_of_view_um(a, *tile_wh)
-    if abs(d[0]) > field[0] / 2 or abs(d[1]) > field[1] / 2:  # more than a stage could wander: a bad solve
-        log.warning("scan %s: the registration would move the estimate by (%.0f, %.0f) µm: not followed", out, *d)
-        return
-    x, y, _ = motion.position_um()
-    motion.set_position_um(x_um=x + float(d[0]), y_um=y + float(d[1]), keep_slack=True)
-    log.info("scan %s: the stage estimate follows the registration by (%+.1f, %+.1f) µm", out, *d)
 
 
 PAIRS_JOURNAL = "pairs.jsonl"

@@ -200,17 +200,10 @@ $("viewer-goto").addEventListener("click", async () => {
                                "the stage may land elsewhere. Go there anyway?")) return;
   // x/y only, then focus there: a stored z may belong to another z frame (Home Z re-zeroes z) and would leave a
   // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide
-  // closed loop: the camera follows the move (an open-loop stage errs by ~2 % of a long move: a field at 4x
-  // across a slide); where the view has no texture to follow (glass), the move is made open-loop
-  const body = { x_um: c.x_um, y_um: c.y_um, relative: false, closed_loop: true };
+  const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
   try {
-    log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm, then focusing`);
-    closeViewer();
-    try { await queueMove("/stage/move", body); } catch (e) {
-      if (!/closed loop/i.test(e.raw || e.message)) throw e;
-      await stageIdle(); await queueMove("/stage/move", Object.assign({}, body, { closed_loop: false }));
-    }
-    await stageIdle();
+    await queueMove("/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm, then focusing`);
+    closeViewer(); await stageIdle();
     const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
     showJob({ id: r.id, kind: "autofocus", state: r.state, progress: 0, message: "" });
   } catch (e) {}
