@@ -161,8 +161,11 @@ def test_openseadragon_opens_the_slide_measures_and_zooms(slide_server, browser,
         assert shown["mean_abs_diff"] < 20 and shown["edge_mean_abs_diff"] < 25, shown  # the slide, to its edge
         assert max(abs(v) for v in shown["mean_signed_diff"]) < 6, shown  # no tint
         # the known distance a–c (2000 px = 1100 µm), tapped where the screenshot shows the crosses
-        crosses = sorted(_crosses_on_screen(ov, box))
-        assert len(crosses) >= 2, crosses
+        # a few bright pixels at the slide's corner are no cross: the fresh-clone CI once took a 9 px spot (the real
+        # ones 227) as the second cross, and its tap missed the slide; weights vary by run, so relative to the best
+        found = _crosses_on_screen(ov, box)
+        crosses = sorted(p for p in found if p[2] >= 0.3 * max((q[2] for q in found), default=0))
+        assert len(crosses) >= 2, found
         a, c = crosses[0], crosses[-1]
         page.click("#viewer-measure")
         um = _measure(page, a[:2], c[:2])
