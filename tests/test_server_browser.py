@@ -296,16 +296,21 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     _tab(page, "control")
 
 
-def test_scan_an_area_drawn_on_the_overview(page, server):
-    """Draw a rectangle on a scan's overview (two taps), Scan it: a scan job of that area at the objective in use."""
-    _wait_idle(server)
+def _open_newest_scan(page) -> dict:
+    """The gallery filtered to scans, the newest one open in the viewer with its tiles shown: its capture."""
     _tab(page, "gallery")
     page.select_option("#gallery-type", "scan")
     page.wait_for_function("[...document.querySelectorAll('#gallery a.capture')].length > 0 && "
                            "[...document.querySelectorAll('#gallery a.capture')].every(a => a.dataset.type === 'scan')")
     page.locator("#gallery a.capture").first.click()
     page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0", timeout=TIMEOUT_MS)
-    cap = page.evaluate("window.retroscope.viewer.cap")
+    return page.evaluate("window.retroscope.viewer.cap")
+
+
+def test_scan_an_area_drawn_on_the_overview(page, server):
+    """Draw a rectangle on a scan's overview (two taps), Scan it: a scan job of that area at the objective in use."""
+    _wait_idle(server)
+    cap = _open_newest_scan(page)
     m = cap["params"]["params"]["px_to_stage_um"]
     page.click("#viewer-area")
     box = page.locator("#viewer-canvas").bounding_box()
@@ -420,13 +425,7 @@ def test_live_overlays_zoom_and_angle_and_area_measure(page):
 
 
 def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
-    _tab(page, "gallery")
-    page.select_option("#gallery-type", "scan")
-    page.wait_for_function("[...document.querySelectorAll('#gallery a.capture')].length > 0 && "
-                           "[...document.querySelectorAll('#gallery a.capture')].every(a => a.dataset.type === 'scan')")
-    page.locator("#gallery a.capture").first.click()
-    page.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0", timeout=TIMEOUT_MS)
-    overview = page.evaluate("window.retroscope.viewer.cap")
+    overview = _open_newest_scan(page)
     # the overview (tiles at their stage positions, downsampled) → the stitched full-resolution mosaic
     page.click("#viewer-stitch")
     page.wait_for_function(f"window.retroscope.viewer.cap.parent_id === '{overview['id']}' && "
