@@ -115,3 +115,50 @@ def test_any_picture_as_a_slide(tmp_path):
     assert centre[0] > 150 and centre[2] < 80  # red, as in the picture (RGB)
     outside = cache.region(2.0, 0, -140, -90, 4, 4).astype(np.float64).mean()
     assert outside > 200
+
+
+def _value_noise_points_per_point(x_um, y_um, cell_um, seed):
+    """The value noise at points as defined: each point's 16 lattice neighbours hashed where it is."""
+    from retroscope.sim import procedural as pn
+
+    gx, gy = np.asarray(x_um, np.float64) / cell_um, np.asarray(y_um, np.float64) / cell_um
+    bx, by = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
+    wx, wy = pn._cubic_weights(gx - bx), pn._cubic_weights(gy - by)
+    out = np.zeros(gx.shape, np.float64)
+    for j in range(4):
+        for i in range(4):
+            out += wy[..., j] * wx[..., i] * pn.hash01(bx - 1 + i, by - 1 + j, seed)
+    return np.clip(out, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("spread_um", [300.0, 5e6])  # a box looked up from its hashed lattice; far apart
+def test_noise_at_points_is_bit_identical_to_hashing_each_point(spread_um):
+    from retroscope.sim import procedural as pn
+
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(-spread_um, spread_um, (2, 40, 50)) - 1234.5
+    for cell in (10.0, 105.0, 3000.0):
+        assert np.array_equal(pn.value_noise_points(x, y, cell, 77), _value_noise_points_per_point(x, y, cell, 77))
+    assert pn.value_noise_points(x[:0], y[:0], 10.0, 77).shape == (0, 50)
+
+
+def test_tiles_kept_on_disk_are_the_tiles_made(tmp_path):
+    """A cache with a disk folder writes each tile it makes and a later cache reads it back, byte for byte;
+    another seed or another specimen never reads them; a torn file is made again."""
+    sp = specimen(seed=5)
+    first = TileCache(sp, disk_dir=tmp_path)
+    made = first.tile(0.8, 0, 2, -1)
+    assert first.read_from_disk == 0 and len(list(tmp_path.rglob("*.npy"))) == 1
+    again = TileCache(specimen(seed=5), disk_dir=tmp_path)
+    assert np.array_equal(again.tile(0.8, 0, 2, -1), made) and again.read_from_disk == 1
+    assert np.array_equal(made, specimen(seed=5).make_tile(0.8, 0, 2, -1))
+    other = TileCache(specimen(seed=6), disk_dir=tmp_path)
+    assert not np.array_equal(other.tile(0.8, 0, 2, -1), made) and other.read_from_disk == 0
+    grid = TileCache(specimen("grid", seed=5), disk_dir=tmp_path)
+    grid.tile(0.8, 0, 2, -1)
+    assert grid.read_from_disk == 0 and len(list(tmp_path.rglob("*.npy"))) == 3
+    path = first._disk_path(0.8, 0, 2, -1)
+    assert path is not None
+    path.write_bytes(path.read_bytes()[:100])  # torn
+    torn = TileCache(specimen(seed=5), disk_dir=tmp_path)
+    assert np.array_equal(torn.tile(0.8, 0, 2, -1), made) and torn.read_from_disk == 0

@@ -44,6 +44,12 @@ def _profiles(cfg, vm, mode: str = "truth"):
     return stage, objs[OBJECTIVE]
 
 
+def specimen_cache(folder: Path) -> Path:
+    """Where the simulator keeps the specimen tiles it makes, beside the scan folders (`--work`): the
+    variants that scan the same region, the truth twins and a later run read them instead of making them."""
+    return Path(folder).parent / "specimen-cache"
+
+
 def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float = 5.0):
     """A stage centre near the origin whose field region is all tissue (`full`), partly (`sparse`) or none
     (`glass`)."""
@@ -52,14 +58,17 @@ def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float 
     gx = np.linspace(-extent_um[0] / 2, extent_um[0] / 2, 60)
     gy = np.linspace(-extent_um[1] / 2, extent_um[1] / 2, 36)
     X, Y = np.meshgrid(gx, gy)
-    for cy in np.arange(-search_mm, search_mm + 1e-6, 0.5) * 1000:
-        for cx in np.arange(-search_mm, search_mm + 1e-6, 0.5) * 1000:
-            spec = pc - np.array([cx, cy])  # specimen point at the field centre
-            frac = float(vm.specimen.tissue_points(spec[0] - X, spec[1] - Y).mean())
-            d = float(np.hypot(cx, cy)) / 1e6
-            score = {"full": frac - d, "sparse": -(abs(frac - 0.55) + d), "glass": -(frac + d)}[want]
-            if best_score is None or score > best_score:
-                best, best_score = (float(cx), float(cy), frac), score
+    centres = [(cx, cy) for cy in np.arange(-search_mm, search_mm + 1e-6, 0.5) * 1000
+               for cx in np.arange(-search_mm, search_mm + 1e-6, 0.5) * 1000]
+    # every candidate's field in one call (the noise is pointwise: the same values as one call each, 8x faster)
+    spec = pc[None, :] - np.array(centres)  # specimen point at each field centre
+    inside = vm.specimen.tissue_points(spec[:, 0, None, None] - X, spec[:, 1, None, None] - Y)
+    for (cx, cy), field in zip(centres, inside):
+        frac = float(field.mean())
+        d = float(np.hypot(cx, cy)) / 1e6
+        score = {"full": frac - d, "sparse": -(abs(frac - 0.55) + d), "glass": -(frac + d)}[want]
+        if best_score is None or score > best_score:
+            best, best_score = (float(cx), float(cy), frac), score
     return best
 
 
@@ -84,6 +93,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     clock = VirtualClock()
     inst = build_sim_instrument(cfg, clock, OBJECTIVE)
     vm = inst.sim
+    vm.tiles.disk_dir = specimen_cache(out)
     profile, obj = _profiles(cfg, vm, profiles)
     a_true = vm.truth_matrix(OBJECTIVE, "full")
     w, h = inst.camera.resolution
@@ -370,6 +380,7 @@ def truth_twin(folder: Path, recs, keep: list[int] | None = None) -> list[np.nda
     if "truth_stage_um" not in truth:  # a --work folder from an older run
         return None
     vm = VirtualMicroscope(load_sim_config(None), objective=OBJECTIVE)
+    vm.tiles.disk_dir = specimen_cache(folder)
     stage = truth["truth_stage_um"]
     return [vm.truth_render(stage[k][0], stage[k][1], OBJECTIVE) for k in (keep if keep is not None else
                                                                           range(len(recs)))]

@@ -8,7 +8,9 @@ any picture at a given µm/px. Outside the specimen there is glass with dust.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -355,15 +357,55 @@ def make_specimen(cfg: SpecimenConfig, seed: int) -> Specimen:
     return kinds[cfg.kind](cfg, seed)
 
 
-class TileCache:
-    """Lazily made tiles, least recently used dropped past `max_bytes`. Thread-safe."""
+def _code_id() -> str:
+    """The specimen code's own fingerprint: a tile kept on disk by other code is not this code's tile."""
+    return hashlib.sha1(Path(__file__).read_bytes() + Path(pn.__file__).read_bytes()).hexdigest()
 
-    def __init__(self, specimen: Specimen, max_bytes: int = 1 << 30) -> None:
+
+_CODE_ID = _code_id()
+
+
+class TileCache:
+    """Lazily made tiles, least recently used dropped past `max_bytes`. Thread-safe.
+
+    With `disk_dir` (a benchmark's work folder) every tile made is also kept there, named by the specimen's
+    configuration, seed, level and tile, and read back instead of made again (by this or a later process):
+    the same bytes, a tenth of the time (making a 512² tissue tile takes 0.6–1.3 s)."""
+
+    def __init__(self, specimen: Specimen, max_bytes: int = 1 << 30, disk_dir: Path | None = None) -> None:
         self.specimen = specimen
         self.max_tiles = max(16, max_bytes // (TILE * TILE * 3))
         self._tiles: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._lock = threading.Lock()
         self.made = 0
+        self.read_from_disk = 0
+        self.disk_dir = disk_dir
+
+    def _disk_path(self, um_per_px: float, layer: int, tx: int, ty: int) -> Path | None:
+        if self.disk_dir is None or isinstance(self.specimen, ImageSpecimen):  # a picture may change on disk
+            return None
+        ident = repr((_CODE_ID, type(self.specimen).__name__, self.specimen.cfg, self.specimen.seed, TILE))
+        name = hashlib.sha1(ident.encode()).hexdigest()[:16]
+        return Path(self.disk_dir) / name / f"{um_per_px!r}_{layer}_{tx}_{ty}.npy"
+
+    def _make(self, um_per_px: float, layer: int, tx: int, ty: int) -> np.ndarray:
+        path = self._disk_path(um_per_px, layer, tx, ty)
+        if path is not None and path.exists():
+            try:
+                t = np.load(path)
+                if t.shape == (TILE, TILE, 3) and t.dtype == np.uint8:
+                    self.read_from_disk += 1
+                    return t
+            except (OSError, ValueError):  # a torn or foreign file: made again and rewritten
+                pass
+        t = self.specimen.make_tile(um_per_px, layer, tx, ty)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp")
+            with open(tmp, "wb") as fh:
+                np.save(fh, t)
+            os.replace(tmp, path)  # atomic: processes sharing the folder never read half a tile
+        return t
 
     def tile(self, um_per_px: float, layer: int, tx: int, ty: int) -> np.ndarray:
         key = (um_per_px, layer, tx, ty)
@@ -372,7 +414,7 @@ class TileCache:
             if t is not None:
                 self._tiles.move_to_end(key)
                 return t
-        t = self.specimen.make_tile(um_per_px, layer, tx, ty)
+        t = self._make(um_per_px, layer, tx, ty)
         with self._lock:
             self._tiles[key] = t
             self.made += 1
