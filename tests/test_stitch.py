@@ -299,3 +299,51 @@ def test_glass_with_one_blurred_speck_registers_to_the_speck():
         assert ps.accepted, (seed, ps.reason)
         errors.append(float(np.hypot(*(np.array(ps.offset) - true_off))))
     assert max(errors) < 1.0 and np.mean(errors) < 0.35, np.round(errors, 2)
+
+
+def _grid_pairs(rows: int, cols: int, n_wrong: int, seed: int = 0):
+    """A snake-ordered rows × cols scan's side pairs measured to 0.05 px, `n_wrong` of them 4-30 px wrong at a
+    high NCC: (truth, predicted positions, pairs, the wrong pairs' indices)."""
+    rng = np.random.default_rng(seed)
+    step = np.array([1400.0, 1050.0])
+
+    def idx(r, c):
+        return r * cols + (c if r % 2 == 0 else cols - 1 - c)
+    pred = np.zeros((rows * cols, 2))
+    for r in range(rows):
+        for c in range(cols):
+            pred[idx(r, c)] = np.array([c, r]) * step
+    truth = pred + rng.normal(0, 20, pred.shape)
+    pairs = []
+    for r in range(rows):
+        for c in range(cols):
+            for dr, dc in ((0, 1), (1, 0)):
+                if r + dr < rows and c + dc < cols:
+                    i, j = sorted((idx(r, c), idx(r + dr, c + dc)))
+                    off = truth[j] - truth[i] + rng.normal(0, 0.05, 2)
+                    pairs.append(PairShift(i, j, tuple(pred[j] - pred[i]), tuple(off), float(rng.uniform(0.7, 0.97)),
+                                           True, 0.0, True))
+    wrong = rng.choice(len(pairs), n_wrong, replace=False)
+    for k in wrong:
+        p = pairs[k]
+        d = rng.uniform(4, 30, 2) * rng.choice([-1, 1], 2)
+        pairs[k] = PairShift(p.i, p.j, p.predicted, (p.offset[0] + d[0], p.offset[1] + d[1]), 0.9, True, 0.0, True)
+    return truth, pred, pairs, {int(k) for k in wrong}
+
+
+def test_a_50_by_50_solve_rejects_its_false_matches_without_a_dense_inverse(monkeypatch):
+    """2,500 tiles, 4,900 pairs, 25 false matches: all rejected, no right pair, tiles within 0.3 px; no dense
+    inverse anywhere (the effective resistances by selected inversion, the leave-one-out solves by rank-one
+    downdates of one factorisation)."""
+    import scipy.linalg
+
+    def no_dense(*a, **k):
+        raise AssertionError("a dense inverse")
+    monkeypatch.setattr(np.linalg, "inv", no_dense)
+    monkeypatch.setattr(scipy.linalg, "inv", no_dense)
+    truth, pred, pairs, wrong = _grid_pairs(50, 50, 25)
+    al = solve_positions(pred, pairs)
+    assert set(al.outliers) == wrong
+    err = position_errors(al.positions, truth)
+    assert err.max() < 0.3, err.max()
+    assert al.registered.all() and al.stage_placed == []
