@@ -347,3 +347,22 @@ def test_a_50_by_50_solve_rejects_its_false_matches_without_a_dense_inverse(monk
     err = position_errors(al.positions, truth)
     assert err.max() < 0.3, err.max()
     assert al.registered.all() and al.stage_placed == []
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_flat_fields_percentile_is_numpys_bit_for_bit(dtype):
+    import warnings
+
+    from retroscope.imaging.flatfield import nanpercentile_axis0
+
+    rng = np.random.default_rng(4)
+    x = rng.normal(0, 1, (37, 20, 30)).astype(dtype)
+    x[rng.random(x.shape) < 0.15] = np.nan
+    x[:, 0, 0] = np.nan  # all NaN
+    x[1:, 0, 1] = np.nan  # one value
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for p in (0.0, 37.5, 90.0, 100.0):
+            want = np.nanpercentile(x, p, axis=0)
+            got = nanpercentile_axis0(x, p)
+            assert got.dtype == want.dtype and np.array_equal(got, want, equal_nan=True), p

@@ -97,6 +97,15 @@ def estimate_flat(tiles: Sequence[np.ndarray] | Callable[[int], np.ndarray], n: 
     overlaps: the same specimen seen at two places of the field must come out alike once corrected. Of the
     bright-witness estimate (glass), the median over all tiles (tissue everywhere) and no correction, the
     one whose corrected overlaps agree best is kept. Without positions: the median."""
+    from retroscope.imaging.stitch import _single_threaded_blas
+
+    # small least-squares problems: BLAS threads only contend on a busy machine (9 → 3 CPU s, the same flat)
+    with _single_threaded_blas():
+        return _estimate_flat(tiles, n, degree=degree, max_tiles=max_tiles, positions=positions)
+
+
+def _estimate_flat(tiles, n: int | None, *, degree: int, max_tiles: int, positions: np.ndarray | None
+                   ) -> np.ndarray:
     count = len(tiles) if n is None else n  # type: ignore[arg-type]
     if count < MIN_TILES:
         raise FlatFieldError(f"flat field: need at least {MIN_TILES} tiles to estimate it from the scan "
@@ -313,6 +322,27 @@ def _overlap_disagreement(log_stack: np.ndarray, pos: np.ndarray, log_flat: np.n
     return float(np.mean(out)) if out else float("inf")
 
 
+def nanpercentile_axis0(x: np.ndarray, percent: float) -> np.ndarray:
+    """`np.nanpercentile(x, percent, axis=0)` (linear method), the same bits, by one sort: numpy's own runs a
+    Python quantile per pixel when NaNs are present (14,400 of them for a scan's reduced tiles: 6 of the flat
+    field's 9 CPU seconds)."""
+    s = np.sort(x, axis=0)  # NaNs last
+    n = np.isfinite(x).sum(axis=0)
+    q = percent / 100.0
+    virtual = (n - 1) * q  # numpy's virtual index for the linear method
+    prev = np.floor(virtual)
+    gamma = virtual - prev
+    last = np.maximum(n - 1, 0)
+    lo = np.clip(prev, 0, last).astype(np.intp)[None]
+    hi = np.clip(prev + 1, 0, last).astype(np.intp)[None]
+    a, b = np.take_along_axis(s, lo, 0)[0], np.take_along_axis(s, hi, 0)[0]
+    d = b - a
+    # numpy's lerp, with gamma as its per-pixel Python float (a weak scalar: the arithmetic in x's dtype)
+    out = np.asarray(a + d * gamma.astype(x.dtype))
+    np.subtract(b, d * (1 - gamma).astype(x.dtype), out=out, where=gamma >= 0.5)
+    return np.where(n > 0, out, np.nan).astype(x.dtype)
+
+
 def _bright_witness_log(log_stack: np.ndarray) -> np.ndarray:
     """Per pixel and channel, the median log intensity of the samples (axis 0) near the upper envelope of
     their luma: the shading, with as little of the specimen as the scan allows."""
@@ -321,7 +351,7 @@ def _bright_witness_log(log_stack: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():  # all-NaN pixels (saturated everywhere) stay NaN and are not fitted
         warnings.simplefilter("ignore", RuntimeWarning)
         luma = np.nanmean(log_stack, axis=3)  # (n, h', w')
-        upper = np.nanpercentile(luma, BRIGHT_PERCENTILE, axis=0)
+        upper = nanpercentile_axis0(luma, BRIGHT_PERCENTILE)
         witness = luma >= upper[None] - BRIGHT_BAND
         return np.nanmedian(np.where(witness[..., None], log_stack, np.nan), axis=0)
 
