@@ -506,23 +506,34 @@ def register_child(folder: Path) -> dict:
     al, recs, _, _, stitch_s = stitch_folder(folder, reuse_pairs=False)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return {"tiles": len(recs), "stitch_s": stitch_s, "solve_s": al.solve_s, "cpu_s": ru.ru_utime + ru.ru_stime,
-            "peak_rss_mb": peak_rss_mb(), "positions": np.asarray(al.positions).tolist()}
+            "peak_rss_mb": peak_rss_mb(), "positions": np.asarray(al.positions).tolist(),
+            "registered": np.asarray(al.registered).tolist(), "groups": al.groups, "stage_placed": len(al.stage_placed)}
 
 
 def run_large(folder: Path, size: int, overlap: float) -> dict:
     """Variant `large`: a size × size scan at 10x on tissue; `solve_s` (the global solve with outlier
     rejection), `mosaic_s` (blending and the pyramid), `peak_rss_mb` (the larger of the registering and the
     mosaic processes) and `cpu_s_per_tile` (registration and solve, CPU seconds per tile)."""
+    from retroscope.imaging.stitch import position_errors
+
     info = acquire("large", folder, size, size, overlap)
     reg = _child(["register", str(folder)])
     child = _child(["mosaic", str(folder), str(folder.parent / "large.ome.tif")])
     truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
-    mean, mx = _errors(np.array(reg["positions"]), truth)
+    positions = np.array(reg["positions"])
+    mean, mx = _errors(positions, truth)
+    registered = np.array(reg["registered"], bool)
+    # the tiles tied to the main group apart: glass tiles without a pair sit where the stage put them, with its
+    # error (a 20 × 20 scan: 31 tiles, up to 270 px), which says nothing about the registration
+    reg_mean, reg_max = _errors(positions, truth, registered)
+    wrong = int(sum((position_errors(positions[g], truth[g]) > 2.0).sum() for g in reg["groups"] if len(g) > 1))
     return {"tiles": reg["tiles"], "solve_s": round(reg["solve_s"], 2), "mosaic_s": round(child["mosaic_s"], 2),
             "peak_rss_mb": round(max(reg["peak_rss_mb"], child["peak_rss_mb"]), 1),
             "cpu_s_per_tile": round(reg["cpu_s"] / max(reg["tiles"], 1), 3), "stitch_s": round(reg["stitch_s"], 2),
             "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
-            "scan_s": round(info["scan_s"], 1)}
+            "registered": int(registered.sum()), "registered_mean_abs_error_px": round(reg_mean, 3),
+            "registered_max_abs_error_px": round(reg_max, 3), "stage_placed": reg["stage_placed"],
+            "wrong_placements": wrong, "scan_s": round(info["scan_s"], 1)}
 
 
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
