@@ -525,7 +525,7 @@ def run_large(folder: Path, size: int, overlap: float) -> dict:
     registered = np.array(reg["registered"], bool)
     # the tiles tied to the main group apart: glass tiles without a pair sit where the stage put them, with its
     # error (a 20 × 20 scan: 31 tiles, up to 270 px), which says nothing about the registration
-    reg_mean, reg_max = _errors(positions, truth, registered)
+    reg_mean, reg_max = _errors(positions[registered], truth[registered])  # their own mean offset removed
     wrong = int(sum((position_errors(positions[g], truth[g]) > 2.0).sum() for g in reg["groups"] if len(g) > 1))
     return {"tiles": reg["tiles"], "solve_s": round(reg["solve_s"], 2), "mosaic_s": round(child["mosaic_s"], 2),
             "peak_rss_mb": round(max(reg["peak_rss_mb"], child["peak_rss_mb"]), 1),
