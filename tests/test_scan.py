@@ -11,7 +11,7 @@ import tifffile
 
 from retroscope.acquisition.scan import (FocusPlan, ScanError, ScanParams, ScanPlan, check_limits,
                                          field_of_view_um, fit_focus_map, load_scan, plan_from_useq,
-                                         plan_positions, run_scan, stitch_scan_folder, to_useq)
+                                         overview, plan_positions, run_scan, stitch_scan_folder, to_useq)
 from retroscope.motion import Limits
 
 A10 = np.array([[1.2499, -0.0153], [0.0153, 1.2499]])
@@ -249,6 +249,66 @@ def test_the_overview_is_flat_fielded_like_the_stitch(sim_scan_setup, tmp_path):
     raw, flat = overview(out, a, max_px=1200, flat=False), overview(out, a, max_px=1200)
     r_raw, r_flat = corner_to_centre(raw.image, raw.downsample), corner_to_centre(flat.image, flat.downsample)
     assert r_raw < 0.95 and abs(r_flat - 1) < abs(r_raw - 1) / 2, (r_raw, r_flat)
+
+
+def test_after_a_scan_the_stage_estimate_follows_its_registration(tmp_path):
+    """The reference stage's moves err by 2 % of their length (scale noise): over a scan the open-loop estimate
+    wanders away from where the tiles really were. The pairs registered while scanning put it back, so the
+    stage's position relative to the scan's tiles (the mosaic's "go to position") is right."""
+    from retroscope.bench.stitch import _profiles
+    from retroscope.bench.truth import TruthCamera
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import Motion
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    cfg = load_sim_config()
+    clock = VirtualClock()
+    inst = build_sim_instrument(cfg, clock, "4x")
+    inst.camera.set_mode("full")  # full fields: the moves are long, their 2 % is tens of µm
+    vm = inst.sim
+    x0, y0 = 243.0, 1745.0  # tissue, and a walk of ~70 µm over this scan (the rng is seeded)
+    vm.stage.place_um(x0 - 300, y0 - 300, vm.truth_focus_z_um(x0, y0, "4x"))
+    profile, obj = _profiles(cfg, vm)
+    cam = TruthCamera(inst.camera, vm)
+    motion = Motion(inst.stage, profile, camera=cam, objective=obj)
+    a = vm.truth_matrix("4x", "full")
+    out = tmp_path / "scan"
+    run_scan(motion, cam, ScanParams(plan=ScanPlan(rows=5, cols=5, center_um=(x0, y0), overlap_pct=15), out=out,
+                                     matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
+    _, recs = load_scan(out)
+    truth_tiles = np.array(cam.truth[-len(recs):])
+    est = np.array(motion.position_um()[:2])
+    truth_now = np.array(vm.truth_stage_um()[:2])
+    # the stage against the scan's centre: as the instrument has it, and as it truly is
+    believed = est - np.mean([r.measured_um[:2] for r in recs], axis=0)
+    true = truth_now - truth_tiles.mean(axis=0)
+    # the walk of the open-loop estimate: what the counter alone says of the last tile against the others
+    walk = np.abs((np.array(recs[-1].measured_um[:2]) - np.mean([r.measured_um[:2] for r in recs], axis=0))
+                  - (truth_tiles[-1] - truth_tiles.mean(axis=0))).max()
+    assert walk > 15.0  # the scale noise did wander (else this test shows nothing)
+    assert np.abs(believed - true).max() < 8.0, (believed, true, walk)
+
+
+    # the tiles are stored where the solve put them, in the frame the estimate follows; the overview and the
+    # mosaic place them there: their centres agree with the truth's relative positions
+    assert all(r.solved_um is not None for r in recs)
+    solved = np.array([r.stage_um for r in recs])
+    rel_err = (solved - solved.mean(axis=0)) - (truth_tiles - truth_tiles.mean(axis=0))
+    assert np.abs(rel_err).max() < 3.0, rel_err
+    ov = overview(out, a, flat=False)
+    assert ov.centre_um[:2] == pytest.approx(tuple(solved.mean(axis=0)), abs=1e-6)
+    res = stitch_scan_folder(out, progress=lambda f, m: None)
+    m = np.array(res["px_to_stage_um"])
+    stitched = json.loads((out / "stitch.json").read_text())["per_tile"]
+    h, w = load_scan(out)[0]["tile_shape"]
+    from retroscope.imaging.blend import mosaic_bounds
+
+    px = np.array([t["solved_px"] for t in stitched])
+    origin, _ = mosaic_bounds(px, (h, w))
+    for t, q in zip(stitched, px - origin + np.array([w / 2, h / 2])):  # each tile's centre in the mosaic image
+        rec = next(r for r in recs if r.index == t["index"])
+        assert m @ np.array([q[0], q[1], 1.0]) == pytest.approx(rec.stage_um, abs=1.5)
 
 
 def test_focus_map_phase_shows_its_progress(sim_scan_setup, tmp_path):

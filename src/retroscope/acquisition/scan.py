@@ -36,7 +36,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from retroscope.atomic import disk_full_error, is_disk_full
+from retroscope.atomic import disk_full_error, is_disk_full, write_bytes_atomic
 from retroscope.jobs import Job, JobContext, JobParams, register_job
 from retroscope.acquisition.snapshot import SnapshotStore
 
@@ -159,6 +159,15 @@ class TileRecord(BaseModel):
     texture_sd: float = 0.0
     empty: bool = False
     kept: bool = True
+    # where the tile was, solved from the pairs registered while scanning, in the frame the stage's estimate is
+    # moved to at the scan's end (None: not solved); measured_um stays the open-loop estimate, the stage model's
+    # prediction that registration starts from
+    solved_um: tuple[float, float] | None = None
+
+    @property
+    def stage_um(self) -> tuple[float, float]:
+        """The tile's stage x, y as the instrument best knows it: solved where the scan solved it, else measured."""
+        return self.solved_um if self.solved_um is not None else (self.measured_um[0], self.measured_um[1])
 
 
 class ScanResult(BaseModel):
@@ -351,10 +360,16 @@ def write_tile_configuration(folder: Path, records: list[TileRecord], positions_
 
 
 def predicted_positions_px(records: list[TileRecord], matrix) -> np.ndarray:
-    """Tile origins in mosaic px from the measured stage positions: p = −A·s."""
+    """Tile origins in mosaic px from the measured stage positions: p = −A·s (the stage model's prediction)."""
     a = np.asarray(matrix, float)
     s = np.array([r.measured_um[:2] for r in records], float)
     return -(s @ a.T)
+
+
+def known_positions_px(records: list[TileRecord], matrix) -> np.ndarray:
+    """Tile origins in mosaic px where the instrument best knows the tiles were (`TileRecord.stage_um`)."""
+    a = np.asarray(matrix, float)
+    return -(np.array([r.stage_um for r in records], float) @ a.T)
 
 
 # --- acquisition ------------------------------------------------------------------------------------------
@@ -473,6 +488,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
     records = dict(done)
     acquired = 0
+    last_index: int | None = None  # the tile the stage stands at when the loop ends
     journal = PairJournal(out, plan, done, a, (height, width)) if params.register_while_scanning else None
     try:
         with open(out / "tiles.jsonl", "a", encoding="utf-8") as lines:
@@ -510,11 +526,13 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                                               f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
+                last_index = index if kept else last_index
                 progress(map_share + (1 - map_share) * len(records) / len(plan),
                          f"tile {len(records)}/{len(plan)}",
                          {"index": index, "row": r, "col": c, "empty": empty})
         if journal is not None:
             journal.finish()
+            _follow_the_registration(out, motion, a, (width, height), last_index)
     finally:
         if journal is not None:
             journal.close()
@@ -525,6 +543,40 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                       motor_bound_s=motor[0], tile_shape=(height, width),
                       pairs_registered=journal.written if journal is not None else 0,
                       register_busy_s=round(journal.busy_s, 3) if journal is not None else 0.0)
+
+
+def _follow_the_registration(out: Path, motion, a: np.ndarray, tile_wh: tuple[int, int],
+                             last_index: int | None) -> None:
+    """The open-loop stage wanders by its scale noise (2 % of every move on the reference: 150–250 µm over a
+    5×5 scan at 4x, measured through the API), so the tiles' measured positions do not say where they were
+    relative to each other; the pairs registered while scanning do. The tiles' solved positions are stored
+    (the overview, the mosaic and re-localization place the tiles by them) and the stage's estimate follows them
+    at the last tile, so the stage stands in the frame of the scan it just took: "go to" a point of the mosaic
+    lands on it. Both or neither: a solve the stage could not have wandered to, or a position a hand move left
+    unverified, changes nothing."""
+    from retroscope.imaging.stitch import solve_positions
+
+    if last_index is None or not motion.position_verified:
+        return
+    _, recs = load_scan(out)
+    recs = [r for r in recs if r.kept]
+    k = next((i for i, r in enumerate(recs) if r.index == last_index), None)
+    pairs = load_pair_journal(out, recs)
+    if k is None or not pairs:
+        return
+    al = solve_positions(predicted_positions_px(recs, a), pairs)
+    solved_um = -(al.positions @ np.linalg.inv(a).T)  # tile origins are −A·s
+    d = solved_um[k] - np.asarray(recs[k].measured_um[:2], float)
+    field = field_of_view_um(a, *tile_wh)
+    if not np.all(np.isfinite(solved_um)) or abs(d[0]) > field[0] / 2 or abs(d[1]) > field[1] / 2:
+        log.warning("scan %s: the registration would move the estimate by (%.0f, %.0f) µm: not followed", out, *d)
+        return
+    lines = "".join(r.model_copy(update={"solved_um": (float(sx), float(sy))}).model_dump_json() + "\n"
+                    for r, (sx, sy) in zip(recs, solved_um))
+    write_bytes_atomic(out / "tiles.jsonl", lines.encode("utf-8"))
+    x, y, _ = motion.position_um()
+    motion.set_position_um(x_um=x + float(d[0]), y_um=y + float(d[1]), keep_slack=True)
+    log.info("scan %s: the stage estimate follows the registration by (%+.1f, %+.1f) µm", out, *d)
 
 
 PAIRS_JOURNAL = "pairs.jsonl"
@@ -696,17 +748,23 @@ class ScanJob(Job):
             log.warning("scan %s: its partial overview was not stored: %s", folder, exc)
 
 
+def scan_centre_um(recs: list[TileRecord]) -> tuple[float, float, float]:
+    """The mean of the tiles' positions (x, y as `stage_um`, z as measured): a scan's and its mosaic's position."""
+    xy = np.mean([r.stage_um for r in recs], axis=0)
+    return float(xy[0]), float(xy[1]), float(np.mean([r.measured_um[2] for r in recs]))
+
+
 class Overview(NamedTuple):
     image: np.ndarray
     downsample: float
-    centre_um: tuple[float, float, float]  # the mean measured stage position of the tiles
+    centre_um: tuple[float, float, float]  # scan_centre_um
     # 2×3 affine: the stage x, y (µm) that brings an overview point (x, y, 1) to the field centre; x, y continuous
     # image coordinates (0, 0 is the top-left corner of the top-left pixel), as the viewer gives them
     px_to_stage_um: list[list[float]]
 
 
 def overview(folder: Path, matrix, max_px: int = 2048, *, flat: bool = True) -> Overview:
-    """The scan's tiles pasted at their predicted positions (−A·s), downsampled so the longer side ≤ `max_px`.
+    """The scan's tiles pasted at their known positions (−A·s, s solved or measured), downsampled so the longer side ≤ `max_px`.
     A preview, not a stitch; what is drawn on it maps to stage positions through `px_to_stage_um`."""
     import cv2
 
@@ -716,7 +774,7 @@ def overview(folder: Path, matrix, max_px: int = 2048, *, flat: bool = True) -> 
     recs = [r for r in recs if r.kept]
     if not recs:
         raise ScanError(f"{folder}: no tiles to show")
-    pos = predicted_positions_px(recs, matrix)
+    pos = known_positions_px(recs, matrix)
     origin = pos.min(axis=0)
     pos -= origin
     first = read_tile(folder / "tiles" / recs[0].file)
@@ -744,12 +802,8 @@ def overview(folder: Path, matrix, max_px: int = 2048, *, flat: bool = True) -> 
         x0, y0 = int(round(px / f)), int(round(py / f))
         hh, ww = min(t.shape[0], out.shape[0] - y0), min(t.shape[1], out.shape[1] - x0)
         out[y0:y0 + hh, x0:x0 + ww] = t[:hh, :ww]
-    centre = tuple(float(v) for v in np.mean([r.measured_um for r in recs], axis=0))
-    # a tile's origin is −A·s − origin, so the content at mosaic px P was in the centre of the field at
-    # s = −A⁻¹·(P + origin − (w/2, h/2)); P = f · (overview px)
-    a_inv = np.linalg.inv(np.asarray(matrix, float))
-    affine = np.hstack([-a_inv * f, (-a_inv @ (origin - np.array([w / 2, h / 2])))[:, None]])
-    return Overview(out, f, centre, affine.tolist())  # type: ignore[arg-type]
+    centre = scan_centre_um(recs)
+    return Overview(out, f, centre, mosaic_to_stage_um(recs, matrix, pos + origin, origin, (h, w), f))
 
 
 PARTIAL_MARK = ".partial-capture"  # in a scan folder: the catalog id of its partial overview
@@ -837,6 +891,22 @@ def scan_params_for_cli(inst, *, out: Path, rows: int, cols: int, overlap: float
     return params
 
 
+def mosaic_to_stage_um(recs: list[TileRecord], matrix, positions: np.ndarray, origin: np.ndarray,
+                       tile_shape: tuple[int, int], downsample: float = 1.0) -> list[list[float]]:
+    """The 2×3 affine from an image of the tiles placed at `positions` (px, less `origin`, shrunk by
+    `downsample`) to the stage x, y (µm) that brings that point to the field centre, in the frame of the tiles'
+    known positions (`TileRecord.stage_um`: the frame the stage's estimate follows after the scan). A tile's
+    origin is −A·s + c (c the mean of positions + A·s: 0 where the positions are the known ones), so the
+    content at image px Q lay in the field's centre at s = −A⁻¹·(f·Q + origin − c − (w/2, h/2))."""
+    a = np.asarray(matrix, float)
+    h, w = tile_shape
+    c = (np.asarray(positions, float) - known_positions_px(recs, a)).mean(axis=0)
+    a_inv = np.linalg.inv(a)
+    f = downsample
+    affine = np.hstack([-a_inv * f, (-a_inv @ (origin - c - np.array([w / 2, h / 2])))[:, None]])
+    return affine.tolist()
+
+
 def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: str = "zlib", grid: bool = False,
                        flat: bool = True, progress=lambda f, m: None, workers: int = 2,
                        reuse_pairs: bool = True) -> dict:
@@ -844,6 +914,7 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     `reuse_pairs`: take the pairs the scan registered while it ran (pairs.jsonl) instead of registering again."""
     import time
 
+    from retroscope.imaging.blend import mosaic_bounds
     from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
     from retroscope.imaging.stitch import grid_positions, stitch_positions
     from retroscope.storage.mosaic import COMPRESSIONS, DEFAULT_FILL_RGB, write_mosaic
@@ -899,6 +970,8 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     result = {"folder": str(folder), "mosaic": str(mosaic_path), "width": mw, "height": mh, "tiles": len(recs),
               "unregistered": [t["index"] for t in per_tile if not t["registered"]] if not grid else [],
               "flat_field": flat_note, "background_fill_rgb": list(fill), "stitch_s": stitch_s, "mosaic_s": time.perf_counter() - t1,
+              "px_to_stage_um": mosaic_to_stage_um(recs, meta["matrix"], positions, mosaic_bounds(positions, shape)[0],
+                                                  shape),
               "summary": summary, "per_tile": per_tile}
     tmp = folder / ".stitch.json.tmp"
     tmp.write_text(json.dumps(result, indent=1, default=str), encoding="utf-8")

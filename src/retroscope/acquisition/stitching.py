@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
 from retroscope.jobs import Job, JobContext, JobParams, register_job
@@ -66,7 +65,7 @@ class StitchJob(Job):
         return p
 
     def run(self, ctx: JobContext, params: StitchParams) -> StitchResult:
-        from retroscope.acquisition.scan import load_scan, stitch_scan_folder
+        from retroscope.acquisition.scan import load_scan, scan_centre_um, stitch_scan_folder
         from retroscope.storage import CaptureLibrary, ObjectiveInfo, StagePosition
 
         ctx.release_hardware()  # files only
@@ -74,8 +73,7 @@ class StitchJob(Job):
         ctx.progress(0.0, f"stitching {params.folder.name}")
         res = stitch_scan_folder(params.folder, grid=params.grid,
                                  progress=lambda f, m: ctx.progress(0.97 * f, m))  # a cancel lands here
-        kept = [r for r in recs if r.kept]
-        x, y, z = (float(v) for v in np.mean([r.measured_um for r in kept], axis=0))
+        x, y, z = scan_centre_um([r for r in recs if r.kept])  # the overview's position: one place for both
         library = CaptureLibrary(params.library, reconcile=False)
         try:
             obj = meta.get("objective")
@@ -83,7 +81,8 @@ class StitchJob(Job):
                 "scan", Path(res["mosaic"]), name=f"mosaic {params.folder.name}", um_per_px=float(meta["um_per_px"]),
                 position=StagePosition(x_um=x, y_um=y, z_um=z), objective=ObjectiveInfo.from_name(obj) if obj else None,
                 tags=params.tags, job_id=ctx.job_id, parent_id=params.parent_id,
-                params={"workflow": "stitch", "params": {"folder": str(params.folder), "grid": params.grid}})
+                params={"workflow": "stitch", "params": {"folder": str(params.folder), "grid": params.grid,
+                                                         "px_to_stage_um": res["px_to_stage_um"]}})
         finally:
             library.close()
         ctx.progress(1.0, f"mosaic {res['width']}×{res['height']} px")

@@ -5,12 +5,12 @@ Each run: a fresh `retroscope serve` on the virtual microscope (its own config a
 stage micrometer on (the Calibrate tab's slide swap), autofocus, the pixel-scale wizard, the tissue slide on,
 autofocus, the camera ↔ stage, stage-scale, backlash and offsets wizards in their order, autofocus, a 5×5 scan
 with a focus map (the Control tab's acquisition settings), stitch it (the gallery viewer), open the mosaic, go
-to its position, snapshot. A step that fails is recorded with its message and is tried once more (a newcomer
+to a tile's centre on it ("Go to a point"), snapshot. A step that fails is recorded with its message and is tried once more (a newcomer
 taps "Run again"; counted in `retries`); the run goes on where it can. A screenshot is kept per step.
 
-Scoring only (never set-up): after "Go to position" on the mosaic, `go_to_tile_ncc` is the normalised
-cross-correlation of the live frame (`/camera/snapshot.jpg`) and the scan's tile nearest that position (read
-from the scan folder on disk); the simulator's truth (`/sim/truth`) is recorded beside it. `false_unverified`
+Scoring only (never set-up): after "Go to a point" on the mosaic, a tap on a tile's centre (where the stitch put
+it: stitch.json; another tile each run), `go_to_tile_ncc` is the normalised cross-correlation of the live frame
+(`/camera/snapshot.jpg`) and that tile (read from the scan folder on disk); the simulator's truth (`/sim/truth`) is recorded beside it. `false_unverified`
 counts the times the server (and so the header) turned to 'position unverified': the script never moves the
 stage by hand, so each one is false. `taps` are the clicks, fills and selections the script makes. Each step
 also records `drift_um`: how far the instrument's believed x, y has moved from the simulator's true stage
@@ -322,55 +322,70 @@ def _stitch(nc: _Newcomer, overview: dict, timeout_s: float) -> dict:
                      f"({page.locator('#viewer-stitch-msg').inner_text()})")
 
 
-def _tile_nearest(folder: Path, x: float, y: float):
-    """The scan's tile whose commanded centre is nearest (x, y), and its file."""
+def _tile_to_visit(folder: Path, run_index: int):
+    """The scan's tile this run goes to (another each run: the middle one first), its file, and where its centre
+    lies in the mosaic image, from the stitch's own solved positions (stitch.json) — scoring only."""
     from retroscope.acquisition.scan import load_scan
+    from retroscope.imaging.blend import mosaic_bounds
 
-    _, recs = load_scan(folder)
-    if not recs:
-        raise StepFailed(f"no tiles in {folder}")
-    rec = min(recs, key=lambda r: (r.commanded_um[0] - x) ** 2 + (r.commanded_um[1] - y) ** 2)
-    return rec, folder / "tiles" / rec.file
+    meta, recs = load_scan(folder)
+    stitched = json.loads((folder / "stitch.json").read_text(encoding="utf-8"))["per_tile"]
+    if not recs or not stitched:
+        raise StepFailed(f"no tiles stitched in {folder}")
+    h, w = meta["tile_shape"]
+    solved = np.array([t["solved_px"] for t in stitched], float)
+    origin, _ = mosaic_bounds(solved, (h, w))
+    k = (len(stitched) // 2 + 7 * run_index) % len(stitched)
+    t = stitched[k]
+    rec = next(r for r in recs if r.index == t["index"])
+    centre = solved[k] - np.asarray(origin, float) + np.array([w / 2, h / 2])
+    return rec, folder / "tiles" / rec.file, (float(centre[0]), float(centre[1]))
 
 
 def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> str:
+    """In the mosaic viewer: "Go to a point", a tap on a tile's centre; the live view must then show that tile."""
     import cv2
     import tifffile
 
     page = nc.page
-    page.wait_for_selector("#viewer-goto:not([disabled])")
+    folder = Path(((overview.get("params") or {}).get("params") or {}).get("folder") or "")
+    if not folder.is_absolute():
+        folder = data_dir / folder
+    rec, tile_path, (cx, cy) = _tile_to_visit(folder, nc.run.index)
+    page.wait_for_selector("#viewer-point:not([hidden])")
     before = nc.job_ids()
-    nc.click("#viewer-goto")
+    nc.click("#viewer-point")
+    sx, sy = page.evaluate(f"window.retroscope.tileViewer.toScreen({cx}, {cy})")
+    box = page.locator("#viewer-canvas").bounding_box()
+    if not (0 <= sx <= box["width"] and 0 <= sy <= box["height"]):
+        raise StepFailed(f"tile {rec.index}'s centre is not on the viewer's screen ({sx:.0f}, {sy:.0f})")
+    nc.run.taps += 1
+    page.mouse.click(box["x"] + sx, box["y"] + sy)
     page.wait_for_selector("#viewer", state="hidden")
-    focused = nc.wait_new_job("autofocus", before, 180)  # go to position moves x/y, then focuses there
+    focused = nc.wait_new_job("autofocus", before, 300)  # the point goes to the centre, then focuses there
     if focused.get("state") != "completed":
-        raise StepFailed(f"the autofocus after go to position: {focused.get('state')} {focused.get('error') or ''}")
+        raise StepFailed(f"the autofocus after go to a point: {focused.get('state')} {focused.get('error') or ''}")
     nc.stage_idle(120)
     time.sleep(1.0)  # a fresh frame after the stop
     st = _http(nc.base, "GET", "/api/v1/status")["stage"]
     truth = _http(nc.base, "GET", "/api/v1/sim/truth")["stage_um"]  # scoring only
-    folder = Path(((overview.get("params") or {}).get("params") or {}).get("folder") or "")
-    if not folder.is_absolute():
-        folder = data_dir / folder
-    rec, tile_path = _tile_nearest(folder, mosaic["x_um"], mosaic["y_um"])
     tile = _gray(tifffile.imread(tile_path))
     live = cv2.imdecode(np.frombuffer(_http_bytes(nc.base, "/api/v1/camera/snapshot.jpg"), np.uint8),
                         cv2.IMREAD_GRAYSCALE).astype(np.float32)
     if live.shape != tile.shape:
         live = cv2.resize(live, (tile.shape[1], tile.shape[0]), interpolation=cv2.INTER_AREA)
     nc.run.ncc = _ncc(live, tile)
-    nc.run.goto = {"target_um": [mosaic["x_um"], mosaic["y_um"], mosaic.get("z_um")],
-                   "stage_um": [st["x_um"], st["y_um"], st["z_um"]],
+    nc.run.goto = {"tile_centre_mosaic_px": [cx, cy], "stage_um": [st["x_um"], st["y_um"], st["z_um"]],
                    "truth_um": [truth["x"], truth["y"], truth["z"]],
                    "tile": {"index": rec.index, "row": rec.row, "col": rec.col},
-                   "tile_commanded_um": list(rec.commanded_um), "ncc": round(nc.run.ncc, 4)}
+                   "tile_stage_um": list(rec.stage_um), "ncc": round(nc.run.ncc, 4)}
     cv2.imwrite(str(nc.run.out / f"run{nc.run.index + 1}-goto-live-vs-tile.png"),
                 np.hstack([np.clip(live, 0, 255), np.clip(tile * (255.0 / max(tile.max(), 1)) if tile.max() > 255
                                                           else tile, 0, 255)]).astype(np.uint8))
     msg = f"NCC {nc.run.ncc:.3f} with tile {rec.index} (row {rec.row}, col {rec.col})"
     if nc.run.ncc < TARGETS["go_to_tile_ncc_min"]:
         raise StepFailed(msg + f" < {TARGETS['go_to_tile_ncc_min']}; stage {st['x_um']:.1f}, {st['y_um']:.1f}; "
-                               f"target {mosaic['x_um']:.1f}, {mosaic['y_um']:.1f}")
+                               f"tile {rec.stage_um[0]:.1f}, {rec.stage_um[1]:.1f}")
     return msg
 
 

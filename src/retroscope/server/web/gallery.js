@@ -64,7 +64,8 @@ tileViewer.onDraw = (g) => {
   $("viewer-level").textContent = `${(tileViewer.scale * 100).toPrecision(3)} % · level ${tileViewer.level} (1/${L.downsample})`;
 };
 tileViewer.onTap = (x, y) => {
-  if (area.on) { area.points.push([x, y]); showArea(); } else if (viewerMeasure.active) viewerMeasure.add(x, y);
+  if (pointGo.on) { setPointGo(false); const [sx, sy] = toStage([x, y]); goToStage(sx, sy, "the point tapped"); }
+  else if (area.on) { area.points.push([x, y]); showArea(); } else if (viewerMeasure.active) viewerMeasure.add(x, y);
 };
 
 async function openViewer(id) {
@@ -77,6 +78,7 @@ async function openViewer(id) {
   showViewerInfo(c);
   $("viewer-goto").disabled = c.x_um === null || c.y_um === null;
   $("viewer-area").hidden = !overviewMap(); setArea(false);
+  $("viewer-point").hidden = !overviewMap(); setPointGo(false);
   $("viewer-download").href = `${API}/captures/${id}/file`;
   fillMeta(c);
   const folder = c.type === "scan" && c.params && c.params.workflow === "scan" && (c.params.params || {}).folder;
@@ -194,20 +196,40 @@ $("viewer-delete").addEventListener("click", async () => {
                     : `Delete ${c.type} "${c.name}" and its files?`)) return;
   try { await api("DELETE", `/captures/${c.id}`); closeViewer(); loadGallery().catch(() => {}); log(`deleted ${c.name}`); } catch (e) {}
 });
-$("viewer-goto").addEventListener("click", async () => {
+// go to a stage position seen in the viewer, then focus there
+async function goToStage(x, y, what) {
   const c = viewer.cap; if (!c) return;
   if (c.frame_note && !confirm(`This position was stored before the stage's frame changed (${c.frame_note}): ` +
                                "the stage may land elsewhere. Go there anyway?")) return;
   // x/y only, then focus there: a stored z may belong to another z frame (Home Z re-zeroes z) and would leave a
-  // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide
-  const body = { x_um: c.x_um, y_um: c.y_um, relative: false };
+  // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide.
+  // Closed loop: the camera follows the move (an open-loop stage errs by ~2 % of a long move, tens of µm across
+  // a slide at 4x); where the view has no texture to follow (glass) the move is made open-loop
+  const body = { x_um: x, y_um: y, relative: false, closed_loop: true };
   try {
-    await queueMove("/stage/move", body); log(`going to x ${c.x_um.toFixed(1)} y ${c.y_um.toFixed(1)} µm, then focusing`);
-    closeViewer(); await stageIdle();
+    log(`going to ${what}: x ${x.toFixed(1)} y ${y.toFixed(1)} µm, then focusing`);
+    closeViewer();
+    try { await queueMove("/stage/move", body); } catch (e) {
+      if (!/closed loop/i.test(e.raw || e.message)) throw e;
+      await stageIdle(); await queueMove("/stage/move", Object.assign({}, body, { closed_loop: false }));
+    }
+    await stageIdle();
     const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
     showJob({ id: r.id, kind: "autofocus", state: r.state, progress: 0, message: "" });
   } catch (e) {}
+}
+$("viewer-goto").addEventListener("click", () => {
+  const c = viewer.cap; if (c) goToStage(c.x_um, c.y_um, c.name);
 });
+// a scan's overview or mosaic: tap a point of it, and the stage brings that point to the centre of the view
+const pointGo = { on: false };
+state.pointGo = pointGo;
+function setPointGo(on) {
+  pointGo.on = on; $("viewer-point").classList.toggle("active", on);
+  if (on) { setArea(false); if (viewerMeasure.active) { viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active"); } }
+  $("viewer-area-msg").textContent = on ? "tap the point to bring to the centre of the live view" : "";
+}
+$("viewer-point").addEventListener("click", () => setPointGo(!pointGo.on));
 
 // --- scan an area drawn on a scan's overview: two opposite corners (a rectangle) or a polygon's corners, in the
 // overview's pixels; its own map (px_to_stage_um, stored with it) turns them into stage positions. The scan job
@@ -230,6 +252,7 @@ function toStage([x, y]) {
 }
 function setArea(on) {
   area.on = on; area.points = [];
+  if (on && pointGo.on) setPointGo(false);
   $("viewer-area").classList.toggle("active", on);
   if (on && viewerMeasure.active) { viewerMeasure.toggle(false); $("viewer-measure").classList.remove("active"); }
   showArea();
