@@ -274,7 +274,7 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
     jobs_before = page.evaluate("Object.keys(window.retroscope.jobs)")
     page.click("#viewer-goto")
     page.wait_for_selector("#viewer[hidden]", state="attached", timeout=TIMEOUT_MS)
-    t_end = time.monotonic() + 180  # a closed-loop move: hops, each followed by the camera (slow on a busy machine)
+    t_end = time.monotonic() + 180  # slow on a busy machine
     st = before
     while time.monotonic() < t_end:
         st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
@@ -289,6 +289,12 @@ def test_scan_lands_in_the_gallery_and_goes_to_its_position(page, server):
                            "['completed', 'failed', 'cancelled'].includes(j.state))", arg=jobs_before, timeout=120_000)
     states = [j["state"] for j in page.evaluate(new_af, jobs_before)]
     assert states == ["completed"], states
+    # before focusing, the view where the move ended was found on the scan and a short move corrected the rest
+    relocs = page.evaluate("(before) => Object.values(window.retroscope.jobs).filter(j => j.kind === 'relocalize' "
+                           "&& !before.includes(j.id)).map(j => j.state)", jobs_before)
+    assert relocs == ["completed"], relocs
+    st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    assert abs(st["x_um"] - cap["x_um"]) < 5 and abs(st["y_um"] - cap["y_um"]) < 5, (st, cap)
     truth = httpx.get(server + "/api/v1/sim/truth", timeout=10).json()
     objectives = httpx.get(server + "/api/v1/objectives", timeout=10).json()
     dof = next(o["dof_um"] for o in objectives["items"] if o["active"])
@@ -469,7 +475,23 @@ def test_mosaic_viewer_zooms_pans_and_measures_in_image_pixels(page, server):
     assert um2 == pytest.approx(expected, rel=0.02), (um2, expected)
     page.wait_for_timeout(200)
     page.screenshot(path=str(ARTIFACTS / "ui-mosaic-measure-area.png"))
-    page.click("#viewer-close")
+    # "Go to a point": a tap on the mosaic brings that point to the centre of the view, through the mosaic's own
+    # map to the stage (its tiles where the scan solved them), then focuses there
+    page.click("#viewer-measure")  # measuring off
+    page.click("#viewer-point")
+    tx, ty = box["width"] * 0.4, box["height"] * 0.6
+    ix, iy = page.evaluate(f"window.retroscope.tileViewer.toImage({tx}, {ty})")
+    m = cap["params"]["params"]["px_to_stage_um"]
+    want = (m[0][0] * ix + m[0][1] * iy + m[0][2], m[1][0] * ix + m[1][1] * iy + m[1][2])
+    jobs_before = page.evaluate("Object.keys(window.retroscope.jobs)")
+    page.mouse.click(box["x"] + tx, box["y"] + ty)
+    page.wait_for_selector("#viewer[hidden]", state="attached", timeout=TIMEOUT_MS)
+    page.wait_for_function("(before) => Object.values(window.retroscope.jobs).some(j => j.kind === 'autofocus' && "
+                           "!before.includes(j.id) && ['completed', 'failed', 'cancelled'].includes(j.state))",
+                           arg=jobs_before, timeout=240_000)
+    st = httpx.get(server + "/api/v1/status", timeout=10).json()["stage"]
+    assert abs(st["x_um"] - want[0]) < 5 and abs(st["y_um"] - want[1]) < 5, (st, want)
+    _tab(page, "gallery")
     page.select_option("#gallery-type", "")
 
 

@@ -196,6 +196,18 @@ $("viewer-delete").addEventListener("click", async () => {
                     : `Delete ${c.type} "${c.name}" and its files?`)) return;
   try { await api("DELETE", `/captures/${c.id}`); closeViewer(); loadGallery().catch(() => {}); log(`deleted ${c.name}`); } catch (e) {}
 });
+// a job run to its end (its progress shown in the job panel, cancellable there); null if it did not end in time
+async function runJob(kind, params, timeoutMs = 300000) {
+  const r = await api("POST", "/jobs/" + kind, params);
+  showJob({ id: r.id, kind, state: r.state, progress: 0, message: "" });
+  const tEnd = Date.now() + timeoutMs;
+  while (Date.now() < tEnd) {
+    const j = await api("GET", "/jobs/" + r.id);
+    if (["completed", "failed", "cancelled"].includes(j.state)) return j;
+    await new Promise((res) => setTimeout(res, 300));
+  }
+  return null;
+}
 // go to a stage position seen in the viewer, then focus there
 async function goToStage(x, y, what) {
   const c = viewer.cap; if (!c) return;
@@ -203,17 +215,19 @@ async function goToStage(x, y, what) {
                                "the stage may land elsewhere. Go there anyway?")) return;
   // x/y only, then focus there: a stored z may belong to another z frame (Home Z re-zeroes z) and would leave a
   // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide.
-  // Closed loop: the camera follows the move (an open-loop stage errs by ~2 % of a long move, tens of µm across
-  // a slide at 4x); where the view has no texture to follow (glass) the move is made open-loop
-  const body = { x_um: x, y_um: y, relative: false, closed_loop: true };
+  // An open-loop stage errs by ~2 % of a long move (tens of µm across a slide at 4x): on a scan, the view where
+  // the move ended is found on that scan (re-localization) and a short second move corrects the rest
+  const body = { x_um: x, y_um: y, relative: false };
+  const folder = c.type === "scan" && c.params && (c.params.params || {}).folder;
   try {
     log(`going to ${what}: x ${x.toFixed(1)} y ${y.toFixed(1)} µm, then focusing`);
     closeViewer();
-    try { await queueMove("/stage/move", body); } catch (e) {
-      if (!/closed loop/i.test(e.raw || e.message)) throw e;
-      await stageIdle(); await queueMove("/stage/move", Object.assign({}, body, { closed_loop: false }));
+    await queueMove("/stage/move", body); await stageIdle(60000);
+    if (folder) {
+      const j = await runJob("relocalize", { overview: folder }).catch(() => null);
+      if (j && j.state === "completed") { await queueMove("/stage/move", body); await stageIdle(60000); }
+      else log(`the view was not found on the scan (${(j && j.error) || "no answer"}): the stage stays where the move put it`);
     }
-    await stageIdle();
     const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
     showJob({ id: r.id, kind: "autofocus", state: r.state, progress: 0, message: "" });
   } catch (e) {}
