@@ -57,7 +57,8 @@ chromium:
 
 # Peers of `retroscope bench stitch` whose pins clash with ours, each in its own environment: BaSiCPy 1.2
 # (jax CPU wheels; 2.0 pulls torch; its hyperactive must stay on 4.4) and ASHLAR (pyjnius wheel + java).
-bench-peers: java
+bench-peers: java $(STAMP)
+	$(PY) -m pip install -q -e '.[bench]'  # openflexure-stitching and m2stitch run in our own venv
 	@test -x .venv-basicpy/bin/python || $(PYTHON) -m venv .venv-basicpy
 	.venv-basicpy/bin/pip install -q 'basicpy>=1.2,<1.3' 'hyperactive>=4.4,<4.5' 'gradient-free-optimizers<1.3' tifffile
 	@test -x .venv-ashlar/bin/python || $(PYTHON) -m venv .venv-ashlar
