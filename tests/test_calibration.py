@@ -310,10 +310,11 @@ def test_pixel_scale_job_on_tissue_fails_and_leaves_the_profile(tmp_path):
 @pytest.mark.parametrize("rot,flip_x,flip_y,objective,mode,scale,at", [
     (-1.2, False, False, "4x", "full", 1.0, (300.0, -200.0)),  # the issue's: "rulers disagree by ~155%"
     (-170.0, False, True, "10x", "half", 0.93, (-40.0, 60.0)),
-    # 40x at 44.5°: 25 divisions per ruler; with the simulator's noise now drawn afresh per frame it reads
-    # −0.28% (half) and −0.21% (full): the 0.2% target is not met on this stand yet (known, in the notes)
-    pytest.param(44.5, True, False, "40x", "half", 1.01, (-3.0, -35.0),
-                 marks=pytest.mark.xfail(reason="40x at 44.5°: −0.28% measured, target 0.2%", strict=False)),
+    # 40x at 44.5°: 25 divisions per ruler, the field's edge cutting the ticks at a slant: −0.28% (half) and
+    # −0.21% (full) while each division's tick phase was taken over the whole tick (the xfail this case carried)
+    (44.5, True, False, "40x", "half", 1.01, (-3.0, -35.0)),
+    (44.5, True, False, "40x", "full", 1.01, (-3.0, -35.0)),
+    (-135.0, False, True, "40x", "half", 0.85, (20.0, 15.0)),
 ])
 def test_pixel_scale_on_drawn_stands_within_0p2_percent(rot, flip_x, flip_y, objective, mode, scale, at):
     upp = {"4x": 2.0, "10x": 0.8, "40x": 0.2}[objective] * scale

@@ -101,27 +101,57 @@ def comb_evidence(g: np.ndarray, k: np.ndarray, band: np.ndarray) -> dict:
 
 
 def _fit_ticks(g: np.ndarray, k: np.ndarray, band: np.ndarray) -> np.ndarray:
-    """k made exact from where each division's tick is: its phase measured division by division, and the
-    drift of those phases across the ruler fitted by a line (the period's error). The spectrum's peak alone
-    is pulled by the lines a tenth of a division away when few divisions are in view (0.2-0.3% at 40x).
-    Fine combs (many divisions, the pull negligible; few pixels a division to place a tick) keep k."""
+    """k made exact from where each division's tick is: every tick's phase measured piece by piece along its
+    length, and the drift of those phases across the ruler fitted (the period's error) with each piece along
+    the ticks given an offset of its own. The spectrum's peak alone is pulled by the lines a tenth of a division
+    away when few divisions are in view (0.2-0.3% at 40x). Its direction is off by up to ~1°, so a tick's phase
+    changes along its length: where the field's edge cuts the ticks at a slant (a ruler near 45°) the part of
+    each tick in view shifts from division to division, a drift across the ruler that is not the period's
+    (−0.5% at 40x, 44.5°, when each division's phase was taken over the whole tick); compared piece by piece,
+    the same stretch of every tick, the direction's error is a constant. Fine combs (many divisions, the pull
+    negligible; few pixels a division to place a tick) keep k."""
     if 1.0 / float(np.hypot(*k)) < TICK_FIT_MIN_PERIOD_PX:
         return k
+    ys, xs = np.nonzero(band)
     for _ in range(2):
-        u = _phase_map(g.shape, k)[band]
-        v = g[band] - g[band].mean()
+        kn = float(np.hypot(*k))
+        u = xs * k[0] + ys * k[1]
+        t = (ys * k[0] - xs * k[1]) / kn  # along the ticks (px)
+        v = g[ys, xs] - g[ys, xs].mean()
         z = v * np.exp(-2j * np.pi * u)
-        near = np.rint(u + np.angle(np.sum(z)) / (2 * np.pi))
+        z0 = np.sum(z)
+        near = np.rint(u + np.angle(z0) / (2 * np.pi))
         idx = (near - near.min()).astype(int)
         zn = np.bincount(idx, weights=z.real) + 1j * np.bincount(idx, weights=z.imag)
-        n = np.arange(zn.size) + near.min()
         med = np.median(np.abs(zn[np.abs(zn) > 0]))
-        ok = (np.abs(zn) > 0.3 * med) & (np.abs(zn) < 4 * med)  # a tick, not the crossing ruler's base line
-        if ok.sum() < 10:
+        tick = (np.abs(zn) > 0.3 * med) & (np.abs(zn) < 4 * med)  # a tick, not the crossing ruler's base line
+        if tick.sum() < 10:
             return k
-        d = np.mod(-np.angle(zn[ok]) / (2 * np.pi) + 0.5, 1.0) - 0.5  # tick offset from its integer
-        d = np.unwrap(d * 2 * np.pi) / (2 * np.pi)
-        eps = theilslopes(d, n[ok])[0]  # robust to a few divisions the numbers or dust disturb
+        piece = np.floor((t - t.min()) * kn).astype(int)  # one period long
+        npieces = int(piece.max()) + 1
+        keep = tick[idx]
+        cell = idx[keep] * npieces + piece[keep]
+        zc = np.bincount(cell, weights=z[keep].real) + 1j * np.bincount(cell, weights=z[keep].imag)
+        used = np.nonzero(zc)[0]
+        amp = np.abs(zc[used])
+        used = used[amp > 0.25 * np.percentile(amp, 90)]  # past the ticks' ends: glass, noise of any phase
+        n, j = used // npieces, used % npieces
+        counts = np.bincount(j, minlength=npieces)
+        used, n, j = used[counts[j] >= 3], n[counts[j] >= 3], j[counts[j] >= 3]  # a piece seen on ≥ 3 ticks
+        if np.unique(n).size < 10:
+            return k
+        d = -np.angle(zc[used] * np.conj(z0)) / (2 * np.pi)  # each piece's tick offset from its integer (cycles)
+        slots, jj = np.unique(j, return_inverse=True)
+        design = np.zeros((used.size, slots.size + 1))
+        design[np.arange(used.size), jj] = 1.0
+        design[:, -1] = n
+        w = np.abs(zc[used])
+        fit = np.ones(used.size, bool)
+        for _ in range(3):  # robust to the pieces the numbers or dust disturb
+            coef = np.linalg.lstsq(design[fit] * w[fit, None], d[fit] * w[fit], rcond=None)[0]
+            r = d - design @ coef
+            fit = np.abs(r) < 4 * 1.4826 * (float(np.median(np.abs(r))) + 1e-9)
+        eps = float(coef[-1])
         if abs(eps) > 0.005:  # more than the spectrum's peak can be off: not a tick drift
             return k
         k = k / (1.0 + eps)
