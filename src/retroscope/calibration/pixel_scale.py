@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
 from scipy.optimize import minimize
-from scipy.stats import theilslopes
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
 from retroscope.calibration.common import CalibrationError, CalibrationParams, Session, now_iso, write_report
