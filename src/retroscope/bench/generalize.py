@@ -151,6 +151,12 @@ class _Server:
 
     def __exit__(self, *exc) -> None:
         try:
+            # the lease is kept in the config dir across restarts: the next server on this folder (the slide
+            # change) would refuse this bench's next client
+            self.scope.release_lease()
+        except Exception:  # noqa: BLE001 - a server already gone: nothing to release
+            pass
+        try:
             self.scope.close()
         finally:
             try:
