@@ -108,6 +108,29 @@ def test_closed_loop_on_other_mechanics_and_a_rotated_flipped_camera():
         assert abs(p1[0] - p0[0] - 150.0) < 0.75 + 1.0 and abs(p1[1] - p0[1]) < 1.0, r
 
 
+def test_closed_loop_on_coarse_steps_aims_at_the_requested_um_not_the_rounded_steps():
+    """At 4.8 µm/step a request 0.45 step past a whole step was corrected to the request rounded to steps: 2.2 µm
+    short on average before the half-step quantisation (±2.4 µm) added its own, 3-5 µm in all (`bench generalize`'s
+    closed_loop_2.5um on drawn stands of 3.5-5 µm/step)."""
+    ups = 4.8
+    inst, vm, prof, obj = _rig({"stage": {"x": {"um_per_step": ups, "backlash_steps": 120},
+                                          "y": {"um_per_step": ups, "backlash_steps": 120}}})
+    vm.stage.place_um(300, -200, vm.truth_focus_z_um(300, -200))
+    m = Motion(inst.stage, prof, camera=inst.camera, objective=obj)
+    m.move_raw_steps(dx=-300, dy=-300)  # the slack known
+    errs = []
+    for k in (60, -90, 45, -70, 80):
+        d = (k + 0.45 * np.sign(k)) * ups
+        p0 = np.array(vm.truth_stage_um())
+        r = m.move_by_um(d, 0.0, mode="slack_state", closed_loop=True)
+        p1 = np.array(vm.truth_stage_um())
+        errs.append(p1[0] - p0[0] - d)
+        assert r.converged and abs(p1[1] - p0[1]) <= ups / 2 + 1.0, (d, p1 - p0, r)
+    errs = np.array(errs)
+    assert np.all(np.abs(errs) <= ups / 2 + 1.0), errs  # half a step, and the registration's error
+    assert abs(errs.mean()) < 1.2, errs
+
+
 def test_closed_loop_leaves_the_estimate_where_the_camera_measured_the_stage():
     """The closed loop corrects the move to the requested displacement; the position estimate must follow it, not
     the step accounting: it moved by 195.6 µm for a true 301.1 (the slack unknown at the start), −4.7 for 120.3."""

@@ -19,9 +19,12 @@ displacement `d` (steps):
 of the target (3 SD of the expected error: backlash jitter and scale noise, from the calibrations) so the
 target is then approached from the direction already taken up; the displacement is measured by
 registration against the view before (in hops of at most `hop_fraction` of the field when the move is
-longer), and the residual corrected — forward, so corrections do not meet the backlash again; an
-overshoot is backed off past the target and re-approached — until the residual is within `tolerance_um`,
-the next correction would be zero steps (the half-step floor), or `max_iterations` corrections were made.
+longer; then once more against the view before, where they still overlap, so the hops' errors do not add
+up), and the residual to the requested µm (not the request rounded to steps) corrected — forward, so
+corrections do not meet the backlash again; an overshoot of more than half a step is backed off past the
+target and re-approached — until the residual is within `tolerance_um`, the next correction would be zero
+steps (the half-step floor: ±half a step per axis is what a stepper without microstepping can reach), or
+`max_iterations` corrections were made.
 
 Soft limits (µm) are checked before anything moves — every leg, detours included — and are also given to
 the driver as its step guard. A move that would cross one is refused (`SoftLimitError`), never clipped.
@@ -738,14 +741,19 @@ class Motion:
         return report
 
     def move_by_steps(self, dx: int = 0, dy: int = 0, dz: int = 0, *, mode: str | None = None,
-                      closed_loop: bool | None = None, wait: bool = True) -> MoveReport:
-        """Move the stage by this many steps' worth of travel per axis, compensated by `mode`."""
+                      closed_loop: bool | None = None, wait: bool = True,
+                      target_um: tuple[float, float] | None = None) -> MoveReport:
+        """Move the stage by this many steps' worth of travel per axis, compensated by `mode`. `target_um`: the
+        xy displacement (µm) the closed loop aims at when it is finer than whole steps (the µm moves give it:
+        the camera then corrects to the request, not to the request rounded to steps)."""
         mode = mode or self.profile.motion.compensation
         closed = self.profile.motion.closed_loop if closed_loop is None else closed_loop
         d = {"x": int(dx), "y": int(dy), "z": int(dz)}
         report = MoveReport(tuple(d[a] * self._ups(a) for a in AXES), mode, closed)  # type: ignore[arg-type]
         if closed and (d["x"] or d["y"]):
-            self._closed_loop(d, mode, report)
+            if target_um is not None:
+                report.requested_um = (float(target_um[0]), float(target_um[1]), report.requested_um[2])
+            self._closed_loop(d, mode, report, target_um)
         else:
             legs = self._legs(d, mode)
             self._check_limits(legs, d)
@@ -759,7 +767,7 @@ class Motion:
             if not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number (got {v})")
         steps = [int(round(v / self._ups(a))) for a, v in zip(AXES, (dx_um, dy_um, dz_um))]
-        return self.move_by_steps(*steps, **kw)
+        return self.move_by_steps(*steps, target_um=(dx_um, dy_um), **kw)
 
     def change_objective(self, profile: ObjectiveProfile | None) -> MoveReport | None:
         """The nosepiece now holds `profile`: use its matrix, and move by the difference of the two objectives'
@@ -783,12 +791,13 @@ class Motion:
                 "against an overview (job 'relocalize'), confirm the position, or move relatively")
         self._refuse_if_moving(f"move to x_um={x_um}, y_um={y_um}, z_um={z_um}")  # first: it sees the last move end
         self._sync()
-        steps = []
+        steps, want_um = [], []
         for a, v in zip(AXES, (x_um, y_um, z_um)):
             if v is not None and not math.isfinite(v):
                 raise ValueError(f"{a}_um must be a finite number (got {v})")
             steps.append(0 if v is None else int(round(v / self._ups(a) - self._q[a])))
-        return self.move_by_steps(*steps, **kw)
+            want_um.append(0.0 if v is None else v - self._q[a] * self._ups(a))
+        return self.move_by_steps(*steps, target_um=(want_um[0], want_um[1]), **kw)
 
     def matrix(self) -> np.ndarray:
         """A (px per µm) for the current objective and camera mode."""
@@ -830,7 +839,8 @@ class Motion:
         self._check_cancelled()
         return self.camera.snap().image
 
-    def _closed_loop(self, d: dict[str, int], mode: str, report: MoveReport) -> None:
+    def _closed_loop(self, d: dict[str, int], mode: str, report: MoveReport,
+                     target_um: tuple[float, float] | None = None) -> None:
         from retroscope.imaging.registration import RegistrationError, register
 
         A = self.matrix()
@@ -838,7 +848,8 @@ class Motion:
         tol = self.profile.motion.tolerance_um
         w, h = self.camera.resolution
         hop_px = self.profile.motion.hop_fraction * min(w, h)
-        target = np.array([d["x"] * self._ups("x"), d["y"] * self._ups("y")])
+        target = np.array(target_um if target_um is not None else (d["x"] * self._ups("x"), d["y"] * self._ups("y")),
+                          float)
         dirs, margins = {}, {}
         for a in XY:
             dirs[a] = _sign(d[a]) or _sign(self._s[a]) or 1
@@ -860,7 +871,7 @@ class Motion:
         for leg in self._plan(plan, mode):
             legs.extend(self._hops(leg, A, hop_px))
         self._check_limits(legs, d)
-        ref = self._snap()
+        ref = start = self._snap()
         measured = np.zeros(2)
         q_start = {a: self._q[a] for a in XY}
 
@@ -881,21 +892,36 @@ class Motion:
                     f"template matching differ by {r.disagreement_px:.1f} px): no texture in the field?")
             return A_inv @ r.vector, img
 
+        def from_start(measured: np.ndarray, img: np.ndarray) -> np.ndarray:
+            """The displacement registered against the view before the move where the two still overlap by
+            half a field: the hops' registration errors add up (0.4 px after three), one registration's do not."""
+            px = A @ measured
+            if abs(px[0]) > 0.5 * w or abs(px[1]) > 0.5 * h:
+                return measured
+            try:
+                r = register(start, img, prior=(float(px[0]), float(px[1])))
+            except RegistrationError:
+                return measured
+            report.registrations += 1
+            return A_inv @ r.vector if r.ok() else measured
+
         for leg in legs:
             dm, ref = measure_after(leg, ref)
             measured += dm
+        if len(legs) > 1:
+            measured = from_start(measured, ref)
         residual = target - measured
         for _ in range(self.profile.motion.max_iterations):
             corr = {a: int(round(residual[i] / self._ups(a))) for i, a in enumerate(XY)}
             if math.hypot(*residual) <= tol or not any(corr.values()):
                 break
             fix: list[dict[str, int]] = [{}, {}]
-            if all(abs(c) <= 1 and _sign(c) != dirs[a] for a, c in corr.items() if c):
-                break  # within a step past the target: backing off would cost more than it gains
             for a in XY:
                 c, k = corr[a], dirs[a]
-                if c == 0 or (abs(c) <= 1 and _sign(c) != k):
+                if c == 0:
                     continue
+                # past the target by more than half a step is corrected too: at 3.5-5 µm/step a step past
+                # left up to 1.5 steps (7 µm), where a re-approach lands within half a step
                 if _sign(c) == k:
                     fix[0][a] = c
                 else:  # overshot: back off two margins before the target, re-approach to one margin short
@@ -906,6 +932,7 @@ class Motion:
             for f in fix:
                 dm, ref = measure_after(f, ref)
                 measured += dm
+            measured = from_start(measured, ref)
             residual = target - measured
             report.iterations += 1
         # the camera measured where the stage went: the estimate follows it, not the step accounting (which
@@ -915,8 +942,7 @@ class Motion:
         self._apply_step_guard()
         report.measured_um = (float(measured[0]), float(measured[1]))
         report.residual_um = (float(residual[0]), float(residual[1]))
-        corr_left = any(abs(int(round(residual[i] / self._ups(a)))) > (0 if _sign(residual[i]) == dirs[a] else 1)
-                        for i, a in enumerate(XY))
+        corr_left = any(int(round(residual[i] / self._ups(a))) for i, a in enumerate(XY))
         report.converged = bool(math.hypot(*residual) <= tol or not corr_left)
 
     def _hops(self, leg: dict[str, int], A: np.ndarray, hop_px: float) -> list[dict[str, int]]:
