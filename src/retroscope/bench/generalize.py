@@ -131,6 +131,13 @@ class _Server:
              "--data-dir", str(folder / "data")], stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
 
     def __enter__(self):
+        try:
+            return self._connect()
+        except BaseException:
+            self._stop()  # a server that never served a client: not left running
+            raise
+
+    def _connect(self):
         import httpx
 
         t_end = time.monotonic() + 300
@@ -159,13 +166,16 @@ class _Server:
         try:
             self.scope.close()
         finally:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-                self.proc.wait(60)
-            except (ProcessLookupError, subprocess.TimeoutExpired):
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(10)
-            self.log.close()
+            self._stop()
+
+    def _stop(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGINT)
+            self.proc.wait(60)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+        self.log.close()
 
 
 def _rotation_error_deg(measured: list[list[float]], truth: dict) -> float:
