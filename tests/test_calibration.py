@@ -160,6 +160,20 @@ def test_backlash_xy_on_other_mechanics(tmp_path, bx, by, cx):
     assert set(rep["plots"]) == {"hysteresis.png", "fits.png", "residuals.png"}
 
 
+def test_backlash_sweeps_cross_the_known_dead_band_in_one_command(tmp_path):
+    """From the third reversal on, a sweep crosses the dead band up to 3 SD short of the earliest knee in one
+    command (imaging every 4 steps of a 200-step band was ~50 frames and registrations a reversal) and still
+    measures the width: the knee and the take-up are sampled every increment."""
+    inst = _inst({"stage": {"y": {"backlash_steps": 200}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["y"], "reversals": 4})
+    assert info.state == JobState.completed, info.error
+    assert ProfileStore(tmp_path).load_stage().y.backlash_steps == pytest.approx(200, rel=0.1)
+    rep = json.loads(open(info.result["report"]).read())
+    first = [s["u"][1] for s in rep["samples"]["y"]]
+    assert first[0] == first[1] == 4 and min(first[2:]) >= 100, first
+
+
 def test_backlash_z_on_the_focus_flank(tmp_path):
     inst = _inst()
     _seed_profiles(ProfileStore(tmp_path), inst)

@@ -144,21 +144,41 @@ class _ZSensor:
         return (self._z() - self.u0) * self.ups
 
 
+def _skip_steps(branches: list[dict], inc: int) -> int:
+    """Steps of the dead band a sweep may cross in one command: short of the earliest knee seen by 3 SD of the
+    width and two increments. Imaging every increment of a 230-step band cost ~60 frames and registrations a
+    reversal, and a flat stretch tells the fit only that the knee is further on; the knee and the take-up
+    are still sampled every increment. None before two reversals (no spread yet)."""
+    if len(branches) < 2:
+        return 0
+    bs = np.array([b["b_steps"] for b in branches])
+    knee = min(b["knee_steps"] for b in branches)
+    skip = int(knee - 3.0 * float(bs.std(ddof=1)) - 2 * inc)
+    return skip if skip >= 4 * inc else 0
+
+
 def _sweep(ses: Session, axis: str, sensor, direction: int, inc: int, max_sweep: int, ups: float,
-           onset_um: float) -> tuple[np.ndarray, np.ndarray]:
-    """One reversal: increments in `direction` until moving well past the take-up; returns (u, displacement)."""
+           onset_um: float, skip: int = 0) -> tuple[np.ndarray, np.ndarray] | tuple[int, None]:
+    """One reversal: increments in `direction` until moving well past the take-up; returns (u, displacement).
+    `skip`: steps of the dead band crossed in the first command; when the stage has already moved there (the
+    jump went past the knee) the branch is unusable: returns (steps commanded, None)."""
     m = ses.motion
     sensor.start()
     us, ds = [0], [0.0]
     u, onset = 0, None
     post = None
     while u < max_sweep:
-        m.move_raw_steps(**{"d" + axis: direction * inc})
-        u += inc
+        step = skip if u == 0 and skip else inc
+        m.move_raw_steps(**{"d" + axis: direction * step})
+        u += step
         d = sensor.read()
         if d is None:
             continue
         d *= direction
+        if u == skip and d > onset_um:
+            # on past the take-up, as a measured sweep ends, so the next reversal starts from a full band
+            m.move_raw_steps(**{"d" + axis: direction * 80})
+            return u + 80, None
         us.append(u)
         ds.append(d)
         if onset is None and d > onset_um:
@@ -243,11 +263,18 @@ class BacklashJob(Job):
             branches, samples = [], []
             net = -take if axis != "z" else 0  # raw steps commanded since the user's spot
             direction = -1 if axis == "z" else 1  # z ends its reference sweep going up
+            overshot = 0
             while not _enough(branches, params):
                 k = len(branches)
                 ctx.progress((ai + min(k, params.reversals - 1) / params.reversals) / n_axes * 0.95,
                              f"{axis}: reversal {k + 1}")
-                u, d = _sweep(use, axis, sensor, direction, inc, params.max_sweep_steps, ups, onset_um)
+                skip = _skip_steps(branches, inc) if overshot < 2 else 0  # twice past the knee: no more jumps
+                u, d = _sweep(use, axis, sensor, direction, inc, params.max_sweep_steps, ups, onset_um, skip)
+                if d is None:  # the jump went past the knee: this reversal is not measured, the next one is
+                    overshot += 1
+                    net += direction * int(u)
+                    direction = -direction
+                    continue
                 fit = fit_branch(u, d)
                 fit["direction"] = direction
                 branches.append(fit)
