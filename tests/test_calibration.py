@@ -160,6 +160,20 @@ def test_backlash_xy_on_other_mechanics(tmp_path, bx, by, cx):
     assert set(rep["plots"]) == {"hysteresis.png", "fits.png", "residuals.png"}
 
 
+def test_backlash_sweeps_cross_the_known_dead_band_in_one_command(tmp_path):
+    """From the third reversal on, a sweep crosses the dead band up to 3 SD short of the earliest knee in one
+    command (imaging every 4 steps of a 200-step band was ~50 frames and registrations a reversal) and still
+    measures the width: the knee and the take-up are sampled every increment."""
+    inst = _inst({"stage": {"y": {"backlash_steps": 200}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["y"], "reversals": 4})
+    assert info.state == JobState.completed, info.error
+    assert ProfileStore(tmp_path).load_stage().y.backlash_steps == pytest.approx(200, rel=0.1)
+    rep = json.loads(open(info.result["report"]).read())
+    first = [s["u"][1] for s in rep["samples"]["y"]]
+    assert first[0] == first[1] == 4 and min(first[2:]) >= 100, first
+
+
 def test_backlash_z_on_the_focus_flank(tmp_path):
     inst = _inst()
     _seed_profiles(ProfileStore(tmp_path), inst)
@@ -310,10 +324,11 @@ def test_pixel_scale_job_on_tissue_fails_and_leaves_the_profile(tmp_path):
 @pytest.mark.parametrize("rot,flip_x,flip_y,objective,mode,scale,at", [
     (-1.2, False, False, "4x", "full", 1.0, (300.0, -200.0)),  # the issue's: "rulers disagree by ~155%"
     (-170.0, False, True, "10x", "half", 0.93, (-40.0, 60.0)),
-    # 40x at 44.5°: 25 divisions per ruler; with the simulator's noise now drawn afresh per frame it reads
-    # −0.28% (half) and −0.21% (full): the 0.2% target is not met on this stand yet (known, in the notes)
-    pytest.param(44.5, True, False, "40x", "half", 1.01, (-3.0, -35.0),
-                 marks=pytest.mark.xfail(reason="40x at 44.5°: −0.28% measured, target 0.2%", strict=False)),
+    # 40x at 44.5°: 25 divisions per ruler, the field's edge cutting the ticks at a slant: −0.28% (half) and
+    # −0.21% (full) while each division's tick phase was taken over the whole tick (the xfail this case carried)
+    (44.5, True, False, "40x", "half", 1.01, (-3.0, -35.0)),
+    (44.5, True, False, "40x", "full", 1.01, (-3.0, -35.0)),
+    (-135.0, False, True, "40x", "half", 0.85, (20.0, 15.0)),
 ])
 def test_pixel_scale_on_drawn_stands_within_0p2_percent(rot, flip_x, flip_y, objective, mode, scale, at):
     upp = {"4x": 2.0, "10x": 0.8, "40x": 0.2}[objective] * scale
