@@ -1,5 +1,6 @@
 """The live view's producer (`server/stream.FrameBroadcaster`): the camera's live stream, taken only when a
-client waits, delivered at the camera mode's size; `snapshot.jpg` a full-resolution still."""
+client waits, sent at the size it was taken with the camera mode's full frame size beside it; the focus meter
+from that live frame; `snapshot.jpg` a full-resolution still."""
 
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ def vm():
     return vm
 
 
-def test_live_view_is_taken_small_and_delivered_at_the_mode_size(vm):
+def test_live_view_is_taken_small_and_sent_small_with_the_full_frame_size(vm):
     cam = SpyCamera(vm.camera)
     fb = FrameBroadcaster(cam, vm.clock)
     try:
@@ -65,8 +66,8 @@ def test_live_view_is_taken_small_and_delivered_at_the_mode_size(vm):
     assert cam.live_widths and set(cam.live_widths) == {LIVE_VIEW_WIDTH_PX}
     assert set(cam.live_shapes) == {(360, 640, 3)}  # 1280×720 taken at a quarter of the pixels
     for jf in (f, g):
-        assert (jf.width, jf.height) == (1280, 720)  # the UI maps taps and µm/px through the frame's size
-        assert decode(jf.jpeg).shape == (720, 1280, 3)
+        assert (jf.width, jf.height) == (640, 360) and decode(jf.jpeg).shape == (360, 640, 3)  # never scaled up
+        assert (jf.full_width, jf.full_height) == (1280, 720)  # what the UI maps taps and µm/px through
     assert g.index > f.index
 
 
@@ -78,8 +79,10 @@ def test_snapshot_is_a_full_resolution_still(vm):
     finally:
         fb.close()
     a, b = decode(live.jpeg), decode(still.jpeg)
-    assert a.shape == b.shape == (720, 1280, 3)
-    assert detail(b) > 2 * detail(a)  # rendered at full resolution, not scaled up from the live view's
+    assert a.shape == (360, 640, 3) and b.shape == (720, 1280, 3)
+    assert (still.width, still.height) == (still.full_width, still.full_height) == (1280, 720)
+    up = cv2.resize(a, (1280, 720), interpolation=cv2.INTER_LINEAR)
+    assert detail(b) > 2 * detail(up)  # rendered at full resolution, not scaled up from the live view's
 
 
 def test_no_frame_is_taken_while_no_client_waits(vm):
@@ -133,3 +136,29 @@ def test_snapshot_route_serves_the_full_resolution_still(tmp_path):
         assert rt.stream.frames_encoded == 0  # a still wakes no live view
     finally:
         rt.close()
+
+
+def test_focus_meter_scores_the_live_frame_not_a_full_one(vm):
+    """The focus meter's score is the live view's frame (already rendered while someone watches), never a full
+    frame per poll; in focus scores higher than out of focus at that size."""
+    cam = SpyCamera(vm.camera)
+    fb = FrameBroadcaster(cam, vm.clock)
+    try:
+        fb.latest(timeout_s=60)
+        calls = {"n": 0}
+        full = vm.camera.latest_frame
+
+        def counting_latest_frame():
+            calls["n"] += 1
+            return full()
+        cam.latest_frame = counting_latest_frame  # the spy's own attribute: a full frame asked is counted
+        inf = fb.focus()
+        x, y, z = vm.truth_stage_um()
+        vm.stage.place_um(x, y, z + 60.0)
+        time.sleep(0.1)  # a newer frame (the state changed: the live stream renders it afresh)
+        off = fb.focus()
+    finally:
+        fb.close()
+    assert calls["n"] == 0  # no full frame rendered for the meter
+    assert inf["width"] == off["width"] == 640
+    assert inf["score"] > 1.5 * off["score"], (inf, off)

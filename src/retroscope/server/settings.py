@@ -219,11 +219,8 @@ class SettingsService:
 
     # --- camera -----------------------------------------------------------------------------------------
     def live_focus(self) -> dict:
-        """The focus score (`retroscope.imaging.focus.focus_score`, centre region) of the newest camera frame."""
-        from retroscope.imaging.focus import focus_score
-
-        f = self.inst.camera.latest_frame()
-        return {"score": float(focus_score(f.image)), "frame_index": f.index}
+        """The focus score of the live view's newest frame (`FrameBroadcaster.focus`: cheap, no full frame)."""
+        return self._stream.focus()
 
     def camera_settings(self) -> dict:
         cam = self.inst.camera

@@ -5,9 +5,11 @@ simply skips the frames it missed (it gets the newest one when it asks again). T
 someone watches, and takes a frame only when a client waits for one: a frame nobody asked for is never rendered.
 
 The live view is the camera's live stream where it has one (`live_frame(max_width)`: the simulator's, like
-picamera2's lores stream or a DSLR's live view), LIVE_VIEW_WIDTH_PX wide at most, else its frames; either way
-it is delivered at the camera mode's size (the UI maps taps, measurements and µm/px through a frame's own
-size), scaled up where it was taken smaller. `snapshot.jpg` is a still: the newest frame at full resolution.
+picamera2's lores stream or a DSLR's live view), LIVE_VIEW_WIDTH_PX wide at most, else its frames; it is sent
+at the size it was taken (scaling it up to the mode's size cost as much as rendering it). Each part says the
+camera mode's full frame size it shows (`X-Full-Width`, `X-Full-Height`): taps, measurements and µm/px are in
+pixels of that full frame (what `/stage/move_image` and the calibration take), so the UI maps a tap through
+it, never through the JPEG's own size. `snapshot.jpg` is a still: the newest frame at full resolution.
 `stream_router` holds the routes: the MJPEG stream and the snapshot.
 """
 
@@ -25,6 +27,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
 from retroscope.devices.protocols import DeviceError
+from retroscope.imaging.focus import focus_score
 from retroscope.server.errors import ServerError
 
 from retroscope.priority import lower_thread_priority
@@ -44,8 +47,10 @@ class JpegFrame:
     index: int  # the camera's frame counter
     camera_s: float  # capture timestamp on the camera's clock (end of exposure)
     wall_s: float  # capture timestamp on the wall clock (time.time()), what latency is measured against
-    width: int
+    width: int  # the JPEG's own size
     height: int
+    full_width: int  # the camera mode's full frame this one shows (at width/full_width of its scale)
+    full_height: int
 
 
 class FrameBroadcaster:
@@ -172,17 +177,23 @@ class FrameBroadcaster:
         return live(self.live_width_px) if live is not None else self.camera.latest_frame()
 
     def encode(self, f) -> JpegFrame:
-        """A camera frame as a JPEG at the camera mode's size (scaled up if it was taken smaller)."""
+        """A camera frame as a JPEG at the size it was taken, with the camera mode's full frame size."""
         wall = self._wall_time(f.timestamp_s)  # before the work below: latency counts it
-        img = cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR)  # before scaling up: fewer pixels
-        w, h = self.camera.resolution
-        if img.shape[1] < w or img.shape[0] < h:
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        full_w, full_h = self.camera.resolution
+        img = cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR)
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         h, w = img.shape[:2]
-        return JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h)
+        return JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h, int(full_w), int(full_h))
+
+    def focus(self) -> dict:
+        """The focus score (`focus_score`, centre region) of the live view's newest frame: while someone watches,
+        the one the producer took already (the camera's live stream keeps it), else one taken at the live
+        view's size; never a full frame per poll. Always at that size, so polled scores compare with each
+        other (the UI's meter shows a score against the best seen; a full frame's score has another scale)."""
+        f = self.live_frame()
+        return {"score": float(focus_score(f.image)), "frame_index": f.index, "width": int(f.image.shape[1])}
 
     def snapshot(self) -> JpegFrame:
         """A still: the camera's newest frame at full resolution (not the live view's), encoded now."""
@@ -241,7 +252,8 @@ def stream_router(stream: FrameBroadcaster) -> APIRouter:
                     last = f.index
                     head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(f.jpeg)}\r\n"
                             f"X-Timestamp: {f.wall_s:.6f}\r\nX-Camera-Timestamp: {f.camera_s:.6f}\r\n"
-                            f"X-Frame-Index: {f.index}\r\n\r\n").encode()
+                            f"X-Frame-Index: {f.index}\r\nX-Full-Width: {f.full_width}\r\n"
+                            f"X-Full-Height: {f.full_height}\r\n\r\n").encode()
                     yield head + f.jpeg + b"\r\n"
                     if fps:
                         dt = 1.0 / fps - (time.monotonic() - t_last)

@@ -98,9 +98,17 @@ function onTab(name, fn) { (state.tabListeners[name] = state.tabListeners[name] 
 document.querySelectorAll("#tabs button").forEach((b) => b.addEventListener("click", () => switchTab(b.dataset.tab)));
 
 // --- live view: the MJPEG stream read with fetch, so each part's headers (timestamp, index) are seen ---------
+// The stream is sent smaller than the camera mode's frame (cheaper); each part says the full frame's size.
+// Taps, measures and the scale bar are in full-frame pixels (what /stage/move_image and µm/px are in):
+// map through liveFrameSize(), never through the JPEG's naturalWidth.
+function liveFrameSize() {
+  const img = $("live");
+  return state.frameSize || state.decodedSize || [img.naturalWidth, img.naturalHeight];
+}
 async function liveLoop() {
   const img = $("live");
-  img.addEventListener("load", () => { if (img.naturalWidth) state.frameSize = [img.naturalWidth, img.naturalHeight]; });
+  // a stream that does not say its full size: the size last decoded (naturalWidth is 0 while src changes)
+  img.addEventListener("load", () => { if (img.naturalWidth) state.decodedSize = [img.naturalWidth, img.naturalHeight]; });
   let prevUrl = null, t0 = performance.now(), n0 = 0;
   for (;;) {
     try {
@@ -117,11 +125,14 @@ async function liveLoop() {
         const len = parseInt((/Content-Length:\s*(\d+)/i.exec(head) || [])[1] || "0", 10);
         const ts = parseFloat((/X-Timestamp:\s*([\d.]+)/i.exec(head) || [])[1] || "0");
         const idx = parseInt((/X-Frame-Index:\s*(\d+)/i.exec(head) || [])[1] || "-1", 10);
+        const fullW = parseInt((/X-Full-Width:\s*(\d+)/i.exec(head) || [])[1] || "0", 10);
+        const fullH = parseInt((/X-Full-Height:\s*(\d+)/i.exec(head) || [])[1] || "0", 10);
         while (buf.length < he + 4 + len) { const { value, done } = await reader.read(); if (done) throw new Error("stream ended"); append(value); }
         const jpeg = buf.slice(he + 4, he + 4 + len);
         buf = buf.slice(he + 4 + len);
         const url = URL.createObjectURL(new Blob([jpeg], { type: "image/jpeg" }));
         img.src = url;
+        state.frameSize = fullW && fullH ? [fullW, fullH] : null;  // null: a stream that does not say (its own size)
         if (prevUrl) URL.revokeObjectURL(prevUrl);
         prevUrl = url;
         state.frames++; state.lastFrameIndex = idx;
@@ -151,12 +162,13 @@ function drawOverlay() {
     for (let i = 1; i < 3; i++) { g.beginPath(); g.moveTo(cv.width * i / 3, 0); g.lineTo(cv.width * i / 3, cv.height);
       g.moveTo(0, cv.height * i / 3); g.lineTo(cv.width, cv.height * i / 3); g.stroke(); }
   }
-  const k = cv.width / img.naturalWidth;
+  const [fw] = liveFrameSize();
+  const k = cv.width / fw;  // full-frame px → canvas px
   liveMeasure.draw(g, (x, y) => [x * k, y * k]);
   // scale bar: image pixels × calibrated µm/px, shown at the displayed scale (never screen pixels as µm)
   const upp = state.camera && state.camera.um_per_px;
   if (upp) {
-    const umPerScreenPx = upp * img.naturalWidth / (img.clientWidth * state.zoom);
+    const umPerScreenPx = upp * fw / (img.clientWidth * state.zoom);  // µm/px is of the full frame
     const target = umPerScreenPx * cv.width / 5;
     const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].reduce((a, b) => (b <= target ? b : a), 1);
     $("scalebar-bar").style.width = (nice / umPerScreenPx) + "px";
@@ -233,8 +245,7 @@ setInterval(pollFocus, 500);
 // tap / click: bring that point to the centre
 $("live").addEventListener("click", async (ev) => {
   const img = ev.currentTarget, rect = img.getBoundingClientRect();
-  // the frame's size as last decoded: while the next frame replaces src, naturalWidth is briefly 0
-  const [fw, fh] = state.frameSize || [img.naturalWidth, img.naturalHeight];
+  const [fw, fh] = liveFrameSize();  // full-frame px, whatever size the stream is sent at
   if (!fw || !rect.width) return;
   const x = (ev.clientX - rect.left) * fw / rect.width;
   const y = (ev.clientY - rect.top) * fh / rect.height;
