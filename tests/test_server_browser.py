@@ -152,6 +152,33 @@ def test_tap_to_move(page, server):
     _wait_idle(server)
 
 
+def test_tap_and_scale_bar_are_in_full_frame_pixels_when_the_stream_is_smaller(page, server):
+    """The live stream is sent smaller than the camera mode's frame (cheaper): a tap at a known point of the image
+    asks /stage/move_image for that point's offset in full-frame pixels, and the scale bar is as long as its µm
+    at the mode's µm/px, shown at the image's displayed scale."""
+    _wait_idle(server)
+    cam = page.evaluate("window.retroscope.camera")
+    w, h, upp = cam["width"], cam["height"], cam["um_per_px"]
+    natural = page.evaluate("[document.getElementById('live').naturalWidth, document.getElementById('live').naturalHeight]")
+    assert natural[0] < w and natural[1] < h, (natural, w, h)  # the case under test: a smaller stream
+    assert page.evaluate("window.retroscope.zoom") == 1
+    box = page.locator("#live").bounding_box()
+    fx, fy = 0.75, 0.3
+    with page.expect_request(lambda r: r.url.endswith("/stage/move_image") and r.method == "POST") as req:
+        page.mouse.click(box["x"] + box["width"] * fx, box["y"] + box["height"] * fy)
+    body = req.value.post_data_json
+    tol = 1.5 * w / box["width"]  # a click lands on a whole CSS pixel: that many full-frame pixels
+    assert body["dx_px"] == pytest.approx(fx * w - (w - 1) / 2, abs=tol), (body, w, h)
+    assert body["dy_px"] == pytest.approx(fy * h - (h - 1) / 2, abs=tol), (body, w, h)
+    _wait_idle(server)
+    page.wait_for_timeout(400)  # the overlay (and the bar) redraw every 250 ms
+    label = page.locator("#scalebar-label").text_content()
+    bar_px = page.evaluate("document.getElementById('scalebar-bar').getBoundingClientRect().width")
+    img_px = page.evaluate("document.getElementById('live').clientWidth")
+    um = float(label.split()[0])
+    assert bar_px == pytest.approx(um / upp * img_px / w, rel=0.02), (label, bar_px, img_px, w, upp)
+
+
 def test_snapshot_button_starts_a_job_that_lands_in_the_gallery(page):
     page.click("#job-snapshot")
     page.wait_for_selector(".job[data-state='completed']", timeout=60_000)
