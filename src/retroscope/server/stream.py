@@ -2,7 +2,10 @@
 
 A slow client never slows the others or the motion: nothing is queued per client, a client that is busy
 simply skips the frames it missed (it gets the newest one when it asks again). The producer runs only while
-someone watches, and takes a frame only when a client waits for one: a frame nobody asked for is never rendered.
+someone watches, and takes a frame only when a client waits for one, or, once a client took the newest frame,
+the next one as soon as it is due: it is ready when that client asks again (on a loaded machine each hand-over
+between the producer and the event loop waits for the scheduler, so waiting to be asked halved the rate). At
+most one frame is taken ahead of what a client took: a client that is busy sending asks for nothing.
 
 The live view is the camera's live stream where it has one (`live_frame(max_width)`: the simulator's, like
 picamera2's lores stream or a DSLR's live view), LIVE_VIEW_WIDTH_PX wide at most, else its frames; it is sent
@@ -65,6 +68,7 @@ class FrameBroadcaster:
         self._latest: JpegFrame | None = None
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = []
         self._blocked = 0  # latest() callers waiting for a frame (the async ones are in _waiters)
+        self._taken = -1  # the index of the newest frame a client took
         self._viewers = 0
         self._last_wanted = 0.0
         self._closed = False
@@ -94,6 +98,9 @@ class FrameBroadcaster:
     def _wanted(self) -> bool:
         return self._viewers > 0 or time.monotonic() - self._last_wanted < IDLE_AFTER_S
 
+    def _newest_taken(self) -> bool:
+        return self._viewers > 0 and self._latest is not None and self._taken >= self._latest.index
+
     def _wake_locked(self) -> None:
         self._last_wanted = time.monotonic()
         if self._thread is None or not self._thread.is_alive():
@@ -116,6 +123,7 @@ class FrameBroadcaster:
                         raise TimeoutError("camera: no new frame within %.1f s" % timeout_s)
                     self._cond.wait(min(left, 0.2))
                     self._last_wanted = time.monotonic()
+                self._taken = max(self._taken, self._latest.index)
                 return self._latest
             finally:
                 self._blocked -= 1
@@ -127,7 +135,8 @@ class FrameBroadcaster:
             with self._cond:
                 f = self._latest
                 if f is not None and f.index > newer_than:
-                    self._wake_locked()
+                    self._taken = max(self._taken, f.index)
+                    self._wake_locked()  # the producer takes the next one
                     return f
                 fut = loop.create_future()
                 self._waiters.append((loop, fut))
@@ -204,8 +213,10 @@ class FrameBroadcaster:
         lower_thread_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
         while True:
             with self._cond:
-                # a frame only when someone waits for one (a client busy sending, or paced by ?fps=, is not)
-                while not self._closed and self._wanted() and not (self._waiters or self._blocked):
+                # a frame only when someone waits for one (a client busy sending, or paced by ?fps=, is not),
+                # or the next one once a client took the newest
+                while not self._closed and self._wanted() and not (self._waiters or self._blocked
+                                                                   or self._newest_taken()):
                     self._cond.wait(0.2)
                 if self._closed or not self._wanted():
                     self._thread = None

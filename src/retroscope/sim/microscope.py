@@ -88,7 +88,8 @@ class SimCamera(SettingsLock):
     def latest_frame(self) -> Frame:
         with self._lock:
             n = int(np.floor(self._vm.clock.now() / self._period() + 1e-9))
-            return self._frame(n)
+            got = self._plan(n, 1)
+        return self._rendered(1, got)
 
     def live_frame(self, max_width: int) -> Frame:
         """The newest frame rendered at 1/k of the mode's size, k the smallest integer that makes it at most
@@ -98,18 +99,8 @@ class SimCamera(SettingsLock):
         k = max(1, -(-w // max(1, int(max_width))))
         with self._lock:
             n = int(np.floor(self._vm.clock.now() / self._period() + 1e-9))
-            if k == 1:
-                return self._frame(n)
             got = self._plan(n, k)
-        if isinstance(got, Frame):
-            return got
-        # rendered outside the lock: a snap of a job never waits for the live view (which runs at a lower priority)
-        frame = self._render(*got)
-        with self._lock:
-            last = self._last.get(k)
-            if last is None or last[0].index <= frame.index:
-                self._last[k] = (frame, got[0])
-        return frame
+        return self._rendered(k, got)
 
     def snap(self) -> Frame:
         clock = self._vm.clock
@@ -124,19 +115,25 @@ class SimCamera(SettingsLock):
         if wait > 0:
             clock.sleep(wait)
         with self._lock:
-            return self._frame(n)
+            got = self._plan(n, 1)
+        return self._rendered(1, got)
 
     # --- internals ----------------------------------------------------------------------------------
     def _period(self) -> float:
         return max(1.0 / self._mode.fps, self._settings.exposure_ms / 1000.0)
 
-    def _frame(self, n: int) -> Frame:
-        """Frame n (under the lock)."""
-        got = self._plan(n, 1)
+    def _rendered(self, k: int, got: Frame | tuple) -> Frame:
+        """What `_plan` gave: the cached frame, or the frame rendered now. Rendered outside the lock: a snap of
+        a job never waits for the live view, nor the live view (at a lower priority, so slower to get the CPU
+        back) for a full frame of a job's snap. Two callers may render the same frame: the same pixels (its
+        noise is seeded by its index), the newest one kept."""
         if isinstance(got, Frame):
             return got
         frame = self._render(*got)
-        self._last[1] = (frame, got[0])
+        with self._lock:
+            last = self._last.get(k)
+            if last is None or last[0].index <= frame.index:
+                self._last[k] = (frame, got[0])
         return frame
 
     def _plan(self, n: int, k: int) -> Frame | tuple:
