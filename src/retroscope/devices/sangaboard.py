@@ -145,6 +145,7 @@ class SangaboardStage:
             return fn()
         except (ProtocolError, ReplyTimeout, CommandRejected, BoardResetError):
             self._counters_known = False
+            self._move_target = None  # a move in flight may be cut short (stopped below): only `p?` tells its end
             if stop_on_error:
                 self._stop_quietly()
             raise

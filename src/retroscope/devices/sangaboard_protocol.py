@@ -41,6 +41,8 @@ class ProtocolError(SangaboardError):
 class ReplyTimeout(SangaboardError):
     """No (complete) reply before the deadline."""
 
+    transient = True  # a lost line: the motion layer resolves the move from the counters and retries it
+
 
 class LinkLostError(SangaboardError):
     """The serial link is gone (port vanished, I/O error); the driver is reconnecting or has given up."""

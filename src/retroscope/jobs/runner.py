@@ -101,6 +101,7 @@ class JobInfo(BaseModel):
     created_s: float
     started_s: float | None = None
     finished_s: float | None = None
+    retries: int = 0  # lost serial replies the motion layer resolved and retried while this job drove the stage
 
 
 class JobCancelled(Exception):
@@ -288,6 +289,9 @@ class JobContext:
         """The session's motion layer, driven by this job (its stage wait and cancel check) until the job ends;
         `profiles` (`profile=`, `objective=`) replace the motion layer's until then."""
         motion = (session or self.session()).motion
+        retries_before = motion.retries
+        self._exits.callback(lambda: setattr(self._rec, "retries", self._rec.retries + motion.retries
+                                             - retries_before))  # the job's share, however it ends
         return self._exits.enter_context(motion.driven_by(
             wait=lambda: self.wait_stage(timeout_s), check_cancelled=self.check_cancelled, **profiles))
 
@@ -386,6 +390,7 @@ class _Record:
         self.settled = False  # finished and its final event delivered: what wait() waits for
         self.holding = False  # drives the hardware now (the runner's one holder)
         self.finish_event = threading.Event()  # finish(): end early, keeping the result
+        self.retries = 0  # see JobInfo.retries
 
     def info(self, max_params_bytes: int | None = None) -> JobInfo:
         """`max_params_bytes`: params larger than this are left out (`{"omitted_bytes": n}`): a list or a status
@@ -396,7 +401,7 @@ class _Record:
                                        message=self.message, result=self.result_json, error=self.error,
                                        params=params, cancel_requested=self.cancel_event.is_set(),
                                        holding=self.holding, created_s=self.created_s, started_s=self.started_s,
-                                       finished_s=self.finished_s)
+                                       finished_s=self.finished_s, retries=self.retries)
 
     def event(self, kind: Literal["state", "progress"], data: dict | None = None) -> JobEvent:
         return JobEvent(job_id=self.id, kind=self.cls.kind, event=kind, state=self.state,

@@ -68,10 +68,26 @@ from retroscope.motion.profiles import COMPENSATIONS, ObjectiveProfile, ProfileS
 log = logging.getLogger(__name__)
 
 XY = ("x", "y")
+REPLY_RETRIES = 2  # a move that lost a reply (a transient serial timeout) is resolved and retried this often
 
 
 class MotionError(RuntimeError):
-    """A move could not be made as asked; the message says why."""
+    """A move could not be made as asked; the message says why, `advice` what to do (a job's error ends with it)."""
+
+    advice = ""
+
+    def __init__(self, message: str = "", *, advice: str | None = None) -> None:
+        super().__init__(message)
+        if advice is not None:
+            self.advice = advice
+
+
+def _transient(exc: BaseException) -> DeviceError | None:
+    """The device error (the exception or its cause) that says it may pass if asked again (a lost reply)."""
+    for e in (exc, exc.__cause__):
+        if isinstance(e, DeviceError) and getattr(e, "transient", False):
+            return e
+    return None
 
 
 class SoftLimitError(MotionError, ValueError):
@@ -235,6 +251,8 @@ class Motion:
         self.profile = profile
         self.stop_latch = stop_latch(stage)
         self._link_lock = threading.Lock()
+        self.reply_retries = REPLY_RETRIES
+        self.retries = 0  # lost replies resolved and retried (this session; a job reports its own share)
         # called with a FrameChange when the frame changes (zeroed, homed, a new µm/step, a position kept after a
         # hand move): what stored positions (the capture catalog) re-expresses them
         self.frame_listeners: list[Callable[[FrameChange], None]] = []
@@ -643,12 +661,47 @@ class Motion:
                                      f"z_min_um = {lim.z_min_um:g} µm (collision side); nothing was moved")
 
     def _command(self, m: dict[str, int], report: MoveReport | None, wait: bool = True) -> None:
+        """Send one move (and wait for it). A lost reply (`transient` device error: the serial link dropped a
+        line) leaves the move's state unknown: the board's counters resolve it (`_resolve_lost_move`), then the
+        move is accepted, finished, or failed with advice; at most `reply_retries` times per move."""
         steps = {a: int(m.get(a, 0)) for a in AXES}
         if not any(steps.values()):
             return
         self._check_cancelled()
-        self._refuse_if_moving(f"move {steps}")
-        self._sync()
+        sent: tuple | None = None  # the counters the move ends at, the model before it, the link's epoch
+        for attempt in range(self.reply_retries + 1):
+            try:
+                if sent is None:
+                    self._refuse_if_moving(f"move {steps}")
+                    self._sync()
+                    before, epoch = self._model(), self._link_epoch
+                    target = {a: self._counter[a] + steps[a] for a in AXES}
+                    sent = (target, before, epoch)  # before sending: a lost `mr` reply leaves it unknown
+                    self._send(steps)
+                else:
+                    left = self._resolve_lost_move(steps, *sent)
+                    if any(left.values()):
+                        self._send(left)
+                if wait:
+                    self.wait_idle()
+                break
+            except Exception as exc:  # noqa: BLE001  (only a transient device error is retried; the rest raises)
+                lost = _transient(exc)
+                if lost is None:
+                    raise
+                if attempt >= self.reply_retries:
+                    self._give_up(steps, lost)
+                self.retries += 1
+                log.warning("move %s: %s; retry %d of %d (the board's counters say where the move got to)",
+                            steps, lost, attempt + 1, self.reply_retries)
+                if sent is not None:
+                    self._restore_model(sent[1])  # the counters, read next, say what the move did
+                self._check_cancelled()
+        if report is not None:
+            report.commands.append((steps["x"], steps["y"], steps["z"]))
+
+    def _send(self, steps: dict[str, int]) -> None:
+        """One motor command, under the e-stop latch, and its accounting (as if it ends at its target)."""
         with self.stop_latch._lock:  # noqa: SLF001  (the check and the command are one step for the e-stop)
             self.stop_latch.check(f"move {steps}")
             try:
@@ -656,15 +709,56 @@ class Motion:
             except DeviceError as exc:
                 if type(exc).__name__ == "MoveInProgressError":  # another caller's move started meanwhile
                     raise StageBusyError(f"move {steps} refused: {exc}") from exc
-                raise MotionError(f"stage refused the move {steps}: {exc}") from exc
+                raise MotionError(f"stage refused the move {steps}: {exc}",
+                                  advice=getattr(exc, "advice", None)) from exc
         for a in AXES:
             if steps[a]:
                 self._account(a, steps[a])
                 self._counter[a] += steps[a]
-        if report is not None:
-            report.commands.append((steps["x"], steps["y"], steps["z"]))
-        if wait:
+
+    def _model(self) -> tuple:
+        return (dict(self._counter), dict(self._q), dict(self._s), dict(self._last_dir), dict(self.slack_known))
+
+    def _restore_model(self, model: tuple) -> None:
+        c, q, s, d, k = model
+        self._counter, self._q, self._s, self._last_dir, self.slack_known = \
+            dict(c), dict(q), dict(s), dict(d), dict(k)
+
+    def _resolve_lost_move(self, steps: dict[str, int], target: dict[str, int], before: tuple,
+                           epoch: int | None) -> dict[str, int]:
+        """After a lost reply: wait for a move still running (the board took it), then read the counters. At the
+        target: done; between the start and the target (the driver stopped it on the error, or it never
+        arrived): the steps left, in the move's own direction; anywhere else: `MotionError`."""
+        if self.stage.is_moving():
             self.wait_idle()
+        self._sync()  # what the move did, accounted from the model before it
+        if self._link_epoch != epoch:  # the board reconnected meanwhile: its counters say nothing of this move
+            raise MotionError(f"move {steps}: the Sangaboard reconnected while the move's reply was lost; the "
+                              "position is unverified", advice="re-localize (Find position) before moving on")
+        start = before[0]
+        left = {a: target[a] - self._counter[a] for a in AXES}
+        for a in AXES:
+            lo, hi = sorted((start[a], target[a]))
+            if not lo <= self._counter[a] <= hi:
+                self.mark_unverified(f"after a lost reply the board's {a} counter is {self._counter[a]}, outside "
+                                     f"the move {steps} from {start[a]}")
+                raise MotionError(f"move {steps}: after a lost reply the board's {a} counter reads "
+                                  f"{self._counter[a]}, not between the move's start {start[a]} and its end "
+                                  f"{target[a]}; the stage was left there",
+                                  advice="re-localize (Find position) before moving on")
+        log.info("move %s after a lost reply: the counters say %s", steps,
+                 "done" if not any(left.values()) else f"{left} steps left: finishing it")
+        return left
+
+    def _give_up(self, steps: dict[str, int], exc: DeviceError) -> None:
+        """Retries spent: stop the stage (best effort), doubt the position, one clear error with advice."""
+        try:
+            self.stage.stop()
+        except Exception as stop_exc:  # noqa: BLE001  (the board that does not answer may not stop either)
+            log.warning("move %s: could not stop the stage after the lost replies: %s", steps, stop_exc)
+        self.mark_unverified(f"the stage stopped answering during the move {steps}")
+        raise MotionError(f"move {steps}: the stage did not answer ({self.reply_retries} retries): {exc}; "
+                          "the stage was stopped", advice=getattr(exc, "advice", None)) from exc
 
     def _refuse_if_moving(self, what: str) -> None:
         """A move while one is in flight is refused at once, never queued behind it."""
