@@ -233,6 +233,8 @@ async function pollFocus() {
   if ($("focus-meter").hidden) return;
   try {
     const f = await api("GET", "/camera/focus");
+    // scores compare only at one frame size (the live view's): another camera mode starts the best afresh
+    if (f.width !== state.focusWidth) { state.focusWidth = f.width; state.focusMax = 0; }
     state.focusScore = f.score; state.focusMax = Math.max(state.focusMax, f.score);
     $("focus-score").textContent = f.score.toPrecision(3);
     $("focus-bar").firstElementChild.style.width = (100 * f.score / (state.focusMax || 1)).toFixed(0) + "%";
