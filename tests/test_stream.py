@@ -162,3 +162,24 @@ def test_focus_meter_scores_the_live_frame_not_a_full_one(vm):
     assert calls["n"] == 0  # no full frame rendered for the meter
     assert inf["width"] == off["width"] == 640
     assert inf["score"] > 1.5 * off["score"], (inf, off)
+
+
+def test_the_next_frame_is_taken_ahead_once_and_only_once(vm):
+    """Once a client took the newest frame the producer takes the next one when it is due, before that client
+    asks (on a loaded machine the hand-over costs a scheduler wait); a frame nobody took is never followed."""
+    cam = SpyCamera(vm.camera)
+    fb = FrameBroadcaster(cam, vm.clock)
+    try:
+        fb.add_viewer()
+        first = fb.latest(timeout_s=60)
+        t_end = time.monotonic() + 30
+        while fb.frames_encoded < 2 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        assert fb.frames_encoded == 2  # the next one, unasked
+        time.sleep(0.5)  # 15 camera periods: nobody took the second, so no third
+        assert fb.frames_encoded == 2
+        second = fb.latest(first.index, timeout_s=60)
+        assert second.index > first.index
+        fb.remove_viewer()
+    finally:
+        fb.close()
