@@ -2,12 +2,17 @@
 
 A slow client never slows the others or the motion: nothing is queued per client, a client that is busy
 simply skips the frames it missed (it gets the newest one when it asks again). The producer runs only while
-someone watches, and takes a frame only when a client waits for one: a frame nobody asked for is never rendered.
+someone watches, and takes a frame only when a client waits for one, or, once a client took the newest frame,
+the next one as soon as it is due: it is ready when that client asks again (on a loaded machine each hand-over
+between the producer and the event loop waits for the scheduler, so waiting to be asked halved the rate). At
+most one frame is taken ahead of what a client took: a client that is busy sending asks for nothing.
 
 The live view is the camera's live stream where it has one (`live_frame(max_width)`: the simulator's, like
-picamera2's lores stream or a DSLR's live view), LIVE_VIEW_WIDTH_PX wide at most, else its frames; either way
-it is delivered at the camera mode's size (the UI maps taps, measurements and µm/px through a frame's own
-size), scaled up where it was taken smaller. `snapshot.jpg` is a still: the newest frame at full resolution.
+picamera2's lores stream or a DSLR's live view), LIVE_VIEW_WIDTH_PX wide at most, else its frames; it is sent
+at the size it was taken (scaling it up to the mode's size cost as much as rendering it). Each part says the
+camera mode's full frame size it shows (`X-Full-Width`, `X-Full-Height`): taps, measurements and µm/px are in
+pixels of that full frame (what `/stage/move_image` and the calibration take), so the UI maps a tap through
+it, never through the JPEG's own size. `snapshot.jpg` is a still: the newest frame at full resolution.
 `stream_router` holds the routes: the MJPEG stream and the snapshot.
 """
 
@@ -25,6 +30,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
 from retroscope.devices.protocols import DeviceError
+from retroscope.imaging.focus import focus_score
 from retroscope.server.errors import ServerError
 
 from retroscope.priority import lower_thread_priority
@@ -44,8 +50,10 @@ class JpegFrame:
     index: int  # the camera's frame counter
     camera_s: float  # capture timestamp on the camera's clock (end of exposure)
     wall_s: float  # capture timestamp on the wall clock (time.time()), what latency is measured against
-    width: int
+    width: int  # the JPEG's own size
     height: int
+    full_width: int  # the camera mode's full frame this one shows (at width/full_width of its scale)
+    full_height: int
 
 
 class FrameBroadcaster:
@@ -60,6 +68,7 @@ class FrameBroadcaster:
         self._latest: JpegFrame | None = None
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = []
         self._blocked = 0  # latest() callers waiting for a frame (the async ones are in _waiters)
+        self._taken = -1  # the index of the newest frame a client took
         self._viewers = 0
         self._last_wanted = 0.0
         self._closed = False
@@ -89,6 +98,9 @@ class FrameBroadcaster:
     def _wanted(self) -> bool:
         return self._viewers > 0 or time.monotonic() - self._last_wanted < IDLE_AFTER_S
 
+    def _newest_taken(self) -> bool:
+        return self._viewers > 0 and self._latest is not None and self._taken >= self._latest.index
+
     def _wake_locked(self) -> None:
         self._last_wanted = time.monotonic()
         if self._thread is None or not self._thread.is_alive():
@@ -111,6 +123,7 @@ class FrameBroadcaster:
                         raise TimeoutError("camera: no new frame within %.1f s" % timeout_s)
                     self._cond.wait(min(left, 0.2))
                     self._last_wanted = time.monotonic()
+                self._taken = max(self._taken, self._latest.index)
                 return self._latest
             finally:
                 self._blocked -= 1
@@ -122,7 +135,8 @@ class FrameBroadcaster:
             with self._cond:
                 f = self._latest
                 if f is not None and f.index > newer_than:
-                    self._wake_locked()
+                    self._taken = max(self._taken, f.index)
+                    self._wake_locked()  # the producer takes the next one
                     return f
                 fut = loop.create_future()
                 self._waiters.append((loop, fut))
@@ -172,17 +186,23 @@ class FrameBroadcaster:
         return live(self.live_width_px) if live is not None else self.camera.latest_frame()
 
     def encode(self, f) -> JpegFrame:
-        """A camera frame as a JPEG at the camera mode's size (scaled up if it was taken smaller)."""
+        """A camera frame as a JPEG at the size it was taken, with the camera mode's full frame size."""
         wall = self._wall_time(f.timestamp_s)  # before the work below: latency counts it
-        img = cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR)  # before scaling up: fewer pixels
-        w, h = self.camera.resolution
-        if img.shape[1] < w or img.shape[0] < h:
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        full_w, full_h = self.camera.resolution
+        img = cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR)
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         h, w = img.shape[:2]
-        return JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h)
+        return JpegFrame(buf.tobytes(), f.index, f.timestamp_s, wall, w, h, int(full_w), int(full_h))
+
+    def focus(self) -> dict:
+        """The focus score (`focus_score`, centre region) of the live view's newest frame: while someone watches,
+        the one the producer took already (the camera's live stream keeps it), else one taken at the live
+        view's size; never a full frame per poll. Always at that size, so polled scores compare with each
+        other (the UI's meter shows a score against the best seen; a full frame's score has another scale)."""
+        f = self.live_frame()
+        return {"score": float(focus_score(f.image)), "frame_index": f.index, "width": int(f.image.shape[1])}
 
     def snapshot(self) -> JpegFrame:
         """A still: the camera's newest frame at full resolution (not the live view's), encoded now."""
@@ -193,8 +213,10 @@ class FrameBroadcaster:
         lower_thread_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
         while True:
             with self._cond:
-                # a frame only when someone waits for one (a client busy sending, or paced by ?fps=, is not)
-                while not self._closed and self._wanted() and not (self._waiters or self._blocked):
+                # a frame only when someone waits for one (a client busy sending, or paced by ?fps=, is not),
+                # or the next one once a client took the newest
+                while not self._closed and self._wanted() and not (self._waiters or self._blocked
+                                                                   or self._newest_taken()):
                     self._cond.wait(0.2)
                 if self._closed or not self._wanted():
                     self._thread = None
@@ -241,7 +263,8 @@ def stream_router(stream: FrameBroadcaster) -> APIRouter:
                     last = f.index
                     head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(f.jpeg)}\r\n"
                             f"X-Timestamp: {f.wall_s:.6f}\r\nX-Camera-Timestamp: {f.camera_s:.6f}\r\n"
-                            f"X-Frame-Index: {f.index}\r\n\r\n").encode()
+                            f"X-Frame-Index: {f.index}\r\nX-Full-Width: {f.full_width}\r\n"
+                            f"X-Full-Height: {f.full_height}\r\n\r\n").encode()
                     yield head + f.jpeg + b"\r\n"
                     if fps:
                         dt = 1.0 / fps - (time.monotonic() - t_last)
