@@ -212,14 +212,17 @@ def _step(nc: _Newcomer, name: str, fn: Callable[[], str | None], retry: bool = 
         run.retries += 1
         nc.progress(f"run {run.index + 1}: {name} failed ({msg[:80]}); once more")
     shot = run.out / f"run{run.index + 1}-{len(run.steps) + 1:02d}-{name}.png"
+    ui_log: list[str] = []
     try:
         nc.page.wait_for_timeout(700)  # the page's own refresh after the step (lists re-read, ticks) is in the shot
         nc.page.screenshot(path=str(shot))
+        # what the page told the newcomer meanwhile (its log's newest lines): a failed step's own words
+        ui_log = nc.page.evaluate("[...document.querySelectorAll('#log > *')].slice(0, 8).map(e => e.textContent)")
     except Exception:  # noqa: BLE001  (a page that is gone has no screenshot)
         shot = None
     run.steps.append({"step": name, "ok": ok, "s": round(time.monotonic() - t0, 1), "attempts": attempts,
                       "message": msg, "screenshot": shot.name if shot else None,
-                      "drift_um": _drift_um(nc.base, run)})
+                      "drift_um": _drift_um(nc.base, run), "ui_log": ui_log})
     nc.progress(f"run {run.index + 1}: {name} {'ok' if ok else 'FAILED'} ({time.monotonic() - t0:.0f} s)")
     return ok
 
