@@ -378,7 +378,11 @@ def _go_to_tile(nc: _Newcomer, mosaic: dict, overview: dict, data_dir: Path) -> 
     if live.shape != tile.shape:
         live = cv2.resize(live, (tile.shape[1], tile.shape[0]), interpolation=cv2.INTER_AREA)
     nc.run.ncc = _ncc(live, tile)
-    nc.run.goto = {"tile_centre_mosaic_px": [cx, cy], "stage_um": [st["x_um"], st["y_um"], st["z_um"]],
+    # the jobs the go-to ran (the re-localization that corrects the move, the autofocus): their ends, for the report
+    jobs = [_http(nc.base, "GET", f"/api/v1/jobs/{i}") for i in sorted(nc.job_ids() - before)]
+    nc.run.goto = {"jobs": [{"kind": j.get("kind"), "state": j.get("state"), "error": j.get("error"),
+                             "result": j.get("result")} for j in jobs],
+                   "tile_centre_mosaic_px": [cx, cy], "stage_um": [st["x_um"], st["y_um"], st["z_um"]],
                    "truth_um": [truth["x"], truth["y"], truth["z"]],
                    "tile": {"index": rec.index, "row": rec.row, "col": rec.col},
                    "tile_stage_um": list(rec.stage_um), "ncc": round(nc.run.ncc, 4)}
