@@ -251,10 +251,10 @@ def test_the_overview_is_flat_fielded_like_the_stitch(sim_scan_setup, tmp_path):
     assert r_raw < 0.95 and abs(r_flat - 1) < abs(r_raw - 1) / 2, (r_raw, r_flat)
 
 
-def test_after_a_scan_the_stage_estimate_follows_its_registration(tmp_path):
+def test_a_scan_stores_its_tiles_where_the_registration_puts_them(tmp_path):
     """The reference stage's moves err by 2 % of their length (scale noise): over a scan the open-loop estimate
-    wanders away from where the tiles really were. The pairs registered while scanning put it back, so the
-    stage's position relative to the scan's tiles (the mosaic's "go to position") is right."""
+    wanders away from where the tiles really were. The pairs registered while scanning say where they were
+    relative to each other: the tiles are stored there, and the overview and the mosaic place them so."""
     from retroscope.bench.stitch import _profiles
     from retroscope.bench.truth import TruthCamera
     from retroscope.instrument import build_sim_instrument
@@ -278,18 +278,10 @@ def test_after_a_scan_the_stage_estimate_follows_its_registration(tmp_path):
                                      matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
     _, recs = load_scan(out)
     truth_tiles = np.array(cam.truth[-len(recs):])
-    est = np.array(motion.position_um()[:2])
-    truth_now = np.array(vm.truth_stage_um()[:2])
-    # the stage against the scan's centre: as the instrument has it, and as it truly is
-    believed = est - np.mean([r.measured_um[:2] for r in recs], axis=0)
-    true = truth_now - truth_tiles.mean(axis=0)
-    # the walk of the open-loop estimate: what the counter alone says of the last tile against the others
-    walk = np.abs((np.array(recs[-1].measured_um[:2]) - np.mean([r.measured_um[:2] for r in recs], axis=0))
-                  - (truth_tiles[-1] - truth_tiles.mean(axis=0))).max()
+    # the walk of the open-loop estimate: what the counter alone says of the tiles against the truth
+    measured = np.array([r.measured_um[:2] for r in recs])
+    walk = np.abs((measured - measured.mean(axis=0)) - (truth_tiles - truth_tiles.mean(axis=0))).max()
     assert walk > 15.0  # the scale noise did wander (else this test shows nothing)
-    assert np.abs(believed - true).max() < 8.0, (believed, true, walk)
-
-
     # the tiles are stored where the solve put them, in the frame the estimate follows; the overview and the
     # mosaic place them there: their centres agree with the truth's relative positions
     assert all(r.solved_um is not None for r in recs)

@@ -159,9 +159,8 @@ class TileRecord(BaseModel):
     texture_sd: float = 0.0
     empty: bool = False
     kept: bool = True
-    # where the tile was, solved from the pairs registered while scanning, in the frame the stage's estimate is
-    # moved to at the scan's end (None: not solved); measured_um stays the open-loop estimate, the stage model's
-    # prediction that registration starts from
+    # where the tile was, solved from the pairs registered while scanning, in the scan's frame (None: not
+    # solved); measured_um stays the open-loop estimate, the stage model's prediction registration starts from
     solved_um: tuple[float, float] | None = None
 
     @property
@@ -488,7 +487,6 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
     records = dict(done)
     acquired = 0
-    last_index: int | None = None  # the tile the stage stands at when the loop ends
     journal = PairJournal(out, plan, done, a, (height, width)) if params.register_while_scanning else None
     try:
         with open(out / "tiles.jsonl", "a", encoding="utf-8") as lines:
@@ -526,13 +524,12 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                                               f"the {k - 1} before it are kept") from exc
                 records[index] = rec
                 acquired += 1
-                last_index = index if kept else last_index
                 progress(map_share + (1 - map_share) * len(records) / len(plan),
                          f"tile {len(records)}/{len(plan)}",
                          {"index": index, "row": r, "col": c, "empty": empty})
         if journal is not None:
             journal.finish()
-            _follow_the_registration(out, motion, a, (width, height), last_index)
+            _store_the_registration(out, a, (width, height))
     finally:
         if journal is not None:
             journal.close()
@@ -545,38 +542,31 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                       register_busy_s=round(journal.busy_s, 3) if journal is not None else 0.0)
 
 
-def _follow_the_registration(out: Path, motion, a: np.ndarray, tile_wh: tuple[int, int],
-                             last_index: int | None) -> None:
+def _store_the_registration(out: Path, a: np.ndarray, tile_wh: tuple[int, int]) -> None:
     """The open-loop stage wanders by its scale noise (2 % of every move on the reference: 150–250 µm over a
     5×5 scan at 4x, measured through the API), so the tiles' measured positions do not say where they were
-    relative to each other; the pairs registered while scanning do. The tiles' solved positions are stored
-    (the overview, the mosaic and re-localization place the tiles by them) and the stage's estimate follows them
-    at the last tile, so the stage stands in the frame of the scan it just took: "go to" a point of the mosaic
-    lands on it. Both or neither: a solve the stage could not have wandered to, or a position a hand move left
-    unverified, changes nothing."""
+    relative to each other; the pairs registered while scanning do. The tiles' solved positions are stored in
+    the scan's frame (the solve is anchored to the mean of the measured positions), and the overview, the mosaic
+    and re-localization place the tiles by them. The stage's estimate is not moved here: re-localization on the
+    scan brings it into that frame where it matters ("go to" on a scan). A solve that would put a tile more
+    than half a field from where the stage measured it is not stored."""
     from retroscope.imaging.stitch import solve_positions
 
-    if last_index is None or not motion.position_verified:
-        return
     _, recs = load_scan(out)
     recs = [r for r in recs if r.kept]
-    k = next((i for i, r in enumerate(recs) if r.index == last_index), None)
     pairs = load_pair_journal(out, recs)
-    if k is None or not pairs:
+    if not pairs:
         return
     al = solve_positions(predicted_positions_px(recs, a), pairs)
     solved_um = -(al.positions @ np.linalg.inv(a).T)  # tile origins are −A·s
-    d = solved_um[k] - np.asarray(recs[k].measured_um[:2], float)
+    d = np.abs(solved_um - np.array([r.measured_um[:2] for r in recs], float)).max(axis=0)
     field = field_of_view_um(a, *tile_wh)
-    if not np.all(np.isfinite(solved_um)) or abs(d[0]) > field[0] / 2 or abs(d[1]) > field[1] / 2:
-        log.warning("scan %s: the registration would move the estimate by (%.0f, %.0f) µm: not followed", out, *d)
+    if not np.all(np.isfinite(solved_um)) or d[0] > field[0] / 2 or d[1] > field[1] / 2:
+        log.warning("scan %s: the registration would move a tile by (%.0f, %.0f) µm: not stored", out, *d)
         return
     lines = "".join(r.model_copy(update={"solved_um": (float(sx), float(sy))}).model_dump_json() + "\n"
                     for r, (sx, sy) in zip(recs, solved_um))
     write_bytes_atomic(out / "tiles.jsonl", lines.encode("utf-8"))
-    x, y, _ = motion.position_um()
-    motion.set_position_um(x_um=x + float(d[0]), y_um=y + float(d[1]), keep_slack=True)
-    log.info("scan %s: the stage estimate follows the registration by (%+.1f, %+.1f) µm", out, *d)
 
 
 PAIRS_JOURNAL = "pairs.jsonl"
@@ -895,8 +885,9 @@ def mosaic_to_stage_um(recs: list[TileRecord], matrix, positions: np.ndarray, or
                        tile_shape: tuple[int, int], downsample: float = 1.0) -> list[list[float]]:
     """The 2×3 affine from an image of the tiles placed at `positions` (px, less `origin`, shrunk by
     `downsample`) to the stage x, y (µm) that brings that point to the field centre, in the frame of the tiles'
-    known positions (`TileRecord.stage_um`: the frame the stage's estimate follows after the scan). A tile's
-    origin is −A·s + c (c the mean of positions + A·s: 0 where the positions are the known ones), so the
+    known positions (`TileRecord.stage_um`: the scan's frame, which re-localization on the scan brings the
+    estimate into). A tile's origin is −A·s + c (c the mean of positions + A·s: 0 where the positions are the
+    known ones), so the
     content at image px Q lay in the field's centre at s = −A⁻¹·(f·Q + origin − c − (w/2, h/2))."""
     a = np.asarray(matrix, float)
     h, w = tile_shape
