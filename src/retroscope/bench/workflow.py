@@ -516,7 +516,7 @@ def bench_workflow(runs: int = 1, out: Path | None = None, sim_speed: float = 5.
                      for r in results for s in r.steps if not s["ok"]],
         "unverified_reasons": [e for r in results for e in r.unverified],
         "per_run": [{"taps": r.taps, "retries": r.retries, "go_to": r.goto, "live_fps_scan": r.scan_fps,
-                     "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message", "drift_um")}
+                     "steps": [{k: s[k] for k in ("step", "ok", "s", "attempts", "message", "drift_um", "ui_log")}
                                for s in r.steps]}
                     for r in results],
     }
