@@ -25,11 +25,7 @@ class SimService:
         return vm
 
     def truth(self) -> dict:
-        vm = self._sim("truth")
-        x, y, z = vm.truth_stage_um()
-        sx, sy, sz = vm.truth_slack_steps()
-        return {"stage_um": {"x": x, "y": y, "z": z}, "slack_steps": {"x": sx, "y": sy, "z": sz},
-                "focus_z_um": vm.truth_focus_z_um(x, y), "config": vm.cfg.model_dump(mode="json")}
+        return self._sim("truth").truth_report()  # the simulator's own report: the server passes it on
 
     def hand_move(self, client: str, dx_um: float, dy_um: float, dz_um: float) -> dict:
         """The virtual microscope's knobs turned by hand: the stage moves, the motors and counters do not."""

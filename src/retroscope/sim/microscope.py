@@ -212,6 +212,14 @@ class VirtualMicroscope:
         return image
 
     # --- ground truth (tests and benchmarks only) -------------------------------------------------------
+    def truth_report(self) -> dict:
+        """The truth a scorer reads (the `/sim/truth` route): the stage's true position and slack, the focus
+        there, and the config. For scoring only: never read into a profile, a default or a starting value."""
+        x, y, z = self.truth_stage_um()
+        sx, sy, sz = self.truth_slack_steps()
+        return {"stage_um": {"x": x, "y": y, "z": z}, "slack_steps": {"x": sx, "y": sy, "z": sz},
+                "focus_z_um": self.truth_focus_z_um(x, y), "config": self.cfg.model_dump(mode="json")}
+
     def truth_stage_um(self) -> tuple[float, float, float]:
         return self.stage.true_position_um()
 
