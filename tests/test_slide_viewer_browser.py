@@ -256,12 +256,15 @@ def test_touchscreen_pinch_and_double_tap_zoom(slide_server, browser):  # noqa: 
         _settle(page, 100)
         s2 = page.evaluate("window.retroscope.tileViewer.scale")
         assert s2 / s1 == pytest.approx(3.0, rel=0.25), (s1, s2)
-        # one finger pans: the image point under it follows it
+        # one finger pans: the image point under it follows it. The finger rests before it lifts: a finger that
+        # lifts while moving flicks (the view glides on, OpenSeadragon's momentum, by a speed its interval timer
+        # measures, which on a loaded machine is anywhere from 0 to several hundred px/s)
         before = page.evaluate(f"window.retroscope.tileViewer.toImage({cx - box['x']}, {cy - box['y']})")
         touch("touchStart", [(cx, cy)])
         for k in range(1, 9):
             touch("touchMove", [(cx - 10 * k, cy)])
             page.wait_for_timeout(30)
+        page.wait_for_timeout(400)  # at rest: the tracked speed decays below the flick's 120 px/s
         touch("touchEnd", [])
         _settle(page, 100)
         after = page.evaluate(f"window.retroscope.tileViewer.toImage({cx - 80 - box['x']}, {cy - box['y']})")
