@@ -290,6 +290,12 @@ def test_a_scan_stores_its_tiles_where_the_registration_puts_them(tmp_path):
     assert np.abs(rel_err).max() < 3.0, rel_err
     ov = overview(out, a, flat=False)
     assert ov.centre_um[:2] == pytest.approx(tuple(solved.mean(axis=0)), abs=1e-6)
+    # re-localization's map of the scan places the tiles by that same solve (not by registering them again)
+    from retroscope.acquisition.relocalize import Overview as SlideMap
+    from retroscope.acquisition.scan import known_positions_px
+
+    known = known_positions_px(recs, a)
+    assert np.allclose(SlideMap(out).positions, known - np.floor(known.min(axis=0)), atol=1e-6)
     res = stitch_scan_folder(out, progress=lambda f, m: None)
     m = np.array(res["px_to_stage_um"])
     stitched = json.loads((out / "stitch.json").read_text())["per_tile"]
