@@ -216,7 +216,7 @@ async function goToStage(x, y, what) {
   // x/y only, then focus there: a stored z may belong to another z frame (Home Z re-zeroes z) and would leave a
   // featureless blur; the autofocus finds the plane from the z in use, which is near it on the same slide.
   // An open-loop stage errs by ~2 % of a long move (tens of µm across a slide at 4x): on a scan, the view where
-  // the move ended is found on that scan (re-localization) and a short second move corrects the rest
+  // the move ended is found on that scan (re-localization) and a short closed-loop second move corrects the rest
   const body = { x_um: x, y_um: y, relative: false };
   const folder = c.type === "scan" && c.params && (c.params.params || {}).folder;
   try {
@@ -225,7 +225,16 @@ async function goToStage(x, y, what) {
     await queueMove("/stage/move", body); await stageIdle(60000);
     if (folder) {
       const j = await runJob("relocalize", { overview: folder }).catch(() => null);
-      if (j && j.state === "completed") { await queueMove("/stage/move", body); await stageIdle(60000); }
+      // closed loop: a short move still loses a reversal's jitter (±5 steps, tens of µm); the camera checks it
+      // where its camera↔stage matrix is measured (a nominal one misreads the view's shift; blank glass cannot be
+      // registered: both are left to the open loop)
+      const active = state.objectives && state.objectives.items.find((o) => o.active);
+      const cameraStage = WIZARDS.find((w) => w.id === "camera_stage");
+      const closedLoop = !!(active && cameraStage.done(active));
+      if (j && j.state === "completed") {
+        await queueMove("/stage/move", { ...body, closed_loop: closedLoop }).catch(() => queueMove("/stage/move", body));
+        await stageIdle(60000);
+      }
       else log(`the view was not found on the scan (${(j && j.error) || "no answer"}): the stage stays where the move put it`);
     }
     const r = await api("POST", "/jobs/autofocus", jobParams("autofocus"));
