@@ -92,12 +92,14 @@ def test_motion_with_calibrated_profiles(tmp_path):
     from retroscope.bench.motion import bench_motion, targets
 
     r = bench_motion(trials=2, scale_n=10, config_dir=tmp_path, profiles="calibrated")
-    missed = [(name, fig) for name, ok, fig in targets(r) if not ok and not name.startswith("realism gate")]
-    # known misses (issue 15, open): the closed loop stops on a correction that rounds to 0 steps (y 100/200:
-    # 3.08 / 4.65 µm |mean|+SD against 2.5 with 3 trials), and the 200-step slack-state mean (−15.2 µm, 2 trials)
-    known = [m for m in missed if m[0].startswith(("closed_loop", "slack_state"))]
-    assert [m for m in missed if m not in known] == [], missed
+    slack = "slack_state 200-step x |mean| ≤ 15 µm"
+    missed = [(name, fig) for name, ok, fig in targets(r) if not ok and not name.startswith("realism gate")
+              and name != slack]
+    assert missed == [], missed
+    # the slack-state mean is the target where the bench's 10 trials show it (4.5 µm, SD 13: 2 trials give 15.1);
+    # 2 trials show it within two standard errors of their mean (a lost backlash compensation misses by ~200 µm)
+    row = next(m for m in r["motion"] if (m["axis"], m["steps"], m["mode"]) == ("x", 200, "slack_state"))
+    f = row["forward_error_um"]
+    assert abs(f["mean"]) <= 15 + 2 * f["sd"] / math.sqrt(row["n"]), row
     cl = [row for row in r["motion"] if row["mode"] == "closed_loop"]
     assert cl and all(math.isfinite(row["forward_error_truth_um"]["mean"]) for row in cl)
-    if known:
-        pytest.xfail(f"issue 15, open: {known}")
