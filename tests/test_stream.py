@@ -4,6 +4,9 @@ from that live frame; `snapshot.jpg` a full-resolution still."""
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
 import time
 
 import cv2
@@ -99,6 +102,31 @@ def test_no_frame_is_taken_while_no_client_waits(vm):
         fb.remove_viewer()
     finally:
         fb.close()
+
+
+class NiceSpyCamera(SpyCamera):
+    """Notes the nice value of the thread that takes each live frame."""
+
+    def __init__(self, cam) -> None:
+        super().__init__(cam)
+        self.nices: list[int] = []
+
+    def live_frame(self, max_width: int) -> Frame:
+        self.nices.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return super().live_frame(max_width)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_the_producer_is_not_niced_below_the_server(vm):
+    # a niced producer holding the GIL on a busy machine stalls every thread of the server (retroscope.priority)
+    cam = NiceSpyCamera(vm.camera)
+    fb = FrameBroadcaster(cam, vm.clock)
+    try:
+        fb.latest(timeout_s=60)
+    finally:
+        fb.close()
+    assert len(cam.nices) >= 2  # warmed here, then taken on the producer thread
+    assert set(cam.nices) == {os.getpriority(os.PRIO_PROCESS, threading.get_native_id())}
 
 
 class PlainCamera:

@@ -617,7 +617,7 @@ class PairRegistrar:
 
         self.tile_shape = (int(tile_shape[0]), int(tile_shape[1]))
         self._args = (margin_px, min_quality, max_stage_error_px, upsample)
-        # below the live view (nice +5) and the motion: registration only has to be done by the scan's end
+        # below the live view and the motion: registration only has to be done by the scan's end
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pair-registrar",
                                         initializer=lower_thread_priority, initargs=(REGISTRAR_NICE,))
         self._slots = threading.BoundedSemaphore(max(1, max_pending))

@@ -33,13 +33,10 @@ from retroscope.devices.protocols import DeviceError
 from retroscope.imaging.focus import focus_score
 from retroscope.server.errors import ServerError
 
-from retroscope.priority import lower_thread_priority
-
 log = logging.getLogger(__name__)
 
 BOUNDARY = "retroscopeframe"
 IDLE_AFTER_S = 1.0  # the producer stops this long after the last viewer went away
-STREAM_NICE = 5  # the producer thread runs this much nicer than the rest of the server (motion and jobs first)
 LIVE_VIEW_WIDTH_PX = 640  # widest live-view render: 1280×720 frames are taken at 640×360, 4× less work
 JPEG_QUALITY = 80
 
@@ -210,7 +207,9 @@ class FrameBroadcaster:
 
     def _run(self) -> None:
         last_index = -1
-        lower_thread_priority(STREAM_NICE)  # the live view yields the CPU to motion and jobs when they compete
+        # Not niced (retroscope.priority): it shares the server's GIL, and a niced thread holding the GIL on a
+        # busy machine stalls every thread of the server. Niced +5 it took 14-15 frames/s during a scan at load
+        # ~20 (other processes' work); at the server's priority 17-18.
         while True:
             with self._cond:
                 # a frame only when someone waits for one (a client busy sending, or paced by ?fps=, is not),
