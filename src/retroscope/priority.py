@@ -1,9 +1,27 @@
-"""Thread priorities: background work yields the CPU to motion, jobs and the live view on a 2-core Pi."""
+"""Thread priorities and the GIL: background work yields the CPU to motion, jobs and the live view on a 2-core Pi.
+
+A thread's nice value only helps where it shares no GIL with the work it should yield to: a niced Python thread
+that holds the GIL while the machine is busy stalls every thread of its process until the scheduler runs it
+again. So the live view's producer keeps the server's priority, and the server hands the GIL over often
+(`quick_gil_handover`).
+"""
 
 from __future__ import annotations
 
 import os
+import sys
 import threading
+
+# How long a thread may keep the GIL while another waits for it (CPython's default is 5 ms). The live view's
+# producer gives the GIL up for each OpenCV pass of a frame (a dozen of them) and waited up to the interval to
+# get it back each time while a job's thread ran Python code: at 1 ms it took 23 frames/s during a scan at load
+# ~20 where it took 17 at 5 ms.
+GIL_SWITCH_INTERVAL_S = 0.001
+
+
+def quick_gil_handover() -> None:
+    """Let a thread waiting for the GIL get it after GIL_SWITCH_INTERVAL_S (process-wide; the server calls it)."""
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
 def lower_thread_priority(nice: int) -> None:

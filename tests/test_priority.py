@@ -1,0 +1,40 @@
+"""retroscope.priority: per-thread nice values, and the GIL handed over quickly in the server."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+
+import pytest
+
+from retroscope.priority import GIL_SWITCH_INTERVAL_S, lower_thread_priority, quick_gil_handover
+
+
+def test_quick_gil_handover_shortens_the_switch_interval():
+    before = sys.getswitchinterval()
+    try:
+        quick_gil_handover()
+        assert sys.getswitchinterval() == pytest.approx(GIL_SWITCH_INTERVAL_S)
+        assert GIL_SWITCH_INTERVAL_S < 0.005  # shorter than CPython's default
+    finally:
+        sys.setswitchinterval(before)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_lower_thread_priority_nices_only_the_calling_thread():
+    def nice() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    mine = nice()
+    seen: list[int] = []
+
+    def worker() -> None:
+        lower_thread_priority(3)
+        seen.append(nice())
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(10)
+    assert seen == [min(19, mine + 3)]
+    assert nice() == mine
