@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from retroscope.priority import GIL_SWITCH_INTERVAL_S, lower_thread_priority, quick_gil_handover
+from retroscope.priority import GIL_SWITCH_INTERVAL_S, lower_thread_priority, one_blas_thread, quick_gil_handover
 
 
 def test_quick_gil_handover_shortens_the_switch_interval():
@@ -19,6 +19,20 @@ def test_quick_gil_handover_shortens_the_switch_interval():
         assert GIL_SWITCH_INTERVAL_S < 0.005  # shorter than CPython's default
     finally:
         sys.setswitchinterval(before)
+
+
+def test_one_blas_thread_limits_blas_to_one_thread():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import numpy  # noqa: F401  (its BLAS is loaded)
+
+    blas = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+    if not blas:
+        pytest.skip("no BLAS library loaded")
+    try:
+        one_blas_thread()
+        assert {i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"} == {1}
+    finally:
+        threadpoolctl.threadpool_limits(max(i["num_threads"] for i in blas), user_api="blas")
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")

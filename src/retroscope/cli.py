@@ -1322,7 +1322,7 @@ def serve_cmd(
     import uvicorn
 
     from retroscope.server import ServerError, build_runtime, create_app
-    from retroscope.priority import quick_gil_handover
+    from retroscope.priority import one_blas_thread, quick_gil_handover
     from retroscope.server.runtime import is_loopback
 
     if not sim_speed > 0:
@@ -1353,6 +1353,7 @@ def serve_cmd(
         typer.echo(f"token required beyond loopback: {rt.token}  (stored in {tok_file})")
     app_ = create_app(rt, close_runtime_on_shutdown=True)
     quick_gil_handover()  # the live view's producer gets the GIL back quickly between its OpenCV passes
+    one_blas_thread()  # BLAS threads spin against the live view and the jobs on a busy 2-core machine
     cfg = uvicorn.Config(app_, log_level="warning", timeout_graceful_shutdown=2, ws="auto")
     server = uvicorn.Server(cfg)
     try:

@@ -1,9 +1,10 @@
-"""Thread priorities and the GIL: background work yields the CPU to motion, jobs and the live view on a 2-core Pi.
+"""Thread priorities, the GIL and BLAS threads: background work yields the CPU to motion, jobs and the live view on
+a 2-core Pi.
 
 A thread's nice value only helps where it shares no GIL with the work it should yield to: a niced Python thread
 that holds the GIL while the machine is busy stalls every thread of its process until the scheduler runs it
 again. So the live view's producer keeps the server's priority, and the server hands the GIL over often
-(`quick_gil_handover`).
+(`quick_gil_handover`). Its threads are its parallelism: BLAS gets one thread (`one_blas_thread`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,17 @@ GIL_SWITCH_INTERVAL_S = 0.001
 def quick_gil_handover() -> None:
     """Let a thread waiting for the GIL get it after GIL_SWITCH_INTERVAL_S (process-wide; the server calls it)."""
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+
+
+def one_blas_thread() -> None:
+    """BLAS (OpenBLAS under numpy) on one thread, process-wide, from now on (the server calls it). Its worker
+    threads spin while they wait: beside other busy processes a simulator's 512² specimen tile (small matrix
+    products) took 0.8 s with two of them and 0.2 s with one, the same bytes. Without threadpoolctl, nothing."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        return
+    threadpool_limits(1, user_api="blas")  # not a context: the limit stays
 
 
 def lower_thread_priority(nice: int) -> None:
