@@ -535,16 +535,22 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
                      round(second_ratio, 3))
 
 
+_BLAS_CONTROL: list = []  # threadpoolctl's controller, made once: threadpool_limits() scans the loaded libraries
+# on every call (5.6 ms of Python holding the GIL per pair on a busy machine, against 0.02 ms for limit())
+
+
 def _single_threaded_blas():
     """The pairs run on our own threads; BLAS threads on top of them (for the tiny DFT matrix products)
     only contend: 2.4x slower on a busy 2-core machine. threadpoolctl when installed, else nothing."""
     try:
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import ThreadpoolController
     except ImportError:  # pragma: no cover
         import contextlib
 
         return contextlib.nullcontext()
-    return threadpool_limits(1, user_api="blas")
+    if not _BLAS_CONTROL:
+        _BLAS_CONTROL.append(ThreadpoolController())  # numpy (and its BLAS) is loaded by now
+    return _BLAS_CONTROL[0].limit(limits=1, user_api="blas")
 
 
 def register_pairs(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple[int, int], *,
