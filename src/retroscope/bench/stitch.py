@@ -72,6 +72,24 @@ def find_region(vm, extent_um: tuple[float, float], want: str, search_mm: float 
     return best
 
 
+# `large`: a 50 × 50 scan at 10x spans about 44 × 25 mm, past the reference stage's travel (±15 × ±10 mm) and
+# its 25 × 25 mm specimen. Only these grow, to a standard 75 × 50 mm mechanical stage and a slide-sized section
+# (a 75 × 25 mm slide under a 50 mm coverslip); mechanics, optics, noise, backlash and jitter stay the reference's.
+LARGE_STAGE_TRAVEL_MM = (75.0, 50.0)
+LARGE_SPECIMEN_EXTENT_MM = (50.0, 25.0)
+
+
+def variant_overrides(variant: str) -> dict:
+    """The keys a variant's virtual microscope changes from the pinned reference (none makes it gentler)."""
+    if variant == "rough":
+        return {"stage": {"x": {"backlash_jitter_steps": 20}, "y": {"backlash_jitter_steps": 24}}}
+    if variant == "large":
+        tx, ty = (t * 500.0 for t in LARGE_STAGE_TRAVEL_MM)
+        return {"stage": {"x": {"travel_um": [-tx, tx]}, "y": {"travel_um": [-ty, ty]}},
+                "specimen": {"extent_mm": list(LARGE_SPECIMEN_EXTENT_MM)}}
+    return {}
+
+
 def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus: str = "map",
             profiles: str = "truth") -> dict:
     from retroscope.acquisition.capture import CapturePipeline
@@ -86,10 +104,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
         if "white_balance" in info:  # (older scans were taken unbalanced: taken again)
             return info
         shutil.rmtree(out)
-    overrides = {}
-    if variant == "rough":
-        overrides = {"stage": {"x": {"backlash_jitter_steps": 20}, "y": {"backlash_jitter_steps": 24}}}
-    cfg = load_sim_config(None, overrides)
+    cfg = load_sim_config(None, variant_overrides(variant))
     clock = VirtualClock()
     inst = build_sim_instrument(cfg, clock, OBJECTIVE)
     vm = inst.sim
@@ -527,7 +542,10 @@ def run_large(folder: Path, size: int, overlap: float) -> dict:
     # error (a 20 × 20 scan: 31 tiles, up to 270 px), which says nothing about the registration
     reg_mean, reg_max = _errors(positions[registered], truth[registered])  # their own mean offset removed
     wrong = int(sum((position_errors(positions[g], truth[g]) > 2.0).sum() for g in reg["groups"] if len(g) > 1))
-    return {"tiles": reg["tiles"], "solve_s": round(reg["solve_s"], 2), "mosaic_s": round(child["mosaic_s"], 2),
+    return {"tiles": reg["tiles"], "grid": [size, size], "stage_travel_mm": list(LARGE_STAGE_TRAVEL_MM),
+            "specimen_extent_mm": list(LARGE_SPECIMEN_EXTENT_MM),
+            "differs_from_reference": ["stage.x.travel_um", "stage.y.travel_um", "specimen.extent_mm"],
+            "solve_s": round(reg["solve_s"], 2), "mosaic_s": round(child["mosaic_s"], 2),
             "peak_rss_mb": round(max(reg["peak_rss_mb"], child["peak_rss_mb"]), 1),
             "cpu_s_per_tile": round(reg["cpu_s"] / max(reg["tiles"], 1), 3), "stitch_s": round(reg["stitch_s"], 2),
             "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
