@@ -181,6 +181,31 @@ def test_flat_field_refined_on_the_overlaps_corrects_the_field_edges():
     assert after < 0.3 * before, (before, after)
 
 
+def test_flat_field_tilt_comes_from_the_overlaps_levels():
+    """A tilt is one exposure difference to each pair, so the refinement keeps an estimate's tilt; the tiles of a
+    scan share one exposure, so the pairs' levels give it back (an estimate tilted 1 % × 0.5 % over the field)."""
+    from retroscope.imaging.flatfield import _pair_overlaps, _tilt_on_overlaps
+
+    tiles, truth, pred = make_scan(4, 4, stage_sd=15.0, vignette=0.25, seed=3)
+    overlaps = _pair_overlaps(lambda i: tiles[i], pred, (H, W))
+    true_log = np.log(vignetting(H, W, 0.25))
+    xn = (np.arange(W) + 0.5) / W * 2 - 1
+    yn = (np.arange(H) + 0.5) / H * 2 - 1
+    tilt = 0.01 * xn[None, :] + 0.005 * yn[:, None]
+    wrong = np.repeat((true_log + tilt)[..., None] + np.log(200.0), 3, axis=2)
+
+    def tilt_error(log_flat):
+        e = (log_flat - true_log[..., None]).mean(axis=2)
+        return float(e.max() - e.min())
+
+    before, after = tilt_error(wrong), tilt_error(_tilt_on_overlaps(wrong, overlaps))
+    assert before > 0.02
+    assert after < 0.2 * before, (before, after)
+    # the shading's shape beyond the tilt is left alone
+    right = np.repeat(true_log[..., None] + np.log(200.0), 3, axis=2)
+    assert tilt_error(_tilt_on_overlaps(right, overlaps)) < 0.2 * before
+
+
 def test_flat_field_needs_enough_tiles():
     tiles, _, _ = make_scan(1, 2)
     with pytest.raises(FlatFieldError, match="at least"):

@@ -17,9 +17,10 @@ outermost 32 px of the mosaic 0.07 % off the next 32 px, twice the tile-to-tile 
 overlap, the same specimen lies under two places of the field, so their log ratio is the shading's difference
 alone (plus the pair's exposure difference, left free). Up to `OVERLAP_PAIRS` pairs are aligned on their
 overlap (phase correlation, 4× reduced then full size: the stage's guess is tens of px off), reduced 8× and a
-smooth correction (degree 2..`REFINE_DEGREE`; a tilt is one exposure difference to a pair, so it stays the
-estimate's) is fitted to their differences by least squares, held to the estimate by `REFINE_PRIOR` (the
-overlaps alone pin the edges, not the centre). Pairs with too little texture to align are left out.
+smooth correction (degree 2..`REFINE_DEGREE`; a tilt is one exposure difference to a pair) is fitted to their
+differences by least squares, each pair's exposure difference free, held to the estimate by `REFINE_PRIOR`
+(the overlaps alone pin the edges, not the centre). Then the tilt, from the pairs' levels: a scan's tiles share
+one exposure. Pairs with too little texture to align are left out.
 
 The result is a *flat* (the smooth expected blank-field image in DN), turned into a per-pixel gain with the
 capture pipeline's own `retroscope.imaging.correction.flat_field_gain` and applied with `correct_frame`, so a
@@ -160,7 +161,8 @@ def _estimate_flat(tiles, n: int | None, *, degree: int, max_tiles: int, positio
         return np.exp(fitted(candidates[best], shape[0], shape[1]))
     degree = max(degree, REFINE_DEGREE)  # `fitted` reads it: the refined estimate is fitted at this degree
     log_flat = fitted(candidates[best], shape[0], shape[1]).astype(np.float64)
-    return np.exp(_refine_on_overlaps(log_flat, overlaps, degree)).astype(np.float32)
+    log_flat = _refine_on_overlaps(log_flat, overlaps, degree)
+    return np.exp(_tilt_on_overlaps(log_flat, overlaps)).astype(np.float32)
 
 
 def _overlap_slices(dx: int, dy: int, w: int, h: int):
@@ -285,6 +287,52 @@ def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np
             for k in range(d + 1):
                 out[..., c] += coef[i] * np.outer(yf ** k, xf ** (d - k))
                 i += 1
+    return out
+
+
+def _tilt_on_overlaps(log_flat: np.ndarray, overlaps: list) -> np.ndarray:
+    """`log_flat` plus the tilt (degree 1, per channel) that the overlaps' levels ask for. The refinement leaves
+    each pair's exposure difference free, and a tilt is exactly that to a pair, so it keeps the estimate's tilt
+    (the 8×8 reference scan: 0.1 % per half field in x, the mosaic's outer 32 px off the next 32 px by it).
+    A scan's tiles share one exposure, so a pair's median log difference on its overlap is the tilt times
+    the pair's offset in the field; fitted over the pairs, those 4 MADs off (a flicker, dust) left out."""
+    h, w = log_flat.shape[:2]
+
+    def reduce(x: np.ndarray) -> np.ndarray:
+        return cv2.resize(x, (x.shape[1] // REDUCE, x.shape[0] // REDUCE), interpolation=cv2.INTER_AREA)
+
+    def centre(sl: tuple[slice, slice]) -> tuple[float, float]:  # normalised field coordinates, like the fit's
+        return (sl[1].start + sl[1].stop) / w - 1, (sl[0].start + sl[0].stop) / h - 1
+
+    offsets: list[list[tuple[float, float]]] = [[], [], []]
+    levels: list[list[float]] = [[], [], []]
+    for ta, tb, sa, sb in overlaps:
+        ra, rb = reduce(ta.astype(np.float32)), reduce(tb.astype(np.float32))
+        fa, fb = reduce(log_flat[sa].astype(np.float32)), reduce(log_flat[sb].astype(np.float32))
+        (xa, ya), (xb, yb) = centre(sa), centre(sb)
+        for c in range(3):
+            ok = ((ra[..., c] < SATURATED_DN) & (rb[..., c] < SATURATED_DN) & (ra[..., c] >= 1.0)
+                  & (rb[..., c] >= 1.0))
+            if ok.sum() < 16:
+                continue
+            d = np.log(ra[..., c][ok]) - np.log(rb[..., c][ok]) - (fa[..., c][ok] - fb[..., c][ok])
+            offsets[c].append((xa - xb, ya - yb))
+            levels[c].append(float(np.median(d)))
+    xf = (np.arange(w) + 0.5) / w * 2 - 1
+    yf = (np.arange(h) + 0.5) / h * 2 - 1
+    out = log_flat.copy()
+    for c in range(3):
+        if len(levels[c]) < MIN_REFINE_PAIRS:
+            continue
+        a, y = np.asarray(offsets[c]), np.asarray(levels[c])
+        coef = np.linalg.lstsq(a, y, rcond=None)[0]
+        res = y - a @ coef
+        mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        keep = np.abs(res) <= 4 * max(mad, 1e-6)
+        if keep.sum() < MIN_REFINE_PAIRS or np.linalg.matrix_rank(a[keep]) < 2:
+            continue  # pairs in one direction only (a single row or column): the other tilt is not seen
+        coef = np.linalg.lstsq(a[keep], y[keep], rcond=None)[0]
+        out[..., c] += coef[0] * xf[None, :] + coef[1] * yf[:, None]
     return out
 
 
