@@ -450,11 +450,18 @@ def _to_tissue_in_focus(client, rt, near=(3000.0, 1800.0)):
     assert r.status_code == 200, r.text
     _wait_true_stage(client, lambda t: math.hypot(t["stage_um"]["x"] - cx, t["stage_um"]["y"] - cy) < 400,
                      f"the stage did not reach the tissue at ({cx}, {cy})")
+    # z in steps of the server's µm/step, which is nominal until calibrated (off by several %): a long way to
+    # focus lands short or long of it, and a second move (shorter, so its error is smaller) brings it within 5 µm
+    for _ in range(4):
+        t = client.get("/api/v1/sim/truth").json()
+        z = t["focus_z_um"]
+        if abs(t["stage_um"]["z"] - z) < 5:
+            break
+        r = client.post("/api/v1/stage/move", json={"z_um": z - t["stage_um"]["z"], "relative": True})
+        assert r.status_code == 200, r.text
+        _wait_true_stage(client, lambda t: True, "the z move did not end")
     t = client.get("/api/v1/sim/truth").json()
-    z = t["focus_z_um"]
-    r = client.post("/api/v1/stage/move", json={"z_um": z - t["stage_um"]["z"], "relative": True})
-    assert r.status_code == 200, r.text
-    _wait_true_stage(client, lambda t: abs(t["stage_um"]["z"] - z) < 5, f"the stage did not reach focus z {z}")
+    assert abs(t["stage_um"]["z"] - t["focus_z_um"]) < 5, f"the stage did not reach focus z: {t}"
 
 
 def _wait_true_stage(client, arrived, what, timeout_s=30.0):
