@@ -56,7 +56,7 @@ def test_lower_thread_priority_nices_only_the_calling_thread():
 
 def test_the_registration_runs_blas_on_one_thread_and_gives_it_back():
     threadpoolctl = pytest.importorskip("threadpoolctl")
-    from retroscope.imaging.stitch import _single_threaded_blas
+    from retroscope.priority import single_threaded_blas
 
     def blas_threads() -> set[int]:
         return {i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
@@ -65,6 +65,6 @@ def test_the_registration_runs_blas_on_one_thread_and_gives_it_back():
     if not before:
         pytest.skip("no BLAS library loaded")
     for _ in range(2):  # the controller is made once and reused
-        with _single_threaded_blas():
+        with single_threaded_blas():
             assert blas_threads() == {1}
         assert blas_threads() == before

@@ -9,6 +9,8 @@ again. So the live view's producer keeps the server's priority, and the server h
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 import sys
 import threading
@@ -25,15 +27,31 @@ def quick_gil_handover() -> None:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
+@functools.cache
+def _blas_controller():
+    """threadpoolctl's controller, made once (numpy and its BLAS are loaded by then): threadpool_limits() scans
+    the loaded libraries on every call (5.6 ms of Python holding the GIL per registered pair on a busy machine,
+    against 0.02 ms for the controller's limit()). None without threadpoolctl."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover
+        return None
+    return ThreadpoolController()
+
+
+def single_threaded_blas():
+    """A context with BLAS on one thread, given back after: work on our own threads (registration pairs, the
+    flat field's small least squares, the simulator's specimen noise) where BLAS threads on top only contend
+    (2.4× slower on a busy 2-core machine). Without threadpoolctl, nothing."""
+    ctl = _blas_controller()
+    return contextlib.nullcontext() if ctl is None else ctl.limit(limits=1, user_api="blas")
+
+
 def one_blas_thread() -> None:
     """BLAS (OpenBLAS under numpy) on one thread, process-wide, from now on (the server calls it). Its worker
     threads spin while they wait: beside other busy processes a simulator's 512² specimen tile (small matrix
     products) took 0.8 s with two of them and 0.2 s with one, the same bytes. Without threadpoolctl, nothing."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        return
-    threadpool_limits(1, user_api="blas")  # not a context: the limit stays
+    single_threaded_blas()  # not entered as a context: the limit stays
 
 
 def lower_thread_priority(nice: int) -> None:

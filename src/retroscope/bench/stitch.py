@@ -129,11 +129,11 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     params = ScanParams(plan=ScanPlan(kind="grid", rows=rows, cols=cols, center_um=(cx, cy), overlap_pct=overlap),
                         out=out, objective=OBJECTIVE, matrix=obj.matrix["full"],
                         focus=FocusPlan(mode=focus))
-    from retroscope.imaging.stitch import _single_threaded_blas
+    from retroscope.priority import single_threaded_blas
 
     # the simulator's specimen noise is small matrix products: BLAS threads on a busy 2-core machine only
     # contend (value_noise_grid 50 → 25 ms per 512² tile at load 15); what it renders is the same
-    with _single_threaded_blas():
+    with single_threaded_blas():
         res = run_scan(motion, cam, params, clock=clock, dof_um=obj.dof_um)
     # the truth of the tiles kept, in acquisition order (the last len(records) frames are the tiles)
     from retroscope.acquisition.scan import load_scan

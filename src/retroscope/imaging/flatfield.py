@@ -98,10 +98,10 @@ def estimate_flat(tiles: Sequence[np.ndarray] | Callable[[int], np.ndarray], n: 
     overlaps: the same specimen seen at two places of the field must come out alike once corrected. Of the
     bright-witness estimate (glass), the median over all tiles (tissue everywhere) and no correction, the
     one whose corrected overlaps agree best is kept. Without positions: the median."""
-    from retroscope.imaging.stitch import _single_threaded_blas
+    from retroscope.priority import single_threaded_blas
 
     # small least-squares problems: BLAS threads only contend on a busy machine (9 → 3 CPU s, the same flat)
-    with _single_threaded_blas():
+    with single_threaded_blas():
         return _estimate_flat(tiles, n, degree=degree, max_tiles=max_tiles, positions=positions)
 
 

@@ -61,7 +61,7 @@ from scipy.sparse.linalg import splu
 
 from retroscope.imaging.focus import to_luma
 from retroscope.imaging.registration import RegistrationError, parabola_vertex
-from retroscope.priority import lower_thread_priority
+from retroscope.priority import lower_thread_priority, single_threaded_blas
 
 TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
@@ -535,24 +535,6 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
                      round(second_ratio, 3))
 
 
-_BLAS_CONTROL: list = []  # threadpoolctl's controller, made once: threadpool_limits() scans the loaded libraries
-# on every call (5.6 ms of Python holding the GIL per pair on a busy machine, against 0.02 ms for limit())
-
-
-def _single_threaded_blas():
-    """The pairs run on our own threads; BLAS threads on top of them (for the tiny DFT matrix products)
-    only contend: 2.4x slower on a busy 2-core machine. threadpoolctl when installed, else nothing."""
-    try:
-        from threadpoolctl import ThreadpoolController
-    except ImportError:  # pragma: no cover
-        import contextlib
-
-        return contextlib.nullcontext()
-    if not _BLAS_CONTROL:
-        _BLAS_CONTROL.append(ThreadpoolController())  # numpy (and its BLAS) is loaded by now
-    return _BLAS_CONTROL[0].limit(limits=1, user_api="blas")
-
-
 def register_pairs(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple[int, int], *,
                    pairs: list[tuple[int, int]] | None = None, gain: np.ndarray | None = None,
                    margin_px: int = 0, min_quality: float = DEFAULT_MIN_QUALITY,
@@ -577,7 +559,7 @@ def register_pairs(tiles: TileSource, predicted: np.ndarray, tile_shape: tuple[i
 
     results: list[PairShift | None] = [None] * len(pairs)
     order = sorted(range(len(pairs)), key=lambda k: (max(pairs[k]), min(pairs[k])))
-    with _single_threaded_blas(), ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+    with single_threaded_blas(), ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = []
         for k in order:
             i, j = pairs[k]
@@ -676,7 +658,7 @@ class PairRegistrar:
                     if i not in self._luma:
                         continue  # dropped: the plan said no later tile overlaps it
                     pred = (xy[0] - self._pos[i][0], xy[1] - self._pos[i][1])
-                    with _single_threaded_blas():
+                    with single_threaded_blas():
                         found.append(_register_luma(self._luma[i], lum, pred, i, key, *self._args))
             self._pos[key] = xy
             self._luma[key] = lum
