@@ -231,13 +231,15 @@ def _poly_terms(xn: np.ndarray, yn: np.ndarray, degree: int, lowest: int) -> np.
     return np.stack([xn ** (d - k) * yn ** k for d in range(lowest, degree + 1) for k in range(d + 1)], axis=-1)
 
 
+def _reduced(x: np.ndarray) -> np.ndarray:
+    """An overlap (or the flat over it) REDUCE× smaller, area-averaged: the scale the overlap fits work at."""
+    return cv2.resize(x, (x.shape[1] // REDUCE, x.shape[0] // REDUCE), interpolation=cv2.INTER_AREA)
+
+
 def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np.ndarray:
     """`log_flat` (h, w, 3) plus, per channel, the smooth correction (degree 2..degree) that the overlaps'
     log differences ask for, each pair's exposure difference free, held to the estimate by REFINE_PRIOR."""
     h, w = log_flat.shape[:2]
-
-    def reduce(x: np.ndarray) -> np.ndarray:
-        return cv2.resize(x, (x.shape[1] // REDUCE, x.shape[0] // REDUCE), interpolation=cv2.INTER_AREA)
 
     def centres(sl: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
         xs = (np.arange(sl[1].start, sl[1].stop, REDUCE) + REDUCE / 2) / w * 2 - 1
@@ -247,8 +249,8 @@ def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np
     rows: list[list[np.ndarray]] = [[], [], []]
     rhs: list[list[np.ndarray]] = [[], [], []]
     for ta, tb, sa, sb in overlaps:
-        ra, rb = reduce(ta.astype(np.float32)), reduce(tb.astype(np.float32))
-        fa, fb = reduce(log_flat[sa]), reduce(log_flat[sb])
+        ra, rb = _reduced(ta.astype(np.float32)), _reduced(tb.astype(np.float32))
+        fa, fb = _reduced(log_flat[sa]), _reduced(log_flat[sb])
         phi = _poly_terms(*centres(sa), degree, 2) - _poly_terms(*centres(sb), degree, 2)
         phi = phi.reshape(-1, phi.shape[-1])
         for c in range(3):
@@ -298,17 +300,14 @@ def _tilt_on_overlaps(log_flat: np.ndarray, overlaps: list) -> np.ndarray:
     the pair's offset in the field; fitted over the pairs, those 4 MADs off (a flicker, dust) left out."""
     h, w = log_flat.shape[:2]
 
-    def reduce(x: np.ndarray) -> np.ndarray:
-        return cv2.resize(x, (x.shape[1] // REDUCE, x.shape[0] // REDUCE), interpolation=cv2.INTER_AREA)
-
     def centre(sl: tuple[slice, slice]) -> tuple[float, float]:  # normalised field coordinates, like the fit's
         return (sl[1].start + sl[1].stop) / w - 1, (sl[0].start + sl[0].stop) / h - 1
 
     offsets: list[list[tuple[float, float]]] = [[], [], []]
     levels: list[list[float]] = [[], [], []]
     for ta, tb, sa, sb in overlaps:
-        ra, rb = reduce(ta.astype(np.float32)), reduce(tb.astype(np.float32))
-        fa, fb = reduce(log_flat[sa].astype(np.float32)), reduce(log_flat[sb].astype(np.float32))
+        ra, rb = _reduced(ta.astype(np.float32)), _reduced(tb.astype(np.float32))
+        fa, fb = _reduced(log_flat[sa].astype(np.float32)), _reduced(log_flat[sb].astype(np.float32))
         (xa, ya), (xb, yb) = centre(sa), centre(sb)
         for c in range(3):
             ok = ((ra[..., c] < SATURATED_DN) & (rb[..., c] < SATURATED_DN) & (ra[..., c] >= 1.0)
