@@ -781,6 +781,9 @@ def test_desktop_layout_screenshots(server, browser):
         pg.wait_for_selector("#gallery a.capture[data-type='scan']")
         pg.locator("#gallery a.capture[data-type='scan']").first.click()
         pg.wait_for_function("window.retroscope.tileViewer.info && window.retroscope.tileViewer.loaded > 0")
+        # a slide never sent to a PACS says so beside its Publish button, and is no error in the log
+        pg.wait_for_function("document.querySelector('#viewer-publish-msg').textContent === 'not published'")
+        assert "never published" not in pg.inner_text("#log")
         pg.wait_for_timeout(300)
         pg.screenshot(path=str(ARTIFACTS / "ui-desktop-mosaic.png"))
         pg.click("#viewer-close")

@@ -39,8 +39,9 @@ function showPublication(p) {
 async function refreshPublication() {
   const c = state.viewer.cap;
   if (!isSlide(c) || pacs.slide) return;
-  try { showPublication(await api("GET", `/captures/${c.id}/publication`)); }
-  catch (e) { if (e.status === 404) showPublication(null); }
+  // the list route answers "not published" with no entry: a slide never sent is not an error for the log
+  try { showPublication((await api("GET", "/publications?ids=" + c.id)).items[c.id] || null); }
+  catch (e) { /* the API's words are in the log already */ }
 }
 
 // the gallery rewrites the viewer's info on every open (and after a save): show the slide's state then
