@@ -10,7 +10,8 @@ import pytest
 import tifffile
 
 from retroscope.acquisition.scan import (FocusPlan, ScanError, ScanParams, ScanPlan, check_limits,
-                                         field_of_view_um, fit_focus_map, load_scan, plan_from_useq,
+                                         field_of_view_um, fit_focus_map, focus_map_grid, load_scan,
+                                         plan_from_useq, walk_focus_map,
                                          overview, plan_positions, run_scan, stitch_scan_folder, to_useq)
 from retroscope.motion import Limits
 
@@ -96,6 +97,46 @@ def test_focus_map_fit():
     pts = [(x, y, 2 + 0.003 * x - 0.002 * y) for x in (-1000, 0, 1000) for y in (-500, 500)]
     f = fit_focus_map(pts)
     assert f(300, 200) == pytest.approx(2 + 0.9 - 0.4, abs=1e-6)
+
+
+def test_focus_map_grid_densifies_a_large_area():
+    small = focus_map_grid([-3000, 3000], [-1700, 1700], FocusPlan(map_points=3))
+    assert len(small) == 9  # 6 × 3.4 mm: the asked 3 × 3
+    large = focus_map_grid([-24000, 19000], [-12500, 12500], FocusPlan(map_points=3))
+    xs, ys = sorted({p[0] for p in large}), sorted({p[1] for p in large})
+    assert (len(xs), len(ys)) == (12, 8) and max(np.diff(xs).max(), np.diff(ys).max()) <= 4000
+    assert len(focus_map_grid([0, 0], [-500, 500], FocusPlan(map_points=3))) == 3  # one column: no repeats
+
+
+def _bent_slide(x, y):  # the reference's focus surface: tilt 3, −2 µm/mm and 0.5 µm/mm² of bend
+    return 3e-3 * x - 2e-3 * y + 0.5e-6 * (x * x + y * y)
+
+
+def test_focus_map_walk_follows_a_slide_bending_beyond_the_autofocus_window():
+    """44 × 25 mm of the reference's slide: its focus differs by ~300 µm between the centre and the ends,
+    an autofocus finds focus only within ±130 µm of where it starts (its window, widened twice)."""
+    grid = focus_map_grid([-24000, 19000], [-12500, 12500], FocusPlan())
+    glass = set(grid[5::3])  # a third of the points on glass: their autofocus finds nothing
+    misses = []
+
+    def autofocus(x, y, z_start):
+        z = _bent_slide(x, y)
+        misses.append(abs(z - z_start))
+        return z if abs(z - z_start) <= 130 and (x, y) not in glass else None
+
+    centre = (-2500.0, 0.0)
+    found = walk_focus_map(grid, (*centre, _bent_slide(*centre)), autofocus, reach_um=16_000)
+    assert len(found) == len(grid) - len(glass)
+    assert all(z == pytest.approx(_bent_slide(x, y)) for x, y, z in found)
+    # each search started close to its focus: within the window before it widens (±5 DOF, 44 µm at 10x)
+    assert max(misses) < 44
+    # the grid in reading order, each search from the z of the last point found, loses the ends
+    z, lost = _bent_slide(*centre), 0
+    for x, y in grid:
+        f = autofocus(x, y, z)
+        lost += f is None
+        z = f if f is not None else z
+    assert lost > len(grid) // 4
 
 
 # --- on the virtual microscope (2×2 tiles at half resolution keeps it quick) --------------------------------
@@ -324,6 +365,28 @@ def test_focus_map_phase_shows_its_progress(sim_scan_setup, tmp_path):
     # the tiles start where the map's share ends, not back at 0
     first_tile = next(f for f, m in calls if m.startswith("tile"))
     assert first_tile > fractions[len(map_msgs) - 1] > 0
+
+
+def test_map_scan_refocuses_after_travel_and_shifts_the_map(sim_scan_setup, tmp_path):
+    """The stage's z wanders with xy travel: after `refocus_mm` of it the scan autofocuses on the tile it is on
+    and the tiles after it follow the map shifted by what that autofocus found."""
+    inst, motion, clock, a, (x0, y0) = sim_scan_setup
+    out = tmp_path / "scan"
+    params = ScanParams(plan=ScanPlan(rows=2, cols=3, center_um=(x0, y0), overlap_pct=20), out=out,
+                        matrix=a.tolist(), focus=FocusPlan(mode="map", map_points=2, refocus_mm=1.0))
+    run_scan(motion, inst.camera, params, clock=clock, dof_um=8.0)
+    meta, recs = load_scan(out)
+    assert 3 <= len(meta["focus_map_points"]) <= 4  # stored with the scan (a point on glass finds nothing)
+    z_map = fit_focus_map(meta["focus_map_points"])
+    recs.sort(key=lambda r: r.index)
+    refocused = [k for k, r in enumerate(recs) if r.focus_z_um is not None]
+    assert refocused and len(refocused) < len(recs)  # the first tile is within 1 mm of the take-up's end
+    offset = 0.0
+    for r in recs:
+        x, y, z = r.commanded_um
+        assert z == pytest.approx(z_map(x, y) + offset, abs=1e-6)
+        if r.focus_z_um is not None:
+            offset = r.focus_z_um - z_map(x, y)
 
 
 def test_scan_without_calibration_is_refused_before_moving(sim_scan_setup, tmp_path):

@@ -116,7 +116,13 @@ class ScanPlan(JobParams):
 class FocusPlan(JobParams):
     mode: Literal["auto", "none", "every", "map"] = "auto"  # auto: map for > 9 tiles, else none
     every_n: int = Field(1, ge=1, le=10_000)
-    map_points: int = Field(3, ge=2, le=10)  # per side of the map's grid
+    map_points: int = Field(3, ge=2, le=10)  # per side of the map's grid (at least)
+    # a large area gets more map points, at most this far apart: a slide's focus bends (the reference's by
+    # 0.5 µm/mm²), so far apart the next point is beyond an autofocus window from the last one found
+    map_spacing_mm: float = Field(4.0, gt=0, le=100)
+    # xy travel after which a map scan autofocuses on the next tile and shifts the map by what it found: the
+    # stage's z wanders with xy travel (parasitic coupling), which no map measured beforehand can know; 0: never
+    refocus_mm: float = Field(20.0, ge=0, le=10_000)
 
 
 class ScanParams(JobParams):
@@ -284,6 +290,56 @@ def texture_sd(image: np.ndarray) -> float:
     small = cv2.resize(g, (g.shape[1] // 4, g.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.float32)
     hp = small - cv2.GaussianBlur(small, (0, 0), 8)
     return float(hp.std())
+
+
+MAX_MAP_SIDE = 16  # map points per side at most (256 autofocus runs)
+
+
+def focus_map_grid(xs, ys, focus: FocusPlan) -> list[tuple[float, float]]:
+    """The map's points: a grid over the tiles' centres, `map_points` per side or more, so that neighbours are
+    at most `map_spacing_mm` apart."""
+    spacing = focus.map_spacing_mm * 1000
+
+    def side(v) -> np.ndarray:
+        span = float(np.ptp(v))
+        n = min(MAX_MAP_SIDE, max(focus.map_points, math.ceil(span / spacing) + 1))
+        return np.unique(np.linspace(float(np.min(v)), float(np.max(v)), n))
+
+    return [(float(gx), float(gy)) for gy in side(ys) for gx in side(xs)]
+
+
+def predict_focus_z(found: list[tuple[float, float, float]], x: float, y: float, reach_um: float) -> float:
+    """z at (x, y) from the focus points found so far within `reach_um`: the quadric through them where they
+    determine one (a slide bends), else their plane, else the nearest point's z."""
+    p = np.asarray(found, float)
+    d = np.hypot(p[:, 0] - x, p[:, 1] - y)
+    near = p[d <= reach_um]
+    u, v = (near[:, 0] - x) / 1000, (near[:, 1] - y) / 1000
+    for terms in ([np.ones(len(near)), u, v, u * u, u * v, v * v], [np.ones(len(near)), u, v]):
+        a = np.stack(terms, axis=1)
+        if len(near) >= len(terms) + 1 and np.linalg.matrix_rank(a) == len(terms):
+            coef, *_ = np.linalg.lstsq(a, near[:, 2], rcond=None)
+            return float(coef[0])
+    return float(p[np.argmin(d), 2])
+
+
+def walk_focus_map(points: list[tuple[float, float]], start_xyz: tuple[float, float, float], focus_at,
+                   reach_um: float, on_point=lambda n: None) -> list[tuple[float, float, float]]:
+    """Autofocus at every map point, outwards from where the stage is (in focus), ring by ring: each point's
+    autofocus starts at the z that the points found nearer the start predict there, so the search stays
+    within its window however far the slide's focus bends across the area. `focus_at(x, y, z_start)`
+    returns the focus z or None (glass: that point is left out)."""
+    pts = np.asarray(points, float)
+    order = np.argsort(np.hypot(pts[:, 0] - start_xyz[0], pts[:, 1] - start_xyz[1]), kind="stable")
+    found: list[tuple[float, float, float]] = []
+    for n, k in enumerate(order):
+        on_point(n)
+        gx, gy = float(pts[k, 0]), float(pts[k, 1])
+        z0 = predict_focus_z(found, gx, gy, reach_um) if found else start_xyz[2]
+        z = focus_at(gx, gy, z0)
+        if z is not None:
+            found.append((gx, gy, z))
+    return found
 
 
 def fit_focus_map(points: list[tuple[float, float, float]]):
@@ -456,23 +512,25 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             return res.z_um if res.confidence >= 0.3 else None
 
     # the focus map's share of the progress bar: an autofocus costs about as much as MAP_POINT_TILES tiles
-    n_map = params.focus.map_points ** 2 if focus_mode == "map" and len(done) < len(plan) else 0
+    n_map = 1 if focus_mode == "map" and len(done) < len(plan) else 0
+    grid_points = focus_map_grid([p[2] for p in plan], [p[3] for p in plan], params.focus) if n_map else []
+    n_map = len(grid_points)
     map_share = n_map * MAP_POINT_TILES / (n_map * MAP_POINT_TILES + len(plan)) if n_map else 0.0
     if n_map:
-        xs = np.array([p[2] for p in plan])
-        ys = np.array([p[3] for p in plan])
-        k = params.focus.map_points
-        grid_points = [(float(gx), float(gy)) for gy in np.linspace(ys.min(), ys.max(), k)
-                       for gx in np.linspace(xs.min(), xs.max(), k)]
-        for n, (gx, gy) in enumerate(grid_points):
+        def map_point(n: int) -> None:
             check_cancelled()
             progress(map_share * n / n_map, f"focus map: point {n + 1} of {n_map}")
-            timed_move(x_um=gx, y_um=gy)
-            z = autofocus_here()
-            if z is not None:
-                af_points.append((gx, gy, z))
+
+        def focus_at(gx: float, gy: float, z_start: float) -> float | None:
+            timed_move(x_um=gx, y_um=gy, z_um=z_start)
+            return autofocus_here()
+
+        af_points = walk_focus_map(grid_points, motion.position_um(), focus_at,
+                                   reach_um=4 * params.focus.map_spacing_mm * 1000, on_point=map_point)
         z_of = fit_focus_map(af_points) if af_points else None
         meta["focus_map_points"] = af_points
+        tmp.write_text(json.dumps(meta, indent=1), encoding="utf-8")
+        os.replace(tmp, out / "scan.json")
 
     # take up the backlash before the first tile: approach it from below on x and y by more than the
     # backlash, so the slack state is known (and the same as for the moves that follow)
@@ -487,6 +545,8 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
     records = dict(done)
     acquired = 0
+    # the map shifted by the last in-scan autofocus (see FocusPlan.refocus_mm)
+    travel, map_offset, refocus_um = 0.0, 0.0, params.focus.refocus_mm * 1000
     journal = PairJournal(out, plan, done, a, (height, width)) if params.register_while_scanning else None
     try:
         with open(out / "tiles.jsonl", "a", encoding="utf-8") as lines:
@@ -494,11 +554,19 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                 if index in done:
                     continue
                 check_cancelled()
-                z = motion.position_um()[2] if z_of is None else z_of(x, y)
+                here = motion.position_um()
+                travel += math.hypot(x - here[0], y - here[1])
+                z = here[2] if z_of is None else z_of(x, y) + map_offset
                 timed_move(x_um=x, y_um=y, z_um=z)
                 focus_z = None
                 if focus_mode == "every" and acquired % params.focus.every_n == 0:
                     focus_z = autofocus_here()
+                elif z_of is not None and refocus_um and travel >= refocus_um:
+                    focus_z = autofocus_here()
+                    if focus_z is not None:
+                        map_offset, travel = focus_z - z_of(x, y), 0.0
+                    else:  # glass here: try again a quarter of the way on
+                        travel = 0.75 * refocus_um
                 frame = snap()
                 image = frame.image
                 sd = texture_sd(image)

@@ -525,13 +525,13 @@ def register_child(folder: Path) -> dict:
             "registered": np.asarray(al.registered).tolist(), "groups": al.groups, "stage_placed": len(al.stage_placed)}
 
 
-def run_large(folder: Path, size: int, overlap: float) -> dict:
+def run_large(folder: Path, size: int, overlap: float, profiles: str = "calibrated") -> dict:
     """Variant `large`: a size × size scan at 10x on tissue; `solve_s` (the global solve with outlier
     rejection), `mosaic_s` (blending and the pyramid), `peak_rss_mb` (the larger of the registering and the
     mosaic processes) and `cpu_s_per_tile` (registration and solve, CPU seconds per tile)."""
     from retroscope.imaging.stitch import position_errors
 
-    info = acquire("large", folder, size, size, overlap)
+    info = acquire("large", folder, size, size, overlap, profiles=profiles)
     reg = _child(["register", str(folder)])
     child = _child(["mosaic", str(folder), str(folder.parent / "large.ome.tif")])
     truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
@@ -551,7 +551,7 @@ def run_large(folder: Path, size: int, overlap: float) -> dict:
             "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
             "registered": int(registered.sum()), "registered_mean_abs_error_px": round(reg_mean, 3),
             "registered_max_abs_error_px": round(reg_max, 3), "stage_placed": reg["stage_placed"],
-            "wrong_placements": wrong, "scan_s": round(info["scan_s"], 1)}
+            "wrong_placements": wrong, "scan_s": round(info["scan_s"], 1), "profiles": profiles}
 
 
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,
@@ -627,7 +627,7 @@ def _run_bench(rows, cols, overlap, work, peers, progress, focus, mode, names, l
             totals["peak_rss_mb"] = round(child["peak_rss_mb"], 1)
     if large:
         progress(0.95, f"large: scanning {large_size}×{large_size}")
-        variants["large"] = run_large(work / "large", large_size, overlap)
+        variants["large"] = run_large(work / "large", large_size, overlap, profiles=mode)
     progress(1.0, "done")
     return {"variants": variants, "mosaic_s": totals.get("mosaic_s"), "peak_rss_mb": totals.get("peak_rss_mb"),
             "scan_s": totals.get("scan_s"), "motor_bound_s": totals.get("motor_bound_s"),
