@@ -142,6 +142,7 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     tile_truth = cam.truth[-res.tiles:]
     truth_px = -(np.array(tile_truth) @ a_true.T)
     (out / "truth.json").write_text(json.dumps({"truth_px": truth_px.tolist(), "region_tissue_fraction": frac,
+                                                "defocus_um": cam.defocus_um[-res.tiles:],
                                                 "centre_um": [cx, cy], "truth_stage_um": [list(t) for t in tile_truth],
                                                 "variant": variant}), encoding="utf-8")
     info = {"scan_s": res.scan_s, "motor_bound_s": res.motor_bound_s, "tissue_fraction": frac,
@@ -534,7 +535,9 @@ def run_large(folder: Path, size: int, overlap: float, profiles: str = "calibrat
     info = acquire("large", folder, size, size, overlap, profiles=profiles)
     reg = _child(["register", str(folder)])
     child = _child(["mosaic", str(folder), str(folder.parent / "large.ome.tif")])
-    truth = np.array(json.loads((folder / "truth.json").read_text())["truth_px"])
+    truth_file = json.loads((folder / "truth.json").read_text())
+    truth = np.array(truth_file["truth_px"])
+    defocus = np.abs(truth_file.get("defocus_um", [np.nan]))  # (scans kept from before it was recorded)
     positions = np.array(reg["positions"])
     mean, mx = _errors(positions, truth)
     registered = np.array(reg["registered"], bool)
@@ -551,7 +554,10 @@ def run_large(folder: Path, size: int, overlap: float, profiles: str = "calibrat
             "mean_abs_error_px": round(mean, 3), "max_abs_error_px": round(mx, 3),
             "registered": int(registered.sum()), "registered_mean_abs_error_px": round(reg_mean, 3),
             "registered_max_abs_error_px": round(reg_max, 3), "stage_placed": reg["stage_placed"],
-            "wrong_placements": wrong, "scan_s": round(info["scan_s"], 1), "profiles": profiles}
+            "wrong_placements": wrong, "scan_s": round(info["scan_s"], 1), "profiles": profiles,
+            # the tiles' true distance from focus (DOF at 10x: 8.8 µm): a defocused tile has nothing to register
+            "defocus_um_median": round(float(np.median(defocus)), 2),
+            "defocus_um_p95": round(float(np.percentile(defocus, 95)), 2)}
 
 
 def run_bench(rows: int = 8, cols: int = 8, overlap: float = 15.0, *, work: Path | None = None,

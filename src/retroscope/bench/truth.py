@@ -25,17 +25,20 @@ def truth_profiles(cfg, vm, reference: str = "4x"):
 
 
 class TruthCamera:
-    """The camera, recording the true stage position (x, y) at mid-exposure of every snapped frame."""
+    """The camera, recording the true stage position (x, y) at mid-exposure of every snapped frame, and how far
+    the stage's z was from the section's focus there (`defocus_um`)."""
 
     def __init__(self, camera, vm) -> None:
         self._c, self._vm = camera, vm
         self.truth: list[tuple[float, float]] = []
+        self.defocus_um: list[float] = []
 
     def __getattr__(self, name):
         return getattr(self._c, name)
 
     def snap(self):
         f = self._c.snap()
-        x, y, _ = self._vm.stage.true_position_um(f.timestamp_s - self._c.settings.exposure_ms / 2000.0)
+        x, y, z = self._vm.stage.true_position_um(f.timestamp_s - self._c.settings.exposure_ms / 2000.0)
         self.truth.append((x, y))
+        self.defocus_um.append(z - self._vm.truth_focus_z_um(x, y))
         return f
