@@ -947,7 +947,8 @@ def bench_generalize_cmd(
     n: int = typer.Option(20, "--n", min=1, max=500, help="Microscopes to draw."),
     seed: int = typer.Option(0, "--seed", help="Seed of the drawn set (the same seed, the same microscopes)."),
     work: Optional[Path] = typer.Option(None, "--work", help="Folder for the servers' profiles, data and logs "
-                                        "(default: a temp folder)."),
+                                        "(default: a temp folder). A run interrupted goes on in the same folder: "
+                                        "the microscopes it finished are kept (listed as reused)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """The calibration chain and the workflows on unseen virtual microscopes, through the REST API (a new server

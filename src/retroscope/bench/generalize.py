@@ -37,6 +37,8 @@ from typing import Callable
 
 import numpy as np
 
+from retroscope.atomic import atomic_file
+
 # Every range and seed of the drawn microscopes, in one place.
 RANGES = {
     "um_per_step": (1.2, 5.0),              # per axis x, y
@@ -281,16 +283,36 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
     return out
 
 
+FINISHED = "finished.json"  # a microscope's result, beside the drawn overrides it was run with
+
+
+def _finished(folder: Path, overrides: dict) -> dict | None:
+    """The result a run with this `--work` left for this microscope, if it was drawn the same."""
+    try:
+        kept = json.loads((folder / FINISHED).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    same = kept.get("overrides") == json.loads(json.dumps(overrides, default=str))
+    return kept.get("result") if same else None
+
+
 def bench_generalize(n: int = 20, seed: int = 0, work: Path | None = None,
                      progress: Callable[[float, str], None] | None = None) -> dict:
     say = progress or (lambda f, m: None)
     rng = np.random.default_rng(seed)
     draws = [draw_microscope(rng) for _ in range(n)]  # all drawn first: the set depends on the seed alone
     work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="retroscope-bench-generalize-"))
-    runs = []
+    runs, reused = [], []
     for i, d in enumerate(draws):
-        runs.append(run_microscope(d, work / f"microscope-{i:02d}",
-                                   lambda m, i=i: say(i / n, f"microscope {i + 1}/{n}: {m}")))
+        folder = work / f"microscope-{i:02d}"
+        kept = _finished(folder, d)
+        if kept is not None:  # an interrupted run goes on: the microscopes it finished are not run again
+            runs.append(kept)
+            reused.append(i)
+            continue
+        runs.append(run_microscope(d, folder, lambda m, i=i: say(i / n, f"microscope {i + 1}/{n}: {m}")))
+        with atomic_file(folder / FINISHED) as f:
+            f.write(json.dumps({"overrides": d, "result": runs[-1]}, default=str).encode())
         (work / "runs.json").write_text(json.dumps(runs, indent=1, default=str), encoding="utf-8")
     completed = [r for r in runs if r["chain"] == "completed"]
     targets = {}
@@ -301,4 +323,4 @@ def bench_generalize(n: int = 20, seed: int = 0, work: Path | None = None,
     return {"microscopes": n, "chain_completed": len(completed), "targets": targets,
             "refused_clearly": sum(r["chain"] == "refused" for r in runs),
             "silently_wrong": sum(bool(r.get("silently_wrong")) for r in runs),
-            "seed": seed, "work": str(work), "runs": runs}
+            "seed": seed, "work": str(work), "reused": reused, "runs": runs}
