@@ -7,7 +7,7 @@ import numpy as np
 
 from retroscope.bench.mosaic_quality import colour_metrics, coverage_mask, shading_residual, strip_metrics
 from retroscope.imaging.blend import render_mosaic
-from retroscope.imaging.flatfield import blank_fill, estimate_flat, shading_from_tiles
+from retroscope.imaging.flatfield import estimate_flat, glass_fill, shading_from_tiles
 
 H, W = 180, 320
 LAMP = np.array([1.0, 0.95, 0.85], np.float32)
@@ -64,13 +64,15 @@ def test_flat_field_of_a_half_glass_scan_follows_the_glass_not_the_stroma():
     assert shading_residual(tiles, twins, gain) < 0.2 * shading_residual(tiles, twins, None)
 
 
-def test_mosaic_glass_keeps_the_cameras_colour_and_the_fill_is_declared_grey():
+def test_mosaic_glass_keeps_the_cameras_colour_and_the_fill_is_the_glass():
     tiles, twins, pos = scan()
     gain, fill = shading_from_tiles(tiles, positions=pos)
-    assert fill[0] == fill[1] == fill[2] and 180 < fill[0] < 230  # grey at the blank field's brightness
     m, p = render_mosaic(tiles, pos, (H, W), gain=gain, background=fill)
     t, _ = render_mosaic(twins, pos, (H, W))
     covered = coverage_mask(p, (H, W), (m.shape[1], m.shape[0]))
+    # beyond the scanned area: the colour of the mosaic's own glass (no frame along a ragged edge)
+    glass = m[covered & (t.min(axis=2) >= 245)]
+    assert np.abs(np.array(fill) - np.median(glass, axis=0)).max() <= 3, (fill, np.median(glass, axis=0))
     c = colour_metrics(m, t, covered)
     # the lamp is warm and this camera is not white-balanced: glass stays the lamp's cream (b* > 0), as in a
     # snapshot; it is not turned green (a* < 0) by a flat field that followed the stroma
@@ -90,6 +92,14 @@ def test_white_balanced_tiles_give_neutral_glass_and_true_tissue():
     assert c["tissue_de_median"] <= 3 and c["tissue_de_p95"] <= 6, c
 
 
-def test_blank_fill_is_neutral():
-    flat = np.dstack([np.full((8, 8), v, np.float32) for v in (200.0, 190.0, 170.0)])
-    assert blank_fill(flat) == (187, 187, 187)
+def test_the_fill_of_a_scan_without_glass_is_its_brightest_tissue_not_a_dark_grey():
+    """A 5 × 5 scan all in tissue (the newcomer's first scan): its flat field is the tissue's median, whose level
+    (a dark grey) was the first fill; a grey frame showed round the mosaic in the viewer."""
+    tiles, _, _ = scan(rows=2, cols=2)
+    tissue_only = [tiles[k][:, :W // 3] for k in (0, 2)]  # the first column's left third: all stroma
+    stack = np.concatenate([t.reshape(-1, 3) for t in tissue_only]).astype(np.float32)
+    assert (stack[:, 1] < 0.8 * stack[:, 0]).mean() > 0.95  # (no glass in it: eosin absorbs green)
+    fill = glass_fill(tissue_only, None, np.ones(tissue_only[0].shape, np.float32))
+    luma = stack @ np.array([0.299, 0.587, 0.114], np.float32)
+    assert np.dot(fill, [0.299, 0.587, 0.114]) > np.percentile(luma, 90)  # among the brightest tissue
+    assert fill[1] < 0.8 * fill[0]  # still eosin's pink: not white, not grey

@@ -35,7 +35,7 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from retroscope.imaging.correction import correct_frame, flat_field_gain, flat_level, smooth_flat
+from retroscope.imaging.correction import correct_frame, flat_field_gain, smooth_flat
 
 REDUCE = 8
 MIN_TILES = 8  # fewer tiles than this: the median still shows the specimen; no estimate
@@ -409,17 +409,38 @@ def gain_from_tiles(tiles, n: int | None = None, **kw) -> np.ndarray:
 
 
 def shading_from_tiles(tiles, n: int | None = None, **kw) -> tuple[np.ndarray, tuple[int, int, int]]:
-    """The flat-field gain estimated from the tiles and the mosaic's declared fill (`blank_fill`)."""
-    flat = estimate_flat(tiles, n, **kw)
-    return flat_field_gain(flat), blank_fill(flat)
+    """The flat-field gain estimated from the tiles and the mosaic's declared fill (`glass_fill`)."""
+    gain = flat_field_gain(estimate_flat(tiles, n, **kw))
+    return gain, glass_fill(tiles, n, gain)
 
 
-def blank_fill(flat: np.ndarray) -> tuple[int, int, int]:
-    """The declared fill of a mosaic beyond its scanned area: a neutral grey at the corrected blank field's
-    brightness (glass where the scan saw glass), so unscanned corners neither glare white nor pass for
-    specimen."""
-    v = int(round(float(np.mean(flat_level(flat)))))
-    return (v, v, v)
+GLASS_FILL_TILES = 16  # tiles sampled for the glass colour
+GLASS_PERCENTILE = 99.0  # glass is the brightest thing on a slide (saturated pixels left out)
+
+
+def glass_fill(tiles, n: int | None, gain: np.ndarray) -> tuple[int, int, int]:
+    """The declared fill of a mosaic beyond its scanned area: the colour glass has in the corrected tiles (the
+    median colour of their brightest pixels), so the unscanned slivers along a mosaic's ragged edges read as
+    the slide's background, not as a frame (a tissue-filled scan's flat-field level, its first fill, was a
+    grey 60 DN darker than its glass). A scan with no glass gives its brightest tissue: never white, never
+    specimen-dark."""
+    count = len(tiles) if n is None else n
+    get = tiles if callable(tiles) else (lambda i: tiles[i])
+    h, w = gain.shape[:2]
+    size = (max(8, w // REDUCE), max(8, h // REDUCE))
+    small_gain = cv2.resize(gain, size, interpolation=cv2.INTER_AREA)
+    pix = []
+    for i in np.linspace(0, count - 1, min(count, GLASS_FILL_TILES)).round().astype(int):
+        t = cv2.resize(get(int(i)), size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        unsaturated = (t < SATURATED_DN).all(axis=2)
+        pix.append((t * small_gain)[unsaturated])
+    p = np.concatenate(pix)
+    if not len(p):  # every pixel saturated: the lamp is too bright for any colour to be known
+        return (255, 255, 255)
+    luma = p @ np.array([0.299, 0.587, 0.114], np.float32)
+    glass = p[luma >= np.percentile(luma, GLASS_PERCENTILE)]
+    r, g, b = (int(v) for v in np.clip(np.rint(np.median(glass, axis=0)), 0, 255))
+    return (r, g, b)
 
 
 def gain_from_reference(flat: np.ndarray, dark: np.ndarray | None = None, sigma_px: float = 8.0) -> np.ndarray:
