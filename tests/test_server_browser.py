@@ -113,10 +113,22 @@ def test_control_buttons_are_in_view_at_800x480(page):
         return ids.map(id => { const e = document.getElementById(id), r = e.getBoundingClientRect();
           return {id, top: r.top, bottom: r.bottom, tabBottom: tab.bottom,
                   fits: e.scrollWidth <= e.clientWidth}; }); }""", ids)
+    # the log's newest line shows whole, cut short with an ellipsis, not half a second line under the screen
+    page.evaluate("log('slide: the tissue section is on the stage, a line longer than the side panel is wide')")
+    line = page.evaluate("""() => { const l = document.getElementById('log'), d = l.firstElementChild;
+        return {line: d.getBoundingClientRect().height, room: l.clientHeight}; }""")
+    # the acquisition summary's lines sit together when it wraps (no blank line between them)
+    gaps = page.evaluate("""() => { const s = document.getElementById('acq-summary');
+        s.textContent = '10x: scan 5×5, 15% overlap, focus map; stack 10 planes';
+        const r = document.createRange(); r.selectNodeContents(s);
+        const tops = [...new Set([...r.getClientRects()].map(q => Math.round(q.top)))].sort((a, b) => a - b);
+        return {tops, font: parseFloat(getComputedStyle(s).fontSize)}; }""")
     page.screenshot(path=str(ARTIFACTS / "ui-control-800x480.png"))
     for b in boxes:
         assert b["top"] >= 0 and b["bottom"] <= min(480, b["tabBottom"]) + 0.5, f"{b['id']} needs scrolling: {b}"
         assert b["fits"], f"{b['id']}: its label does not fit the button"
+    assert line["line"] <= line["room"] + 0.5, line
+    assert len(gaps["tops"]) >= 2 and all(b - a <= 1.6 * gaps["font"] for a, b in zip(gaps["tops"], gaps["tops"][1:])), gaps
 
 
 def test_jog_pad_moves_the_stage_and_the_image(page, server):
