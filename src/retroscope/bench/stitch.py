@@ -110,6 +110,12 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     vm = inst.sim
     vm.tiles.disk_dir = specimen_cache(out)
     profile, obj = _profiles(cfg, vm, profiles)
+    if variant == "large" and profiles != "truth":
+        # the longer stage's travel is in its manual: the user types the soft limits into Settings, half a
+        # millimetre inside the end stops (the nominal limits are the reference stand's)
+        hx, hy = (t * 500.0 - 500.0 for t in LARGE_STAGE_TRAVEL_MM)
+        profile = profile.model_copy(update={"limits": profile.limits.model_copy(
+            update={"x_um": (-hx, hx), "y_um": (-hy, hy)})})
     a_true = vm.truth_matrix(OBJECTIVE, "full")
     w, h = inst.camera.resolution
     fov = field_of_view_um(a_true, w, h)
