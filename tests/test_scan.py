@@ -318,7 +318,7 @@ def test_a_scan_stores_its_tiles_where_the_registration_puts_them(tmp_path):
     run_scan(motion, cam, ScanParams(plan=ScanPlan(rows=5, cols=5, center_um=(x0, y0), overlap_pct=15), out=out,
                                      matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
     _, recs = load_scan(out)
-    truth_tiles = np.array(cam.truth[-len(recs):])
+    truth_tiles = np.array(cam.of_tiles(recs)[0])
     # the walk of the open-loop estimate: what the counter alone says of the tiles against the truth
     measured = np.array([r.measured_um[:2] for r in recs])
     walk = np.abs((measured - measured.mean(axis=0)) - (truth_tiles - truth_tiles.mean(axis=0))).max()
@@ -370,12 +370,19 @@ def test_focus_map_phase_shows_its_progress(sim_scan_setup, tmp_path):
 def test_map_scan_refocuses_after_travel_and_shifts_the_map(sim_scan_setup, tmp_path):
     """The stage's z wanders with xy travel: after `refocus_mm` of it the scan autofocuses on the tile it is on
     and the tiles after it follow the map shifted by what that autofocus found."""
+    from retroscope.bench.truth import TruthCamera
+
     inst, motion, clock, a, (x0, y0) = sim_scan_setup
     out = tmp_path / "scan"
     params = ScanParams(plan=ScanPlan(rows=2, cols=3, center_um=(x0, y0), overlap_pct=20), out=out,
                         matrix=a.tolist(), focus=FocusPlan(mode="map", map_points=2, refocus_mm=1.0))
-    run_scan(motion, inst.camera, params, clock=clock, dof_um=8.0)
+    cam = TruthCamera(inst.camera, inst.sim)
+    run_scan(motion, cam, params, clock=clock, dof_um=8.0)
     meta, recs = load_scan(out)
+    # every tile in focus (the truth, found by the tiles' timestamps among the autofocus frames between them)
+    truth_xy, defocus = cam.of_tiles(recs)
+    assert len(truth_xy) == len(recs) and truth_xy != cam.truth[-len(recs):]
+    assert max(abs(d) for d in defocus) < 8.0 / 2, defocus
     assert 3 <= len(meta["focus_map_points"]) <= 4  # stored with the scan (a point on glass finds nothing)
     z_map = fit_focus_map(meta["focus_map_points"])
     recs.sort(key=lambda r: r.index)

@@ -69,9 +69,9 @@ def overview_scan(inst, motion, objs, out: Path, rows: int, cols: int, centre: t
     a = np.array(objs[OVERVIEW_OBJECTIVE].matrix[mode])
     params = ScanParams(plan=ScanPlan(rows=rows, cols=cols, center_um=centre, overlap_pct=15.0), out=out,
                         objective=OVERVIEW_OBJECTIVE, matrix=a.tolist(), focus=FocusPlan(mode="map"))
-    res = run_scan(motion, cam, params, clock=inst.clock, dof_um=objs[OVERVIEW_OBJECTIVE].dof_um)
+    run_scan(motion, cam, params, clock=inst.clock, dof_um=objs[OVERVIEW_OBJECTIVE].dof_um)
     _, recs = load_scan(out)
-    truth = np.array(cam.truth[-res.tiles:])
+    truth = np.array(cam.of_tiles(recs)[0])
     measured = np.array([r.measured_um[:2] for r in recs])
     return Overview(out), (truth - measured).mean(axis=0)
 

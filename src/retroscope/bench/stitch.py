@@ -141,14 +141,14 @@ def acquire(variant: str, out: Path, rows: int, cols: int, overlap: float, focus
     # contend (value_noise_grid 50 → 25 ms per 512² tile at load 15); what it renders is the same
     with single_threaded_blas():
         res = run_scan(motion, cam, params, clock=clock, dof_um=obj.dof_um)
-    # the truth of the tiles kept, in acquisition order (the last len(records) frames are the tiles)
+    # the truth of the tiles kept, in the scan's order
     from retroscope.acquisition.scan import load_scan
 
     _, recs = load_scan(out)
-    tile_truth = cam.truth[-res.tiles:]
+    tile_truth, defocus = cam.of_tiles(recs)
     truth_px = -(np.array(tile_truth) @ a_true.T)
     (out / "truth.json").write_text(json.dumps({"truth_px": truth_px.tolist(), "region_tissue_fraction": frac,
-                                                "defocus_um": cam.defocus_um[-res.tiles:],
+                                                "defocus_um": defocus,
                                                 "centre_um": [cx, cy], "truth_stage_um": [list(t) for t in tile_truth],
                                                 "variant": variant}), encoding="utf-8")
     info = {"scan_s": res.scan_s, "motor_bound_s": res.motor_bound_s, "tissue_fraction": frac,

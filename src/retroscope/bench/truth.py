@@ -3,6 +3,8 @@ measures a workflow, not the calibration), and a camera that records where the s
 
 from __future__ import annotations
 
+import numpy as np
+
 
 def truth_profiles(cfg, vm, reference: str = "4x"):
     """A stage profile with the simulator's µm/step, backlash and travel, and objective profiles with its true
@@ -32,6 +34,7 @@ class TruthCamera:
         self._c, self._vm = camera, vm
         self.truth: list[tuple[float, float]] = []
         self.defocus_um: list[float] = []
+        self._times: list[float] = []  # each frame's timestamp (a scan's tiles are found by theirs)
 
     def __getattr__(self, name):
         return getattr(self._c, name)
@@ -39,6 +42,17 @@ class TruthCamera:
     def snap(self):
         f = self._c.snap()
         x, y, z = self._vm.stage.true_position_um(f.timestamp_s - self._c.settings.exposure_ms / 2000.0)
+        self._times.append(f.timestamp_s)
         self.truth.append((x, y))
         self.defocus_um.append(z - self._vm.truth_focus_z_um(x, y))
         return f
+
+    def of_tiles(self, records) -> tuple[list[tuple[float, float]], list[float]]:
+        """The truth (x, y) and defocus of the frames a scan kept as its tiles, found by their timestamps: a
+        scan also snaps frames between tiles (a focus map, an autofocus on the way), so the tiles are not
+        simply the last frames."""
+        times = np.array(self._times)
+        k = [int(np.argmin(np.abs(times - r.time_s))) for r in records]
+        if any(abs(times[i] - r.time_s) > 1e-6 for i, r in zip(k, records)):
+            raise ValueError("a tile's frame was not snapped through this truth camera")
+        return [self.truth[i] for i in k], [self.defocus_um[i] for i in k]
