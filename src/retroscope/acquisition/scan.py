@@ -469,9 +469,13 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             plan = plan_positions(params.plan, fov, tuple(old["plan_origin_um"]))
     else:
         meta["plan_origin_um"] = [x0, y0]
-    tmp = out / ".scan.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=1), encoding="utf-8")
-    os.replace(tmp, out / "scan.json")
+
+    def write_meta() -> None:  # whole or not at all: a resume reads it
+        tmp = out / ".scan.json.tmp"
+        tmp.write_text(json.dumps(meta, indent=1), encoding="utf-8")
+        os.replace(tmp, out / "scan.json")
+
+    write_meta()
 
     now = (clock.now if clock is not None else __import__("time").monotonic)
     t_start = now()
@@ -512,8 +516,8 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             return res.z_um if res.confidence >= 0.3 else None
 
     # the focus map's share of the progress bar: an autofocus costs about as much as MAP_POINT_TILES tiles
-    n_map = 1 if focus_mode == "map" and len(done) < len(plan) else 0
-    grid_points = focus_map_grid([p[2] for p in plan], [p[3] for p in plan], params.focus) if n_map else []
+    mapping = focus_mode == "map" and len(done) < len(plan)
+    grid_points = focus_map_grid([p[2] for p in plan], [p[3] for p in plan], params.focus) if mapping else []
     n_map = len(grid_points)
     map_share = n_map * MAP_POINT_TILES / (n_map * MAP_POINT_TILES + len(plan)) if n_map else 0.0
     if n_map:
@@ -529,8 +533,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                                    reach_um=4 * params.focus.map_spacing_mm * 1000, on_point=map_point)
         z_of = fit_focus_map(af_points) if af_points else None
         meta["focus_map_points"] = af_points
-        tmp.write_text(json.dumps(meta, indent=1), encoding="utf-8")
-        os.replace(tmp, out / "scan.json")
+        write_meta()
 
     # take up the backlash before the first tile: approach it from below on x and y by more than the
     # backlash, so the slack state is known (and the same as for the moves that follow)
