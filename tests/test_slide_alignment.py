@@ -74,6 +74,53 @@ def test_tile_on_one_weak_pair_is_placed_by_the_stage_and_listed():
     assert solve_positions(pred, [strong, good]).stage_placed == []
 
 
+def _walked_scan(seed: int, rows: int = 20, cols: int = 20, pitch: float = 1000.0, step_sd: float = 20.0):
+    """An open-loop serpentine scan: planned grid positions and the true ones, the calibration 0.4 % off in
+    scale plus the stage's walk (every move adds its own error, nothing takes it back)."""
+    rng = np.random.default_rng(seed)
+    pred = np.array([[(c if r % 2 == 0 else cols - 1 - c) * pitch, r * pitch] for r in range(rows)
+                     for c in range(cols)])
+    truth = pred * 1.004 + np.cumsum(rng.normal(0, step_sd, pred.shape), axis=0)
+    return pred, truth
+
+
+def test_tiles_off_the_main_group_are_placed_by_the_stage_walk_with_honest_uncertainty():
+    """Glass between registered tiles and a detached group: placed by the affine stage model plus the stage's
+    walk along the scan as the registered tiles measured it, never left at the raw prediction hundreds of px
+    off; each tile's stated uncertainty covers its error."""
+    from retroscope.imaging.stitch import place_by_stage_model
+
+    glass = np.r_[150:160, 331:337]
+    detached = np.arange(250, 280)
+    within, raw_err, placed_err = [], [], []
+    for seed in range(20):
+        pred, truth = _walked_scan(seed)
+        main = np.setdiff1d(np.arange(len(pred)), np.r_[glass, detached])
+        pos = pred.copy()
+        pos[main] = truth[main] + (55.0, -30.0)  # the solve's frame: the truth up to one shift
+        pos[detached] = truth[detached] + (400.0, -250.0)  # registered among itself, placed by its stage mean
+        new, sigma = place_by_stage_model(pos, pred, [list(main), list(detached)], 30.0)
+        assert np.allclose(new[main], pos[main]) and (sigma[main] == 0).all()  # the main group stays
+        d = new[detached] - pos[detached]
+        assert np.allclose(d, d[0])  # the detached group moved as one: its registered shape kept
+        err = np.hypot(*(new - truth - (55.0, -30.0)).T)
+        off = np.r_[glass, detached]
+        within.extend(err[off] <= 2.5 * sigma[off])
+        raw_err.append(np.hypot(*(pred[glass] - truth[glass] - (55.0, -30.0)).T).mean())
+        placed_err.append(err[glass].mean())
+    assert np.mean(within) >= 0.85, np.mean(within)
+    assert np.median(placed_err) < 0.3 * np.median(raw_err), (np.median(placed_err), np.median(raw_err))
+
+
+def test_a_small_main_group_leaves_the_stage_prior_and_its_sigma():
+    from retroscope.imaging.stitch import place_by_stage_model
+
+    pred, truth = _walked_scan(0, rows=3, cols=3)
+    pos = pred.copy()
+    new, sigma = place_by_stage_model(pos, pred, [[0, 1, 2]], 30.0)
+    assert np.allclose(new, pos) and (sigma[3:] == 30.0).all()
+
+
 def test_sparse_resistances_and_their_update_match_the_dense_inverse():
     from retroscope.imaging.stitch import _normal_equations, _resistances, _resistances_without
 

@@ -887,22 +887,106 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
         registered[groups[0]] = True
     weak_tiles = {t for k in weak_sole for t in (pairs[k].i, pairs[k].j) if count[t] == 1}
     in_group = {t for g in groups for t in g}
+    pos, sigma_of = place_by_stage_model(pos, pred, groups, stage_sigma_px)
     stage_placed = []
     for t in range(n):
         if t in in_group and registered[t]:
             continue
-        if t in in_group:  # a detached group: placed at the mean of its stage positions
-            g = next(g for g in groups if t in g)
-            why, sigma = "detached group", stage_sigma_px / math.sqrt(len(g))
+        if t in in_group:
+            why = "detached group"
         else:
             why = "one weak pair" if t in weak_tiles else "no accepted pair"
-            sigma = stage_sigma_px
-        stage_placed.append({"tile": t, "uncertainty_px": round(float(sigma), 1), "why": why})
+        stage_placed.append({"tile": t, "uncertainty_px": round(float(sigma_of[t]), 1), "why": why})
     return Alignment(positions=pos, predicted=pred, registered=registered, groups=groups, pairs=list(pairs),
                      used=active, stage_placed=stage_placed,
                      outliers=outliers, residual_rms_px=float(np.sqrt(np.mean(res ** 2))) if len(res) else 0.0,
                      residual_max_px=float(res.max()) if len(res) else 0.0,
                      solve_s=time.perf_counter() - t0)
+
+
+STAGE_MODEL_MIN_TILES = 12  # registered tiles below which the stage model is not fitted (the prior stands)
+STAGE_MODEL_SPAN = 0.5  # share of the scan's extent (each axis) the registered tiles must span for an affine
+
+
+def place_by_stage_model(pos: np.ndarray, pred: np.ndarray, groups: list[list[int]], stage_sigma_px: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Tiles outside the main group placed by the stage as the main group measured it, and each tile's
+    uncertainty (px; 0 for the main group's). The tiles are in the order they were taken.
+
+    An open-loop stage's error is a walk along the scan: every move adds its own (a percent or two of its
+    length, a missed step now and then), and nothing takes it back. So a tile between registered ones (in the
+    order taken) gets their residual from the stage model interpolated, the walk's best estimate (its
+    variance that of a bridge: q·k₁k₂/(k₁+k₂), k the tiles to each registered one), and one beyond the last
+    keeps the last one's (q·k). q, the walk's variance per tile, is measured on the main group's consecutive
+    tiles. The model under the walk is the affine map from predicted to solved positions over the main group:
+    the calibrated scale is a fraction of a percent off, hundreds of px over a 50 × 50 scan (the raw
+    prediction left a large slide's glass tiles 380 px from the tissue around them)."""
+    n = len(pred)
+    pos = np.array(pos, float)
+    sigma = np.zeros(n)
+    main = np.sort(np.asarray(groups[0] if groups else [], int))
+    others = np.setdiff1d(np.arange(n), main)
+    if not len(others):
+        return pos, sigma
+    if len(main) < STAGE_MODEL_MIN_TILES:
+        sigma[others] = stage_sigma_px
+        for g in groups[1:]:
+            sigma[g] = stage_sigma_px / math.sqrt(len(g))
+        return pos, sigma
+    spans = np.ptp(pred[main], axis=0) >= STAGE_MODEL_SPAN * np.maximum(np.ptp(pred, axis=0), 1.0)
+    if spans.all():
+        x = np.column_stack([pred, np.ones(n)])
+        coef, *_ = np.linalg.lstsq(x[main], pos[main], rcond=None)
+        model = x @ coef
+    else:  # too narrow a group to measure a scale from: the prediction, shifted
+        model = pred + np.mean(pos[main] - pred[main], axis=0)
+    resid = pos[main] - model[main]
+    q = float(np.mean(np.sum(np.diff(resid, axis=0) ** 2, axis=1) / np.diff(main))) if len(main) > 1 else 0.0
+    q = max(q, 1e-6)
+    # a detached group first: moved as one (it keeps its own registered shape) by the walk's estimate at its
+    # tiles, weighted by their certainty (those taken just before or after registered ones hold its place)
+    shaped = pos.copy()
+    anchors, anchor_resid, anchor_sigma = [main], [resid], [np.zeros(len(main))]
+    for g in groups[1:]:
+        g = np.asarray(g, int)
+        est, sd = _walk_estimate(main, resid, np.zeros(len(main)), g, q)
+        w = 1.0 / np.maximum(sd, 1e-3) ** 2
+        shift = np.sum(w[:, None] * (model[g] + est - shaped[g]), axis=0) / np.sum(w)
+        pos[g] = shaped[g] + shift
+        sigma[g] = float(np.min(sd))  # the walk's errors at neighbouring tiles are one error, not independent
+        anchors.append(g)
+        anchor_resid.append(pos[g] - model[g])
+        anchor_sigma.append(sigma[g])
+    # then each tile registered to none, from the placed tiles nearest it in the scan
+    order = np.argsort(np.concatenate(anchors))
+    at, ar, asd = (np.concatenate(v)[order] for v in (anchors, anchor_resid, anchor_sigma))
+    single = np.setdiff1d(others, at)
+    if len(single):
+        est, sd = _walk_estimate(at, ar, asd, single, q)
+        pos[single] = model[single] + est
+        sigma[single] = sd
+    return pos, sigma
+
+
+def _walk_estimate(at: np.ndarray, resid: np.ndarray, sd: np.ndarray, targets: np.ndarray, q: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The stage's walk at `targets` (tile order) from its values `resid` ± `sd` at the sorted tiles `at`:
+    between two, the bridge (linear, variance q·k₁k₂/(k₁+k₂) plus theirs); beyond the ends, the end's (q·k)."""
+    hi = np.searchsorted(at, targets)
+    est = np.zeros((len(targets), 2))
+    out = np.zeros(len(targets))
+    for n, (t, h) in enumerate(zip(targets, hi)):
+        lo = h - 1
+        if lo >= 0 and h < len(at):
+            k1, k2 = t - at[lo], at[h] - t
+            est[n] = (k2 * resid[lo] + k1 * resid[h]) / (k1 + k2)
+            var = q * k1 * k2 / (k1 + k2) + ((k2 * sd[lo] + k1 * sd[h]) / (k1 + k2)) ** 2
+        else:
+            j = lo if lo >= 0 else h
+            est[n] = resid[j]
+            var = q * abs(int(t) - int(at[j])) + sd[j] ** 2
+        out[n] = math.sqrt(var)
+    return est, out
 
 
 WEAK_QUALITY = 0.6  # NCC below which a pair nothing else checks is not trusted to place a tile
