@@ -102,6 +102,7 @@ def _measure(page, p, q) -> float:
     page.mouse.click(*p)
     page.wait_for_timeout(150)
     page.mouse.click(*q)
+    page.wait_for_function("window.retroscope.viewerMeasure.points.length === 2", timeout=10_000)
     return page.evaluate("window.retroscope.viewerMeasure.um")
 
 

@@ -10,7 +10,7 @@ class TileViewer {
   constructor(container) {
     this.el = container; this.info = null; this.osd = null; this.onTap = null; this.onDraw = null;
     this.umPerPx = () => null;  // the scale bar's µm per level-0 pixel (the gallery sets it)
-    this.loaded = 0; this.loadedByLevel = new Map(); this.settled = true; this._raf = 0;
+    this.loaded = 0; this.loadedByLevel = new Map(); this._animating = false; this._raf = 0;
     this.missing = typeof OpenSeadragon === "undefined";
     if (this.missing) {
       const msg = document.createElement("div"); msg.className = "viewer-missing";
@@ -30,6 +30,9 @@ class TileViewer {
       gestureSettingsTouch: { clickToZoom: false, dblClickToZoom: true, pinchToZoom: true, flickEnabled: true },
       gestureSettingsPen: { clickToZoom: false, dblClickToZoom: true },
       immediateRender: false, blendTime: 0, crossOriginPolicy: false,
+      // a tap is a press that does not move: on a loaded Pi the release can be handled well after 300 ms
+      // (OpenSeadragon's default), and a measure tap was then dropped as "not quick"
+      clickTimeThreshold: 1000,
     });
     this.cv = document.createElement("canvas"); this.cv.className = "viewer-overlay";
     this.g = this.cv.getContext("2d");
@@ -46,8 +49,8 @@ class TileViewer {
     for (const ev of ["canvas-drag", "canvas-scroll", "canvas-pinch", "canvas-double-click"]) {
       this.osd.addHandler(ev, () => { this.atHome = false; });
     }
-    this.osd.addHandler("animation-start", () => { this.settled = false; });
-    this.osd.addHandler("animation-finish", () => { this.settled = true; redraw(); });
+    this.osd.addHandler("animation-start", () => { this._animating = true; });
+    this.osd.addHandler("animation-finish", () => { this._animating = false; redraw(); });
     this.osd.addHandler("tile-loaded", (e) => {
       this.loaded++;
       const ours = this._maxDzi - e.tile.level;  // DZI counts from one pixel, our pyramid from full resolution
@@ -87,6 +90,14 @@ class TileViewer {
   }
   resize() { if (this.osd) this.osd.forceResize(); }
   get _vp() { return this.osd.viewport; }
+  // at rest: no animation running and none asked for (a zoom's target is set at the gesture, its animation
+  // starts only on the next frame)
+  get settled() {
+    const v = this.osd && this._vp;
+    if (!v) return true;
+    return !this._animating && v.zoomSpring.isAtTargetValue() && v.centerSpringX.isAtTargetValue() &&
+      v.centerSpringY.isAtTargetValue();
+  }
   // screen (CSS) px per level-0 image px, as shown now
   get scale() { return this.info && this.osd ? this._vp.viewportToImageZoom(this._vp.getZoom(true)) : 1; }
   get fitScale() { return this.info && this.osd ? this._vp.viewportToImageZoom(this._vp.getHomeZoom()) : 1; }
