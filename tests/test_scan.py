@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from retroscope.acquisition.scan import (FocusPlan, ScanError, ScanParams, ScanPlan, check_limits,
+from retroscope.acquisition.scan import (FocusPlan, FocusTracker, ScanError, ScanParams, ScanPlan, check_limits,
                                          field_of_view_um, fit_focus_map, focus_map_grid, load_scan,
                                          plan_from_useq, walk_focus_map,
                                          overview, plan_positions, run_scan, stitch_scan_folder, to_useq)
@@ -387,13 +387,55 @@ def test_map_scan_refocuses_after_travel_and_shifts_the_map(sim_scan_setup, tmp_
     z_map = fit_focus_map(meta["focus_map_points"])
     recs.sort(key=lambda r: r.index)
     refocused = [k for k, r in enumerate(recs) if r.focus_z_um is not None]
-    assert refocused and len(refocused) < len(recs)  # the first tile is within 1 mm of the take-up's end
-    offset = 0.0
+    assert refocused[0] == 0 and len(refocused) < len(recs)  # the first tile, then after each 1 mm
+    tracker = FocusTracker(z_map)
     for r in recs:
         x, y, z = r.commanded_um
-        assert z == pytest.approx(z_map(x, y) + offset, abs=1e-6)
+        assert z == pytest.approx(tracker.z(x, y), abs=1e-6)
         if r.focus_z_um is not None:
-            offset = r.focus_z_um - z_map(x, y)
+            tracker.refocused(x, y, r.focus_z_um)
+    assert tracker.points and tracker.z(x, y) != pytest.approx(z_map(x, y), abs=1e-3)  # the map was corrected
+
+
+def _serpentine_scan(tracker_of, seed: int, refocus_mm: float = 20.0):
+    """The 50 × 50 tiles at 10x (44 × 25 mm) of the reference's bent slide, with a focus map whose points each
+    carry the z the stage had wandered by when they were measured (here: a tilt 0.4 / −0.25 µm/mm and an offset
+    of 7 µm), the stage's z wandering on (±0.3 µm per mm of each move, random sign), an autofocus ±0.3 µm
+    as the tracker asks (every `refocus_mm` of travel, more often at first). Returns each tile's defocus."""
+    rng = np.random.default_rng(seed)
+    xs, ys = np.linspace(-24000, 19000, 50), np.linspace(-12500, 12500, 50)
+    z_map = lambda x, y: _bent_slide(x, y) + 7.0 + 4e-4 * x - 2.5e-4 * y  # noqa: E731
+    tracker = tracker_of(z_map)
+    frame, travel, here, out = 0.0, refocus_mm * 1000, (xs[0], ys[0]), []  # the first tile refocuses
+    for r, y in enumerate(ys):
+        for x in (xs if r % 2 == 0 else xs[::-1]):
+            d = math.hypot(x - here[0], y - here[1])
+            frame += 0.3e-3 * d * rng.choice([-1, 1])  # the stage's z, off by this from where it says
+            travel, here = travel + d, (x, y)
+            z = tracker.z(x, y)
+            if tracker.refocus_due(travel, refocus_mm * 1000):
+                z = _bent_slide(x, y) - frame + rng.normal(0, 0.3)  # where the stage says focus is
+                tracker.refocused(x, y, z)
+                travel = 0.0
+            out.append(z + frame - _bent_slide(x, y))
+    return np.abs(out)
+
+
+def test_focus_tracker_learns_the_maps_tilt_from_the_scans_refocuses():
+    """One offset per refocus (the map shifted) leaves a ramp along every row; the tracker's plane through the
+    last refocuses keeps a 50 × 50 scan within half the DOF at 10x (8.8 µm)."""
+
+    class Shifted(FocusTracker):  # the map shifted by the last refocus alone, at even distances
+        LEARN = 0
+
+        def residual(self, x, y):
+            return self.points[-1][2] if self.points else 0.0
+
+    ours = np.concatenate([_serpentine_scan(FocusTracker, s) for s in range(3)])
+    shifted = np.concatenate([_serpentine_scan(Shifted, s) for s in range(3)])
+    assert np.percentile(ours, 95) < 8.8 / 2 < np.percentile(shifted, 95), (np.percentile(ours, 95),
+                                                                            np.percentile(shifted, 95))
+    assert np.median(ours) < 0.5 * np.median(shifted)
 
 
 def test_scan_without_calibration_is_refused_before_moving(sim_scan_setup, tmp_path):

@@ -120,8 +120,9 @@ class FocusPlan(JobParams):
     # a large area gets more map points, at most this far apart: a slide's focus bends (the reference's by
     # 0.5 µm/mm²), so far apart the next point is beyond an autofocus window from the last one found
     map_spacing_mm: float = Field(4.0, gt=0, le=100)
-    # xy travel after which a map scan autofocuses on the next tile and shifts the map by what it found: the
-    # stage's z wanders with xy travel (parasitic coupling), which no map measured beforehand can know; 0: never
+    # xy travel after which a map scan autofocuses on the next tile and corrects the map by what it found
+    # (FocusTracker): the stage's z wanders with xy travel (parasitic coupling), which no map measured
+    # beforehand can know; 0: never
     refocus_mm: float = Field(20.0, ge=0, le=10_000)
 
 
@@ -362,6 +363,47 @@ def fit_focus_map(points: list[tuple[float, float, float]]):
     return f
 
 
+class FocusTracker:
+    """The focus map as the scan goes: z(x, y) is the map's plus the residual its in-scan autofocuses found,
+    as a plane through the last few of them (a constant from one). The map's points were each measured at
+    another time, and the stage's z wanders with every xy move, so the map's shape is off by a tilt as well
+    as an offset: on a 50 × 50 scan one offset per refocus left a ramp of ~0.4 µm/mm along every row
+    (defocus 16 µm, twice the DOF, before the next refocus). The plane's slopes are shrunk toward 0 (a prior
+    of ±SLOPE_PRIOR per mm against ±NOISE_UM per point) so that two points in one row say nothing about y."""
+
+    KEEP = 6  # refocuses used: two or three rows of a serpentine, old enough ones have wandered
+    NOISE_UM = 1.5  # an autofocus's error plus the z wander between refocuses
+    SLOPE_PRIOR_UM_PER_MM = 1.0
+
+    def __init__(self, z_of):
+        self.z_of = z_of
+        self.points: list[tuple[float, float, float]] = []  # (x, y, residual) of each in-scan autofocus
+
+    LEARN = 3  # refocuses taken at a quarter of the distance first: the map's tilt is learnt in the first row
+
+    def refocus_due(self, travel_um: float, refocus_um: float) -> bool:
+        return travel_um >= (refocus_um if len(self.points) >= self.LEARN else refocus_um / 4)
+
+    def refocused(self, x: float, y: float, z: float) -> None:
+        self.points.append((x, y, z - self.z_of(x, y)))
+
+    def residual(self, x: float, y: float) -> float:
+        if not self.points:
+            return 0.0
+        p = np.asarray(self.points[-self.KEEP:], float)
+        if len(p) == 1:
+            return float(p[0, 2])
+        c = p[:, :2].mean(axis=0)
+        u = (p[:, :2] - c) / 1000  # mm
+        a = np.column_stack([np.ones(len(p)), u])
+        ridge = np.diag([0.0, 1.0, 1.0]) * (self.NOISE_UM / self.SLOPE_PRIOR_UM_PER_MM) ** 2
+        coef = np.linalg.solve(a.T @ a + ridge, a.T @ p[:, 2])
+        return float(coef[0] + coef[1:] @ ((np.array([x, y]) - c) / 1000))
+
+    def z(self, x: float, y: float) -> float:
+        return self.z_of(x, y) + self.residual(x, y)
+
+
 # --- files ------------------------------------------------------------------------------------------------
 
 def write_tile(path: Path, image: np.ndarray) -> None:
@@ -548,8 +590,11 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
             raise ScanError(f"plan: the backlash take-up before the first tile is refused: {exc}") from None
     records = dict(done)
     acquired = 0
-    # the map shifted by the last in-scan autofocus (see FocusPlan.refocus_mm)
-    travel, map_offset, refocus_um = 0.0, 0.0, params.focus.refocus_mm * 1000
+    # the map corrected by the in-scan autofocuses (see FocusPlan.refocus_mm)
+    tracker = FocusTracker(z_of) if z_of is not None else None
+    # the first tile refocuses too: the map's last point was measured far away and the z has wandered since
+    refocus_um = params.focus.refocus_mm * 1000
+    travel = refocus_um
     journal = PairJournal(out, plan, done, a, (height, width)) if params.register_while_scanning else None
     try:
         with open(out / "tiles.jsonl", "a", encoding="utf-8") as lines:
@@ -559,15 +604,16 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                 check_cancelled()
                 here = motion.position_um()
                 travel += math.hypot(x - here[0], y - here[1])
-                z = here[2] if z_of is None else z_of(x, y) + map_offset
+                z = here[2] if tracker is None else tracker.z(x, y)
                 timed_move(x_um=x, y_um=y, z_um=z)
                 focus_z = None
                 if focus_mode == "every" and acquired % params.focus.every_n == 0:
                     focus_z = autofocus_here()
-                elif z_of is not None and refocus_um and travel >= refocus_um:
+                elif tracker is not None and refocus_um and tracker.refocus_due(travel, refocus_um):
                     focus_z = autofocus_here()
                     if focus_z is not None:
-                        map_offset, travel = focus_z - z_of(x, y), 0.0
+                        tracker.refocused(x, y, focus_z)
+                        travel = 0.0
                     else:  # glass here: try again a quarter of the way on
                         travel = 0.75 * refocus_um
                 frame = snap()
