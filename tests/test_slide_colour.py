@@ -36,9 +36,9 @@ def he_slide(h: int, w: int, seed: int = 0) -> np.ndarray:
     return img
 
 
-def scan(rows=4, cols=4, overlap=0.2, seed=2):
+def scan(rows=4, cols=4, overlap=0.2, seed=2, slide_of=he_slide):
     step = np.array([W * (1 - overlap), H * (1 - overlap)])
-    slide = he_slide(int(H + step[1] * (rows - 1)) + 2, int(W + step[0] * (cols - 1)) + 2, seed)
+    slide = slide_of(int(H + step[1] * (rows - 1)) + 2, int(W + step[0] * (cols - 1)) + 2, seed)
     vig = vignetting()
     rng = np.random.default_rng(seed)
     tiles, twins, pos = [], [], []
@@ -90,6 +90,35 @@ def test_white_balanced_tiles_give_neutral_glass_and_true_tissue():
     c = colour_metrics(m, t, coverage_mask(p, (H, W), (m.shape[1], m.shape[0])))
     assert c["glass_ab_max"] <= 2 and c["glass_de_median"] <= 2, c
     assert c["tissue_de_median"] <= 3 and c["tissue_de_p95"] <= 6, c
+
+
+def stained_section(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """Transmittance of a section nine tenths tissue whose stain density varies over hundreds of px (Beer–Lambert:
+    each channel's optical density scales with it, green's the most: eosin absorbs green), glass on the right."""
+    rng = np.random.default_rng(seed)
+    density = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 40.0)
+    density = 0.4 + 1.2 * (density - density.min()) / np.ptp(density)
+    od = -np.log(np.array([0.91, 0.45, 0.88], np.float32))
+    img = np.exp(-density[..., None] * od[None, None])
+    xx = np.arange(w)[None, :].repeat(h, axis=0)
+    img[xx >= 0.9 * w] = 1.0
+    return img.astype(np.float32)
+
+
+def test_a_scan_mostly_tissue_keeps_its_glass_neutral():
+    """A large slide's scan is mostly tissue: the flat field has one shape for the three channels (the
+    vignetting is the same in each), so the stroma's green absorption cannot make green's correction deeper
+    and the glass between the tissue mint (the 50 × 50 large scan: glass 213/220/213 from tiles at 208)."""
+    tiles, twins, pos = scan(rows=6, cols=6, seed=4, slide_of=stained_section)
+    balanced = [np.clip(np.rint(t.astype(np.float32) / LAMP), 0, 255).astype(np.uint8) for t in tiles]
+    gain, fill = shading_from_tiles(balanced, positions=pos)
+    means = gain.reshape(-1, 3).mean(axis=0)
+    assert np.ptp(means) / means.mean() < 0.003, means
+    m, p = render_mosaic(balanced, pos, (H, W), gain=gain, background=fill)
+    t, _ = render_mosaic(twins, pos, (H, W))
+    c = colour_metrics(m, t, coverage_mask(p, (H, W), (m.shape[1], m.shape[0])))
+    assert c["glass_ab_max"] <= 1.0, c
+    assert max(fill) - min(fill) <= 2, fill
 
 
 def test_the_fill_of_a_scan_without_glass_is_its_brightest_tissue_not_a_dark_grey():

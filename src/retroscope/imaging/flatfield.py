@@ -146,8 +146,11 @@ def _estimate_flat(tiles, n: int | None, *, degree: int, max_tiles: int, positio
     if positions is None:
         return np.exp(fitted(median, shape[0], shape[1]))
     sh, sw = stack.shape[1:3]
-    candidates = {"glass": _bright_witness_log(log_stack), "median": median,
-                  "median_one_shape": _one_shape(median, log_stack)}
+    # one shape for the three channels (vignetting and the lamp's unevenness dim them alike), from the channel
+    # the specimen modulates least: a per-channel median of a scan mostly tissue left green 2.3 % deeper than
+    # red and blue on the 50 × 50 large scan, and its glass mint (213/220/213 from tiles at 208/208/208)
+    candidates = {"glass": _one_shape(_bright_witness_log(log_stack), log_stack),
+                  "median": _one_shape(median, log_stack)}
     small_logs = {k: fitted(v, sh, sw) for k, v in candidates.items()}
     small_logs["none"] = np.zeros((sh, sw, 3), np.float32)
     pos = np.asarray(positions, float)[idx] * (sw / shape[1])
@@ -237,8 +240,9 @@ def _reduced(x: np.ndarray) -> np.ndarray:
 
 
 def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np.ndarray:
-    """`log_flat` (h, w, 3) plus, per channel, the smooth correction (degree 2..degree) that the overlaps'
-    log differences ask for, each pair's exposure difference free, held to the estimate by REFINE_PRIOR."""
+    """`log_flat` (h, w, 3) plus the smooth correction (degree 2..degree) that the overlaps' log differences
+    ask for, each pair's exposure difference free, held to the estimate by REFINE_PRIOR: fitted per channel,
+    applied to all three from the channel whose overlaps agree best (the shading has one shape)."""
     h, w = log_flat.shape[:2]
 
     def centres(sl: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
@@ -269,7 +273,7 @@ def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np
     field -= field.mean(axis=0)
     xf = (np.arange(w) + 0.5) / w * 2 - 1
     yf = (np.arange(h) + 0.5) / h * 2 - 1
-    out = log_flat.copy()
+    fits = []  # (the residual's spread, coefficients) per channel
     for c in range(3):
         if not rows[c]:
             continue
@@ -283,17 +287,22 @@ def _refine_on_overlaps(log_flat: np.ndarray, overlaps: list, degree: int) -> np
         res = y - a @ coef
         mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
         keep = np.abs(res) <= 4 * max(mad, 1e-6)  # dust, a misaligned stretch
-        coef = solve(a[keep], y[keep])
-        i = 0
-        for d in range(2, degree + 1):
-            for k in range(d + 1):
-                out[..., c] += coef[i] * np.outer(yf ** k, xf ** (d - k))
-                i += 1
+        fits.append((mad, solve(a[keep], y[keep])))
+    out = log_flat.copy()
+    if not fits:
+        return out
+    coef = min(fits, key=lambda f: f[0])[1]  # one shape: the channel the specimen disturbs least says it
+    i = 0
+    for d in range(2, degree + 1):
+        for k in range(d + 1):
+            out += (coef[i] * np.outer(yf ** k, xf ** (d - k)))[..., None]
+            i += 1
     return out
 
 
 def _tilt_on_overlaps(log_flat: np.ndarray, overlaps: list) -> np.ndarray:
-    """`log_flat` plus the tilt (degree 1, per channel) that the overlaps' levels ask for. The refinement leaves
+    """`log_flat` plus the tilt (degree 1; one for the three channels, from the channel whose pairs agree best)
+    that the overlaps' levels ask for. The refinement leaves
     each pair's exposure difference free, and a tilt is exactly that to a pair, so it keeps the estimate's tilt
     (the 8×8 reference scan: 0.1 % per half field in x, the mosaic's outer 32 px off the next 32 px by it).
     A scan's tiles share one exposure, so a pair's median log difference on its overlap is the tilt times
@@ -319,7 +328,7 @@ def _tilt_on_overlaps(log_flat: np.ndarray, overlaps: list) -> np.ndarray:
             levels[c].append(float(np.median(d)))
     xf = (np.arange(w) + 0.5) / w * 2 - 1
     yf = (np.arange(h) + 0.5) / h * 2 - 1
-    out = log_flat.copy()
+    fits = []
     for c in range(3):
         if len(levels[c]) < MIN_REFINE_PAIRS:
             continue
@@ -330,24 +339,27 @@ def _tilt_on_overlaps(log_flat: np.ndarray, overlaps: list) -> np.ndarray:
         keep = np.abs(res) <= 4 * max(mad, 1e-6)
         if keep.sum() < MIN_REFINE_PAIRS or np.linalg.matrix_rank(a[keep]) < 2:
             continue  # pairs in one direction only (a single row or column): the other tilt is not seen
-        coef = np.linalg.lstsq(a[keep], y[keep], rcond=None)[0]
-        out[..., c] += coef[0] * xf[None, :] + coef[1] * yf[:, None]
+        fits.append((mad, np.linalg.lstsq(a[keep], y[keep], rcond=None)[0]))
+    out = log_flat.copy()
+    if fits:  # one tilt for the three channels, from the one the specimen disturbs least
+        coef = min(fits, key=lambda f: f[0])[1]
+        out += (coef[0] * xf[None, :] + coef[1] * yf[:, None])[..., None]
     return out
 
 
-def _one_shape(median: np.ndarray, log_stack: np.ndarray) -> np.ndarray:
-    """The median's shape from the channel the specimen modulates least (the smallest spread over the tiles),
-    at each channel's own level. Vignetting dims all three channels alike; the median of a channel the stain
-    takes much of (green under eosin) carries the specimen's sampling noise into that channel's flat alone
-    (on the 8×8 reference scan: green shading left over the field 0.81 % SD, red and blue 0.16 %)."""
+def _one_shape(estimate: np.ndarray, log_stack: np.ndarray) -> np.ndarray:
+    """The estimate's shape (log, (h', w', 3)) from the channel the specimen modulates least (the smallest
+    spread over the tiles), at each channel's own level. Vignetting dims all three channels alike; a channel
+    the stain takes much of (green under eosin) carries the specimen's sampling noise into that channel's flat
+    alone (on the 8×8 reference scan: green shading left over the field 0.81 % SD, red and blue 0.16 %)."""
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanmean(np.nanstd(log_stack, axis=0).reshape(-1, 3), axis=0)
         calm = int(np.nanargmin(spread))
-        shape = median[..., calm] - np.nanmean(median[..., calm])
-        return shape[..., None] + np.nanmean(median.reshape(-1, 3), axis=0)
+        shape = estimate[..., calm] - np.nanmean(estimate[..., calm])
+        return shape[..., None] + np.nanmean(estimate.reshape(-1, 3), axis=0)
 
 
 def _overlap_disagreement(log_stack: np.ndarray, pos: np.ndarray, log_flat: np.ndarray) -> float:
