@@ -10,7 +10,7 @@ import pytest
 import tifffile
 
 from retroscope.acquisition.scan import (FocusPlan, FocusTracker, ScanError, ScanParams, ScanPlan, check_limits,
-                                         field_of_view_um, fit_focus_map, focus_map_grid, load_scan,
+                                         field_of_view_um, fit_focus_map, focus_map_grid, implausible_move, load_scan,
                                          plan_from_useq, walk_focus_map,
                                          overview, plan_positions, run_scan, stitch_scan_folder, to_useq)
 from retroscope.motion import Limits
@@ -455,3 +455,21 @@ def test_scan_crossing_soft_limits_moves_nothing(sim_scan_setup, tmp_path):
         run_scan(motion, inst.camera, params, clock=clock)
     assert inst.sim.truth_stage_um() == before
     assert math.isfinite(before[0])
+
+
+def test_a_registration_may_follow_the_stages_wander_but_not_jump():
+    """An open-loop stage wanders by 2 % of every move: over 2,500 tiles its error adds up to more than a
+    field, which the registration must be allowed to follow; a tile moved half a field against the one taken
+    before it is a false match or a broken solve, and the registration is not stored."""
+    rng = np.random.default_rng(0)
+    measured = np.column_stack([np.tile(np.r_[np.arange(50), np.arange(50)[::-1]], 25) * 1088.0,
+                                np.repeat(np.arange(50), 50) * 612.0])
+    wander = np.cumsum(rng.normal(0, 0.02 * 1088, measured.shape), axis=0)
+    solved = measured + wander
+    assert np.abs(wander).max() > 1024  # more than a field over the scan
+    assert implausible_move(solved, measured, (1024.0, 576.0)) is None
+    solved[1234:] += (0.0, 320.0)  # from tile 1234 on, 320 µm down: more than half the field's 576
+    k, jump = implausible_move(solved, measured, (1024.0, 576.0))
+    assert k == 1234 and jump[1] > 288
+    solved[2000, 0] = np.nan  # a solve that did not converge is never stored
+    assert implausible_move(solved, measured, (1024.0, 576.0))[0] == 2000

@@ -659,14 +659,30 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                       register_busy_s=round(journal.busy_s, 3) if journal is not None else 0.0)
 
 
+def implausible_move(solved_um: np.ndarray, measured_um: np.ndarray, field_um: tuple[float, float]
+                     ) -> tuple[int, tuple[float, float]] | None:
+    """The first tile (in the order taken) that a solve moves, against the tile before it, by more than half
+    a field plus 5 % of the move between them (µm, per axis), and by how much; None when every move is
+    plausible. The stage's wander adds up over a scan, one move's error does not reach that."""
+    solved_um, measured_um = np.asarray(solved_um, float), np.asarray(measured_um, float)
+    if not np.all(np.isfinite(solved_um)):
+        return (int(np.flatnonzero(~np.isfinite(solved_um).all(axis=1))[0]), (math.nan, math.nan))
+    jump = np.abs(np.diff(solved_um - measured_um, axis=0))
+    limit = np.asarray(field_um, float) / 2 + 0.05 * np.abs(np.diff(measured_um, axis=0))
+    over = np.flatnonzero((jump > limit).any(axis=1))
+    return None if not len(over) else (int(over[0]) + 1, (float(jump[over[0], 0]), float(jump[over[0], 1])))
+
+
 def _store_the_registration(out: Path, a: np.ndarray, tile_wh: tuple[int, int]) -> None:
     """The open-loop stage wanders by its scale noise (2 % of every move on the reference: 150–250 µm over a
     5×5 scan at 4x, measured through the API), so the tiles' measured positions do not say where they were
     relative to each other; the pairs registered while scanning do. The tiles' solved positions are stored in
     the scan's frame (the solve is anchored to the mean of the measured positions), and the overview, the mosaic
     and re-localization place the tiles by them. The stage's estimate is not moved here: re-localization on the
-    scan brings it into that frame where it matters ("go to" on a scan). A solve that would put a tile more
-    than half a field from where the stage measured it is not stored."""
+    scan brings it into that frame where it matters ("go to" on a scan). The wander adds up over a scan (the
+    50 × 50 large scan: tiles truly 1.4 mm from where the stage measured them), but no one move errs by half a
+    field plus 5 % of its length: a solve in which two tiles taken one after the other moved apart by more
+    (a false match, a broken solve) is not stored."""
     from retroscope.imaging.stitch import solve_positions
 
     _, recs = load_scan(out)
@@ -676,10 +692,12 @@ def _store_the_registration(out: Path, a: np.ndarray, tile_wh: tuple[int, int]) 
         return
     al = solve_positions(predicted_positions_px(recs, a), pairs)
     solved_um = -(al.positions @ np.linalg.inv(a).T)  # tile origins are −A·s
-    d = np.abs(solved_um - np.array([r.measured_um[:2] for r in recs], float)).max(axis=0)
-    field = field_of_view_um(a, *tile_wh)
-    if not np.all(np.isfinite(solved_um)) or d[0] > field[0] / 2 or d[1] > field[1] / 2:
-        log.warning("scan %s: the registration would move a tile by (%.0f, %.0f) µm: not stored", out, *d)
+    measured = np.array([r.measured_um[:2] for r in recs], float)
+    bad = implausible_move(solved_um, measured, field_of_view_um(a, *tile_wh))
+    if bad is not None:
+        k, jump = bad
+        log.warning("scan %s: the registration would move tile %d by (%.0f, %.0f) µm against the one before "
+                    "it: not stored", out, recs[k].index, *jump)
         return
     lines = "".join(r.model_copy(update={"solved_um": (float(sx), float(sy))}).model_dump_json() + "\n"
                     for r, (sx, sy) in zip(recs, solved_um))
