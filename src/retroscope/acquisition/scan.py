@@ -381,8 +381,12 @@ class FocusTracker:
 
     LEARN = 3  # refocuses taken at a quarter of the distance first: the map's tilt is learnt in the first row
 
+    def refocus_after_um(self, refocus_um: float) -> float:
+        """The xy travel after which the next refocus is due."""
+        return refocus_um if len(self.points) >= self.LEARN else refocus_um / 4
+
     def refocus_due(self, travel_um: float, refocus_um: float) -> bool:
-        return travel_um >= (refocus_um if len(self.points) >= self.LEARN else refocus_um / 4)
+        return travel_um >= self.refocus_after_um(refocus_um)
 
     def refocused(self, x: float, y: float, z: float) -> None:
         self.points.append((x, y, z - self.z_of(x, y)))
@@ -615,7 +619,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                         tracker.refocused(x, y, focus_z)
                         travel = 0.0
                     else:  # glass here: try again a quarter of the way on
-                        travel = 0.75 * refocus_um
+                        travel = 0.75 * tracker.refocus_after_um(refocus_um)
                 frame = snap()
                 image = frame.image
                 sd = texture_sd(image)
