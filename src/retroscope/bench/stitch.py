@@ -164,7 +164,7 @@ def stitch_folder(folder: Path, *, workers: int = 2, reuse_pairs: bool = False):
     """Positions from the tiles on disk: every pair registered again (`reuse_pairs=False`, the work the peers
     do), or the pairs the scan registered while it ran plus the solve (what `retroscope stitch` does)."""
     from retroscope.acquisition.scan import load_pair_journal, load_scan, predicted_positions_px, read_tile
-    from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
+    from retroscope.imaging.flatfield import FlatFieldError, gain_from_tiles
     from retroscope.imaging.stitch import candidate_pairs, stitch_positions
 
     meta, recs = load_scan(folder)
@@ -174,7 +174,7 @@ def stitch_folder(folder: Path, *, workers: int = 2, reuse_pairs: bool = False):
 
     def flat_gain():
         try:
-            return shading_from_tiles(load, len(recs), max_tiles=64, positions=pred)[0]
+            return gain_from_tiles(load, len(recs), max_tiles=64, positions=pred)  # (the fill is the mosaic's)
         except FlatFieldError:
             return None
 
