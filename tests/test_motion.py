@@ -289,3 +289,24 @@ def test_unverified_position_refuses_absolute_moves_until_set_again():
     assert not m.slack_known["x"] and not m.slack_known["y"]
     m.move_to_um(x_um=1200.0)
     assert m.position_um()[0] == pytest.approx(1200.0, abs=2 * prof.x.um_per_step)
+
+
+def test_the_same_target_asked_again_does_not_reverse_the_axis():
+    """A scan's row: x moves on, y stays at one target. With a calibrated backlash that is no whole number of
+    steps, the reversal's take-up lands a fraction of a step off the other direction's grid: the same y asked
+    again reversed again, at every tile (the rough stand's scan: y toggled 86 steps per tile, each reversal
+    with ±75 µm of lost-motion jitter)."""
+    toggled = 0
+    for backlash, ups in ((84.7, 3.1), (84.7, 3.2), (84.7, 3.05), (83.5, 3.05)):
+        inst, vm, prof, obj = _rig()
+        prof.y.backlash_steps, prof.y.um_per_step = backlash, ups
+        m = Motion(inst.stage, prof)
+        for target in np.linspace(-500, -490, 7):
+            m.move_to_um(x_um=0.0, y_um=float(target) - 300.0)  # the take-up from below, as a scan starts
+            ys = []
+            for k in range(6):
+                m.move_to_um(x_um=200.0 * k, y_um=float(target))
+                ys.append(inst.stage.position_steps()[1])
+            toggled += len(set(ys[1:])) > 1
+            assert abs(m.position_um()[1] - target) <= ups  # still within a step of the target
+    assert toggled == 0

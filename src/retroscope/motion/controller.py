@@ -889,8 +889,15 @@ class Motion:
         for a, v in zip(AXES, (x_um, y_um, z_um)):
             if v is not None and not math.isfinite(v):
                 raise ValueError(f"{a}_um must be a finite number (got {v})")
-            steps.append(0 if v is None else int(round(v / self._ups(a) - self._q[a])))
-            want_um.append(0.0 if v is None else v - self._q[a] * self._ups(a))
+            d = 0.0 if v is None else v / self._ups(a) - self._q[a]
+            # Within a step of the target, against the last direction: stay. The reversal's take-up lands on
+            # the other direction's grid, a fraction of a step off this one (the backlash is no whole number
+            # of steps), so the same target asked again reversed again: a scan's rows at one y toggled y by
+            # 86 steps at every tile, each reversal with its lost-motion jitter (±75 µm on the rough stand)
+            if abs(d) < 1.0 and self._last_dir[a] != 0 and _sign(d) != self._last_dir[a]:
+                d = 0.0
+            steps.append(int(round(d)))
+            want_um.append(d * self._ups(a))
         return self.move_by_steps(*steps, target_um=(want_um[0], want_um[1]), **kw)
 
     def matrix(self) -> np.ndarray:
