@@ -569,12 +569,16 @@ $("objective").addEventListener("change", async (e) => {
 });
 async function loadCamera() { state.camera = await api("GET", "/camera/settings"); }
 setInterval(drawOverlay, 250);
+const JOB_RANK = { pending: 0, running: 1 };  // then the end states
 // events may be lost (a socket that reconnects, a loaded Pi): jobs the page shows as unfinished are re-read
 setInterval(async () => {
   for (const j of Object.values(state.jobs)) {
     if (["completed", "failed", "cancelled"].includes(j.state)) continue;
     try { const r = await api("GET", "/jobs/" + j.id);
-          if (r.state !== j.state || r.progress !== j.progress)
+          // only what is newer than the page has now: an event may have come in while the poll was answered
+          // (a progress bar never steps back to the poll's older snapshot)
+          const cur = state.jobs[j.id] || j, rank = (st) => JOB_RANK[st] ?? 2;
+          if (rank(r.state) > rank(cur.state) || (r.state === cur.state && r.progress > cur.progress))
             showJob({ id: r.id, kind: r.kind, state: r.state, progress: r.progress, message: r.error || r.message,
                       event: "poll", data: r.state === "completed" ? r.result : undefined });
           if (r.state === "completed" && r.result && (r.result.capture_id || r.result.capture_ids)) loadGallery();
