@@ -374,12 +374,11 @@ class FocusTracker:
     KEEP = 6  # refocuses used: two or three rows of a serpentine, old enough ones have wandered
     NOISE_UM = 1.5  # an autofocus's error plus the z wander between refocuses
     SLOPE_PRIOR_UM_PER_MM = 1.0
+    LEARN = 3  # refocuses taken at a quarter of the distance first: the map's tilt is learnt in the first row
 
     def __init__(self, z_of):
         self.z_of = z_of
         self.points: list[tuple[float, float, float]] = []  # (x, y, residual) of each in-scan autofocus
-
-    LEARN = 3  # refocuses taken at a quarter of the distance first: the map's tilt is learnt in the first row
 
     def refocus_after_um(self, refocus_um: float) -> float:
         """The xy travel after which the next refocus is due."""

@@ -945,14 +945,12 @@ def place_by_stage_model(pos: np.ndarray, pred: np.ndarray, groups: list[list[in
     q = max(q, 1e-6)
     # a detached group first: moved as one (it keeps its own registered shape) by the walk's estimate at its
     # tiles, weighted by their certainty (those taken just before or after registered ones hold its place)
-    shaped = pos.copy()
     anchors, anchor_resid, anchor_sigma = [main], [resid], [np.zeros(len(main))]
     for g in groups[1:]:
         g = np.asarray(g, int)
         est, sd = _walk_estimate(main, resid, np.zeros(len(main)), g, q)
         w = 1.0 / np.maximum(sd, 1e-3) ** 2
-        shift = np.sum(w[:, None] * (model[g] + est - shaped[g]), axis=0) / np.sum(w)
-        pos[g] = shaped[g] + shift
+        pos[g] += np.sum(w[:, None] * (model[g] + est - pos[g]), axis=0) / np.sum(w)
         sigma[g] = float(np.min(sd))  # the walk's errors at neighbouring tiles are one error, not independent
         anchors.append(g)
         anchor_resid.append(pos[g] - model[g])
