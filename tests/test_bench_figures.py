@@ -66,6 +66,11 @@ def test_stitch_reference_with_calibrated_profiles(chain, tmp_path):
     r = run_bench(3, 3, 15.0, work=tmp_path, peers=False, profiles="calibrated", variants=("reference",))
     ref = r["variants"]["reference"]
     assert ref["mean_abs_error_px"] <= 0.25 and ref["max_abs_error_px"] <= 1.0, ref
+    c, s, f = ref["colour"], ref["strips"], ref["flatfield"]  # issue 18's slide-quality targets
+    assert c["tissue_de_median"] <= 3 and c["tissue_de_p95"] <= 6, c
+    assert c["glass_de_median"] <= 2 and c["glass_ab_max"] <= 2, c
+    assert s["edge_delta"] <= s["interior_spread"], s
+    assert f["ours_residual"] <= 0.2 * f["uncorrected_residual"], f
 
 
 def test_stack_with_calibrated_profiles(chain):

@@ -22,6 +22,11 @@ differences by least squares, each pair's exposure difference free, held to the 
 (the overlaps alone pin the edges, not the centre). Then the tilt, from the pairs' levels: a scan's tiles share
 one exposure. Pairs with too little texture to align are left out.
 
+What the overlaps cannot see is a shading that repeats with the scan step (they compare field points a step
+apart), and on a scan all tissue the witnesses carry exactly that: the specimen's average under each field
+point. So the estimate the refinement starts from is fitted at the degree the witnesses can afford, chosen
+by cross-validation over the tiles (`_held_out_degree`): high over glass, low over tissue.
+
 The result is a *flat* (the smooth expected blank-field image in DN), turned into a per-pixel gain with the
 capture pipeline's own `retroscope.imaging.correction.flat_field_gain` and applied with `correct_frame`, so a
 scan corrected from its own tiles and one corrected from a blank-field reference behave alike.
@@ -48,6 +53,7 @@ REFINE_PRIOR = 0.1  # weight of the estimate against the overlaps, per pixel (tr
 ALIGN_REDUCE = 4
 MIN_ALIGN_RESPONSE = 0.05  # phase correlation peak below which an overlap is not aligned (glass, lumen)
 MIN_REFINE_PAIRS = 4
+HELD_OUT_BLOCKS = 4  # the field in 4 × 4 blocks for the held-out error's standard error
 
 
 class FlatFieldError(ValueError):
@@ -138,19 +144,15 @@ def _estimate_flat(tiles, n: int | None, *, degree: int, max_tiles: int, positio
             out[..., c] = fit_smooth(np.where(valid, log_img[..., c], 0.0), valid, degree)(H, W)
         return out
 
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(log_stack, axis=0)
+    median = _median_log(log_stack)
     if positions is None:
         return np.exp(fitted(median, shape[0], shape[1]))
     sh, sw = stack.shape[1:3]
     # one shape for the three channels (vignetting and the lamp's unevenness dim them alike), from the channel
     # the specimen modulates least: a per-channel median of a scan mostly tissue left green 2.3 % deeper than
     # red and blue on the 50 × 50 large scan, and its glass mint (213/220/213 from tiles at 208/208/208)
-    candidates = {"glass": _one_shape(_bright_witness_log(log_stack), log_stack),
-                  "median": _one_shape(median, log_stack)}
+    witness = {"glass": _bright_witness_log, "median": _median_log}
+    candidates = {k: _one_shape(f(log_stack), log_stack) for k, f in witness.items()}
     small_logs = {k: fitted(v, sh, sw) for k, v in candidates.items()}
     small_logs["none"] = np.zeros((sh, sw, 3), np.float32)
     pos = np.asarray(positions, float)[idx] * (sw / shape[1])
@@ -162,10 +164,64 @@ def _estimate_flat(tiles, n: int | None, *, degree: int, max_tiles: int, positio
     overlaps = _pair_overlaps(get, np.asarray(positions, float), shape)
     if len(overlaps) < MIN_REFINE_PAIRS:
         return np.exp(fitted(candidates[best], shape[0], shape[1]))
-    degree = max(degree, REFINE_DEGREE)  # `fitted` reads it: the refined estimate is fitted at this degree
-    log_flat = fitted(candidates[best], shape[0], shape[1]).astype(np.float64)
-    log_flat = _refine_on_overlaps(log_flat, overlaps, degree)
+    prior = _held_out_degree(log_stack, witness[best], range(2, REFINE_DEGREE + 1))
+    log_flat = fit_smooth(*_calm(candidates[best]), prior)(shape[0], shape[1])[..., None] + \
+        _levels(candidates[best])
+    log_flat = _refine_on_overlaps(log_flat, overlaps, max(degree, REFINE_DEGREE))
     return np.exp(_tilt_on_overlaps(log_flat, overlaps)).astype(np.float32)
+
+
+def _median_log(log_stack: np.ndarray) -> np.ndarray:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(log_stack, axis=0)
+
+
+def _calm(shaped: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The one shape of a `_one_shape` estimate (its first channel, mean out) and where it is known."""
+    s = shaped[..., 0] - np.nanmean(shaped[..., 0])
+    valid = np.isfinite(s)
+    return np.where(valid, s, 0.0), valid
+
+
+def _levels(shaped: np.ndarray) -> np.ndarray:
+    return np.nanmean(shaped.reshape(-1, 3), axis=0)
+
+
+def _held_out_degree(log_stack: np.ndarray, witness: Callable[[np.ndarray], np.ndarray], degrees) -> int:
+    """The polynomial degree the estimate can afford, by two-fold cross-validation over the tiles: the witness
+    of every other tile, fitted, against the raw witness of the rest. Over glass the witness is the shading
+    and noise, and a high degree follows real shading (an off-centre lamp); over a scan all tissue it is the
+    shading times the specimen's average under each field point, which repeats with the scan step, the one
+    error the overlaps cannot see (the overlaps compare field points a step apart): a high degree fits it,
+    and the mosaic's outer columns came out 0.04 % off the next ones (the 8×8 reference scan). The lowest
+    degree within one standard error of the best is taken (the error's spread over blocks of the field)."""
+    halves = [_calm(_one_shape(witness(log_stack[k::2]), log_stack[k::2])) for k in (0, 1)]
+    h, w = halves[0][0].shape
+    both = halves[0][1] & halves[1][1]
+    if both.sum() < 64:
+        return min(degrees)
+    by, bx = np.mgrid[0:h, 0:w]
+    block = ((by * HELD_OUT_BLOCKS // h) * HELD_OUT_BLOCKS + bx * HELD_OUT_BLOCKS // w)[both]
+    per_block = {}
+    for d in degrees:
+        sq = np.zeros(int(both.sum()))
+        for (a, va), (b, _) in (halves, halves[::-1]):
+            try:
+                r = fit_smooth(a, va, d)(h, w)[both] - b[both]
+            except FlatFieldError:
+                return min(degrees)
+            sq += (r - r.mean()) ** 2
+        per_block[d] = np.bincount(block, sq, HELD_OUT_BLOCKS ** 2) / np.maximum(
+            np.bincount(block, minlength=HELD_OUT_BLOCKS ** 2), 1)
+    best = min(per_block, key=lambda d: per_block[d].mean())
+    for d in sorted(per_block):
+        diff = per_block[d] - per_block[best]
+        if diff.mean() <= diff.std() / np.sqrt(len(diff)):
+            return d
+    return best
 
 
 def _overlap_slices(dx: int, dy: int, w: int, h: int):
