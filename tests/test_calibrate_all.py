@@ -97,3 +97,30 @@ def test_bad_chain_parameters_are_refused_naming_the_field(tmp_path):
         assert info.state is JobState.failed and "until_step 'pixel_scale' comes before from_step 'offsets'" in info.error
         info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "z_objective": "60x"}))
         assert info.state is JobState.failed and "z_objective '60x' is not one of" in info.error
+
+
+def test_the_chain_finds_textured_tissue_near_a_glass_start(tmp_path):
+    """A sparse section with the stage left over glass beside it (bench generalize's microscope 5 of seed 0: the
+    chain stopped at camera_stage there, "only 1 of 4 x moves could be measured"): the chain looks around, moves
+    to tissue and measures the matrix there."""
+    from retroscope.calibration.find_tissue import GOOD_BLOCKS, textured_blocks
+
+    cfg = load_sim_config(None).with_overrides({"seed": 822374, "specimen": {"tissue_fraction": 0.3}})
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="4x")
+    vm = inst.sim
+    vm.stage.place_um(0.0, 0.0, 0.0)
+    assert textured_blocks(vm.camera.snap().image, 0.6).sum() < 8  # (the start: mostly glass)
+    store = ProfileStore(tmp_path)
+    o = store.load_objective("4x")
+    o.um_per_px["full"] = cfg.optics.objectives["4x"].um_per_px
+    store.save_objective(o)
+    messages = []
+    with JobRunner(inst) as runner:
+        runner.subscribe(lambda ev: messages.append(ev.message) if ev.event == "progress" else None)
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "camera_stage",
+                                                           "until_step": "camera_stage", **SHORT}), timeout_s=600)
+    assert info.state is JobState.completed, info.error
+    assert any(m.startswith("2/5 camera stage: looking for textured tissue") for m in messages), messages
+    assert any("moved to textured tissue" in m for m in messages), messages
+    assert info.result["summary"]["rotation_deg"] == pytest.approx(cfg.optics.camera_rotation_deg, abs=0.2)
+    assert textured_blocks(vm.camera.snap().image, 0.6).sum() >= GOOD_BLOCKS  # left where it measured

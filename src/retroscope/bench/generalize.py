@@ -196,7 +196,7 @@ def _rotation_error_deg(measured: list[list[float]], truth: dict) -> float:
 
 def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) -> dict:
     """The chain and the workflows on one drawn microscope; per-target pass/fail and the figures."""
-    from retroscope.client import JobFailed
+    from retroscope.client import JobFailed, MicroscopeError
 
     folder.mkdir(parents=True, exist_ok=True)
     tissue = folder / "tissue.toml"
@@ -232,13 +232,17 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                                                            "stage_scale_1pct", "backlash_10pct"))
             say("closed-loop moves")
             cl = []
-            for dx, dy in ((400.0, -250.0), (-700.0, 300.0), (150.0, 500.0)):
-                before = scope._json("GET", "/sim/truth")["stage_um"]
-                scope.move(x_um=dx, y_um=dy, compensation="slack_state", closed_loop=True)
-                after = scope._json("GET", "/sim/truth")["stage_um"]
-                cl.append(math.hypot(after["x"] - before["x"] - dx, after["y"] - before["y"] - dy))
-            out["figures"]["closed_loop_error_um"] = cl
-            t["closed_loop_2.5um"] = max(cl) <= 2.5
+            try:
+                for dx, dy in ((400.0, -250.0), (-700.0, 300.0), (150.0, 500.0)):
+                    before = scope._json("GET", "/sim/truth")["stage_um"]
+                    scope.move(x_um=dx, y_um=dy, compensation="slack_state", closed_loop=True)
+                    after = scope._json("GET", "/sim/truth")["stage_um"]
+                    cl.append(math.hypot(after["x"] - before["x"] - dx, after["y"] - before["y"] - dy))
+                out["figures"]["closed_loop_error_um"] = cl
+                t["closed_loop_2.5um"] = max(cl) <= 2.5
+            except MicroscopeError as exc:  # refused (e.g. a blank field it cannot register): a miss, said
+                out["figures"]["closed_loop_error"] = str(exc)
+                t["closed_loop_2.5um"] = False
             say("autofocus")
             dof = 0.55 / truth["optics"]["objectives"]["4x"]["na"] ** 2
             scope.move(z_um=1.5 * dof)

@@ -136,6 +136,8 @@ class CalibrateAllJob(Job):
                 continue
             if i > end:
                 break
+            if step != "pixel_scale" and (i == start or step == "camera_stage"):  # a resumed chain too
+                self._centre_on_tissue(ctx, params, main, lo, i)
             if step == "stage_scale":
                 _pixel_scale_for(ctx, params, params.z_objective, main)
                 plan["stage_scale"][0][1]["steps"] = _stage_scale_steps(ctx, params, main)
@@ -173,6 +175,21 @@ class CalibrateAllJob(Job):
         out = result.model_dump(mode="json") if isinstance(result, BaseModel) else dict(result)
         out["kind"] = kind
         return out
+
+    def _centre_on_tissue(self, ctx: JobContext, params: CalibrateAllParams, main: str, at: float, i: int) -> None:
+        from retroscope.calibration.common import Session
+        from retroscope.calibration.find_tissue import centre_on_tissue
+
+        step = STEPS[i]
+        ses = Session(_PhaseContext(ctx, at, at, f"{i + 1}/{len(STEPS)} {step.replace('_', ' ')}"),
+                      CalibrationParams(objective=main, config_dir=params.config_dir, camera_mode=params.camera_mode))
+        try:
+            found = centre_on_tissue(ses)
+        except CalibrationError as exc:
+            raise CalibrationError(f"calibration chain stopped at step {i + 1} of {len(STEPS)}, {step} ({main}): "
+                                   f"{exc}. What to do: {ADVICE[step]}. The steps before it are saved.") from None
+        if found["moved"]:
+            ctx.progress(at, f"moved to textured tissue ({found['offset_steps']} steps from where the stage was)")
 
     def _wait_for_slide(self, ctx: JobContext, at: float) -> None:
         """Hand the stage to the user (jog, focus) until told to go on."""
