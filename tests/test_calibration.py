@@ -368,3 +368,17 @@ def test_pixel_scale_focuses_an_objective_switched_to_out_of_focus(tmp_path):
     info = _run(inst, "calibrate.pixel_scale", {"config_dir": str(tmp_path)})
     assert info.state == JobState.completed, info.error
     assert info.result["um_per_px"] == pytest.approx(vm.cfg.optics.objectives["40x"].um_per_px, rel=0.002)
+
+
+def test_backlash_of_a_compliant_stage_takes_each_band_up_fully(tmp_path):
+    """A compliance nearly as long as the band (bench generalize seed 0, microscope 6: y 48.6 steps of backlash,
+    44.4 of compliance): each sweep ended before the exponential take-up did, so the next reversal started from
+    a band not fully taken up and came out short (43.8 steps, branches 32-59, with the jitter at 1 step)."""
+    inst = _inst({"stage": {"y": {"um_per_step": 2.058, "backlash_steps": 48.6, "compliance_steps": 44.4,
+                                  "backlash_jitter_steps": 1.0}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["y"], "reversals": 4})
+    assert info.state == JobState.completed, info.error
+    assert ProfileStore(tmp_path).load_stage().y.backlash_steps == pytest.approx(48.6, rel=0.05)
+    widths = [b["b_steps"] for b in info.result["axes"][0]["branches"]]
+    assert max(widths) - min(widths) < 12, widths  # one band, seen alike at every reversal

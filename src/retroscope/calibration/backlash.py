@@ -192,6 +192,20 @@ def _sweep(ses: Session, axis: str, sensor, direction: int, inc: int, max_sweep:
     return np.array(us, float), np.array(ds) / ups
 
 
+TAKEUP_SETTLED = 5.0  # compliance lengths past the knee before reversing: e^-5, under 1 % of it left
+
+
+def _finish_takeup(ses: Session, axis: str, direction: int, fit: dict, u: int) -> int:
+    """Drive on (unimaged) until the take-up is complete, so the next reversal starts from a full band; the
+    steps driven. A compliant stage takes the last of its band up exponentially over `compliance` steps: a
+    sweep that ends 80 steps past the onset left a 44-step compliance 16 % short of its band, and the next
+    reversal's lost motion came out that much short (bench generalize seed 0, microscope 6: y −15 %)."""
+    extra = int(math.ceil(fit["knee_steps"] + TAKEUP_SETTLED * fit["compliance_steps"] - u))
+    if extra > 0:
+        ses.motion.move_raw_steps(**{"d" + axis: direction * extra})
+    return max(extra, 0)
+
+
 def _enough(branches: list[dict], params: BacklashParams) -> bool:
     """`reversals` at least, then on in pairs until the width's standard error is within `se_target_pct` (or
     max_reversals): the lost motion varies from one reversal to the next by several steps, which four
@@ -279,7 +293,9 @@ class BacklashJob(Job):
                 fit["direction"] = direction
                 branches.append(fit)
                 samples.append({"u": u.tolist(), "d_steps": d.tolist(), "direction": direction})
-                net += direction * int(u[-1])
+                # (z: its sweeps stay on the focus flank the reference sweep mapped; its compliance is small)
+                done = _finish_takeup(use, axis, direction, fit, int(u[-1])) if axis != "z" else 0
+                net += direction * (int(u[-1]) + done)
                 direction = -direction
             if axis != "z":
                 _return_to(ses, axis, sensor, home, net, take, float(np.mean([b["b_steps"] for b in branches])))
