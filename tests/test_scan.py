@@ -42,6 +42,49 @@ def test_neighbouring_tiles_overlap_however_the_camera_is_turned(deg, flip):
         assert dx < 1280 and dy < 720 and (1280 - dx) * (720 - dy) > 0.02 * 1280 * 720, (deg, step, dx, dy)
 
 
+def _turned(deg: float, flip: float, um_per_px: float = 2.0) -> np.ndarray:
+    t = math.radians(deg)
+    return np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]) @ np.diag([1.0, flip]) / um_per_px
+
+
+@pytest.mark.parametrize("deg, flip", [(156.3, 1), (-161.3, 1), (24.0, -1), (-107.0, -1)])
+def test_a_turned_camera_scans_along_the_image_axes(deg, flip):
+    """Rows and columns follow the image: each neighbour is a field less the overlap away along the image's x or
+    y, so every pair overlaps by a full strip (a grid along the stage axes overlapped only at corners)."""
+    a, (w, h) = _turned(deg, flip), (1280, 960)
+    fov = field_of_view_um(a, w, h)
+    pos = plan_positions(ScanPlan(rows=3, cols=4, overlap_pct=15, center_um=(500.0, -200.0)), fov, image=(a, w, h))
+    assert [(r, c) for r, c, _, _ in pos][:5] == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 3)]
+    xy = {(r, c): np.array([x, y]) for r, c, x, y in pos}
+    for (r, c), p in xy.items():
+        if (r, c + 1) in xy:
+            assert np.abs(a @ (xy[r, c + 1] - p)) == pytest.approx([0.85 * w, 0.0], abs=1e-6)
+        if (r + 1, c) in xy:
+            assert np.abs(a @ (xy[r + 1, c] - p)) == pytest.approx([0.0, 0.85 * h], abs=1e-6)
+    assert np.mean([p for p in xy.values()], axis=0) == pytest.approx([500.0, -200.0])
+    # an area: every point of it lies in some field (a turned rectangle in stage µm)
+    tri = [(0.0, 0.0), (4000.0, 0.0), (0.0, 3000.0)]
+    for plan in (ScanPlan(kind="polygon", polygon_um=tri), ScanPlan(kind="corners", corner1_um=(0, 0),
+                                                                     corner2_um=(3000, 2000))):
+        centres = np.array([(x, y) for _, _, x, y in plan_positions(plan, fov, image=(a, w, h))])
+        rng = np.random.default_rng(1)
+        u, v = rng.random((2, 400))
+        pts = [(4000 * s, 3000 * t) for s, t in zip(u, v) if s + t <= 1] if plan.kind == "polygon" else \
+            [(3000 * s, 2000 * t) for s, t in zip(u, v)]
+        for p in pts:
+            inside = np.abs((np.asarray(p) - centres) @ a.T) <= np.array([w / 2, h / 2])
+            assert inside.all(axis=1).any(), (plan.kind, p)
+
+
+def test_a_camera_near_the_stage_axes_scans_along_them():
+    """Within a few degrees a row stays one motor's move (the reference camera is turned 0.7°)."""
+    a, (w, h) = _turned(0.7, 1), (1280, 960)
+    fov = field_of_view_um(a, w, h)
+    pos = plan_positions(ScanPlan(rows=2, cols=3, center_um=(0.0, 0.0)), fov, image=(a, w, h))
+    assert pos == plan_positions(ScanPlan(rows=2, cols=3, center_um=(0.0, 0.0)), fov)
+    assert len({round(y, 9) for r, _, _, y in pos if r == 0}) == 1
+
+
 def test_corners_polygon_points_plans():
     fov = (1000.0, 600.0)
     pos = plan_positions(ScanPlan(kind="corners", corner1_um=(0, 0), corner2_um=(1700, 1000), overlap_pct=15), fov)
@@ -290,6 +333,32 @@ def test_the_overview_is_flat_fielded_like_the_stitch(sim_scan_setup, tmp_path):
     raw, flat = overview(out, a, max_px=1200, flat=False), overview(out, a, max_px=1200)
     r_raw, r_flat = corner_to_centre(raw.image, raw.downsample), corner_to_centre(flat.image, flat.downsample)
     assert r_raw < 0.95 and abs(r_flat - 1) < abs(r_raw - 1) / 2, (r_raw, r_flat)
+
+
+def test_a_scan_with_a_turned_camera_registers_every_tile(tmp_path):
+    """A camera turned 156° on the phototube (bench generalize seed 0, microscope 1): scanned along the stage
+    axes, neighbours overlapped at a corner and 12 of 16 tiles were placed by the stage alone."""
+    from retroscope.bench.stitch import _profiles
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import Motion
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    cfg = load_sim_config(overrides={"optics": {"camera_rotation_deg": 156.3}})
+    clock = VirtualClock()
+    inst = build_sim_instrument(cfg, clock, "4x")
+    inst.camera.set_mode("half")
+    vm = inst.sim
+    x0, y0 = 243.0, 1745.0
+    vm.stage.place_um(x0 - 300, y0 - 300, vm.truth_focus_z_um(x0, y0, "4x"))
+    profile, obj = _profiles(cfg, vm)
+    motion = Motion(inst.stage, profile, camera=inst.camera, objective=obj)
+    a = vm.truth_matrix("4x", "half")
+    out = tmp_path / "scan"
+    run_scan(motion, inst.camera, ScanParams(plan=ScanPlan(rows=3, cols=3, center_um=(x0, y0), overlap_pct=15),
+                                             out=out, matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
+    res = stitch_scan_folder(out, progress=lambda f, m: None)
+    assert res["unregistered"] == [] and res["tiles"] == 9
 
 
 def test_a_scan_stores_its_tiles_where_the_registration_puts_them(tmp_path):

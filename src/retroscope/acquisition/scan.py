@@ -240,11 +240,49 @@ def _check_area(plan: ScanPlan, fov_um: tuple[float, float]) -> None:
         _check_tile_count(nr, nc)
 
 
-def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tuple[float, float] = (0.0, 0.0)
-                   ) -> list[tuple[int, int, float, float]]:
-    """(row, col, x_um, y_um) of every field centre in acquisition order, planned by useq-schema."""
+AXIS_SNAP_DEG = 3.0  # a camera turned less than this off the stage axes scans along them: a row is one motor's move
+
+
+def turned_off_axes(matrix: np.ndarray) -> bool:
+    """Whether the image's axes lie more than AXIS_SNAP_DEG off the stage's (either way, flips aside)."""
+    inv = np.linalg.inv(np.asarray(matrix, float))
+    off = [abs((math.degrees(math.atan2(v[1], v[0])) + 45.0) % 90.0 - 45.0) for v in inv.T]
+    return max(off) > AXIS_SNAP_DEG
+
+
+def _plan_along_image(plan: ScanPlan, image: tuple[np.ndarray, int, int], current_um: tuple[float, float]
+                      ) -> list[tuple[int, int, float, float]]:
+    """The plan laid out in the mosaic's frame (px, rows and columns along the image's axes) and brought back to
+    stage µm. Turned 20-25° (bench generalize: cameras at 156° and −161°), a grid along the stage axes left
+    neighbours overlapping only at a corner and 12 of 16 tiles unregistered."""
+    a, width, height = image
+    m = -np.asarray(a, float)  # a tile's mosaic origin per stage µm
+    to_px = lambda p: tuple(float(v) for v in m @ np.asarray(p, float))  # noqa: E731
+    if plan.kind == "grid":
+        centre = plan.center_um if plan.center_um is not None else current_um
+        in_px = plan.model_copy(update={"center_um": to_px(centre)})
+    elif plan.kind == "corners":  # the area the corner fields cover, as today's edges, then a polygon in px
+        fx, fy = field_of_view_um(a, width, height)
+        (x1, y1), (x2, y2) = plan.corner1_um, plan.corner2_um  # type: ignore[misc]
+        lo_x, hi_x, lo_y, hi_y = min(x1, x2) - fx / 2, max(x1, x2) + fx / 2, min(y1, y2) - fy / 2, max(y1, y2) + fy / 2
+        rect = [(lo_x, lo_y), (hi_x, lo_y), (hi_x, hi_y), (lo_x, hi_y)]
+        in_px = plan.model_copy(update={"kind": "polygon", "polygon_um": [to_px(v) for v in rect]})
+    else:
+        in_px = plan.model_copy(update={"polygon_um": [to_px(v) for v in plan.polygon_um]})
+    back = np.linalg.inv(m)
+    return [(r, c, *(float(v) for v in back @ np.array([x, y])))
+            for r, c, x, y in plan_positions(in_px, (float(width), float(height)))]
+
+
+def plan_positions(plan: ScanPlan, fov_um: tuple[float, float], current_um: tuple[float, float] = (0.0, 0.0),
+                   image: tuple[np.ndarray, int, int] | None = None) -> list[tuple[int, int, float, float]]:
+    """(row, col, x_um, y_um) of every field centre in acquisition order, planned by useq-schema. With `image`
+    (the camera↔stage matrix and the frame's size) and a camera turned off the stage axes, the rows and columns
+    follow the image's axes."""
     if plan.kind == "points":
         return [(0, k, float(x), float(y)) for k, (x, y) in enumerate(plan.points_um)]
+    if image is not None and turned_off_axes(image[0]):
+        return _plan_along_image(plan, image, current_um)
     _check_area(plan, fov_um)
     grid = to_useq(plan, fov_um)
     if plan.kind == "grid":  # relative to the centre: around the given one or the current position
@@ -487,7 +525,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
     width, height = camera.resolution
     fov = field_of_view_um(a, width, height)
     x0, y0, z0 = motion.position_um()
-    plan = plan_positions(params.plan, fov, (x0, y0))
+    plan = plan_positions(params.plan, fov, (x0, y0), (a, width, height))
     check_limits(plan, motion.profile.limits, fov)
     focus_mode = params.focus.mode
     if focus_mode == "auto":
@@ -511,7 +549,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
         done = {r.index: r for r in records}
         meta = {**meta, "plan_origin_um": old.get("plan_origin_um", [x0, y0])}
         if "plan_origin_um" in old and params.plan.kind == "grid" and params.plan.center_um is None:
-            plan = plan_positions(params.plan, fov, tuple(old["plan_origin_um"]))
+            plan = plan_positions(params.plan, fov, tuple(old["plan_origin_um"]), (a, width, height))
     else:
         meta["plan_origin_um"] = [x0, y0]
 
