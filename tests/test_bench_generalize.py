@@ -36,3 +36,42 @@ def test_an_interrupted_run_keeps_the_microscopes_it_finished(tmp_path, monkeypa
     kept = json.loads((tmp_path / "microscope-00" / generalize.FINISHED).read_text())
     draw = generalize.draw_microscope(np.random.default_rng(6))
     assert kept["overrides"] == json.loads(json.dumps(draw, default=str))
+
+
+def test_the_stitch_is_scored_against_where_each_tile_truly_was(tmp_path):
+    """`stitch_0.5px`: the stitched positions against the frames' truth the server keeps (/sim/frames), the same
+    figure a truth camera in the process gives. On a camera turned −107° and flipped, every tile registers."""
+    from retroscope.acquisition.scan import FocusPlan, ScanParams, ScanPlan, load_scan, run_scan, stitch_scan_folder
+    from retroscope.bench.stitch import _profiles
+    from retroscope.bench.truth import TruthCamera
+    from retroscope.imaging.stitch import position_errors
+    from retroscope.instrument import build_sim_instrument
+    from retroscope.motion import Motion
+    from retroscope.sim.clock import VirtualClock
+    from retroscope.sim.config import load_sim_config
+
+    cfg = load_sim_config(overrides={"optics": {"camera_rotation_deg": -107.0, "flip_x": True}})
+    clock = VirtualClock()
+    inst = build_sim_instrument(cfg, clock, "4x")
+    inst.camera.set_mode("half")
+    vm = inst.sim
+    x0, y0 = 243.0, 1745.0
+    vm.stage.place_um(x0 - 300, y0 - 300, vm.truth_focus_z_um(x0, y0, "4x"))
+    profile, obj = _profiles(cfg, vm)
+    cam = TruthCamera(inst.camera, vm)
+    motion = Motion(inst.stage, profile, camera=cam, objective=obj)
+    a = vm.truth_matrix("4x", "half")
+    out = tmp_path / "scan"
+    run_scan(motion, cam, ScanParams(plan=ScanPlan(rows=3, cols=3, center_um=(x0, y0), overlap_pct=15), out=out,
+                                     objective="4x", matrix=a.tolist(), focus=FocusPlan(mode="none")), clock=clock)
+    res = stitch_scan_folder(out, progress=lambda f, m: None)
+    assert res["unregistered"] == []
+    frames = [{"timestamp_s": t, "stage_um": {"x": x, "y": y, "z": z}} for t, x, y, z in vm.frames_truth]
+    score = generalize._stitch_errors_px(out, frames, cfg.optics.model_dump(mode="json"))
+    _, recs = load_scan(out)
+    solved = {t["index"]: t["solved_px"] for t in json.loads((out / "stitch.json").read_text())["per_tile"]}
+    truth_px = -(np.array(cam.of_tiles(recs)[0]) @ a.T)
+    e = position_errors(np.array([solved[r.index] for r in recs]), truth_px)
+    assert score["tiles_with_content"] == 9 and score["unregistered_with_content"] == 0
+    assert abs(score["mean_px"] - e.mean()) < 1e-9
+    assert score["max_px"] < 0.5

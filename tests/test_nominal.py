@@ -167,9 +167,10 @@ def test_the_scan_verb_never_seeds_its_profile_from_the_truth(tmp_path):
 TRUTH_READERS_ALLOWED = {
     ("cli.py", "truth_focus_z_um"), ("cli.py", "truth_stage_um"), ("instrument.py", "truth_focus_z_um"),
     ("server/sim.py", "truth_stage_um"), ("server/sim.py", "truth_slack_steps"),  # the sim-only routes' service
-    ("server/sim.py", "truth_focus_z_um"), ("server/sim.py", "cfg"),
+    ("server/sim.py", "truth_focus_z_um"), ("server/sim.py", "cfg"), ("server/sim.py", "frames_truth"),
 }
-TRUTH_ATTRS = {"truth_stage_um", "truth_slack_steps", "truth_matrix", "truth_focus_z_um", "truth_render"}
+TRUTH_ATTRS = {"truth_stage_um", "truth_slack_steps", "truth_matrix", "truth_focus_z_um", "truth_render",
+               "frames_truth"}
 
 
 def test_no_production_module_reads_the_simulators_truth():

@@ -89,6 +89,26 @@ def test_relative_and_absolute_moves_reach_the_stage(client):
     assert abs(st["x_um"]) < 3 and abs(st["y_um"]) < 4
 
 
+def test_sim_frames_say_where_each_frame_truly_was(client):
+    """/sim/frames (scoring only): each frame's true stage position, by the frame's timestamp."""
+    r = client.post("/api/v1/stage/move", json={"x_um": 150, "y_um": 90, "relative": True})
+    assert r.status_code == 200, r.text
+    wait_idle(client)
+    t = client.get("/api/v1/sim/truth").json()["stage_um"]
+    deadline = time.monotonic() + 20
+    while True:
+        frames = client.get("/api/v1/sim/frames").json()["frames"]
+        last = frames[-1]["stage_um"] if frames else None
+        if last is not None and abs(last["x"] - t["x"]) < 1e-6 and abs(last["y"] - t["y"]) < 1e-6:
+            break
+        assert time.monotonic() < deadline, (last, t)
+        time.sleep(0.1)
+    stamps = [f["timestamp_s"] for f in frames]
+    assert stamps == sorted(stamps)
+    later = client.get("/api/v1/sim/frames", params={"since_s": stamps[-1]}).json()["frames"]
+    assert later and all(f["timestamp_s"] >= stamps[-1] for f in later)
+
+
 @pytest.mark.parametrize("body,field", [
     ({"x_um": "far"}, "x_um"),
     ({"x_um": 1e9}, "x_um"),

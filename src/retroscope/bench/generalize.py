@@ -194,6 +194,39 @@ def _rotation_error_deg(measured: list[list[float]], truth: dict) -> float:
     return abs(math.degrees(math.atan2(m[1, 0], m[0, 0])))
 
 
+def _stitch_errors_px(folder: Path, frames: list[dict], optics: dict) -> dict:
+    """The stitch's tile positions against where the frames truly were (/sim/frames), after the mean offset: mean
+    and max over the tiles with content (a blank field of a sparse section has nothing to misplace), and how
+    many of those the registration did not place."""
+    from retroscope.acquisition.scan import load_scan
+    from retroscope.imaging.stitch import position_errors
+
+    meta, recs = load_scan(folder)
+    per_tile = {t["index"]: t for t in json.loads((folder / "stitch.json").read_text(encoding="utf-8"))["per_tile"]}
+    times = np.array([f["timestamp_s"] for f in frames])
+    solved, true_um, unregistered = [], [], 0
+    for r in recs:
+        k = int(np.argmin(np.abs(times - r.time_s)))
+        if abs(times[k] - r.time_s) > 1e-6:
+            raise ValueError(f"tile {r.index}: its frame is not among the simulator's remembered frames")
+        if r.empty:
+            continue
+        f = frames[k]["stage_um"]
+        true_um.append((f["x"], f["y"]))
+        solved.append(per_tile[r.index]["solved_px"])
+        unregistered += not per_tile[r.index]["registered"]
+    th = math.radians(optics["camera_rotation_deg"])
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    flips = np.diag([-1.0 if optics["flip_x"] else 1.0, -1.0 if optics["flip_y"] else 1.0])
+    binning = 1 if meta["camera"]["mode"] == "full" else 2
+    a_true = rot @ flips / (optics["objectives"][meta["objective"]]["um_per_px"] * binning)
+    if len(solved) < 2:
+        return {"tiles_with_content": len(solved)}
+    e = position_errors(np.array(solved, float), -(np.array(true_um, float) @ a_true.T))
+    return {"tiles_with_content": len(solved), "unregistered_with_content": unregistered,
+            "mean_px": float(e.mean()), "max_px": float(e.max())}
+
+
 def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) -> dict:
     """The chain and the workflows on one drawn microscope; per-target pass/fail and the figures."""
     from retroscope.client import JobFailed, MicroscopeError
@@ -262,9 +295,14 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                 try:
                     st = scope.run("stitch", {"folder": scan.get("out")}) if scan.get("out") else None
                     if st:
-                        out["figures"]["stitch"] = {"tiles": st["tiles"], "unregistered": len(st["unregistered"])}
+                        frames = scope._json("GET", "/sim/frames")["frames"]
+                        err = _stitch_errors_px(Path(scan["out"]), frames, truth["optics"])
+                        out["figures"]["stitch"] = {"tiles": st["tiles"], "unregistered": len(st["unregistered"]),
+                                                    **err}
+                        t["stitch_0.5px"] = err.get("mean_px", math.inf) <= 0.5
                 except JobFailed as exc:
                     out["figures"]["stitch"] = str(exc)
+                    t["stitch_0.5px"] = False
                 # located on the scan once here first: the open-loop estimate after the scan's moves is not
                 # what is scored, the re-localization after the hand move is
                 scope.run("relocalize", {})
@@ -279,7 +317,7 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
             except JobFailed as exc:
                 out["figures"]["scan_relocalize_error"] = str(exc)
                 t["relocalize_2um"] = False
-            t["stitch_0.5px"] = None
+                t.setdefault("stitch_0.5px", False)
     except JobFailed as exc:
         msg = str(exc)
         out["chain"] = "refused" if "What to do:" in msg else "failed"

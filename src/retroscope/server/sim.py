@@ -27,6 +27,12 @@ class SimService:
     def truth(self) -> dict:
         return self._sim("truth").truth_report()  # the simulator's own report: the server passes it on
 
+    def frames(self, since_s: float) -> dict:
+        """Where the stage truly was for each frame exposed since `since_s` (the frames' own timestamps)."""
+        kept = list(self._sim("frames").frames_truth)
+        return {"frames": [{"timestamp_s": t, "stage_um": {"x": x, "y": y, "z": z}} for t, x, y, z in kept
+                           if t >= since_s]}
+
     def hand_move(self, client: str, dx_um: float, dy_um: float, dz_um: float) -> dict:
         """The virtual microscope's knobs turned by hand: the stage moves, the motors and counters do not."""
         vm = self._sim("hand_move")
@@ -62,6 +68,12 @@ def sim_router(sim: SimService) -> APIRouter:
     @api.get("/sim/truth")
     def sim_truth():
         return sim.truth()
+
+    @api.get("/sim/frames")
+    def sim_frames(since_s: float = 0.0):
+        """Sim only, for scoring: the true stage position of each frame exposed since `since_s` (its timestamp),
+        the last 20,000 frames."""
+        return sim.frames(since_s)
 
     @api.post("/sim/hand_move")
     def sim_hand_move(body: HandMoveBody, client: str = Depends(client_id)):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 
 import cv2
 import numpy as np
@@ -156,6 +157,9 @@ class SimCamera(SettingsLock):
                      meta={"exposure_ms": s.exposure_ms, "gain": s.gain, "mode": mode})
 
 
+FRAMES_REMEMBERED = 20_000  # a 50 × 50 scan's tiles and its focus map's frames
+
+
 class VirtualMicroscope:
     def __init__(self, cfg: SimConfig, clock: Clock | None = None, objective: str | None = None) -> None:
         self.cfg = cfg
@@ -174,6 +178,9 @@ class VirtualMicroscope:
         self.renderer = Renderer(self.optics, self.tiles)
         self.sensor = Sensor(cfg, cfg.seed)
         self.camera = SimCamera(self)
+        # (end of exposure, true stage x, y, z at mid-exposure) of the last frames (live-view copies aside), so
+        # a scorer outside the server can say where a scan's tiles truly were (the /sim/frames route)
+        self.frames_truth: deque[tuple[float, float, float, float]] = deque(maxlen=FRAMES_REMEMBERED)
 
     def set_objective(self, name: str) -> None:
         if name not in self.cfg.optics.objectives:
@@ -202,6 +209,8 @@ class VirtualMicroscope:
         p0 = np.array(self.stage.true_position_um(t0))
         p1 = np.array(self.stage.true_position_um(t1))
         mid = tuple((p0 + p1) / 2)
+        if stream == 0:
+            self.frames_truth.append((t1, *(float(v) for v in mid)))
         image = self.renderer.render(mid, self.objective, binning, size, scratch=True)
         if self.cfg.camera.motion_blur:
             image = motion_blur(image, self.optics.matrix(self.objective, binning) @ (p1[:2] - p0[:2]))
