@@ -10,7 +10,7 @@ import pytest
 import tifffile
 
 from retroscope.acquisition.scan import (FocusPlan, FocusTracker, ScanError, ScanParams, ScanPlan, check_limits,
-                                         field_of_view_um, fit_focus_map, focus_map_grid, implausible_move, load_scan,
+                                         field_of_view_um, focus_map_grid, implausible_move, load_scan,
                                          plan_from_useq, walk_focus_map,
                                          overview, plan_positions, run_scan, stitch_scan_folder, to_useq)
 from retroscope.motion import Limits
@@ -136,10 +136,12 @@ def test_plan_outside_soft_limits_is_refused():
         check_limits(pos, Limits())
 
 
-def test_focus_map_fit():
-    pts = [(x, y, 2 + 0.003 * x - 0.002 * y) for x in (-1000, 0, 1000) for y in (-500, 500)]
-    f = fit_focus_map(pts)
-    assert f(300, 200) == pytest.approx(2 + 0.9 - 0.4, abs=1e-6)
+def test_focus_tracker_fits_the_maps_surface():
+    """From the map alone: a plane from four points (its curvature stays at its prior, 0), a quadric from 3 × 3."""
+    plane = [(x, y, 2 + 0.003 * x - 0.002 * y) for x in (-1000, 1000) for y in (-500, 500)]
+    assert FocusTracker(plane).z(300, 200) == pytest.approx(2 + 0.9 - 0.4, abs=0.05)
+    bent = [(x, y, _bent_slide(x, y)) for x in (-4000, 0, 4000) for y in (-3000, 0, 3000)]
+    assert FocusTracker(bent).z(2500, -1200) == pytest.approx(_bent_slide(2500, -1200), abs=0.5)  # 3 µm noise
 
 
 def test_focus_map_grid_densifies_a_large_area():
@@ -453,58 +455,93 @@ def test_map_scan_refocuses_after_travel_and_shifts_the_map(sim_scan_setup, tmp_
     assert len(truth_xy) == len(recs) and truth_xy != cam.truth[-len(recs):]
     assert max(abs(d) for d in defocus) < 8.0 / 2, defocus
     assert 3 <= len(meta["focus_map_points"]) <= 4  # stored with the scan (a point on glass finds nothing)
-    z_map = fit_focus_map(meta["focus_map_points"])
     recs.sort(key=lambda r: r.index)
     refocused = [k for k, r in enumerate(recs) if r.focus_z_um is not None]
     assert refocused[0] == 0 and len(refocused) < len(recs)  # the first tile, then after each 1 mm
-    tracker = FocusTracker(z_map)
+    tracker, from_map = FocusTracker(meta["focus_map_points"]), FocusTracker(meta["focus_map_points"])
+    here = None
     for r in recs:
         x, y, z = r.commanded_um
-        assert z == pytest.approx(tracker.z(x, y), abs=1e-6)
+        if here is not None:
+            tracker.travelled(math.hypot(x - here[0], y - here[1]))
+        here = r.measured_um[:2]
+        # (the travel to the first tile, from where the backlash was taken up, is not in the journal)
+        assert z == pytest.approx(tracker.z(x, y), abs=0.01)
         if r.focus_z_um is not None:
             tracker.refocused(x, y, r.focus_z_um)
-    assert tracker.points and tracker.z(x, y) != pytest.approx(z_map(x, y), abs=1e-3)  # the map was corrected
+    assert tracker.points and tracker.z(x, y) != pytest.approx(from_map.z(x, y), abs=1e-3)  # the map was corrected
 
 
 def _serpentine_scan(tracker_of, seed: int, refocus_mm: float = 20.0):
-    """The 50 × 50 tiles at 10x (44 × 25 mm) of the reference's bent slide, with a focus map whose points each
-    carry the z the stage had wandered by when they were measured (here: a tilt 0.4 / −0.25 µm/mm and an offset
-    of 7 µm), the stage's z wandering on (±0.3 µm per mm of each move, random sign), an autofocus ±0.3 µm
-    as the tracker asks (every `refocus_mm` of travel, more often at first). Returns each tile's defocus."""
+    """The 50 × 50 tiles at 10x (44 × 25 mm) of the reference's bent slide. The stage's z wanders with every xy
+    move (±0.3 µm per mm of each, random sign), while the focus map's 12 × 8 points are walked outwards from the
+    centre and on through the scan; an autofocus errs by ±0.3 µm; the tracker refocuses as it asks (every
+    `refocus_mm` of travel, more often at first). Returns each tile's defocus."""
     rng = np.random.default_rng(seed)
+    wander, here = 0.0, (-2500.0, 0.0)
+
+    def go(x, y):
+        nonlocal wander, here
+        d = math.hypot(x - here[0], y - here[1])
+        wander += 0.3e-3 * d * rng.choice([-1, 1])  # the stage's z, off by this from where it says
+        here = (x, y)
+        return d
+
+    grid = focus_map_grid([-24000, 19000], [-12500, 12500], FocusPlan())
+    walk = sorted(grid, key=lambda p: math.hypot(p[0] - here[0], p[1] - here[1]))
+    found = []
+    for x, y in walk:
+        go(x, y)
+        found.append((x, y, _bent_slide(x, y) - wander + rng.normal(0, 0.3)))
+    tracker = tracker_of(found)
     xs, ys = np.linspace(-24000, 19000, 50), np.linspace(-12500, 12500, 50)
-    z_map = lambda x, y: _bent_slide(x, y) + 7.0 + 4e-4 * x - 2.5e-4 * y  # noqa: E731
-    tracker = tracker_of(z_map)
-    frame, travel, here, out = 0.0, refocus_mm * 1000, (xs[0], ys[0]), []  # the first tile refocuses
+    travel, out = refocus_mm * 1000, []  # the first tile refocuses
     for r, y in enumerate(ys):
         for x in (xs if r % 2 == 0 else xs[::-1]):
-            d = math.hypot(x - here[0], y - here[1])
-            frame += 0.3e-3 * d * rng.choice([-1, 1])  # the stage's z, off by this from where it says
-            travel, here = travel + d, (x, y)
+            d = go(x, y)
+            travel += d
+            tracker.travelled(d)
             z = tracker.z(x, y)
             if tracker.refocus_due(travel, refocus_mm * 1000):
-                z = _bent_slide(x, y) - frame + rng.normal(0, 0.3)  # where the stage says focus is
+                z = _bent_slide(x, y) - wander + rng.normal(0, 0.3)  # where the stage says focus is
                 tracker.refocused(x, y, z)
                 travel = 0.0
-            out.append(z + frame - _bent_slide(x, y))
+            out.append(z + wander - _bent_slide(x, y))
     return np.abs(out)
 
 
-def test_focus_tracker_learns_the_maps_tilt_from_the_scans_refocuses():
-    """One offset per refocus (the map shifted) leaves a ramp along every row; the tracker's plane through the
-    last refocuses keeps a 50 × 50 scan within half the DOF at 10x (8.8 µm)."""
+class _QuadricShifted(FocusTracker):
+    """The tracker before: the map's quadric fitted once, shifted by a plane through the last six refocuses."""
 
-    class Shifted(FocusTracker):  # the map shifted by the last refocus alone, at even distances
-        LEARN = 0
+    def __init__(self, map_points):
+        super().__init__(map_points)
+        self.map = FocusTracker(map_points)
+        self.map.travelled = lambda move_um: None  # noqa: E731 - the map's own points all count alike
 
-        def residual(self, x, y):
-            return self.points[-1][2] if self.points else 0.0
+    def refocused(self, x, y, z):
+        self.points.append((x, y, z - self.map.z(x, y)))
 
+    def z(self, x, y):
+        p = np.asarray(self.points[-6:], float)
+        if len(p) == 0:
+            return self.map.z(x, y)
+        c = p[:, :2].mean(axis=0)
+        a = np.column_stack([np.ones(len(p)), (p[:, :2] - c) / 1000])
+        coef = np.linalg.solve(a.T @ a + np.diag([0.0, 2.25, 2.25]), a.T @ p[:, 2])
+        return self.map.z(x, y) + float(coef[0] + coef[1:] @ ((np.array([x, y]) - c) / 1000))
+
+
+def test_focus_tracker_learns_the_surface_through_the_wander():
+    """The map's points each carry the wander of the moment they were measured (up to ~20 µm over its walk):
+    the filter weighs them and the in-scan refocuses by how far the stage has moved since, and keeps a 50 × 50
+    scan well within half the DOF at 10x (8.8 µm), where the map's quadric shifted by the last refocuses did not
+    (on the bench's large scan: 2.7 / 8.8 µm median / p95)."""
     ours = np.concatenate([_serpentine_scan(FocusTracker, s) for s in range(3)])
-    shifted = np.concatenate([_serpentine_scan(Shifted, s) for s in range(3)])
-    assert np.percentile(ours, 95) < 8.8 / 2 < np.percentile(shifted, 95), (np.percentile(ours, 95),
-                                                                            np.percentile(shifted, 95))
-    assert np.median(ours) < 0.5 * np.median(shifted)
+    before = np.concatenate([_serpentine_scan(_QuadricShifted, s) for s in range(3)])
+    assert np.percentile(ours, 95) < 8.8 / 2, np.percentile(ours, 95)
+    assert np.percentile(ours, 95) < 0.7 * np.percentile(before, 95), (np.percentile(ours, 95),
+                                                                       np.percentile(before, 95))
+    assert np.median(ours) < 0.7 * np.median(before), (np.median(ours), np.median(before))
 
 
 def test_scan_without_calibration_is_refused_before_moving(sim_scan_setup, tmp_path):

@@ -8,8 +8,8 @@ accepted by `plan_from_useq`. Tile steps come from the objective's calibrated µ
 matrix `A`: the field of view in stage µm is `A⁻¹` applied to the frame size.
 
 **Focus**: `none` (keep z), `every` (autofocus every `every_n` tiles), or `map` (autofocus at a few points
-spread over the plan — `map_points` per side — fit a plane, or a quadric with ≥ 9 good points, and follow it;
-the default for scans of more than 9 tiles). Autofocus is the autofocus job's own `run_autofocus`.
+spread over the plan — `map_points` per side — learn the slide's surface from them and from the in-scan
+refocuses, `FocusTracker`; the default for scans of more than 9 tiles). Autofocus is the autofocus job's own `run_autofocus`.
 
 **Empty glass**: a tile whose texture (SD of the luma after removing the smooth shading) is below
 `empty_sd` is marked `empty`; with `skip_empty` its neighbours are still taken but it is not kept.
@@ -381,42 +381,55 @@ def walk_focus_map(points: list[tuple[float, float]], start_xyz: tuple[float, fl
     return found
 
 
-def fit_focus_map(points: list[tuple[float, float, float]]):
-    """z(x, y) from autofocus points: a plane, or a quadric from ≥ 9 points spanning 3 × 3 positions."""
-    p = np.asarray(points, float)
-    x, y, z = p[:, 0] / 1000, p[:, 1] / 1000, p[:, 2]
-    if len(p) >= 9 and len(np.unique(p[:, 0])) >= 3 and len(np.unique(p[:, 1])) >= 3:
-        a = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
-    elif len(p) >= 3:
-        a = np.stack([np.ones_like(x), x, y], axis=1)
-    else:
-        return lambda xx, yy: float(z.mean())
-    coef, *_ = np.linalg.lstsq(a, z, rcond=None)
-
-    def f(xx: float, yy: float) -> float:
-        u, v = xx / 1000, yy / 1000
-        terms = [1, u, v, u * u, u * v, v * v][:len(coef)]
-        return float(np.dot(coef, terms))
-
-    return f
-
-
 class FocusTracker:
-    """The focus map as the scan goes: z(x, y) is the map's plus the residual its in-scan autofocuses found,
-    as a plane through the last few of them (a constant from one). The map's points were each measured at
-    another time, and the stage's z wanders with every xy move, so the map's shape is off by a tilt as well
-    as an offset: on a 50 × 50 scan one offset per refocus left a ramp of ~0.4 µm/mm along every row
-    (defocus 16 µm, twice the DOF, before the next refocus). The plane's slopes are shrunk toward 0 (a prior
-    of ±SLOPE_PRIOR per mm against ±NOISE_UM per point) so that two points in one row say nothing about y."""
+    """The slide's focus z(x, y) as the scan goes: a quadric whose coefficients a Kalman filter learns from the
+    focus map's points and then from every in-scan autofocus. The stage's z wanders with every xy move
+    (parasitic coupling), so each point was measured in a frame that had wandered since the one before: the
+    filter lets the constant random-walk by ±Z_WANDER_UM_PER_MM per mm of each move and the tilt by
+    ±SLOPE_WANDER per mm of travel, so old points count less for the offset and the local tilt than recent ones
+    but all of them shape the surface. One quadric fitted to the map and a plane through the last refocuses
+    (the tracker before) left a 50 × 50 scan at 10x 2.7 / 8.8 µm out of focus (median / p95; the DOF is 8.8):
+    the map's points had wandered by up to 20 µm while it was walked, and its quadric was off by that at the
+    scan's x edges; on the same scan's journal this filter gives 1.0 / 3.8 µm."""
 
-    KEEP = 6  # refocuses used: two or three rows of a serpentine, old enough ones have wandered
-    NOISE_UM = 1.5  # an autofocus's error plus the z wander between refocuses
-    SLOPE_PRIOR_UM_PER_MM = 1.0
+    Z_WANDER_UM_PER_MM = 0.5  # a printed stage's z wanders by about this per mm of a move, either way
+    SLOPE_WANDER = 0.05  # µm/mm of tilt per mm of travel
+    MAP_NOISE_UM = 3.0  # a map point: its autofocus and the wander while the map was walked
+    NOISE_UM = 1.5  # an in-scan autofocus's error
+    PRIOR_SD = (1e3, 10.0, 10.0, 1.0, 1.0, 1.0)  # µm, µm/mm, µm/mm²: loose, but a 2 × 2 map stays a plane
     LEARN = 3  # refocuses taken at a quarter of the distance first: the map's tilt is learnt in the first row
 
-    def __init__(self, z_of):
-        self.z_of = z_of
-        self.points: list[tuple[float, float, float]] = []  # (x, y, residual) of each in-scan autofocus
+    def __init__(self, map_points: list[tuple[float, float, float]]):
+        pts = np.asarray(map_points, float)
+        self.centre = pts[:, :2].mean(axis=0)
+        self.coef = np.zeros(6)
+        self.cov = np.diag(np.square(self.PRIOR_SD))
+        self.points: list[tuple[float, float, float]] = []  # (x, y, z) of each in-scan autofocus
+        self._wander = np.zeros(6)  # the variance the moves since the last point added
+        here = None
+        for x, y, z in pts:  # in the order they were measured (the walk outwards)
+            if here is not None:
+                self.travelled(math.hypot(x - here[0], y - here[1]))
+            self._update(x, y, z, self.MAP_NOISE_UM)
+            here = (x, y)
+
+    def _terms(self, x: float, y: float) -> np.ndarray:
+        u, v = (x - self.centre[0]) / 1000, (y - self.centre[1]) / 1000
+        return np.array([1.0, u, v, u * u, u * v, v * v])
+
+    def travelled(self, move_um: float) -> None:
+        """One xy move of this length (µm): the frame the next point is measured in has wandered."""
+        mm = move_um / 1000
+        self._wander += np.square([self.Z_WANDER_UM_PER_MM * mm, self.SLOPE_WANDER * mm, self.SLOPE_WANDER * mm,
+                                   0.0, 0.0, 0.0])
+
+    def _update(self, x: float, y: float, z: float, noise_um: float) -> None:
+        self.cov = self.cov + np.diag(self._wander)
+        self._wander[:] = 0.0
+        h = self._terms(x, y)
+        gain = self.cov @ h / (h @ self.cov @ h + noise_um ** 2)
+        self.coef = self.coef + gain * (z - h @ self.coef)
+        self.cov = self.cov - np.outer(gain, h @ self.cov)
 
     def refocus_after_um(self, refocus_um: float) -> float:
         """The xy travel after which the next refocus is due."""
@@ -426,23 +439,11 @@ class FocusTracker:
         return travel_um >= self.refocus_after_um(refocus_um)
 
     def refocused(self, x: float, y: float, z: float) -> None:
-        self.points.append((x, y, z - self.z_of(x, y)))
-
-    def residual(self, x: float, y: float) -> float:
-        if not self.points:
-            return 0.0
-        p = np.asarray(self.points[-self.KEEP:], float)
-        if len(p) == 1:
-            return float(p[0, 2])
-        c = p[:, :2].mean(axis=0)
-        u = (p[:, :2] - c) / 1000  # mm
-        a = np.column_stack([np.ones(len(p)), u])
-        ridge = np.diag([0.0, 1.0, 1.0]) * (self.NOISE_UM / self.SLOPE_PRIOR_UM_PER_MM) ** 2
-        coef = np.linalg.solve(a.T @ a + ridge, a.T @ p[:, 2])
-        return float(coef[0] + coef[1:] @ ((np.array([x, y]) - c) / 1000))
+        self.points.append((x, y, z))
+        self._update(x, y, z, self.NOISE_UM)
 
     def z(self, x: float, y: float) -> float:
-        return self.z_of(x, y) + self.residual(x, y)
+        return float(self._terms(x, y) @ self.coef)
 
 
 # --- files ------------------------------------------------------------------------------------------------
@@ -577,7 +578,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
         return frame
 
     # focus
-    z_of = None
+    map_points: list[tuple[float, float, float]] = []
     af_points: list[tuple[float, float, float]] = []
     if focus_mode in ("map", "every"):
         try:
@@ -614,7 +615,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
 
         af_points = walk_focus_map(grid_points, motion.position_um(), focus_at,
                                    reach_um=4 * params.focus.map_spacing_mm * 1000, on_point=map_point)
-        z_of = fit_focus_map(af_points) if af_points else None
+        map_points = af_points
         meta["focus_map_points"] = af_points
         write_meta()
 
@@ -632,7 +633,7 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
     records = dict(done)
     acquired = 0
     # the map corrected by the in-scan autofocuses (see FocusPlan.refocus_mm)
-    tracker = FocusTracker(z_of) if z_of is not None else None
+    tracker = FocusTracker(map_points) if map_points else None
     # the first tile refocuses too: the map's last point was measured far away and the z has wandered since
     refocus_um = params.focus.refocus_mm * 1000
     travel = refocus_um
@@ -644,7 +645,10 @@ def run_scan(motion, camera, params: ScanParams, *, clock=None, progress=lambda 
                     continue
                 check_cancelled()
                 here = motion.position_um()
-                travel += math.hypot(x - here[0], y - here[1])
+                move_um = math.hypot(x - here[0], y - here[1])
+                travel += move_um
+                if tracker is not None:
+                    tracker.travelled(move_um)
                 z = here[2] if tracker is None else tracker.z(x, y)
                 timed_move(x_um=x, y_um=y, z_um=z)
                 focus_z = None
