@@ -323,12 +323,9 @@ def check_limits(positions: list[tuple[int, int, float, float]], limits, fov_um=
 
 def texture_sd(image: np.ndarray) -> float:
     """SD of the luma after removing the smooth shading (empty glass: only noise)."""
-    import cv2
+    from retroscope.imaging.focus import texture_highpass
 
-    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-    small = cv2.resize(g, (g.shape[1] // 4, g.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.float32)
-    hp = small - cv2.GaussianBlur(small, (0, 0), 8)
-    return float(hp.std())
+    return float(texture_highpass(image).std())
 
 
 MAX_MAP_SIDE = 16  # map points per side at most (256 autofocus runs)

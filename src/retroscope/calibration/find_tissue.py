@@ -13,10 +13,10 @@ matrix is not known yet), the first field textured enough is kept; else the best
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from retroscope.calibration.common import CalibrationError, Session, takeup_steps
+from retroscope.imaging.focus import texture_highpass
 from retroscope.motion.controller import SoftLimitError
 
 BLOCKS = 4  # the field in 4 × 4 blocks
@@ -27,15 +27,9 @@ RINGS = 2  # fields searched: (2·RINGS + 1)² around the start
 SPACING = 0.8  # of the field's shorter side between visited fields (the nominal scale may be 20 % off)
 
 
-def _reduced(img: np.ndarray) -> np.ndarray:
-    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
-    return cv2.resize(g, (g.shape[1] // 4, g.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.float32)
-
-
 def textured_blocks(img: np.ndarray, noise_sd: float) -> np.ndarray:
     """(BLOCKS, BLOCKS) bool: which blocks of the field carry texture above the noise."""
-    small = _reduced(img)
-    hp = small - cv2.GaussianBlur(small, (0, 0), 8)
+    hp = texture_highpass(img)
     h, w = hp.shape
     sd = np.array([[hp[i * h // BLOCKS:(i + 1) * h // BLOCKS, j * w // BLOCKS:(j + 1) * w // BLOCKS].std()
                     for j in range(BLOCKS)] for i in range(BLOCKS)])
@@ -57,7 +51,7 @@ def centre_on_tissue(ses: Session) -> dict:
     CalibrationError with advice when no field nearby is textured enough."""
     ctx, m = ses.ctx, ses.motion
     a, b = ses.snap(), ses.snap()
-    noise = float(np.std(_reduced(a) - _reduced(b))) / np.sqrt(2.0)  # the frames' noise is independent
+    noise = float(np.std(texture_highpass(a) - texture_highpass(b))) / np.sqrt(2.0)  # independent per frame
     centre, count = _score(textured_blocks(b, noise))
     if centre and count >= GOOD_BLOCKS:
         return {"moved": False, "textured_blocks": count}

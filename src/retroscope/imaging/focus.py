@@ -61,6 +61,14 @@ def to_luma(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"image must be (rows, cols) or (rows, cols, 3) (got shape {image.shape})")
 
 
+def texture_highpass(image: np.ndarray) -> np.ndarray:
+    """The luma at a quarter of the size less its smooth shading (σ 8 px there): on empty glass only the noise
+    is left, so its spread says how much there is to see (a tile's texture, a field's textured blocks)."""
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    small = cv2.resize(g, (g.shape[1] // 4, g.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.float32)
+    return small - cv2.GaussianBlur(small, (0, 0), 8)
+
+
 _local = threading.local()
 
 
