@@ -370,6 +370,20 @@ def test_pixel_scale_focuses_an_objective_switched_to_out_of_focus(tmp_path):
     assert info.result["um_per_px"] == pytest.approx(vm.cfg.optics.objectives["40x"].um_per_px, rel=0.002)
 
 
+def test_backlash_sweeps_swing_about_the_users_spot(tmp_path):
+    """A 211-step band at 2 µm/step (bench generalize seed 1, microscope 4): after the take-up the sweeps stayed
+    600 µm to one side of the spot (x −583 to +16 µm), off the tissue found on a sparse section. After the first
+    reversal the stage goes on until the sweeps swing about the spot, and ends back on it."""
+    inst = _inst({"stage": {"x": {"um_per_step": 2.0, "backlash_steps": 211.0}}})
+    _seed_profiles(ProfileStore(tmp_path), inst)
+    info = _run(inst, "calibrate.backlash", {"config_dir": str(tmp_path), "axes": ["x"], "reversals": 4})
+    assert info.state == JobState.completed, info.error
+    assert ProfileStore(tmp_path).load_stage().x.backlash_steps == pytest.approx(211, rel=0.05)
+    xs = np.array([f[1] for f in inst.sim.frames_truth])
+    assert xs.max() > 200 and xs.min() < -200, (xs.min(), xs.max())
+    assert abs(inst.sim.truth_stage_um()[0]) < 5
+
+
 def test_backlash_of_a_compliant_stage_takes_each_band_up_fully(tmp_path):
     """A compliance nearly as long as the band (bench generalize seed 0, microscope 6: y 48.6 steps of backlash,
     44.4 of compliance): each sweep ended before the exponential take-up did, so the next reversal started from

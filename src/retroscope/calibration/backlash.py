@@ -206,6 +206,21 @@ def _finish_takeup(ses: Session, axis: str, direction: int, fit: dict, u: int) -
     return max(extra, 0)
 
 
+def _centre_sweeps(ses: Session, axis: str, direction: int, net: int, fit: dict, swept: int) -> int:
+    """After the first reversal: on in its direction until the sweeps to come swing about the user's spot; the
+    steps driven. Each sweep moves the stage by what it drove less the band, one way and then back, and the
+    take-up before the first one put the stage 2-3 bands to one side, so the field walked up to a field from
+    the spot, off the tissue found on a sparse section (bench generalize seed 1, microscope 4: x 211 steps,
+    "did not move after the reversal"). Where the stage is, is the counter's guess: the user's slack is
+    unknown, taken as half the band."""
+    b = fit["b_steps"]
+    here = direction * net - b / 2  # the stage's offset from the spot, in steps along `direction`
+    on = int(round((swept - b) / 2 - here))
+    if on > 0:
+        ses.motion.move_raw_steps(**{"d" + axis: direction * on})
+    return direction * max(on, 0)
+
+
 def _enough(branches: list[dict], params: BacklashParams) -> bool:
     """`reversals` at least, then on in pairs until the width's standard error is within `se_target_pct` (or
     max_reversals): the lost motion varies from one reversal to the next by several steps, which four
@@ -296,6 +311,8 @@ class BacklashJob(Job):
                 # (z: its sweeps stay on the focus flank the reference sweep mapped; its compliance is small)
                 done = _finish_takeup(use, axis, direction, fit, int(u[-1])) if axis != "z" else 0
                 net += direction * (int(u[-1]) + done)
+                if axis != "z" and len(branches) == 1:
+                    net += _centre_sweeps(ses, axis, direction, net, fit, int(u[-1]) + done)
                 direction = -direction
             if axis != "z":
                 _return_to(ses, axis, sensor, home, net, take, float(np.mean([b["b_steps"] for b in branches])))
