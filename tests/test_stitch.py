@@ -391,3 +391,37 @@ def test_the_flat_fields_percentile_is_numpys_bit_for_bit(dtype):
             want = np.nanpercentile(x, p, axis=0)
             got = nanpercentile_axis0(x, p)
             assert got.dtype == want.dtype and np.array_equal(got, want, equal_nan=True), p
+
+
+def _two_rows_apart(cross: list[tuple[float, float]]):
+    """Two rows of 8 tiles, the second 300 px from where the stage says (a serpentine's open-loop walk between
+    vertical neighbours), each row registered within; the vertical pairs refused by the stage's gate alone,
+    measured at `cross[c]` from the truth (0: right)."""
+    truth = np.array([(c * 560.0, r * 300.0) for r in range(2) for c in range(8)])
+    pred = truth + np.array([(0.0, 0.0)] * 8 + [(300.0, 0.0)] * 8)
+    pairs = []
+    for r in range(2):
+        for c in range(7):
+            i, j = r * 8 + c, r * 8 + c + 1
+            d = tuple(truth[j] - truth[i])
+            pairs.append(PairShift(i, j, tuple(pred[j] - pred[i]), d, 0.9, True, 0.0, True, significance=30.0,
+                                   second_ratio=0.2))
+    for c, e in enumerate(cross):
+        i, j = c, 8 + c
+        d = tuple(truth[j] - truth[i] + np.array(e))
+        pairs.append(PairShift(i, j, tuple(pred[j] - pred[i]), d, 0.9, True, 0.0, False,
+                               "shift disagrees with the stage by 300 px (> 250)", significance=25.0,
+                               second_ratio=0.2))
+    return truth, pred, pairs
+
+
+def test_pairs_the_stage_alone_refused_bridge_two_groups_where_they_agree():
+    """Three or more pairs between two groups that agree on the groups' offset are right, however far the stage
+    was off: the groups are solved as one. Two, or pairs that disagree (false matches), are not taken."""
+    truth, pred, pairs = _two_rows_apart([(0.0, 0.0)] * 8)
+    al = solve_positions(pred, pairs)
+    assert al.registered.all() and len(al.bridged) == 8
+    assert position_errors(al.positions, truth).max() < 0.05
+    _, _, pairs = _two_rows_apart([(0.0, 0.0)] * 2 + [(40.0 * c, -30.0 * c) for c in range(2, 8)])
+    al = solve_positions(pred, pairs)
+    assert not al.registered.all() and al.bridged == [] and len(al.groups) == 2

@@ -290,6 +290,7 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                 t["autofocus_dof4"] = False
             say("4×4 scan, stitch, relocalize")
             try:
+                centre = scope.position()  # the grid is laid around it: the tissue the chain found
                 scan = scope.run("scan", {"plan": {"kind": "grid", "rows": 4, "cols": 4, "overlap_pct": 15}})
                 out["figures"]["scan"] = {k: scan.get(k) for k in ("tiles", "out") if k in scan}
                 try:
@@ -303,8 +304,11 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                 except JobFailed as exc:
                     out["figures"]["stitch"] = str(exc)
                     t["stitch_0.5px"] = False
-                # located on the scan once here first: the open-loop estimate after the scan's moves is not
-                # what is scored, the re-localization after the hand move is
+                # back on the tissue at the scan's centre, as a person looks at tissue to re-localize (the last
+                # tile of a sparse section is often glass: "the view has nothing to match", seed 1 microscopes
+                # 0 and 4), and located on the scan once there first: the open-loop estimate after the scan's
+                # moves is not what is scored, the re-localization after the hand move is
+                scope.move(x_um=centre["x_um"], y_um=centre["y_um"], relative=False)
                 scope.run("relocalize", {})
                 before_i, before_t = scope.position(), scope._json("GET", "/sim/truth")["stage_um"]
                 scope._json("POST", "/sim/hand_move", json={"dx_um": 180.0, "dy_um": -120.0})
@@ -314,7 +318,7 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                                 (after_i["y_um"] - before_i["y_um"]) - (after_t["y"] - before_t["y"]))
                 out["figures"]["relocalize_error_um"] = rl
                 t["relocalize_2um"] = rl <= 2.0
-            except JobFailed as exc:
+            except MicroscopeError as exc:  # a job that failed, or a move refused
                 out["figures"]["scan_relocalize_error"] = str(exc)
                 t["relocalize_2um"] = False
                 t.setdefault("stitch_0.5px", False)

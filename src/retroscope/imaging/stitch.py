@@ -29,9 +29,11 @@ calibrated `A`) and the tiles; this module returns the **solved** positions.
    prediction by more than `max_stage_error_px`.
 3. **Global alignment** (`solve_positions`): weighted least squares over all accepted pair offsets at once
    (`p_j − p_i = m_ij`, weight from the quality), with a weak prior tying every tile to its predicted
-   position (weight `1/stage_sigma_px²`, orders of magnitude below a registration's): it fixes the gauge,
-   anchors a tile with no good neighbour at its stage position and a disconnected group at the mean of its
-   stage positions, and biases connected tiles by far less than 0.01 px. Outliers are rejected iteratively,
+   position (weight `1/ANCHOR_SIGMA_PX²`, orders of magnitude below a registration's): it fixes the gauge
+   and anchors a tile with no good neighbour at its stage position and a disconnected group at the mean of its
+   stage positions (both then placed by the stage model). It is that weak because its pull adds up over a
+   group: at 30 px, the 823 tiles a few pairs tied to the rest of a 50 × 50 scan pulled those pairs 1.7 px
+   off, and the solve dropped them as outliers. Outliers are rejected iteratively,
    on **leave-one-out** residuals (closed form; a wrong pair in a loop of pairs shares its misfit with the
    loop, and its own residual can stay under any threshold): among the pairs sharing the largest one, those
    whose two estimators disagreed first, then the one the stage finds least plausible (disagreement in units
@@ -67,7 +69,9 @@ TileSource = Callable[[int], np.ndarray] | Sequence[np.ndarray]
 
 DEFAULT_MIN_QUALITY = 0.3  # NCC of the overlap at the measured shift
 DEFAULT_MAX_STAGE_ERROR_PX = 250.0
-DEFAULT_STAGE_SIGMA_PX = 30.0
+STAGE_REFUSAL = "shift disagrees with the stage"  # the last check a pair fails: it passed all the others
+DEFAULT_STAGE_SIGMA_PX = 30.0  # one stage move's error: the scale of its disagreement with a registration
+ANCHOR_SIGMA_PX = 1000.0  # the solve's tie of each tile to its stage position: the gauge, not a measurement
 MIN_TEXTURE_SD = 2.0  # DN: an overlap flatter than this (after flat-field) is empty glass
 MIN_OVERLAP_PX = 48
 DEFAULT_MARGIN_PX = 32  # crops grown by this across the seam: room for the stage's error
@@ -124,6 +128,7 @@ class Alignment:
     pairs_reused: int = 0  # pairs measured before (while the scan ran), not registered again
     # tiles whose place rests on the stage model, with its uncertainty: {"tile", "uncertainty_px", "why"}
     stage_placed: list[dict] = field(default_factory=list)
+    bridged: list[int] = field(default_factory=list)  # indices into pairs the stage refused, taken (_bridges)
 
     @property
     def unregistered(self) -> list[int]:
@@ -530,7 +535,7 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
     elif quality < min_quality:
         reason = f"low quality (NCC {quality:.2f} < {min_quality})"
     elif err > max_stage_error_px:
-        reason = f"shift disagrees with the stage by {err:.0f} px (> {max_stage_error_px:.0f})"
+        reason = f"{STAGE_REFUSAL} by {err:.0f} px (> {max_stage_error_px:.0f})"
     return PairShift(i, j, pred, off, quality, agree, disagreement, not reason, reason, round(z, 2),
                      round(second_ratio, 3))
 
@@ -815,7 +820,7 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     count = np.bincount(np.array([pairs[k].i for k in active] + [pairs[k].j for k in active], int), minlength=n)
     weak_sole = {k for k in active if _weak(pairs[k]) and min(count[pairs[k].i], count[pairs[k].j]) == 1}
     active = [k for k in active if k not in weak_sole]
-    w_prior = 1.0 / stage_sigma_px ** 2
+    w_prior = 1.0 / ANCHOR_SIGMA_PX ** 2
     outliers: list[int] = []
     limit = max_rejections if max_rejections is not None else max(1, len(active) // 3)
     # the pairs as arrays: each rejection round looks at all of them (4,900 at 50 × 50)
@@ -836,6 +841,16 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
     L, b = _normal_equations(n, edges_of(active), pred, w_prior)
     lu = _factor(L)
     pos = lu.solve(b)
+    bridged: list[int] = []
+    for _ in range(3):  # a bridge may join a group to one that is bridged to the main group only then
+        more = _bridges(n, pairs, active, pos, off)
+        if not more:
+            break
+        bridged += more
+        active = active + more
+        L, b = _normal_equations(n, edges_of(active), pred, w_prior)
+        lu = _factor(L)
+        pos = lu.solve(b)
     res = residuals(pos, active)
     resistance = _resistances(n, edges_of(active), w_prior)
     while len(active) and len(outliers) < limit:
@@ -898,7 +913,7 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
             why = "one weak pair" if t in weak_tiles else "no accepted pair"
         stage_placed.append({"tile": t, "uncertainty_px": round(float(sigma_of[t]), 1), "why": why})
     return Alignment(positions=pos, predicted=pred, registered=registered, groups=groups, pairs=list(pairs),
-                     used=active, stage_placed=stage_placed,
+                     used=active, stage_placed=stage_placed, bridged=[k for k in bridged if k in set(active)],
                      outliers=outliers, residual_rms_px=float(np.sqrt(np.mean(res ** 2))) if len(res) else 0.0,
                      residual_max_px=float(res.max()) if len(res) else 0.0,
                      solve_s=time.perf_counter() - t0)
@@ -989,6 +1004,43 @@ def _walk_estimate(at: np.ndarray, resid: np.ndarray, sd: np.ndarray, targets: n
 
 WEAK_QUALITY = 0.6  # NCC below which a pair nothing else checks is not trusted to place a tile
 WEAK_SECOND_RATIO = 0.6
+
+
+BRIDGE_PAIRS = 3  # pairs the stage alone refused that agree on where one group lies against another
+BRIDGE_PX = 2.0  # how closely they must agree
+
+
+def _bridges(n: int, pairs: list[PairShift], active: list[int], pos: np.ndarray, off: np.ndarray) -> list[int]:
+    """Pairs refused by the stage's gate alone (`STAGE_REFUSAL`: every other check passed), taken where at
+    least BRIDGE_PAIRS of them between the same two groups (or lone tiles) agree on how far the one group lies
+    from the other. The gate's 250 px is one stage's error for one move, but vertical neighbours of a serpentine
+    are up to a row of moves apart, and the open-loop walk between them grew past it: on a 50 × 50 scan the
+    pairs between two rows, significance 20-26, were 275-363 px from the stage's guess, and the lower 22 rows
+    (823 tiles) were placed by the stage as a detached group. A false match agrees with no other."""
+    groups = _groups(n, [(pairs[k].i, pairs[k].j) for k in active])
+    label = np.arange(n) + len(groups)  # a lone tile is its own group
+    for g_index, g in enumerate(groups):
+        label[g] = g_index
+    taken = set(active)
+    links: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
+    for k, p in enumerate(pairs):
+        if k in taken or p.accepted or p.offset is None or not p.reason.startswith(STAGE_REFUSAL) or _weak(p):
+            continue
+        gi, gj = int(label[p.i]), int(label[p.j])
+        if gi == gj:
+            continue
+        misfit = pos[p.j] - pos[p.i] - off[k]  # how far j's group would move against i's for this pair
+        key, m = ((gi, gj), misfit) if gi < gj else ((gj, gi), -misfit)
+        links.setdefault(key, []).append((k, m))
+    out = []
+    for items in links.values():
+        if len(items) < BRIDGE_PAIRS:
+            continue
+        med = np.median(np.array([m for _, m in items]), axis=0)
+        close = [k for k, m in items if math.hypot(*(m - med)) <= BRIDGE_PX]
+        if len(close) >= BRIDGE_PAIRS:
+            out.extend(close)
+    return out
 
 
 def _weak(p: PairShift) -> bool:
