@@ -47,6 +47,63 @@ def test_near_empty_overlap_with_alike_specks_is_never_measured_wrong():
             assert abs(ps.offset[0] - 540.0) < 1.0 and abs(ps.offset[1]) < 1.0, (stage_error, ps)
 
 
+def test_faint_debris_on_glass_is_a_clear_match_and_glass_alone_none(monkeypatch):
+    """A sparse section's glass with six faint specks of debris (band-passed SD under MIN_HP_SD), each tile with
+    its own noise: the match stands out and is right, and is kept to join groups (FAINT_REFUSAL); glass with
+    noise alone is no measurement."""
+    import retroscope.imaging.stitch as stitch
+
+    def overlap(depth: float, seed: int) -> PairShift:
+        big = np.full((H + 40, 2 * W), 215.0, np.float32)
+        rng = np.random.default_rng(seed)
+        for _ in range(6):
+            cv2.circle(big, (int(rng.uniform(548, 632)), int(rng.uniform(20, 340))), 3, 215.0 - depth, -1)
+        big = cv2.GaussianBlur(big, (0, 0), 1.5)
+        own = lambda k: np.random.default_rng(seed + k).normal(0, 2.0, (H, W))  # noqa: E731
+        rgb = lambda t: np.dstack([np.clip(t, 0, 255).astype(np.uint8)] * 3)  # noqa: E731
+        a, b = rgb(big[0:H, 0:W] + own(100)), rgb(big[0:H, 540:540 + W] + own(200))
+        return register_pair(a, b, (540.0 + 15.0, 4.0), margin_px=32)
+
+    for seed in (1, 2):
+        ps = overlap(20.0, seed)
+        assert ps.reason.startswith(stitch.FAINT_REFUSAL), ps
+        assert abs(ps.offset[0] - 540.0) < 0.5 and abs(ps.offset[1]) < 0.5, ps
+        with monkeypatch.context() as m:  # the texture gate alone: below it, no measurement
+            m.setattr(stitch, "CLEAR_SIGNIFICANCE", np.inf)
+            assert "no texture" in overlap(20.0, seed).reason
+        blank = overlap(0.0, seed)
+        assert not blank.accepted and "no texture" in blank.reason, blank
+
+
+def test_faint_pairs_join_groups_where_they_agree_and_nowhere_else():
+    """2 × 2 tiles: textured pairs 0-1 and 2-3 (two groups, the stage 12 px off between them), faint pairs
+    0-2 and 1-3 (bench generalize seed 0, microscope 5: a column of a sparse section tied to the rest by debris
+    alone, placed by the stage 14 px off). Agreeing, they join the groups; a faint pair within a group (1 px off)
+    is not taken; one weak faint pair alone does not hang a group."""
+    from retroscope.imaging.stitch import FAINT_REFUSAL
+
+    truth = np.array([[0.0, 0.0], [540.0, 0.0], [0.0, 300.0], [540.0, 300.0]])
+    pred = truth + [[0, 0], [0, 0], [12.0, -5.0], [12.0, -5.0]]
+
+    def pair(i, j, err=(0.0, 0.0), faint=False, q=0.95):
+        m = tuple(truth[j] - truth[i] + err)
+        return PairShift(i, j, tuple(pred[j] - pred[i]), m, q, True, 0.0, not faint,
+                         f"{FAINT_REFUSAL} (test)" if faint else "", 40.0, 0.3)
+
+    strong = [pair(0, 1), pair(2, 3)]
+    al = solve_positions(pred, strong + [pair(0, 2, faint=True, q=0.5), pair(1, 3, (0.1, 0.0), faint=True, q=0.55),
+                                         pair(0, 1, (1.0, 0.0), faint=True)])
+    assert al.registered.all() and al.stage_placed == []
+    e = (al.positions - al.positions[0]) - (truth - truth[0])
+    assert np.abs(e).max() < 0.2, e
+    assert sorted((al.pairs[k].i, al.pairs[k].j) for k in al.bridged) == [(0, 2), (1, 3)]
+    # one weak faint pair (NCC 0.5) is all that ties the groups: the stage places the second
+    lone = solve_positions(pred, strong + [pair(0, 2, faint=True, q=0.5)])
+    assert not lone.registered[2:].any() and {d["tile"] for d in lone.stage_placed} == {2, 3}
+    # one that is not weak joins them
+    assert solve_positions(pred, strong + [pair(0, 2, faint=True, q=0.8)]).registered.all()
+
+
 def test_textured_overlap_is_significant_and_right():
     rng = np.random.default_rng(3)
     base = cv2.GaussianBlur(rng.random((H + 40, 2 * W)).astype(np.float32), (0, 0), 3.0)

@@ -291,7 +291,13 @@ def register_pair(a: np.ndarray, b: np.ndarray, predicted: tuple[float, float], 
 
 BAND_LOW_SIGMA = 12.0  # px: the smooth part removed before windowing (shading, tissue/glass edges)
 BAND_HIGH_SIGMA = 1.5  # px: sensor noise removed
-MIN_HP_SD = 1.0  # DN: band-passed SD below which an overlap has no texture (glass, lumen)
+MIN_HP_SD = 1.0  # DN: band-passed SD below which an overlap has no texture (glass, lumen)...
+# ...unless its coarse peak stands out this clearly (z, runner-up ratio): a few faint specks of debris on glass
+# (0.5-0.8 DN) match at z 37-65, ratio 0.1-0.5, right to 0.1 px where textured pairs check them but off by
+# 1-1.5 px at times; band-passed noise alone (0.4 DN) scores z 2-10. Such a pair only joins groups (`_bridges`)
+CLEAR_SIGNIFICANCE = 24.0
+CLEAR_SECOND_RATIO = 0.5
+FAINT_REFUSAL = "faint texture in the overlap"  # a clear match on faint texture: every other check passed
 
 
 def _band(x: np.ndarray) -> np.ndarray:
@@ -524,7 +530,8 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
     quality = max(0.0, quality)
     err = math.hypot(off[0] - pred[0], off[1] - pred[1])
     reason = ""
-    if sd < MIN_HP_SD:
+    clear = z >= CLEAR_SIGNIFICANCE and second_ratio <= CLEAR_SECOND_RATIO
+    if sd < MIN_HP_SD and not clear:
         reason = f"no texture in the overlap (band-passed sd {sd:.2f} DN)"
     elif second_ratio > MAX_SECOND_RATIO or z < MIN_SIGNIFICANCE:
         # no measurement rather than a wrong one: a repetitive or near-empty overlap matches elsewhere
@@ -536,6 +543,8 @@ def _register_luma(la, lb, pred, i, j, margin_px, min_quality, max_stage_error_p
         reason = f"low quality (NCC {quality:.2f} < {min_quality})"
     elif err > max_stage_error_px:
         reason = f"{STAGE_REFUSAL} by {err:.0f} px (> {max_stage_error_px:.0f})"
+    elif sd < MIN_HP_SD:
+        reason = f"{FAINT_REFUSAL} (band-passed sd {sd:.2f} DN, a clear match: taken only to join groups)"
     return PairShift(i, j, pred, off, quality, agree, disagreement, not reason, reason, round(z, 2),
                      round(second_ratio, 3))
 
@@ -1016,7 +1025,12 @@ def _bridges(n: int, pairs: list[PairShift], active: list[int], pos: np.ndarray,
     from the other. The gate's 250 px is one stage's error for one move, but vertical neighbours of a serpentine
     are up to a row of moves apart, and the open-loop walk between them grew past it: on a 50 × 50 scan the
     pairs between two rows, significance 20-26, were 275-363 px from the stage's guess, and the lower 22 rows
-    (823 tiles) were placed by the stage as a detached group. A false match agrees with no other."""
+    (823 tiles) were placed by the stage as a detached group. A false match agrees with no other.
+
+    Pairs of faint texture (`FAINT_REFUSAL`: a clear match, every other check passed) join two groups where
+    they agree (within BRIDGE_PX), two or more of them, or one that is not weak: on a sparse section's 4 × 4
+    scan a few specks of debris were all that tied a column of tiles to the rest, and the stage placed it 10-14
+    px off. Within a group they are not taken: textured pairs measure it better."""
     groups = _groups(n, [(pairs[k].i, pairs[k].j) for k in active])
     label = np.arange(n) + len(groups)  # a lone tile is its own group
     for g_index, g in enumerate(groups):
@@ -1024,21 +1038,22 @@ def _bridges(n: int, pairs: list[PairShift], active: list[int], pos: np.ndarray,
     taken = set(active)
     links: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
     for k, p in enumerate(pairs):
-        if k in taken or p.accepted or p.offset is None or not p.reason.startswith(STAGE_REFUSAL) or _weak(p):
+        if k in taken or p.accepted or p.offset is None:
+            continue
+        faint = p.reason.startswith(FAINT_REFUSAL)
+        if not (faint or (p.reason.startswith(STAGE_REFUSAL) and not _weak(p))):
             continue
         gi, gj = int(label[p.i]), int(label[p.j])
         if gi == gj:
             continue
         misfit = pos[p.j] - pos[p.i] - off[k]  # how far j's group would move against i's for this pair
-        key, m = ((gi, gj), misfit) if gi < gj else ((gj, gi), -misfit)
+        key, m = ((gi, gj, faint), misfit) if gi < gj else ((gj, gi, faint), -misfit)
         links.setdefault(key, []).append((k, m))
     out = []
-    for items in links.values():
-        if len(items) < BRIDGE_PAIRS:
-            continue
+    for (_, _, faint), items in links.items():
         med = np.median(np.array([m for _, m in items]), axis=0)
         close = [k for k, m in items if math.hypot(*(m - med)) <= BRIDGE_PX]
-        if len(close) >= BRIDGE_PAIRS:
+        if len(close) >= (2 if faint else BRIDGE_PAIRS) or (faint and len(items) == 1 and not _weak(pairs[close[0]])):
             out.extend(close)
     return out
 
