@@ -15,7 +15,9 @@ def test_an_interrupted_run_keeps_the_microscopes_it_finished(tmp_path, monkeypa
 
     def run(overrides, folder, say):  # the bookkeeping only: one microscope's real run is 6–11 min
         ran.append(folder.name)
-        folder.mkdir(parents=True, exist_ok=True)
+        assert not (folder / "cfg").exists()  # every microscope's servers start from the nominal profiles
+        (folder / "cfg").mkdir(parents=True)
+        (folder / "cfg" / "stage.toml").write_text("# what a chain calibrated\n")
         if folder.name == "microscope-01" and len(ran) == 2:
             raise KeyboardInterrupt  # the operator stops the first run in its second microscope
         return {"label": overrides.get("_label"), "chain": "completed", "targets": {}, "figures": {}}

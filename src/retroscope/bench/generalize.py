@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -356,6 +357,9 @@ def bench_generalize(n: int = 20, seed: int = 0, work: Path | None = None,
             runs.append(kept)
             reused.append(i)
             continue
+        # a run cut off on this microscope left its calibration in cfg/: its servers would start from that,
+        # not from the nominal profiles
+        shutil.rmtree(folder, ignore_errors=True)
         runs.append(run_microscope(d, folder, lambda m, i=i: say(i / n, f"microscope {i + 1}/{n}: {m}")))
         with atomic_file(folder / FINISHED) as f:
             f.write(json.dumps({"overrides": d, "result": runs[-1]}, default=str).encode())
