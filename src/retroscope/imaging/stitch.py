@@ -128,7 +128,7 @@ class Alignment:
     pairs_reused: int = 0  # pairs measured before (while the scan ran), not registered again
     # tiles whose place rests on the stage model, with its uncertainty: {"tile", "uncertainty_px", "why"}
     stage_placed: list[dict] = field(default_factory=list)
-    bridged: list[int] = field(default_factory=list)  # indices into pairs the stage refused, taken (_bridges)
+    bridged: list[int] = field(default_factory=list)  # refused pairs taken as bridges (_bridges)
 
     @property
     def unregistered(self) -> list[int]:
@@ -906,6 +906,7 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
         if not dropped:
             break
     groups = _groups(n, [(pairs[k].i, pairs[k].j) for k in active])
+    used = set(active)  # the pairs left after the outlier rounds
     registered = np.zeros(n, bool)
     if groups:
         registered[groups[0]] = True
@@ -922,7 +923,7 @@ def solve_positions(predicted: np.ndarray, pairs: list[PairShift], *,
             why = "one weak pair" if t in weak_tiles else "no accepted pair"
         stage_placed.append({"tile": t, "uncertainty_px": round(float(sigma_of[t]), 1), "why": why})
     return Alignment(positions=pos, predicted=pred, registered=registered, groups=groups, pairs=list(pairs),
-                     used=active, stage_placed=stage_placed, bridged=[k for k in bridged if k in set(active)],
+                     used=active, stage_placed=stage_placed, bridged=[k for k in bridged if k in used],
                      outliers=outliers, residual_rms_px=float(np.sqrt(np.mean(res ** 2))) if len(res) else 0.0,
                      residual_max_px=float(res.max()) if len(res) else 0.0,
                      solve_s=time.perf_counter() - t0)
@@ -1017,6 +1018,7 @@ WEAK_SECOND_RATIO = 0.6
 
 BRIDGE_PAIRS = 3  # pairs the stage alone refused that agree on where one group lies against another
 BRIDGE_PX = 2.0  # how closely they must agree
+FAINT_BRIDGE_PAIRS = 2  # faint-texture pairs that agree likewise (one alone: if it is not weak)
 
 
 def _bridges(n: int, pairs: list[PairShift], active: list[int], pos: np.ndarray, off: np.ndarray) -> list[int]:
@@ -1036,7 +1038,7 @@ def _bridges(n: int, pairs: list[PairShift], active: list[int], pos: np.ndarray,
     for g_index, g in enumerate(groups):
         label[g] = g_index
     taken = set(active)
-    links: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
+    links: dict[tuple[int, int, bool], list[tuple[int, np.ndarray]]] = {}  # (group, group, faint): pairs
     for k, p in enumerate(pairs):
         if k in taken or p.accepted or p.offset is None:
             continue
@@ -1053,7 +1055,8 @@ def _bridges(n: int, pairs: list[PairShift], active: list[int], pos: np.ndarray,
     for (_, _, faint), items in links.items():
         med = np.median(np.array([m for _, m in items]), axis=0)
         close = [k for k, m in items if math.hypot(*(m - med)) <= BRIDGE_PX]
-        if len(close) >= (2 if faint else BRIDGE_PAIRS) or (faint and len(items) == 1 and not _weak(pairs[close[0]])):
+        if len(close) >= (FAINT_BRIDGE_PAIRS if faint else BRIDGE_PAIRS) or (faint and len(items) == 1
+                                                                           and not _weak(pairs[close[0]])):
             out.extend(close)
     return out
 
