@@ -94,3 +94,42 @@ def test_template_match_alone():
     a, b = _shifted_pair(-12.4, 7.8)
     s = template_match(a, b)
     assert s.dx_px == pytest.approx(-12.4, abs=0.15) and s.dy_px == pytest.approx(7.8, abs=0.15)
+
+
+def _sparse_field_pair(dx, dy, shape=(720, 1280), seed=4):
+    """A sparse section's field: tissue on the left quarter only, the rest glass, both under the optics'
+    shading (fixed in the frame, not moving with the content); B has the content moved by (dx, dy) px."""
+    h, w = shape
+    rng = np.random.default_rng(seed)
+    H, W = h + 2 * 400, w + 2 * 400
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (H, W)).astype(np.float32), (0, 0), 2.0)
+    texture = (texture - texture.mean()) * 6
+    yy, xx = np.mgrid[0:H, 0:W]
+    tissue = ((xx - 400) < 0.27 * w).astype(np.float32)  # a section's edge, running down the field
+    tissue = cv2.GaussianBlur(tissue, (0, 0), 8.0)
+    scene = 200.0 - tissue * (70.0 - texture)  # stained tissue darker than the glass
+    vy, vx = np.mgrid[0:h, 0:w]
+    shading = 1.0 - 0.25 * (((vx - w / 2) / w) ** 2 + ((vy - h / 2) / h) ** 2)
+
+    def frame(ox, oy):  # the content at scene (X, Y) is at (X − 400 + ox, Y − 400 + oy)
+        m = np.float32([[1, 0, 400 - ox], [0, 1, 400 - oy]])
+        view = cv2.warpAffine(scene, m, (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP)
+        return np.clip(view * shading + rng.normal(0, 1.0, (h, w)), 0, 255).astype(np.uint8)
+
+    return frame(0.0, 0.0), frame(dx, dy)
+
+
+def test_a_sparse_field_is_registered_where_its_tissue_is():
+    """The camera↔stage and backlash moves on a sparse section (bench generalize seed 1, microscope 9, seed 0,
+    microscope 19: "only 1 of 4 moves could be measured"): the field's centre is glass, and the template
+    placed there matched the shading, fixed in the frame, instead of the tissue. The second opinion is taken
+    where the field has detail."""
+    dx, dy = -64.3, 240.2
+    a, b = _sparse_field_pair(dx, dy)
+    central = template_match(a, b, prior=(dx, dy))
+    assert np.hypot(central.dx_px - dx, central.dy_px - dy) > 50  # (what the centre said: the shading)
+    r = register(a, b, prior=(dx, dy))
+    assert r.ok() and r.disagreement_px < 0.2
+    assert r.dx_px == pytest.approx(dx, abs=0.1) and r.dy_px == pytest.approx(dy, abs=0.1)
+    r = register(a, b)  # without the commanded move as a prior too
+    assert r.ok() and np.hypot(r.dx_px - dx, r.dy_px - dy) < 0.1

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from retroscope.imaging.focus import to_luma
+from retroscope.imaging.focus import texture_highpass, to_luma
 
 COARSE_FACTOR = 4
 FINE_MAX = (512, 384)  # largest fine-pass window (cols, rows)
@@ -122,8 +122,10 @@ def _upsampled_peak(full: np.ndarray, shape: tuple[int, int], dx0: float, dy0: f
     return dx0 + grid[ix], dy0 + grid[iy], float(cc[iy, ix])
 
 
-def _overlap(shape: tuple[int, int], dx: int, dy: int, max_size: tuple[int, int] | None):
-    """Slices of A and B covering the same content when it moved by (dx, dy); None if too small."""
+def _overlap(shape: tuple[int, int], dx: int, dy: int, max_size: tuple[int, int] | None,
+             texture: np.ndarray | None = None):
+    """Slices of A and B covering the same content when it moved by (dx, dy); None if too small. A window
+    of at most `max_size` is taken at the overlap's centre, or where A is most textured (`texture_map`)."""
     h, w = shape
     x0, x1 = max(0, -dx), min(w, w - dx)
     y0, y1 = max(0, -dy), min(h, h - dy)
@@ -131,10 +133,39 @@ def _overlap(shape: tuple[int, int], dx: int, dy: int, max_size: tuple[int, int]
         return None
     if max_size is not None:
         cw, ch = min(max_size[0], x1 - x0), min(max_size[1], y1 - y0)
-        cx, cy = (x0 + x1) // 2, (y0 + y1) // 2
-        x0, x1 = cx - cw // 2, cx - cw // 2 + cw
-        y0, y1 = cy - ch // 2, cy - ch // 2 + ch
+        if texture is None:
+            cx, cy = (x0 + x1) // 2, (y0 + y1) // 2
+            x0, y0 = cx - cw // 2, cy - ch // 2
+        else:
+            x0, y0 = _most_textured(texture, (cw, ch), (x0, x1 - cw), (y0, y1 - ch))
+        x1, y1 = x0 + cw, y0 + ch
     return (slice(y0, y1), slice(x0, x1)), (slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx))
+
+
+TEXTURE_CELL = 4  # px per cell of the texture map (texture_highpass works at a quarter of the size)
+
+
+def texture_map(luma: np.ndarray) -> np.ndarray:
+    """High-pass energy of the luma per TEXTURE_CELL × TEXTURE_CELL cell: where the image has detail (on a
+    sparse section, the tissue; not the glass, whose only pattern is the optics' shading, fixed in the frame)."""
+    hp = texture_highpass(luma)
+    return hp * hp
+
+
+def _most_textured(texture: np.ndarray, size: tuple[int, int], xs: tuple[int, int], ys: tuple[int, int]
+                   ) -> tuple[int, int]:
+    """Origin (px, within xs × ys inclusive) of the size (cols, rows) window holding the most texture."""
+    c = TEXTURE_CELL
+    kw, kh = max(1, size[0] // c), max(1, size[1] // c)
+    ii = cv2.integral(texture.astype(np.float64))
+    sums = ii[kh:, kw:] - ii[:-kh, kw:] - ii[kh:, :-kw] + ii[:-kh, :-kw]  # [y, x]: window at cell (y, x)
+    gx0, gx1 = -(-xs[0] // c), max(xs[1] // c, -(-xs[0] // c))
+    gy0, gy1 = -(-ys[0] // c), max(ys[1] // c, -(-ys[0] // c))
+    sub = sums[gy0:gy1 + 1, gx0:gx1 + 1]
+    if not sub.size:
+        return xs[0], ys[0]
+    iy, ix = np.unravel_index(int(np.argmax(sub)), sub.shape)
+    return (int(np.clip((gx0 + ix) * c, xs[0], xs[1])), int(np.clip((gy0 + iy) * c, ys[0], ys[1])))
 
 
 def _check_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,7 +187,7 @@ def phase_correlation(a: np.ndarray, b: np.ndarray, *, upsample: int = 20,
 
 
 def _phase_correlation(la: np.ndarray, lb: np.ndarray, upsample: int,
-                       prior: tuple[float, float] | None) -> Shift:
+                       prior: tuple[float, float] | None, texture: np.ndarray | None = None) -> Shift:
     if upsample < 1:
         raise ValueError(f"upsample must be ≥ 1 (got {upsample})")
     h, w = la.shape
@@ -172,7 +203,7 @@ def _phase_correlation(la: np.ndarray, lb: np.ndarray, upsample: int,
     dx, dy = cdx * f, cdy * f
     quality = 0.0
     for _ in range(2):  # fine pass; a second one if the residual moved the overlap a lot
-        sl = _overlap((h, w), int(round(dx)), int(round(dy)), FINE_MAX)
+        sl = _overlap((h, w), int(round(dx)), int(round(dy)), FINE_MAX, texture)
         if sl is None:
             raise RegistrationError(f"no usable overlap for a shift of ({dx:.0f}, {dy:.0f}) px in a "
                                     f"{w}×{h} frame")
@@ -203,14 +234,21 @@ def template_match(a: np.ndarray, b: np.ndarray, *, prior: tuple[float, float] |
     return _template_match(la, lb, prior, patch_fraction)
 
 
-def _template_match(la: np.ndarray, lb: np.ndarray, prior, patch_fraction: float) -> Shift:
+def _template_match(la: np.ndarray, lb: np.ndarray, prior, patch_fraction: float,
+                    texture: np.ndarray | None = None) -> Shift:
     h, w = la.shape
     f = COARSE_FACTOR if min(h, w) >= 8 * MIN_OVERLAP_PX else 1
     pw, ph = max(16, int(w * patch_fraction)), max(16, int(h * patch_fraction))
     px, py = (0.0, 0.0) if prior is None else prior
-    # patch in A placed so that it lands near B's centre after the (expected) move
+    # patch in A placed so that it lands near B's centre after the (expected) move, or (`texture`) on A's
+    # most textured part that lands inside B
     x0 = int(np.clip(round((w - pw) / 2 - px), 0, w - pw))
     y0 = int(np.clip(round((h - ph) / 2 - py), 0, h - ph))
+    if texture is not None:  # (its fine search, f + 2 px each way, inside B too)
+        m = f + 2
+        xs = (int(np.clip(m - px, 0, w - pw)), int(np.clip(w - pw - m - px, 0, w - pw)))
+        ys = (int(np.clip(m - py, 0, h - ph)), int(np.clip(h - ph - m - py, 0, h - ph)))
+        x0, y0 = _most_textured(texture, (pw, ph), xs, ys)
     sa = cv2.resize(la, (w // f, h // f), interpolation=cv2.INTER_AREA) if f > 1 else la
     sb = cv2.resize(lb, (w // f, h // f), interpolation=cv2.INTER_AREA) if f > 1 else lb
     tpl = sa[y0 // f:(y0 + ph) // f, x0 // f:(x0 + pw) // f]
@@ -246,4 +284,15 @@ def register(a: np.ndarray, b: np.ndarray, *, prior: tuple[float, float] | None 
         return Registration(pc.dx_px, pc.dy_px, pc.quality, None, 0.0, True)
     tm = _template_match(la, lb, (pc.dx_px, pc.dy_px) if prior is None else prior, 0.4)
     dis = float(math.hypot(pc.dx_px - tm.dx_px, pc.dy_px - tm.dy_px))
+    if dis > agree_px:
+        # a second opinion from where A has detail: on a sparse section the centre (where the fine window
+        # and the template sit) can be glass, whose only pattern is the shading fixed in the frame; the
+        # template then matched that, 0 px away at NCC 0.93, where the tissue moved 250 px (bench
+        # generalize seed 1, microscope 9)
+        texture = texture_map(la)
+        pc2 = _phase_correlation(la, lb, upsample, prior, texture)
+        tm2 = _template_match(la, lb, (pc2.dx_px, pc2.dy_px) if prior is None else prior, 0.4, texture)
+        dis2 = float(math.hypot(pc2.dx_px - tm2.dx_px, pc2.dy_px - tm2.dy_px))
+        if dis2 <= agree_px:
+            return Registration(pc2.dx_px, pc2.dy_px, pc2.quality, tm2, dis2, True)
     return Registration(pc.dx_px, pc.dy_px, pc.quality, tm, dis, dis <= agree_px)
