@@ -77,3 +77,22 @@ def test_the_stitch_is_scored_against_where_each_tile_truly_was(tmp_path):
     assert score["tiles_with_content"] == 9 and score["unregistered_with_content"] == 0
     assert abs(score["mean_px"] - e.mean()) < 1e-9
     assert score["max_px"] < 0.5
+    assert score["stage_placed"] == [] and score["stage_placed_beyond"] == 0
+
+    # a tile the stitch could not measure (its overlaps glass): placed by the stage, 30 px off here, and listed
+    # with the stage's uncertainty; honest while the error is within 3 × that, not beyond
+    stitched = json.loads((out / "stitch.json").read_text())
+    t4 = next(t for t in stitched["per_tile"] if t["index"] == 4)
+    t4["registered"] = False
+    t4["solved_px"] = [t4["solved_px"][0] + 30.0, t4["solved_px"][1]]
+    for sigma, beyond in ((15.0, 0), (5.0, 1)):
+        stitched["summary"]["stage_placed"] = [{"tile": stitched["per_tile"].index(t4), "uncertainty_px": sigma,
+                                                "why": "no accepted pair"}]
+        (out / "stitch.json").write_text(json.dumps(stitched))
+        placed = generalize._stitch_errors_px(out, frames, cfg.optics.model_dump(mode="json"))
+        assert placed["unregistered_with_content"] == 1 and placed["stage_placed_beyond"] == beyond
+        assert placed["stage_placed"][0]["tile"] == 4 and abs(placed["stage_placed"][0]["error_px"] - 30.0) < 1.0
+        others = [i for i, r in enumerate(recs) if r.index != 4]
+        assert abs(placed["mean_px"] - position_errors(np.array([solved[recs[i].index] for i in others]),
+                                                       truth_px[others]).mean()) < 1e-9
+        assert placed["all_content_mean_px"] > placed["mean_px"] + 2.0  # (the old figure: 30 px over 9 tiles)

@@ -72,8 +72,9 @@ def test_the_chain_from_nominal_measures_the_reference(tmp_path):
 
 def test_a_failing_step_stops_the_chain_with_advice(tmp_path):
     """On blank glass the camera↔stage step cannot register anything: the chain stops there, says what to do,
-    and keeps the pixel scale it measured before."""
-    cfg = load_sim_config(None)
+    and keeps the pixel scale it measured before. (A small section, 14 mm from the stage: further than the
+    search for tissue goes.)"""
+    cfg = load_sim_config(None).with_overrides({"specimen": {"extent_mm": [2.0, 2.0]}})
     inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="4x")
     inst.sim.stage.place_um(-14_000.0, 0.0, 0.0)  # beyond the section: glass
     store = ProfileStore(tmp_path)
@@ -124,3 +125,74 @@ def test_the_chain_finds_textured_tissue_near_a_glass_start(tmp_path):
     assert any("moved to textured tissue" in m for m in messages), messages
     assert info.result["summary"]["rotation_deg"] == pytest.approx(cfg.optics.camera_rotation_deg, abs=0.2)
     assert textured_blocks(vm.camera.snap().image, 0.6).sum() >= GOOD_BLOCKS  # left where it measured
+
+
+def test_a_higher_objective_over_a_lumen_is_given_a_textured_spot(tmp_path):
+    """The field the chain works on is textured at 4x, but at its centre, where the 20x looks, lies a lumen:
+    glass (bench generalize seed 1, microscope 16: "no focus peak found for z within ±55 µm with 20x"). Where a
+    step's sweep at the higher objective finds no peak, the chain centres the 4x view's most textured spot for
+    it, back at the z where the step began, and runs the step again."""
+    from retroscope.calibration.find_tissue import GOOD_BLOCKS, _score, textured_blocks
+    from retroscope.imaging.focus import texture_highpass
+    from retroscope.motion import default_objective
+
+    cfg = load_sim_config(None)
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="4x")
+    vm = inst.sim
+    at = (0.0, 2800.0)
+    vm.stage.place_um(*at, vm.truth_focus_z_um(*at))
+    view = vm.camera.snap().image
+    centre, count = _score(textured_blocks(view, 0.6))
+    assert centre and count >= GOOD_BLOCKS  # (a field the chain takes as it is)
+    hp = texture_highpass(view)
+    h, w = hp.shape
+    assert hp[int(h * 0.42):int(h * 0.58), int(w * 0.42):int(w * 0.58)].std() < 1.0  # (the 20x's: glass)
+    store = ProfileStore(tmp_path)
+    for name in ("4x", "20x"):  # what a user can write: engraved magnification, nominal µm/px, no rotation
+        o = default_objective(name)
+        o.um_per_px["full"] = 2.0 * 4.0 / o.magnification
+        o.matrix["full"] = (np.eye(2) / o.um_per_px["full"]).tolist()
+        store.save_objective(o)
+    messages = []
+    with JobRunner(inst) as runner:
+        runner.subscribe(lambda ev: messages.append(ev.message) if ev.event == "progress" else None)
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "offsets",
+                                                           "offsets_objectives": ["20x"], **SHORT}), timeout_s=600)
+    assert info.state is JobState.completed, info.error
+    assert any("no focus peak" in m and "centred a textured spot for 20x" in m for m in messages), messages
+    measured = info.result["summary"]["offsets"]["20x"]["parfocal_um"]
+    truth = cfg.optics.objectives["20x"].parfocal_um - cfg.optics.objectives["4x"].parfocal_um
+    assert abs(measured - truth) <= cfg.dof_um("20x"), (measured, truth)
+
+
+# bench generalize seed 1, microscope 15: a sparse section whose tissue lies more than 2 fields from the start
+FAR_TISSUE = {"seed": 424464, "specimen": {"tissue_fraction": 0.3},
+              "stage": {"x": {"um_per_step": 1.4123, "backlash_steps": 108.7},
+                        "y": {"um_per_step": 3.5572, "backlash_steps": 77.5}},
+              "optics": {"camera_rotation_deg": -158.97, "flip_y": True}}
+
+
+def test_the_search_for_tissue_goes_on_past_two_fields_where_none_will_do(tmp_path):
+    """Within 2 fields of the start, no field of this sparse section will do (8 of 16 blocks at best, the
+    centre blank: the chain stopped there); the search goes on, ring by ring, and the matrix is measured on
+    the tissue it finds further out."""
+    from retroscope.calibration.find_tissue import RINGS
+
+    cfg = load_sim_config(None).with_overrides(FAR_TISSUE)
+    inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="4x")
+    inst.sim.stage.place_um(0.0, 0.0, 0.0)
+    store = ProfileStore(tmp_path)
+    o = store.load_objective("4x")
+    o.um_per_px["full"] = 1.988  # as the pixel scale step measured it
+    store.save_objective(o)
+    messages = []
+    with JobRunner(inst) as runner:
+        runner.subscribe(lambda ev: messages.append(ev.message) if ev.event == "progress" else None)
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "camera_stage",
+                                                           "until_step": "camera_stage", **SHORT}), timeout_s=600)
+    assert info.state is JobState.completed, info.error
+    visited = [int(m.split("field ")[1].split(" of")[0]) for m in messages if "looking for textured tissue" in m]
+    assert max(visited) > (2 * RINGS + 1) ** 2 - 1, visited  # past the first two rings
+    assert any("moved to textured tissue" in m for m in messages), messages
+    s = info.result["summary"]  # −158.97° with y flipped is 21.03° with x flipped (the smaller angle is said)
+    assert s["rotation_deg"] == pytest.approx(-158.97 + 180.0, abs=0.2) and s["flip_x"] and not s["flip_y"]

@@ -14,11 +14,11 @@ client then, per microscope:
    stitching, a re-localization on that scan, a hand move and another re-localization (scored: the change of
    the instrument's position against the true hand move).
 
-Scoring reads the simulator's truth through `/sim/truth` only (the config it reports holds the drawn values).
-A chain that stops with a message and advice counts as `refused_clearly`; a chain that completes with a
-calibration outside its target counts as `silently_wrong`. `stitch_0.5px` cannot be scored from outside (a
-client never sees where each tile truly was): it is reported as null, with the stitch job's tiles and unregistered count
-in the per-microscope detail.
+Scoring reads the simulator's truth through `/sim/truth` and `/sim/frames` only (the config it reports holds
+the drawn values; the frames, where each frame truly was). A chain that stops with a message and advice counts
+as `refused_clearly`; a chain that completes with a calibration outside its target counts as `silently_wrong`.
+`stitch_0.5px` scores the tiles the registration measured (mean error ≤ 0.5 px) and the tiles it could not
+measure and placed by the stage by whether they lie within what the stitch said of them (`_stitch_errors_px`).
 """
 
 from __future__ import annotations
@@ -195,17 +195,28 @@ def _rotation_error_deg(measured: list[list[float]], truth: dict) -> float:
     return abs(math.degrees(math.atan2(m[1, 0], m[0, 0])))
 
 
+STAGE_PLACED_SIGMAS = 3.0  # a tile the stitch placed by the stage is honest while its error is within this × what it said
+
+
 def _stitch_errors_px(folder: Path, frames: list[dict], optics: dict) -> dict:
-    """The stitch's tile positions against where the frames truly were (/sim/frames), after the mean offset: mean
-    and max over the tiles with content (a blank field of a sparse section has nothing to misplace), and how
-    many of those the registration did not place."""
+    """The stitch's tile positions against where the frames truly were (/sim/frames), over the tiles with
+    content (a blank field of a sparse section has nothing to misplace).
+
+    A tile the registration measured is scored by its error (`mean_px`, `max_px`: the target is the mean, after
+    the mean offset of those tiles). A tile it could not measure (its overlaps blank glass: an isolated fragment
+    of a sparse section, more than a field from any other tissue) the stitch places by the stage and lists with
+    the stage's uncertainty (`stage_placed`); no image can say where it lies, so it is scored by whether its
+    error is within STAGE_PLACED_SIGMAS × that uncertainty (`stage_placed_beyond`: not honest). The mean over all
+    the tiles with content, measured or not, is reported too (`all_content_mean_px`, `all_content_max_px`)."""
     from retroscope.acquisition.scan import load_scan
-    from retroscope.imaging.stitch import position_errors
 
     meta, recs = load_scan(folder)
-    per_tile = {t["index"]: t for t in json.loads((folder / "stitch.json").read_text(encoding="utf-8"))["per_tile"]}
+    stitched = json.loads((folder / "stitch.json").read_text(encoding="utf-8"))
+    per_tile = {t["index"]: t for t in stitched["per_tile"]}
+    order = [t["index"] for t in stitched["per_tile"]]
+    stated = {order[p["tile"]]: p["uncertainty_px"] for p in stitched["summary"].get("stage_placed", [])}
     times = np.array([f["timestamp_s"] for f in frames])
-    solved, true_um, unregistered = [], [], 0
+    solved, true_um, registered, index = [], [], [], []
     for r in recs:
         k = int(np.argmin(np.abs(times - r.time_s)))
         if abs(times[k] - r.time_s) > 1e-6:
@@ -215,17 +226,29 @@ def _stitch_errors_px(folder: Path, frames: list[dict], optics: dict) -> dict:
         f = frames[k]["stage_um"]
         true_um.append((f["x"], f["y"]))
         solved.append(per_tile[r.index]["solved_px"])
-        unregistered += not per_tile[r.index]["registered"]
+        registered.append(bool(per_tile[r.index]["registered"]))
+        index.append(r.index)
     th = math.radians(optics["camera_rotation_deg"])
     rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     flips = np.diag([-1.0 if optics["flip_x"] else 1.0, -1.0 if optics["flip_y"] else 1.0])
     binning = 1 if meta["camera"]["mode"] == "full" else 2
     a_true = rot @ flips / (optics["objectives"][meta["objective"]]["um_per_px"] * binning)
-    if len(solved) < 2:
-        return {"tiles_with_content": len(solved)}
-    e = position_errors(np.array(solved, float), -(np.array(true_um, float) @ a_true.T))
-    return {"tiles_with_content": len(solved), "unregistered_with_content": unregistered,
-            "mean_px": float(e.mean()), "max_px": float(e.max())}
+    reg = np.array(registered, bool)
+    out: dict = {"tiles_with_content": len(solved), "unregistered_with_content": int((~reg).sum())}
+    if reg.sum() < 2:
+        return out
+    d = np.array(solved, float) + np.array(true_um, float) @ a_true.T  # solved − true (true origin: −A·s)
+    every = d - d.mean(axis=0)
+    d -= d[reg].mean(axis=0)
+    e = np.hypot(d[:, 0], d[:, 1])
+    placed = [{"tile": i, "error_px": round(float(err), 2), "uncertainty_px": stated.get(i)}
+              for i, err, ok in zip(index, e, reg) if not ok]
+    beyond = sum(p["uncertainty_px"] is None or p["error_px"] > STAGE_PLACED_SIGMAS * p["uncertainty_px"]
+                 for p in placed)
+    out.update(mean_px=float(e[reg].mean()), max_px=float(e[reg].max()), stage_placed=placed,
+               stage_placed_beyond=int(beyond), all_content_mean_px=float(np.hypot(*every.T).mean()),
+               all_content_max_px=float(np.hypot(*every.T).max()))
+    return out
 
 
 def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) -> dict:
@@ -298,10 +321,12 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
                     st = scope.run("stitch", {"folder": scan.get("out")}) if scan.get("out") else None
                     if st:
                         frames = scope._json("GET", "/sim/frames")["frames"]
+                        (folder / SIM_FRAMES).write_text(json.dumps(frames), encoding="utf-8")  # to score again
                         err = _stitch_errors_px(Path(scan["out"]), frames, truth["optics"])
                         out["figures"]["stitch"] = {"tiles": st["tiles"], "unregistered": len(st["unregistered"]),
                                                     **err}
-                        t["stitch_0.5px"] = err.get("mean_px", math.inf) <= 0.5
+                        t["stitch_0.5px"] = (err.get("mean_px", math.inf) <= 0.5
+                                             and err.get("stage_placed_beyond") == 0)
                 except JobFailed as exc:
                     out["figures"]["stitch"] = str(exc)
                     t["stitch_0.5px"] = False
@@ -331,6 +356,7 @@ def run_microscope(overrides: dict, folder: Path, say: Callable[[str], None]) ->
 
 
 FINISHED = "finished.json"  # a microscope's result, beside the drawn overrides it was run with
+SIM_FRAMES = "sim-frames.json"  # where the simulator says the frames truly were (scoring only)
 
 
 def _finished(folder: Path, overrides: dict) -> dict | None:

@@ -21,8 +21,8 @@ from pydantic import BaseModel, Field, model_validator
 from scipy.optimize import least_squares
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, Session, now_iso,
-                                          require_axes, takeup_steps, write_report)
+from retroscope.calibration.common import (AxisShift, CalibrationError, CalibrationParams, NoFocusPeak, Session,
+                                          now_iso, require_axes, takeup_steps, write_report)
 from retroscope.imaging.focus import focus_score
 from retroscope.motion.profiles import Calibrated
 
@@ -409,7 +409,7 @@ class BacklashJob(Job):
             m.move_raw_steps(dz=step)
         scores = np.array(scores)
         if scores.max() <= 0 or scores.max() < 1.5 * np.median(scores):
-            raise CalibrationError(f"backlash: no focus peak found for z within ±{span_um:.0f} µm with "
+            raise NoFocusPeak(f"backlash: no focus peak found for z within ±{span_um:.0f} µm with "
                                    f"{params.z_objective} (blank field, or far from focus: focus on a textured "
                                    "spot first, or raise z_search_um)")
         ipk = int(np.argmax(scores))

@@ -24,7 +24,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobCancelled, JobContext, job_class, register_job
-from retroscope.calibration.common import CalibrationError, CalibrationParams
+from retroscope.calibration.common import CalibrationError, CalibrationParams, NoFocusPeak
 
 Step = Literal["pixel_scale", "camera_stage", "stage_scale", "backlash", "offsets"]
 STEPS: tuple[str, ...] = ("pixel_scale", "camera_stage", "stage_scale", "backlash", "offsets")
@@ -148,7 +148,8 @@ class CalibrateAllJob(Job):
                 sub_hi = lo + (hi - lo) * (j + 1) / len(jobs)
                 label = f"{i + 1}/{len(STEPS)} {step.replace('_', ' ')} ({p.get('objective')})"
                 results.append(self._run_step(ctx, step, kind, p, sub_lo, sub_hi, label,
-                                              required=(step != "pixel_scale" or j == 0)))
+                                              required=(step != "pixel_scale" or j == 0),
+                                              spot=_higher_objective(kind, p, main)))
             if nose.active != main:
                 nose.set_active(main)
             outcomes.append(StepOutcome(step=step, state="completed", results=[r for r in results if r]))
@@ -158,11 +159,21 @@ class CalibrateAllJob(Job):
         ctx.progress(1.0, "calibration chain completed")
         return CalibrateAllResult(objective=main, steps=outcomes, summary=_summary(outcomes))
 
-    def _run_step(self, ctx, step, kind, params, lo, hi, label, required: bool) -> dict | None:
+    def _run_step(self, ctx, step, kind, params, lo, hi, label, required: bool,
+                  spot: tuple[str, str] | None = None) -> dict | None:
+        """One step's job. `spot` (main objective, higher one): where the higher one's sweep sees no focus peak,
+        a textured spot for it is centred at the main one and the job runs once more."""
         cls = job_class(kind)
         sub = _PhaseContext(ctx, lo, hi, label)
+        z0 = ctx.session(params.get("config_dir")).motion.position_um()[2] if spot else None
         try:
-            result = cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
+            try:
+                result = cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
+            except NoFocusPeak as exc:
+                if spot is None:
+                    raise
+                self._centre_spot(sub, params, spot, exc, z0)
+                result = cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
         except JobCancelled:
             raise
         except Exception as exc:  # noqa: BLE001  (every failure stops the chain with its message and advice)
@@ -175,6 +186,22 @@ class CalibrateAllJob(Job):
         out = result.model_dump(mode="json") if isinstance(result, BaseModel) else dict(result)
         out["kind"] = kind
         return out
+
+    def _centre_spot(self, ctx, params: dict, spot: tuple[str, str], why: NoFocusPeak, z_um: float | None) -> None:
+        """At the main objective, the most textured spot for the higher one to the centre, at the z where the
+        step began (or the step's error, with what was seen)."""
+        from retroscope.calibration.common import Session
+        from retroscope.calibration.find_tissue import centre_for_objective
+
+        main, higher = spot
+        ses = Session(ctx, CalibrationParams(objective=main, config_dir=params.get("config_dir"),
+                                             camera_mode=params.get("camera_mode")))
+        try:
+            done = centre_for_objective(ses, higher, z_um)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{why}; {exc}") from None
+        ctx.progress(0.0, f"{why}: centred a textured spot for {higher} ({done['moved_px']} px in the {main} view) "
+                          "and trying again")
 
     def _centre_on_tissue(self, ctx: JobContext, params: CalibrateAllParams, main: str, at: float, i: int) -> None:
         from retroscope.calibration.common import Session
@@ -202,6 +229,17 @@ class CalibrateAllJob(Job):
         finally:
             ctx.acquire_hardware()
         ctx.progress(at, "slide changed: going on")
+
+
+def _higher_objective(kind: str, params: dict, main: str) -> tuple[str, str] | None:
+    """(main, the objective the job focuses at) for the jobs that focus at another objective than the main one."""
+    if kind == "calibrate.backlash" and "z" in params.get("axes", []):
+        higher = params.get("z_objective")
+    elif kind == "calibrate.stage_scale" and params.get("axes") == ["z"] or kind == "calibrate.offsets":
+        higher = params.get("objective")
+    else:
+        return None
+    return (main, higher) if higher and higher != main else None
 
 
 def _stage_scale_steps(ctx: JobContext, params: CalibrateAllParams, main: str) -> int:

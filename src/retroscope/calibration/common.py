@@ -38,6 +38,10 @@ class CalibrationError(RuntimeError):
     """A calibration cannot succeed; the message says why. Nothing was written to the profiles."""
 
 
+class NoFocusPeak(CalibrationError):
+    """A focus sweep at an objective saw no peak: its (smaller) field is blank glass, or focus is far off."""
+
+
 class CalibrationParams(JobParams):
     objective: str | None = Field(None, description="objective profile name (default: the one in use)")
     config_dir: Path | None = Field(None, description="profile folder (default: the user config dir)")

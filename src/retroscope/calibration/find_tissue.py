@@ -8,7 +8,9 @@ glass: the chain then stopped at camera_stage with advice (5 of 6 sparse microsc
 A person would look around for tissue; so does this. Texture is the luma's high-pass spread in 4 × 4 blocks
 of the field, against the sensor's noise measured from two frames at the same place (glass: ~1× the noise,
 tissue: 15-30×). Visited in rings around the start, about a field apart (nominal scale: the camera↔stage
-matrix is not known yet), the first field textured enough is kept; else the best one seen, if any will do.
+matrix is not known yet), the first field textured enough is kept; else the best one seen, if any will do;
+else the search goes on to MAX_RINGS (on a sparse section the tissue can lie further: 8 of 16 blocks at best
+within 2 fields, bench generalize seed 1, microscope 15).
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ BLOCKS = 4  # the field in 4 × 4 blocks
 TEXTURE_SNR = 4.0  # a block is textured when its high-pass SD is this many times the noise's
 GOOD_BLOCKS = 12  # of 16 textured (and the central 2 × 2 all): a field the chain can work on
 ENOUGH_BLOCKS = 8  # the best field seen, when none is good, must have at least this many (and its centre)
-RINGS = 2  # fields searched: (2·RINGS + 1)² around the start
+RINGS = 2  # fields searched first: (2·RINGS + 1)² around the start
+MAX_RINGS = 4  # and on to these where none of those will do (a sparse section: 8 of 16 blocks at best within 2)
 SPACING = 0.8  # of the field's shorter side between visited fields (the nominal scale may be 20 % off)
 
 
@@ -78,8 +81,21 @@ def centre_on_tissue(ses: Session) -> dict:
             return False
         return True
 
-    cells = _rings(RINGS)[1:]
+    def settle_for_best() -> dict | None:
+        """The best field seen, where it will do (its centre and ENOUGH_BLOCKS textured, again when back)."""
+        (c, n), where = max(seen, key=lambda e: (e[0][0], e[0][1]))
+        if c and n >= ENOUGH_BLOCKS and go(where):
+            s = _score(textured_blocks(ses.snap(), noise))
+            if s[0] and s[1] >= ENOUGH_BLOCKS:
+                return {"moved": True, "textured_blocks": s[1], "offset_steps": here.astype(int).tolist()}
+        return None
+
+    cells = _rings(MAX_RINGS)[1:]
     for k, (i, j) in enumerate(cells):
+        if max(abs(i), abs(j)) == RINGS + 1 and max(abs(i), abs(j)) > max(map(abs, cells[k - 1])):
+            found = settle_for_best()  # the near rings hold a field that will do: not further afield
+            if found is not None:
+                return found
         ctx.progress(ctx._rec.progress, f"looking for textured tissue: field {k + 1} of {len(cells)}")  # noqa: SLF001
         if not go(np.array([i * step[0], j * step[1]])):
             continue
@@ -87,12 +103,62 @@ def centre_on_tissue(ses: Session) -> dict:
         if s[0] and s[1] >= GOOD_BLOCKS:
             return {"moved": True, "textured_blocks": s[1], "offset_steps": here.astype(int).tolist()}
         seen.append((s, here.copy()))
-    (c, n), where = max(seen, key=lambda e: (e[0][0], e[0][1]))
-    if c and n >= ENOUGH_BLOCKS and go(where):
-        s = _score(textured_blocks(ses.snap(), noise))
-        if s[0] and s[1] >= ENOUGH_BLOCKS:
-            return {"moved": True, "textured_blocks": s[1], "offset_steps": here.astype(int).tolist()}
+    found = settle_for_best()
+    if found is not None:
+        return found
+    (c, n), _ = max(seen, key=lambda e: (e[0][0], e[0][1]))
     go(np.zeros(2))
-    raise CalibrationError(f"no textured tissue within {RINGS} fields of where the stage was (best: {n} of "
+    raise CalibrationError(f"no textured tissue within {MAX_RINGS} fields of where the stage was (best: {n} of "
                            f"{BLOCKS * BLOCKS} blocks of the field textured, centre {'textured' if c else 'blank'}); "
                            "the field must show tissue all over for the stage to be measured against it")
+
+
+SPOT_CELL_PX = 64  # the field in cells this size (px) to find a textured spot for a higher objective
+SPOT_TEXTURED = 0.5  # of the cells of the spot (the higher objective's field and its parcentric reach) textured
+PARCENTRIC_REACH_UM = 40.0  # how far a higher objective's centre may lie from the main one's, uncalibrated
+
+
+def centre_for_objective(ses: Session, objective: str, z_um: float | None = None) -> dict:
+    """Bring the most textured spot of the main objective's view, the size of `objective`'s field (as far as
+    its parcentric offset may reach; the nearest of the most textured), to the centre of the view, where
+    `objective` looks (the z where it was, `z_um`, approached from below); at the main objective,
+    through its camera↔stage matrix. A field textured at 4x can leave a 20x on glass (a hole in the section, a
+    sparse fragment): the z backlash's "no focus peak" (bench generalize seed 1, microscope 16). What was done,
+    for the report; CalibrationError with advice when no spot of the view is textured enough."""
+    nose = ses.ctx.instrument.nosepiece
+    if nose.active != ses.objective_name:
+        nose.set_active(ses.objective_name)
+    A = ses.require_matrix("centring a textured spot")
+    hi = ses.store.load_objective(objective)
+    a, b = ses.snap(), ses.snap()
+    noise = float(np.std(texture_highpass(a) - texture_highpass(b))) / np.sqrt(2.0)
+    hp = texture_highpass(b)  # a quarter of the size
+    c = SPOT_CELL_PX // 4
+    rows, cols = hp.shape[0] // c, hp.shape[1] // c
+    cells = hp[:rows * c, :cols * c].reshape(rows, c, cols, c).std(axis=(1, 3)) >= TEXTURE_SNR * max(noise, 0.1)
+    h, w = b.shape[:2]
+    upp = float(1.0 / np.sqrt(abs(np.linalg.det(A))))
+    reach = 2 * PARCENTRIC_REACH_UM / upp
+    scale = ses.objective.magnification / hi.magnification
+    kw = min(cols, max(1, int(np.ceil((w * scale + reach) / SPOT_CELL_PX))))
+    kh = min(rows, max(1, int(np.ceil((h * scale + reach) / SPOT_CELL_PX))))
+    ii = np.pad(cells.astype(float).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    share = (ii[kh:, kw:] - ii[:-kh, kw:] - ii[kh:, :-kw] + ii[:-kh, :-kw]) / (kw * kh)
+    cy, cx = (np.mgrid[0:share.shape[0], 0:share.shape[1]] + np.array([kh, kw])[:, None, None] / 2) * SPOT_CELL_PX
+    dist = np.hypot(cx - w / 2, cy - h / 2)
+    best = np.unravel_index(int(np.argmax(share - 1e-6 * dist)), share.shape)  # the most textured; then nearest
+    if share[best] < SPOT_TEXTURED:
+        raise CalibrationError(f"no spot of the {ses.objective_name} view is textured all over for {objective} (best: "
+                               f"{share.max():.0%} of it textured)")
+    spot = np.array([cx[best], cy[best]])
+    d_um = np.linalg.solve(A, np.array([w / 2, h / 2]) - spot)  # the content moves from the spot to the centre
+    steps = [int(round(d_um[i] / ses.stage_profile.axis(ax).um_per_step)) for i, ax in enumerate("xy")]
+    take = [takeup_steps(ses.stage_profile.axis(ax)) for ax in "xy"]
+    dz, take_z = 0, 0
+    if z_um is not None:  # where the failed sweep began: it ended far from focus
+        take_z = takeup_steps(ses.stage_profile.z)
+        dz = int(round((z_um - ses.motion.position_um()[2]) / ses.stage_profile.z.um_per_step))
+    ses.motion.move_raw_steps(dx=steps[0] - take[0], dy=steps[1] - take[1], dz=dz - take_z)
+    ses.motion.move_raw_steps(dx=take[0], dy=take[1], dz=take_z)
+    return {"moved_px": (spot - np.array([w / 2, h / 2])).round(1).tolist(), "steps": steps,
+            "textured_share": round(float(share[best]), 2)}

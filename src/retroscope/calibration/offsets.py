@@ -16,8 +16,8 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from retroscope.acquisition.jobs import Job, JobContext, register_job
-from retroscope.calibration.common import (CalibrationError, CalibrationParams, Session, measure, now_iso, takeup_steps,
-                                          write_report)
+from retroscope.calibration.common import (CalibrationError, CalibrationParams, NoFocusPeak, Session, measure, now_iso,
+                                          takeup_steps, write_report)
 from retroscope.imaging.focus import focus_score, gaussian_peak
 from retroscope.motion.controller import matrix_for_mode
 from retroscope.motion.profiles import Calibrated
@@ -49,7 +49,7 @@ def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: f
         samples.append({"z_um": zs.tolist(), "score": ss.tolist()})
     i = int(np.argmax(ss))
     if ss.max() <= 0 or ss.max() < 1.1 * np.median(ss) or i in (0, n - 1):
-        raise CalibrationError(f"offsets: no focus peak within ±{half_range_um:.0f} µm of {centre_um:.1f} µm "
+        raise NoFocusPeak(f"offsets: no focus peak within ±{half_range_um:.0f} µm of {centre_um:.1f} µm "
                                f"(objective {ses.objective_name}; blank field or far from focus)")
     # the fit spans the curve's top (≥ half the peak), not just the best sample's neighbours: a low-NA
     # objective's curve is flat-topped and its noisy best sample can sit a quarter DOF off the centre
