@@ -100,6 +100,20 @@ def test_bad_chain_parameters_are_refused_naming_the_field(tmp_path):
         assert info.state is JobState.failed and "z_objective '60x' is not one of" in info.error
 
 
+def _camera_stage_alone(tmp_path, inst, um_per_px: float):
+    """The chain's camera↔stage step alone (a pixel scale of 4x on record), and its progress messages."""
+    store = ProfileStore(tmp_path)
+    o = store.load_objective("4x")
+    o.um_per_px["full"] = um_per_px
+    store.save_objective(o)
+    messages = []
+    with JobRunner(inst) as runner:
+        runner.subscribe(lambda ev: messages.append(ev.message) if ev.event == "progress" else None)
+        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "camera_stage",
+                                                           "until_step": "camera_stage", **SHORT}), timeout_s=600)
+    return info, messages
+
+
 def test_the_chain_finds_textured_tissue_near_a_glass_start(tmp_path):
     """A sparse section with the stage left over glass beside it (bench generalize's microscope 5 of seed 0: the
     chain stopped at camera_stage there, "only 1 of 4 x moves could be measured"): the chain looks around, moves
@@ -111,15 +125,7 @@ def test_the_chain_finds_textured_tissue_near_a_glass_start(tmp_path):
     vm = inst.sim
     vm.stage.place_um(0.0, 0.0, 0.0)
     assert textured_blocks(vm.camera.snap().image, 0.6).sum() < 8  # (the start: mostly glass)
-    store = ProfileStore(tmp_path)
-    o = store.load_objective("4x")
-    o.um_per_px["full"] = cfg.optics.objectives["4x"].um_per_px
-    store.save_objective(o)
-    messages = []
-    with JobRunner(inst) as runner:
-        runner.subscribe(lambda ev: messages.append(ev.message) if ev.event == "progress" else None)
-        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "camera_stage",
-                                                           "until_step": "camera_stage", **SHORT}), timeout_s=600)
+    info, messages = _camera_stage_alone(tmp_path, inst, cfg.optics.objectives["4x"].um_per_px)
     assert info.state is JobState.completed, info.error
     assert any(m.startswith("2/5 camera stage: looking for textured tissue") for m in messages), messages
     assert any("moved to textured tissue" in m for m in messages), messages
@@ -181,15 +187,7 @@ def test_the_search_for_tissue_goes_on_past_two_fields_where_none_will_do(tmp_pa
     cfg = load_sim_config(None).with_overrides(FAR_TISSUE)
     inst = build_sim_instrument(cfg, clock=VirtualClock(), objective="4x")
     inst.sim.stage.place_um(0.0, 0.0, 0.0)
-    store = ProfileStore(tmp_path)
-    o = store.load_objective("4x")
-    o.um_per_px["full"] = 1.988  # as the pixel scale step measured it
-    store.save_objective(o)
-    messages = []
-    with JobRunner(inst) as runner:
-        runner.subscribe(lambda ev: messages.append(ev.message) if ev.event == "progress" else None)
-        info = runner.wait(runner.submit("calibrate.all", {"config_dir": str(tmp_path), "from_step": "camera_stage",
-                                                           "until_step": "camera_stage", **SHORT}), timeout_s=600)
+    info, messages = _camera_stage_alone(tmp_path, inst, 1.988)  # µm/px as the pixel scale step measured it
     assert info.state is JobState.completed, info.error
     visited = [int(m.split("field ")[1].split(" of")[0]) for m in messages if "looking for textured tissue" in m]
     assert max(visited) > (2 * RINGS + 1) ** 2 - 1, visited  # past the first two rings
