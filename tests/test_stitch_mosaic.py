@@ -74,3 +74,28 @@ def test_mosaic_outer_edge_keeps_the_tiles_value_at_subpixel_positions():
     covered = m[..., 0] > 0
     assert covered.sum() > 0.9 * m.shape[0] * m.shape[1]
     assert int(m[..., 0][covered].min()) == 200, np.unique(m[..., 0])
+
+
+def test_a_stage_placed_tile_does_not_wash_out_a_registered_one():
+    """Tile 1 is placed by the stage, 20 px from where it was (its overlaps unmeasurable): in the overlap the
+    registered tile 0's pixels are shown, up to a few px from its edge. Feathered alike, the two blended into a
+    doubled image over the whole overlap; where tile 1 alone covers, it is shown as it is."""
+    import cv2
+
+    from retroscope.imaging.blend import render_mosaic, tile_weights
+
+    rng = np.random.default_rng(2)
+    scene = cv2.GaussianBlur(rng.uniform(0, 255, (300, 1100)).astype(np.float32), (0, 0), 2.0)
+    scene = np.repeat(np.clip((scene - scene.mean()) * 6 + 128, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    t0, t1 = scene[:, 0:600], scene[:, 400:1000]  # truly 400 px apart, overlapping 200 px
+    positions = np.array([[0.0, 0.0], [420.0, 0.0]])  # tile 1 where the stage put it: 20 px off
+    weight = tile_weights([True, False])
+    assert weight is not None and weight[0] == 1.0 and weight[1] < 0.1
+    plain, _ = render_mosaic([t0, t1], positions, (300, 600))
+    kept, _ = render_mosaic([t0, t1], positions, (300, 600), weight=weight)
+    overlap = (slice(20, 280), slice(440, 592))  # tile 0's part of the overlap, 8 px short of its edge
+    err = lambda m: float(np.abs(m[overlap].astype(float) - t0[overlap].astype(float)).mean())  # noqa: E731
+    assert err(kept) < 1.0 and err(plain) > 10.0, (err(kept), err(plain))
+    alone = (slice(20, 280), slice(650, 1000))  # tile 1 alone: its own pixels, unchanged by the weights
+    assert np.array_equal(kept[alone], plain[alone])
+    assert tile_weights([True, True]) is None and tile_weights([False, False]) is None  # all alike: plain

@@ -1085,6 +1085,7 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     from retroscope.imaging.blend import mosaic_bounds
     from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
     from retroscope.imaging.stitch import grid_positions, stitch_positions
+    from retroscope.imaging.blend import tile_weights
     from retroscope.storage.mosaic import COMPRESSIONS, DEFAULT_FILL_RGB, write_mosaic
 
     if compression not in COMPRESSIONS:
@@ -1132,6 +1133,7 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     t1 = time.perf_counter()
     _, (mw, mh) = write_mosaic(mosaic_path, load, positions, shape, um_per_px=meta["um_per_px"], gain=gain,
                                name=folder.name, objective=meta.get("objective"), fill=fill,
+                               weight=tile_weights(registered),
                                compression=None if compression == "none" else compression,
                                workflow_params={"plan": meta.get("plan"), "stitch": summary.get("mode")},
                                progress=lambda f: progress(0.5 + 0.5 * f, "blending and writing the pyramid"))

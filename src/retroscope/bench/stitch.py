@@ -444,7 +444,7 @@ def slide_quality(folder: Path, al, recs, meta) -> dict:
     (the whole mosaic, all four edges, up to 8×8; its top and left edges beyond)."""
     from retroscope.acquisition.scan import read_tile
     from retroscope.bench.mosaic_quality import colour_metrics, coverage_mask, shading_residual, strip_metrics
-    from retroscope.imaging.blend import render_mosaic
+    from retroscope.imaging.blend import render_mosaic, tile_weights
     from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
 
     shape = tuple(meta["tile_shape"])
@@ -463,8 +463,9 @@ def slide_quality(folder: Path, al, recs, meta) -> dict:
     if twin is None:
         return {}
     positions = np.asarray(al.positions)[keep]
-    m, p = render_mosaic(tiles, positions, shape, gain=gain, background=fill)
-    t, _ = render_mosaic(twin, positions, shape)
+    weight = tile_weights(np.asarray(al.registered)[keep])  # as `retroscope stitch` blends them
+    m, p = render_mosaic(tiles, positions, shape, gain=gain, background=fill, weight=weight)
+    t, _ = render_mosaic(twin, positions, shape, weight=weight)
     covered = coverage_mask(p, shape, (m.shape[1], m.shape[0]))
     # which mosaic edges the block holds: all four of a whole scan; else the ones at the first row/column
     # (the mosaic's frame runs with the stage's signs, so the block's own top/left may be the scan's bottom)

@@ -5,6 +5,11 @@
   (bilinear shift of only the rows a region needs). Multiband blending was not implemented: with
   subpixel-registered, flat-field corrected tiles the feathered seams are already below the noise (see the
   seam contrast of `retroscope bench stitch`).
+- **Registered tiles first**: a tile the registration could not place (placed by the stage, 15-40 px off on
+  a sparse section) is weighted `STAGE_PLACED_WEIGHT` × its ramp (`tile_weights`): where a registered tile
+  covers a pixel too, the registered one's pixels are shown, handed over within a few px of its edge. Feathered
+  alike, the stage-placed tile's glass washed a registered neighbour's tissue out over the whole overlap (a
+  ghosted fade 150 px wide) and its offset tissue doubled the edge.
 - `seam_contrast`: the mean relative intensity step across tile borders of a blended mosaic — how visible
   the seams are (vignetting makes them dark lines; flat-field correction should remove them).
 
@@ -26,6 +31,17 @@ def _get(tiles: TileSource, i: int) -> np.ndarray:
     return tiles(i) if callable(tiles) else tiles[i]
 
 
+STAGE_PLACED_WEIGHT = 0.002  # against a registered tile's ramp ((k + 0.5)/ramp: 0.03 10 px in, on a 720-px tile)
+
+
+def tile_weights(registered: Sequence[bool]) -> list[float] | None:
+    """Each tile's blend weight: 1 for the registered, STAGE_PLACED_WEIGHT for the stage-placed; None (all
+    alike) when every tile or none is registered."""
+    if all(registered) or not any(registered):
+        return None
+    return [1.0 if r else STAGE_PLACED_WEIGHT for r in registered]
+
+
 def feather_ramp(n: int, ramp_px: float) -> np.ndarray:
     """1-D weights: (k + 0.5)/ramp rising from each end, 1 in the middle (never exactly 0)."""
     k = np.arange(n, dtype=np.float32)
@@ -45,12 +61,13 @@ def mosaic_bounds(positions: np.ndarray, tile_shape: tuple[int, int]) -> tuple[n
 def render_region(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[int, int],
                   region: tuple[int, int, int, int], *, gain: np.ndarray | None = None,
                   ramp_px: float | None = None, background: int | tuple[int, int, int] = 255,
-                  skip: Sequence[bool] | None = None) -> np.ndarray:
+                  skip: Sequence[bool] | None = None, weight: Sequence[float] | None = None) -> np.ndarray:
     """The blended mosaic over `region` = (x0, y0, width, height) in mosaic pixels, RGB uint8.
 
     `positions` are in the same mosaic frame (subtract `mosaic_bounds` origin first); `gain` a flat-field
     gain (h, w, 3) applied to every tile; `skip[i]` leaves tile i out (e.g. empty glass not acquired);
-    `background`: the fill (grey level or RGB) where no tile reaches."""
+    `weight[i]` scales tile i's ramp (`tile_weights`); `background`: the fill (grey level or RGB) where no
+    tile reaches."""
     x0, y0, rw, rh = region
     h, w = tile_shape[:2]
     if ramp_px is None:
@@ -78,6 +95,8 @@ def render_region(tiles: TileSource, positions: np.ndarray, tile_shape: tuple[in
         if gain is not None:
             src = cv2.multiply(src, gain[sy0:sy1, sx0:sx1].astype(np.float32))
         wt = np.outer(wy_full[sy0:sy1], wx_full[sx0:sx1]).astype(np.float32)
+        if weight is not None:
+            wt *= np.float32(weight[i])
         # place: output pixel (X, Y) of the region samples the tile at (X - px, Y - py)
         ow, oh = rx1 - rx0, ry1 - ry0
         m = np.float32([[1, 0, (sx0 + ix0 + fx) - rx0], [0, 1, (sy0 + iy0 + fy) - ry0]])

@@ -151,9 +151,10 @@ def write_pyramid_strips(path: Path, width: int, height: int, render: Callable[[
 def write_mosaic(path: Path, tiles, positions: np.ndarray, tile_shape: tuple[int, int], *, um_per_px: float,
                  gain: np.ndarray | None = None, name: str = "mosaic", objective: str | None = None,
                  compression: str | None = "zlib", tile: int = DEFAULT_TILE, workflow_params: dict | None = None,
-                 skip=None, fill: tuple[int, int, int] = DEFAULT_FILL_RGB,
+                 skip=None, weight=None, fill: tuple[int, int, int] = DEFAULT_FILL_RGB,
                  progress: Callable[[float], None] = lambda f: None) -> tuple[Path, tuple[int, int]]:
-    """Blend the tiles at their positions (feathered, flat-field gain applied) and write the pyramid. Beyond
+    """Blend the tiles at their positions (feathered, flat-field gain applied; `weight` per tile, as
+    `retroscope.imaging.blend.tile_weights`) and write the pyramid. Beyond
     the scanned area the mosaic is `fill` (RGB), declared in the file's workflow metadata
     (`background_fill_rgb`)."""
     from retroscope.imaging.blend import mosaic_bounds, render_region
@@ -178,12 +179,13 @@ def write_mosaic(path: Path, tiles, positions: np.ndarray, tile_shape: tuple[int
                 del cache[i]
         sel = sorted(need)
         sk = None if skip is None else [skip[i] for i in sel]
+        wt = None if weight is None else [weight[i] for i in sel]
         # rendered in column blocks: the float accumulators of a block, not of the whole strip width
         out = np.empty((n, mw, 3), np.uint8)
         for bx in range(0, mw, RENDER_BLOCK_PX):
             bw = min(RENDER_BLOCK_PX, mw - bx)
             out[:, bx:bx + bw] = render_region(lambda k: get(sel[k]), p[sel], tile_shape, (bx, y0, bw, n),
-                                               gain=gain, skip=sk, background=fill)
+                                               gain=gain, skip=sk, weight=wt, background=fill)
         return out
 
     fill = tuple(int(v) for v in fill)
