@@ -1082,10 +1082,9 @@ def stitch_scan_folder(folder: Path, *, out: Path | None = None, compression: st
     `reuse_pairs`: take the pairs the scan registered while it ran (pairs.jsonl) instead of registering again."""
     import time
 
-    from retroscope.imaging.blend import mosaic_bounds
+    from retroscope.imaging.blend import mosaic_bounds, tile_weights
     from retroscope.imaging.flatfield import FlatFieldError, shading_from_tiles
     from retroscope.imaging.stitch import grid_positions, stitch_positions
-    from retroscope.imaging.blend import tile_weights
     from retroscope.storage.mosaic import COMPRESSIONS, DEFAULT_FILL_RGB, write_mosaic
 
     if compression not in COMPRESSIONS:

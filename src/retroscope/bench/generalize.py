@@ -238,16 +238,15 @@ def _stitch_errors_px(folder: Path, frames: list[dict], optics: dict) -> dict:
     if reg.sum() < 2:
         return out
     d = np.array(solved, float) + np.array(true_um, float) @ a_true.T  # solved − true (true origin: −A·s)
-    every = d - d.mean(axis=0)
-    d -= d[reg].mean(axis=0)
-    e = np.hypot(d[:, 0], d[:, 1])
+    every = np.hypot(*(d - d.mean(axis=0)).T)  # after the mean offset of all of them
+    e = np.hypot(*(d - d[reg].mean(axis=0)).T)  # after the measured tiles' mean offset
     placed = [{"tile": i, "error_px": round(float(err), 2), "uncertainty_px": stated.get(i)}
               for i, err, ok in zip(index, e, reg) if not ok]
     beyond = sum(p["uncertainty_px"] is None or p["error_px"] > STAGE_PLACED_SIGMAS * p["uncertainty_px"]
                  for p in placed)
     out.update(mean_px=float(e[reg].mean()), max_px=float(e[reg].max()), stage_placed=placed,
-               stage_placed_beyond=int(beyond), all_content_mean_px=float(np.hypot(*every.T).mean()),
-               all_content_max_px=float(np.hypot(*every.T).max()))
+               stage_placed_beyond=int(beyond), all_content_mean_px=float(every.mean()),
+               all_content_max_px=float(every.max()))
     return out
 
 

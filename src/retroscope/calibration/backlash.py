@@ -410,8 +410,8 @@ class BacklashJob(Job):
         scores = np.array(scores)
         if scores.max() <= 0 or scores.max() < 1.5 * np.median(scores):
             raise NoFocusPeak(f"backlash: no focus peak found for z within ±{span_um:.0f} µm with "
-                                   f"{params.z_objective} (blank field, or far from focus: focus on a textured "
-                                   "spot first, or raise z_search_um)")
+                              f"{params.z_objective} (blank field, or far from focus: focus on a textured "
+                              "spot first, or raise z_search_um)")
         ipk = int(np.argmax(scores))
         # now at zs[-1] + step; the flank centre 1.5 DOF above the peak
         here = zs[-1] + step

@@ -166,14 +166,18 @@ class CalibrateAllJob(Job):
         cls = job_class(kind)
         sub = _PhaseContext(ctx, lo, hi, label)
         z0 = ctx.session(params.get("config_dir")).motion.position_um()[2] if spot else None
+
+        def run():
+            return cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
+
         try:
             try:
-                result = cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
+                result = run()
             except NoFocusPeak as exc:
                 if spot is None:
                     raise
                 self._centre_spot(sub, params, spot, exc, z0)
-                result = cls().run(sub, cls.Params.model_validate({k: v for k, v in params.items() if v is not None}))
+                result = run()
         except JobCancelled:
             raise
         except Exception as exc:  # noqa: BLE001  (every failure stops the chain with its message and advice)
@@ -235,7 +239,7 @@ def _higher_objective(kind: str, params: dict, main: str) -> tuple[str, str] | N
     """(main, the objective the job focuses at) for the jobs that focus at another objective than the main one."""
     if kind == "calibrate.backlash" and "z" in params.get("axes", []):
         higher = params.get("z_objective")
-    elif kind == "calibrate.stage_scale" and params.get("axes") == ["z"] or kind == "calibrate.offsets":
+    elif (kind == "calibrate.stage_scale" and params.get("axes") == ["z"]) or kind == "calibrate.offsets":
         higher = params.get("objective")
     else:
         return None

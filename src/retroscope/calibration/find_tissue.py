@@ -39,6 +39,11 @@ def textured_blocks(img: np.ndarray, noise_sd: float) -> np.ndarray:
     return sd >= TEXTURE_SNR * max(noise_sd, 0.1)
 
 
+def _noise_sd(a: np.ndarray, b: np.ndarray) -> float:
+    """The sensor noise in the texture high-pass, from two frames of the same place (independent per frame)."""
+    return float(np.std(texture_highpass(a) - texture_highpass(b))) / np.sqrt(2.0)
+
+
 def _score(blocks: np.ndarray) -> tuple[bool, int]:
     c = BLOCKS // 2
     return bool(blocks[c - 1:c + 1, c - 1:c + 1].all()), int(blocks.sum())
@@ -54,7 +59,7 @@ def centre_on_tissue(ses: Session) -> dict:
     CalibrationError with advice when no field nearby is textured enough."""
     ctx, m = ses.ctx, ses.motion
     a, b = ses.snap(), ses.snap()
-    noise = float(np.std(texture_highpass(a) - texture_highpass(b))) / np.sqrt(2.0)  # independent per frame
+    noise = _noise_sd(a, b)
     centre, count = _score(textured_blocks(b, noise))
     if centre and count >= GOOD_BLOCKS:
         return {"moved": False, "textured_blocks": count}
@@ -131,7 +136,7 @@ def centre_for_objective(ses: Session, objective: str, z_um: float | None = None
     A = ses.require_matrix("centring a textured spot")
     hi = ses.store.load_objective(objective)
     a, b = ses.snap(), ses.snap()
-    noise = float(np.std(texture_highpass(a) - texture_highpass(b))) / np.sqrt(2.0)
+    noise = _noise_sd(a, b)
     hp = texture_highpass(b)  # a quarter of the size
     c = SPOT_CELL_PX // 4
     rows, cols = hp.shape[0] // c, hp.shape[1] // c

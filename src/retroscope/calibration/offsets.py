@@ -50,7 +50,7 @@ def focus_sweep(ses: Session, centre_um: float, half_range_um: float, step_um: f
     i = int(np.argmax(ss))
     if ss.max() <= 0 or ss.max() < 1.1 * np.median(ss) or i in (0, n - 1):
         raise NoFocusPeak(f"offsets: no focus peak within ±{half_range_um:.0f} µm of {centre_um:.1f} µm "
-                               f"(objective {ses.objective_name}; blank field or far from focus)")
+                          f"(objective {ses.objective_name}; blank field or far from focus)")
     # the fit spans the curve's top (≥ half the peak), not just the best sample's neighbours: a low-NA
     # objective's curve is flat-topped and its noisy best sample can sit a quarter DOF off the centre
     top = int(np.sum(ss >= 0.5 * ss.max()))

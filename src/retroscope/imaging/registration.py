@@ -282,17 +282,18 @@ def register(a: np.ndarray, b: np.ndarray, *, prior: tuple[float, float] | None 
     pc = _phase_correlation(la, lb, upsample, prior)
     if not check:
         return Registration(pc.dx_px, pc.dy_px, pc.quality, None, 0.0, True)
-    tm = _template_match(la, lb, (pc.dx_px, pc.dy_px) if prior is None else prior, 0.4)
-    dis = float(math.hypot(pc.dx_px - tm.dx_px, pc.dy_px - tm.dy_px))
-    if dis > agree_px:
-        # a second opinion from where A has detail: on a sparse section the centre (where the fine window
-        # and the template sit) can be glass, whose only pattern is the shading fixed in the frame; the
-        # template then matched that, 0 px away at NCC 0.93, where the tissue moved 250 px (bench
-        # generalize seed 1, microscope 9)
-        texture = texture_map(la)
-        pc2 = _phase_correlation(la, lb, upsample, prior, texture)
-        tm2 = _template_match(la, lb, (pc2.dx_px, pc2.dy_px) if prior is None else prior, 0.4, texture)
-        dis2 = float(math.hypot(pc2.dx_px - tm2.dx_px, pc2.dy_px - tm2.dy_px))
-        if dis2 <= agree_px:
-            return Registration(pc2.dx_px, pc2.dy_px, pc2.quality, tm2, dis2, True)
-    return Registration(pc.dx_px, pc.dy_px, pc.quality, tm, dis, dis <= agree_px)
+
+    def checked(pc: Shift, texture: np.ndarray | None) -> Registration:
+        tm = _template_match(la, lb, (pc.dx_px, pc.dy_px) if prior is None else prior, 0.4, texture)
+        dis = float(math.hypot(pc.dx_px - tm.dx_px, pc.dy_px - tm.dy_px))
+        return Registration(pc.dx_px, pc.dy_px, pc.quality, tm, dis, dis <= agree_px)
+
+    first = checked(pc, None)
+    if first.agree:
+        return first
+    # a second opinion from where A has detail: on a sparse section the centre (where the fine window and the
+    # template sit) can be glass, whose only pattern is the shading fixed in the frame; the template then
+    # matched that, 0 px away at NCC 0.93, where the tissue moved 250 px (bench generalize seed 1, microscope 9)
+    texture = texture_map(la)
+    second = checked(_phase_correlation(la, lb, upsample, prior, texture), texture)
+    return second if second.agree else first
